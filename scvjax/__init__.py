@@ -1,0 +1,32 @@
+"""scvjax: differentiable closed-loop simulator of a supercavitating vehicle under an RBF
+adaptive sliding-mode controller (JAX).
+
+Architecture (one concept per module):
+  plant        eqs. 1-13: PlantParams, plant_matrices, planing_force, dynamics
+  reference    eq. 15 / Section IV: reference manoeuvres with their (A_d, B_d, u_d)
+  disturbance  f(t, x) of eq. 14: planing fraction, sinusoid, band-limited noise
+  rbf          eqs. 28-30, 37: the Gaussian RBF network and its updates
+  controller   eqs. 17-37: the adaptive sliding-mode controller (pure init/step)
+  integrators  RK4 / Euler over a zero-order-hold interval
+  metrics      IAE/ISE/ITAE, reach time, control effort, chattering (accumulated in the scan)
+  rollout      the closed loop in one lax.scan: ``rollout`` is the entry point
+  presets      named (config, params) pairs: 'paper', 'paper_no_rbf'
+"""
+from scvjax.controller import ControllerConfig, ControllerParams, ControllerState, ControlOutput
+from scvjax.disturbance import (Disturbance, band_limited_noise, no_disturbance, planing_disturbance,
+                                sinusoidal_disturbance)
+from scvjax.metrics import Metrics
+from scvjax.plant import (CavityGeometry, PlantMatrices, PlantParams, cavity_geometry, dynamics, plant_matrices,
+                          planing_force)
+from scvjax.presets import PRESETS, Preset, get_preset, without_rbf
+from scvjax.reference import Reference, paper_reference, reference_at, sine_reference, smooth_step_reference
+from scvjax.rollout import PAPER_X0, Rollout, SimConfig, rollout
+
+__all__ = [
+    "PlantParams", "PlantMatrices", "CavityGeometry", "plant_matrices", "planing_force", "cavity_geometry",
+    "dynamics", "Reference", "paper_reference", "sine_reference", "smooth_step_reference", "reference_at",
+    "Disturbance", "no_disturbance", "planing_disturbance", "sinusoidal_disturbance", "band_limited_noise",
+    "ControllerConfig", "ControllerParams", "ControllerState", "ControlOutput", "Metrics",
+    "Preset", "PRESETS", "get_preset", "without_rbf", "SimConfig", "Rollout", "rollout", "PAPER_X0",
+]
+__version__ = "0.1.0"

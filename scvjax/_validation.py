@@ -1,0 +1,95 @@
+"""Input validation at the Python boundary (before anything is traced or compiled).
+
+Every check raises ``ValueError`` naming the parameter, the offending value and the
+constraint. Checks on *values* are skipped for JAX tracers (the caller is already inside
+a transformation such as ``vmap`` or ``grad``, where the values are not known); checks on
+shapes always run.
+"""
+from __future__ import annotations
+
+from typing import Any, Iterable
+
+import jax
+import numpy as np
+
+
+def is_concrete(x: Any) -> bool:
+    """True when ``x`` has a value now (not a tracer inside jit/vmap/grad)."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _value(x: Any) -> np.ndarray | None:
+    if not is_concrete(x):
+        return None
+    return np.asarray(x)
+
+
+def _fmt(v: np.ndarray) -> str:
+    if v.size == 1:
+        return repr(v.reshape(()).item())
+    return np.array2string(v, precision=6, threshold=12)
+
+
+def check_shape(name: str, x: Any, shape: tuple) -> None:
+    got = tuple(np.shape(x))
+    if got != tuple(shape):
+        raise ValueError(f"{name}: expected shape {tuple(shape)}, got {got}")
+
+
+def check_finite(name: str, x: Any) -> None:
+    v = _value(x)
+    if v is None:
+        return
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name}: must be finite, got {_fmt(v)}")
+
+
+def check_positive(name: str, x: Any, *, allow_inf: bool = False) -> None:
+    v = _value(x)
+    if v is None:
+        return
+    if np.any(np.isnan(v)):
+        raise ValueError(f"{name}: must be > 0, got NaN in {_fmt(v)}")
+    if not allow_inf and not np.all(np.isfinite(v)):
+        raise ValueError(f"{name}: must be finite and > 0, got {_fmt(v)}")
+    if not np.all(v > 0):
+        raise ValueError(f"{name}: must be > 0, got {_fmt(v)}")
+
+
+def check_nonnegative(name: str, x: Any) -> None:
+    v = _value(x)
+    if v is None:
+        return
+    if not np.all(np.isfinite(v)) or not np.all(v >= 0):
+        raise ValueError(f"{name}: must be finite and >= 0, got {_fmt(v)}")
+
+
+def check_interval(name: str, x: Any, lo: float, hi: float, *, closed: str = "[)") -> None:
+    v = _value(x)
+    if v is None:
+        return
+    lo_ok = v >= lo if closed[0] == "[" else v > lo
+    hi_ok = v <= hi if closed[1] == "]" else v < hi
+    if not np.all(np.isfinite(v)) or not np.all(lo_ok & hi_ok):
+        raise ValueError(f"{name}: must lie in {closed[0]}{lo}, {hi}{closed[1]}, got {_fmt(v)}")
+
+
+def check_choice(name: str, value: str, choices: Iterable[str]) -> None:
+    choices = tuple(choices)
+    if value not in choices:
+        raise ValueError(f"{name}: unknown option {value!r}; expected one of {choices}")
+
+
+def check_spd(name: str, x: Any) -> None:
+    v = _value(x)
+    if v is None:
+        return
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name}: must be finite, got {_fmt(v)}")
+    if not np.allclose(v, v.T, rtol=1e-6, atol=1e-12 * max(1.0, float(np.abs(v).max()))):
+        raise ValueError(f"{name}: must be symmetric positive definite; it is not symmetric: {_fmt(v)}")
+    eig = np.linalg.eigvalsh(0.5 * (v + v.T))
+    if not np.all(eig > 0):
+        raise ValueError(
+            f"{name}: must be symmetric positive definite; smallest eigenvalue is {eig.min():.6g}"
+        )

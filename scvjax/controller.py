@@ -1,0 +1,270 @@
+"""RBF adaptive sliding-mode controller (paper eqs. 17-37) and its fixed-gain baseline.
+
+Per control sample, with e = x - x_d (eq. 17):
+
+    s = G e - G A_d  int_0^t e dt                                       (eq. 19)
+    gamma_hat = w^T phi(v)        (RBF, eqs. 28-29)  or a fixed gamma  (baseline, Fig. 11)
+    u = M1_hat^T x + M2_hat u_d - (GB)^-1 ||G|| gamma_hat sgn(s)/||sgn(s)||   (eq. 23)
+    dM1_hat^T/dt = -Gamma B_d^T G^T s x^T,  dM2_hat/dt = -Gamma B_d^T G^T s u_d^T   (eq. 35)
+    dw/dt = xi ||s|| phi(v)                                             (eq. 37)
+    centres and widths: eq. (30), see ``scvjax.rbf``.
+
+Readings of the paper (``shared/paper_notes.md``), each also in ``docs/model.md``:
+  * eq. (16) cannot hold (B_d has rank 1, so Gamma = M_2 Q cannot be SPD); Gamma is a 2x2
+    SPD adaptation gain used in place of Q^T in eq. (35) (point 1);
+  * M1_hat, M2_hat start at their nominal values (GB)^-1 G (A_d - A), (GB)^-1 G B_d, from
+    the controller's own (nominal) model ``params.model``;
+  * the switching term uses ||G|| gamma (the stability proof's form; eq. 22 is
+    non-conforming) with the spectral norm of G (point 2);
+  * the adaptive laws and the integral of e are advanced with explicit Euler at the control
+    period dt (a digital controller).
+
+Options (``ControllerConfig``, static) beyond the paper, all off in the ``paper`` preset:
+  * ``integral=False`` drops the integral term of eq. (19) (point 4 of the notes);
+  * ``switching``: 'sign' (the paper's sgn(s)/||sgn(s)||); 'sat' or 'tanh', smooth
+    surrogates with boundary-layer width ``boundary_layer``: psi = sat(s/Phi) or
+    tanh(s/Phi) element-wise, normalised by max(1, ||psi||) so that they equal the exact law
+    (1/sqrt(2), 1/sqrt(2)) outside the layer in both channels and are Lipschitz inside it;
+  * ``feedforward=True`` adds -(GB)^-1 G (C_g + D_p F_p(w)) from the nominal model: the
+    gravity and planing terms the reference model (15) omits (point 3);
+  * ``rbf_input``: 'state' (the paper) or 'error' (e); scaled element-wise by
+    ``input_scale`` either way (point 6);
+  * actuator saturation |u_i| <= u_max_i and rate limit |du_i/dt| <= rate_max_i (inf: none);
+  * ``use_rbf=False``: the fixed-gain baseline with gamma = ``fixed_gamma``;
+  * ``adapt_M=False`` freezes M1_hat, M2_hat at their nominal values;
+    ``adapt_rbf_shape=False`` freezes the centres and widths (eq. 30 off).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from scvjax import _validation as v
+from scvjax import rbf
+from scvjax.plant import PlantParams, plant_matrices, planing_constants, planing_force_from, validate_plant_params
+
+SWITCHING = ("sign", "sat", "tanh")
+RBF_INPUTS = ("state", "error")
+GAIN_NORMS = ("spectral", "frobenius")
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig:
+    """Static structure of the controller (not a pytree node: changing it recompiles)."""
+
+    integral: bool = True          # integral term of the sliding surface, eq. (19)
+    switching: str = "sign"        # 'sign' (eq. 23), 'sat' or 'tanh' (boundary layer)
+    feedforward: bool = False      # cancel nominal C_g + D_p F_p (not in the paper)
+    rbf_input: str = "state"       # 'state' (paper, Fig. 3) or 'error'
+    use_rbf: bool = True           # False: fixed-gain SMC baseline (Fig. 11)
+    adapt_M: bool = True           # eq. (35) on/off
+    adapt_rbf_shape: bool = True   # eq. (30) on/off
+    gain_norm: str = "spectral"    # norm of G in ||G|| gamma
+
+    def __post_init__(self):
+        for f in ("integral", "feedforward", "use_rbf", "adapt_M", "adapt_rbf_shape"):
+            if not isinstance(getattr(self, f), bool):
+                raise ValueError(f"ControllerConfig.{f}: must be a bool, got {getattr(self, f)!r}")
+        v.check_choice("ControllerConfig.switching", self.switching, SWITCHING)
+        v.check_choice("ControllerConfig.rbf_input", self.rbf_input, RBF_INPUTS)
+        v.check_choice("ControllerConfig.gain_norm", self.gain_norm, GAIN_NORMS)
+
+
+class ControllerParams(NamedTuple):
+    """Tunable quantities (traced leaves: differentiable, never static)."""
+
+    G: jnp.ndarray              # (2, 4) sliding matrix, [1/m... mixed]: s in units of G e
+    Gamma: jnp.ndarray          # (2, 2) SPD adaptation gain of eq. (35)
+    xi: jnp.ndarray             # () weight adaptation gain of eq. (37), > 0
+    centres: jnp.ndarray        # (4, N) initial RBF centres, units of the scaled input
+    widths: jnp.ndarray         # (N,) initial RBF widths, > 0
+    eta: jnp.ndarray            # () learning rate of eq. (30), 1/s, >= 0
+    alpha: jnp.ndarray          # () momentum factor of eq. (30), in [0, 1)
+    w0: jnp.ndarray             # (N,) initial RBF weights
+    boundary_layer: jnp.ndarray  # () Phi of 'sat'/'tanh', units of s, > 0
+    fixed_gamma: jnp.ndarray    # () gamma of the fixed-gain baseline, >= 0
+    input_scale: jnp.ndarray    # (4,) element-wise scaling of the RBF input, > 0
+    u_max: jnp.ndarray          # (2,) actuator saturation, rad (inf: none)
+    rate_max: jnp.ndarray       # (2,) actuator rate limit, rad/s (inf: none)
+    model: PlantParams          # the controller's nominal model of the plant
+
+
+class ControllerState(NamedTuple):
+    e_int: jnp.ndarray   # (4,) int_0^t e dt, [m s, rad s, m, rad]
+    M1T: jnp.ndarray     # (2, 4) M1_hat^T
+    M2: jnp.ndarray      # (2, 2) M2_hat
+    rbf: rbf.RBFState    # weights, centres, widths (+ previous values for momentum)
+    u_prev: jnp.ndarray  # (2,) last applied input, rad (rate limiter)
+
+
+class ControlOutput(NamedTuple):
+    u: jnp.ndarray          # (2,) applied input after saturation/rate limit, rad
+    s: jnp.ndarray          # (2,) sliding variable
+    gamma_hat: jnp.ndarray  # () switching gain gamma (RBF estimate or fixed)
+    e: jnp.ndarray          # (4,) tracking error x - x_d
+
+
+class ControllerConstants(NamedTuple):
+    """Quantities that depend only on the (traced) parameters: computed once per rollout."""
+
+    GB_inv: jnp.ndarray     # (2, 2) (G B)^-1 of the nominal model
+    G_norm: jnp.ndarray     # () ||G||
+    GAd: jnp.ndarray        # (2, 4) G A_d
+    BdT_GT: jnp.ndarray     # (2, 2) B_d^T G^T
+    ff_gain: jnp.ndarray    # (2, 4) -(GB)^-1 G, multiplies C_g + D_p F_p
+    Cg: jnp.ndarray         # (4,)
+    Dp: jnp.ndarray         # (4,)
+    planing: object         # PlaningConstants of the nominal model
+
+
+def _inv2(M):
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    adj = jnp.stack([jnp.stack([M[1, 1], -M[0, 1]]), jnp.stack([-M[1, 0], M[0, 0]])])
+    return adj / det
+
+
+def gain_norm(G, kind: str = "spectral"):
+    """||G||: spectral norm (largest singular value, closed form for 2 rows) or Frobenius."""
+    if kind == "frobenius":
+        return jnp.sqrt(jnp.sum(G**2))
+    P = G @ G.T
+    tr = P[0, 0] + P[1, 1]
+    det = P[0, 0] * P[1, 1] - P[0, 1] * P[1, 0]
+    disc = jnp.maximum((0.5 * tr) ** 2 - det, 0.0)
+    return jnp.sqrt(0.5 * tr + jnp.sqrt(disc))
+
+
+def prepare(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> ControllerConstants:
+    m = plant_matrices(params.model)
+    GB = params.G @ m.B
+    GB_inv = _inv2(GB)
+    return ControllerConstants(
+        GB_inv=GB_inv,
+        G_norm=gain_norm(params.G, config.gain_norm),
+        GAd=params.G @ A_d,
+        BdT_GT=B_d.T @ params.G.T,
+        ff_gain=-GB_inv @ params.G,
+        Cg=m.Cg,
+        Dp=m.Dp,
+        planing=planing_constants(params.model),
+    )
+
+
+def nominal_M(params: ControllerParams, A_d, B_d):
+    """M1^T = (GB)^-1 G (A_d - A), M2 = (GB)^-1 G B_d of the nominal model (eq. 21)."""
+    m = plant_matrices(params.model)
+    GB_inv = _inv2(params.G @ m.B)
+    return GB_inv @ params.G @ (A_d - m.A), GB_inv @ params.G @ B_d
+
+
+def init(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> ControllerState:
+    M1T, M2 = nominal_M(params, A_d, B_d)
+    dtype = M1T.dtype
+    return ControllerState(
+        e_int=jnp.zeros(4, dtype),
+        M1T=M1T,
+        M2=M2,
+        rbf=rbf.init(jnp.asarray(params.w0, dtype), jnp.asarray(params.centres, dtype),
+                     jnp.asarray(params.widths, dtype)),
+        u_prev=jnp.zeros(2, dtype),
+    )
+
+
+def switching_direction(s, config: ControllerConfig, boundary_layer):
+    """sgn(s)/||sgn(s)|| (exact, 0 at s = 0) or its boundary-layer surrogate."""
+    if config.switching == "sign":
+        sg = jnp.sign(s)
+        n2 = jnp.sum(sg**2)
+        return sg / jnp.sqrt(jnp.where(n2 > 0, n2, 1.0))
+    r = s / boundary_layer
+    psi = jnp.clip(r, -1.0, 1.0) if config.switching == "sat" else jnp.tanh(r)
+    return psi / jnp.sqrt(jnp.maximum(1.0, jnp.sum(psi**2)))
+
+
+def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, config: ControllerConfig,
+         k: ControllerConstants, dt):
+    """One control sample: returns (next state, output). Pure; dt in s."""
+    del t
+    e = x - x_d
+    s = params.G @ e
+    if config.integral:
+        s = s - k.GAd @ state.e_int
+
+    if config.use_rbf:
+        rin = (x if config.rbf_input == "state" else e) * params.input_scale
+        gamma_hat, phi = rbf.output(state.rbf, rin)
+    else:
+        gamma_hat = jnp.asarray(params.fixed_gamma, x.dtype)
+
+    direction = switching_direction(s, config, params.boundary_layer)
+    u = state.M1T @ x + state.M2 @ u_d - k.GB_inv @ (k.G_norm * gamma_hat * direction)
+    if config.feedforward:
+        F_nom = planing_force_from(x[2], k.planing)
+        u = u + k.ff_gain @ (k.Cg + k.Dp * F_nom)
+    u = jnp.clip(u, -params.u_max, params.u_max)
+    u = jnp.clip(u, state.u_prev - params.rate_max * dt, state.u_prev + params.rate_max * dt)
+
+    # Adaptive laws, explicit Euler at the control period.
+    e_int = state.e_int + dt * e
+    if config.adapt_M:
+        g = params.Gamma @ (k.BdT_GT @ s)                  # (2,)
+        M1T = state.M1T - dt * jnp.outer(g, x)             # eq. (35)
+        M2 = state.M2 - dt * jnp.outer(g, u_d)
+    else:
+        M1T, M2 = state.M1T, state.M2
+    if config.use_rbf:
+        # ||s|| with a safe gradient at s = 0 (d||s||/ds is undefined there).
+        s_sq = jnp.sum(s**2)
+        s_norm = jnp.where(s_sq > 0, jnp.sqrt(jnp.where(s_sq > 0, s_sq, 1.0)), 0.0)
+        new_rbf = rbf.update(state.rbf, rin, phi, s_norm, params.xi, params.eta, params.alpha, dt,
+                             adapt_shape=config.adapt_rbf_shape)
+    else:
+        new_rbf = state.rbf
+    new_state = ControllerState(e_int=e_int, M1T=M1T, M2=M2, rbf=new_rbf, u_prev=u)
+    return new_state, ControlOutput(u=u, s=s, gamma_hat=gamma_hat, e=e)
+
+
+def validate_controller_params(p: ControllerParams, config: ControllerConfig, name: str = "controller") -> None:
+    """Shapes, finiteness and constraints of the tunable quantities (before compilation)."""
+    if not isinstance(p, ControllerParams):
+        raise ValueError(f"{name}: expected ControllerParams, got {type(p).__name__}")
+    if not isinstance(config, ControllerConfig):
+        raise ValueError(f"config: expected ControllerConfig, got {type(config).__name__}")
+    v.check_shape(f"{name}.G", p.G, (2, 4))
+    v.check_shape(f"{name}.Gamma", p.Gamma, (2, 2))
+    c_shape = np.shape(p.centres)
+    if len(c_shape) != 2 or c_shape[0] != 4 or c_shape[1] < 1:
+        raise ValueError(f"{name}.centres: expected shape (4, N) with N >= 1, got {c_shape}")
+    N = c_shape[1]
+    v.check_shape(f"{name}.widths", p.widths, (N,))
+    v.check_shape(f"{name}.w0", p.w0, (N,))
+    for f in ("xi", "eta", "alpha", "boundary_layer", "fixed_gamma"):
+        v.check_shape(f"{name}.{f}", getattr(p, f), ())
+    v.check_shape(f"{name}.input_scale", p.input_scale, (4,))
+    v.check_shape(f"{name}.u_max", p.u_max, (2,))
+    v.check_shape(f"{name}.rate_max", p.rate_max, (2,))
+    for f in ("G", "Gamma", "xi", "centres", "widths", "eta", "alpha", "w0", "boundary_layer",
+              "fixed_gamma", "input_scale"):
+        v.check_finite(f"{name}.{f}", getattr(p, f))
+    v.check_spd(f"{name}.Gamma", p.Gamma)
+    v.check_positive(f"{name}.xi", p.xi)
+    v.check_positive(f"{name}.widths", p.widths)
+    v.check_nonnegative(f"{name}.eta", p.eta)
+    v.check_interval(f"{name}.alpha", p.alpha, 0.0, 1.0, closed="[)")
+    v.check_positive(f"{name}.boundary_layer", p.boundary_layer)
+    v.check_nonnegative(f"{name}.fixed_gamma", p.fixed_gamma)
+    v.check_positive(f"{name}.input_scale", p.input_scale)
+    v.check_positive(f"{name}.u_max", p.u_max, allow_inf=True)
+    v.check_positive(f"{name}.rate_max", p.rate_max, allow_inf=True)
+    validate_plant_params(p.model, f"{name}.model")
+    if v.is_concrete(p.G) and all(v.is_concrete(getattr(p.model, f)) for f in PlantParams._fields):
+        GB = np.asarray(p.G) @ np.asarray(plant_matrices(p.model).B)
+        cond = np.linalg.cond(GB)
+        if not np.isfinite(cond) or cond > 1e12:
+            raise ValueError(
+                f"{name}.G: G B must be invertible (eq. 21 uses (GB)^-1); G B = {GB.tolist()} "
+                f"has condition number {cond:.3g} (> 1e12)"
+            )

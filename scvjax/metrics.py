@@ -1,0 +1,94 @@
+"""Closed-loop performance metrics, accumulated inside the scan (exact at every step).
+
+Errors are e_z = z - z_d (m) and e_theta = theta - theta_d (rad), sampled at the control
+instants t_k = k dt, k = 0..T-1, and integrated with the rectangle rule (dt e_k), so the
+metrics are independent of how much of the trajectory is recorded. Only steps before a
+divergence count (a diverged run is flagged, its metrics cover the valid part).
+
+  iae = sum |e| dt,  ise = sum e^2 dt,  itae = sum t |e| dt      (z in m, theta in rad)
+  reach_time: first t after which |e_z| < reach_tol for every later sample (s);
+              equals the horizon (and reached = False) when that never happens
+  rms_z_settled: RMS of e_z over t >= settle_time (m)
+  u_max_abs, u_abs_int = sum |u| dt, u_sq_int = sum u^2 dt, u_tv = sum |u_k - u_(k-1)|
+  (per input, rad, rad s, rad^2 s, rad)
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+
+class Metrics(NamedTuple):
+    iae_z: jnp.ndarray          # m s
+    ise_z: jnp.ndarray          # m^2 s
+    itae_z: jnp.ndarray         # m s^2
+    iae_theta: jnp.ndarray      # rad s
+    ise_theta: jnp.ndarray      # rad^2 s
+    itae_theta: jnp.ndarray     # rad s^2
+    reach_time: jnp.ndarray     # s
+    reached: jnp.ndarray        # bool
+    rms_z_settled: jnp.ndarray  # m
+    u_max_abs: jnp.ndarray      # (2,) rad
+    u_abs_int: jnp.ndarray      # (2,) rad s
+    u_sq_int: jnp.ndarray       # (2,) rad^2 s
+    u_tv: jnp.ndarray           # (2,) rad
+
+
+class MetricAccumulator(NamedTuple):
+    iae: jnp.ndarray        # (2,) [z, theta]
+    ise: jnp.ndarray        # (2,)
+    itae: jnp.ndarray       # (2,)
+    last_violation: jnp.ndarray  # () int32, last step with |e_z| >= tol (-1: none)
+    settled_sq: jnp.ndarray     # ()
+    settled_n: jnp.ndarray      # ()
+    u_max_abs: jnp.ndarray  # (2,)
+    u_abs: jnp.ndarray      # (2,)
+    u_sq: jnp.ndarray       # (2,)
+    u_tv: jnp.ndarray       # (2,)
+    u_last: jnp.ndarray     # (2,)
+    n_valid: jnp.ndarray    # () int32, number of valid steps
+
+
+def init(dtype) -> MetricAccumulator:
+    z2 = jnp.zeros(2, dtype)
+    z0 = jnp.zeros((), dtype)
+    return MetricAccumulator(iae=z2, ise=z2, itae=z2, last_violation=jnp.asarray(-1, jnp.int32),
+                             settled_sq=z0, settled_n=z0, u_max_abs=z2, u_abs=z2, u_sq=z2, u_tv=z2,
+                             u_last=z2, n_valid=jnp.asarray(0, jnp.int32))
+
+
+def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, settle_time) -> MetricAccumulator:
+    """Add sample k (time t, error e (4,), input u (2,)) when ``valid``."""
+    ez = jnp.stack([e[0], e[1]])
+    a = jnp.abs(ez)
+    w = jnp.where(valid, dt, 0.0)
+    first = acc.n_valid == 0
+    violation = valid & (a[0] >= reach_tol)
+    settled = valid & (t >= settle_time - 1e-9 * dt)
+    return MetricAccumulator(
+        iae=acc.iae + w * a,
+        ise=acc.ise + w * ez**2,
+        itae=acc.itae + w * t * a,
+        last_violation=jnp.where(violation, k, acc.last_violation).astype(jnp.int32),
+        settled_sq=acc.settled_sq + jnp.where(settled, ez[0] ** 2, 0.0),
+        settled_n=acc.settled_n + jnp.where(settled, 1.0, 0.0),
+        u_max_abs=jnp.where(valid, jnp.maximum(acc.u_max_abs, jnp.abs(u)), acc.u_max_abs),
+        u_abs=acc.u_abs + w * jnp.abs(u),
+        u_sq=acc.u_sq + w * u**2,
+        u_tv=acc.u_tv + jnp.where(valid & ~first, jnp.abs(u - acc.u_last), 0.0),
+        u_last=jnp.where(valid, u, acc.u_last),
+        n_valid=acc.n_valid + valid.astype(jnp.int32),
+    )
+
+
+def finalize(acc: MetricAccumulator, n_steps: int, dt, diverged) -> Metrics:
+    reached = (~diverged) & (acc.last_violation < n_steps - 1)
+    reach_time = jnp.where(reached, (acc.last_violation + 1) * dt, n_steps * dt)
+    rms = jnp.sqrt(acc.settled_sq / jnp.maximum(acc.settled_n, 1.0))
+    return Metrics(
+        iae_z=acc.iae[0], ise_z=acc.ise[0], itae_z=acc.itae[0],
+        iae_theta=acc.iae[1], ise_theta=acc.ise[1], itae_theta=acc.itae[1],
+        reach_time=reach_time, reached=reached, rms_z_settled=rms,
+        u_max_abs=acc.u_max_abs, u_abs_int=acc.u_abs, u_sq_int=acc.u_sq, u_tv=acc.u_tv,
+    )

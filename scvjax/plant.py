@@ -1,0 +1,229 @@
+"""Longitudinal plant of the supercavitating vehicle (paper eqs. 1-13).
+
+Notation (used throughout the package):
+  x = [z, theta, w, q]      state: depth (m, positive down), pitch (rad),
+                            vertical speed (m/s), pitch rate (rad/s)          shape (4,)
+  u = [delta_f, delta_c]    fin and cavitator deflections (rad)              shape (2,)
+  t                         time (s)
+
+The state equation is eq. (13)::
+
+    dx/dt = A x + B u + C_g + D_p F_p(w)
+
+with the planing force F_p of eqs. (9)-(12). The coefficients follow the closed forms in
+``shared/paper_notes.md`` ("State equation (13)"): the printed list of eq. (13) corresponds
+to a fin moment arm l_f = 3L/4 (``fin_arm=0.75``); eqs. (6)-(7) put the fin at l_f = L
+(``fin_arm=1.0``). The cavitator term atan(w/V) of eq. (5) is absent from eq. (13) and
+therefore absent here.
+
+Every quantity that depends on the cavitator drag coefficient ``cx0`` (A, B via C; the
+cavity radius R_c and its rate dR_c/dt) is recomputed from it: the paper's model
+uncertainty is a change of ``cx0``.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from scvjax import _validation as v
+
+
+class PlantParams(NamedTuple):
+    """Physical constants of the vehicle and flow (SI units). Defaults: nominal values."""
+
+    g: float = 9.81        # gravitational acceleration, m/s^2
+    V: float = 75.0        # forward speed, m/s
+    sigma: float = 0.03    # cavitation number, -
+    cx0: float = 0.82      # cavitator drag coefficient, -
+    Rn: float = 0.0191     # cavitator radius, m
+    R: float = 0.0508      # body radius, m
+    L: float = 1.8         # body length, m
+    n: float = 0.5         # fin effectiveness, -
+    k: float = 2.0         # vehicle/water density ratio, -
+    rho: float = 1000.0    # water density, kg/m^3
+    fin_arm: float = 0.75  # fin moment arm l_f as a fraction of L, - (0.75: eq. 13; 1.0: eqs. 6-7)
+
+
+class PlantMatrices(NamedTuple):
+    """Matrices of eq. (13): dx/dt = A x + B u + Cg + Dp * F_p."""
+
+    A: jnp.ndarray   # (4, 4) state matrix, 1/s (row 0 has -V in m/(s rad))
+    B: jnp.ndarray   # (4, 2) input matrix, (m/s^2)/rad and (rad/s^2)/rad
+    Cg: jnp.ndarray  # (4,)   gravity term [0, 0, g, 0], m/s^2
+    Dp: jnp.ndarray  # (4,)   planing-force coupling [0, 0, d3, d4]; d3 in 1/kg, d4 in 1/(kg m)
+
+
+class CavityGeometry(NamedTuple):
+    """Cavity at the transom (eqs. 10-12), derived from PlantParams."""
+
+    Rc: jnp.ndarray          # cavity radius at the transom, m (eq. 11)
+    Rc_dot: jnp.ndarray      # rate of change of the cavity radius, m/s (eq. 12), negative
+    R_prime: jnp.ndarray     # R' = (Rc - R)/R, -
+    w_threshold: jnp.ndarray  # immersion threshold V (Rc - R)/L, m/s
+
+
+class PlaningConstants(NamedTuple):
+    """Everything F_p(w) needs, precomputed once per rollout."""
+
+    q_ref: jnp.ndarray        # rho pi R^2 V^2, N
+    V: jnp.ndarray            # m/s
+    L_over_R: jnp.ndarray     # -
+    R_prime: jnp.ndarray      # -
+    Rc_dot: jnp.ndarray       # m/s
+    w_threshold: jnp.ndarray  # m/s
+
+
+def shape_constants(p: PlantParams):
+    """Normalised shape constants (a, b, S) of eq. (1) for a cone L/3 + cylinder 2L/3.
+
+    m = a k rho pi R^2 L, -m x_g = b k rho pi R^2 L, J = S k rho pi R^2 L, with
+    a = 7/9, b = (17/36) L (m), S = (11/60) R^2 + (133/405) L^2 (m^2).
+    """
+    a = 7.0 / 9.0
+    b = (17.0 / 36.0) * p.L
+    S = (11.0 / 60.0) * p.R**2 + (133.0 / 405.0) * p.L**2
+    return a, b, S
+
+
+def plant_matrices(p: PlantParams) -> PlantMatrices:
+    """Coefficients of eq. (13) as closed forms of the physical constants.
+
+    With C = 0.5 cx0 (1 + sigma) (Rn/R)^2, K = n C V / (k (a S - b^2)) and l = fin_arm:
+      a33 = K (b l - S/L),            a34 = K L (b l^2 - S l / L) + V,
+      a43 = K (b/L - a l),            a44 = K L (b l - a l^2),
+      b31 = V a33,  b41 = V a43,      b32 = S C V^2/(k (aS - b^2) L),  b42 = -b C V^2/(k (aS - b^2) L),
+      d3 = (S - b L) / (k (aS - b^2) rho pi R^2 L),  d4 = (a L - b) / (k (aS - b^2) rho pi R^2 L).
+    """
+    a, b, S = shape_constants(p)
+    C = 0.5 * p.cx0 * (1.0 + p.sigma) * (p.Rn / p.R) ** 2
+    den = p.k * (a * S - b**2)
+    K = p.n * C * p.V / den
+    lf = p.fin_arm * p.L  # fin moment arm, m
+    a33 = K * (b * lf / p.L - S / p.L)
+    a34 = K * (b * lf**2 / p.L - S * lf / p.L) + p.V
+    a43 = K * (b / p.L - a * lf / p.L)
+    a44 = K * (b * lf / p.L - a * lf**2 / p.L)
+    b31 = p.V * a33
+    b41 = p.V * a43
+    b32 = S * C * p.V**2 / (den * p.L)
+    b42 = -b * C * p.V**2 / (den * p.L)
+    mass_scale = p.rho * jnp.pi * p.R**2 * p.L  # kg per unit normalised mass
+    d3 = (S - b * p.L) / (den * mass_scale)
+    d4 = (a * p.L - b) / (den * mass_scale)
+    zero = jnp.zeros_like(jnp.asarray(a33))
+    one = jnp.ones_like(zero)
+    V = p.V * one
+    A = jnp.stack(
+        [
+            jnp.stack([zero, -V, one, zero]),
+            jnp.stack([zero, zero, zero, one]),
+            jnp.stack([zero, zero, a33 * one, a34 * one]),
+            jnp.stack([zero, zero, a43 * one, a44 * one]),
+        ]
+    )
+    B = jnp.stack(
+        [
+            jnp.stack([zero, zero]),
+            jnp.stack([zero, zero]),
+            jnp.stack([b31 * one, b32 * one]),
+            jnp.stack([b41 * one, b42 * one]),
+        ]
+    )
+    Cg = jnp.stack([zero, zero, p.g * one, zero])
+    Dp = jnp.stack([zero, zero, d3 * one, d4 * one])
+    return PlantMatrices(A=A, B=B, Cg=Cg, Dp=Dp)
+
+
+def cavity_geometry(p: PlantParams) -> CavityGeometry:
+    """Cavity radius at the transom and its rate (eqs. 11-12, exponent of kappa_2 per notes).
+
+    kappa_1 = (L/Rn) (1.92/sigma - 3)^-1 - 1,
+    kappa_2 = [1 - (1 - 4.5 sigma/(1 + sigma)) kappa_1^(40/17)]^(1/2),
+    R_c = Rn (cx0 (1 + sigma)/sigma)^(1/2) kappa_2,
+    dR_c/dt = -(20/17) (cx0 (1+sigma)/sigma)^(1/2) V (1 - 4.5 sigma/(1+sigma)) kappa_1^(23/17)
+              / (kappa_2 (1.92/sigma - 3)).
+    """
+    beta = 1.92 / p.sigma - 3.0
+    kappa1 = (p.L / p.Rn) / beta - 1.0
+    c1 = 1.0 - 4.5 * p.sigma / (1.0 + p.sigma)
+    kappa2 = jnp.sqrt(1.0 - c1 * kappa1 ** (40.0 / 17.0))
+    root = jnp.sqrt(p.cx0 * (1.0 + p.sigma) / p.sigma)
+    Rc = p.Rn * root * kappa2
+    Rc_dot = -(20.0 / 17.0) * root * p.V * c1 * kappa1 ** (23.0 / 17.0) / (kappa2 * beta)
+    R_prime = (Rc - p.R) / p.R
+    w_threshold = p.V * (Rc - p.R) / p.L
+    return CavityGeometry(Rc=Rc, Rc_dot=Rc_dot, R_prime=R_prime, w_threshold=w_threshold)
+
+
+def planing_constants(p: PlantParams) -> PlaningConstants:
+    cav = cavity_geometry(p)
+    return PlaningConstants(
+        q_ref=p.rho * jnp.pi * p.R**2 * p.V**2,
+        V=jnp.asarray(p.V),
+        L_over_R=jnp.asarray(p.L / p.R),
+        R_prime=cav.R_prime,
+        Rc_dot=cav.Rc_dot,
+        w_threshold=cav.w_threshold,
+    )
+
+
+def planing_force_from(w, c: PlaningConstants):
+    """F_p (N) for vertical speed w (m/s) from precomputed constants; see ``planing_force``."""
+    aw = jnp.abs(w)
+    immersed = aw > c.w_threshold
+    h = jnp.where(immersed, c.L_over_R * aw / c.V - c.R_prime, 0.0)  # immersion depth h', -
+    alpha = jnp.where(w > 0, (w - c.Rc_dot) / c.V, (w + c.Rc_dot) / c.V)  # alpha', rad
+    ratio = c.R_prime / (c.R_prime + h)
+    return -c.q_ref * (1.0 - ratio**2) * ((1.0 + h) / (1.0 + 2.0 * h)) * alpha
+
+
+def planing_force(w, p: PlantParams = PlantParams()):
+    """Planing force F_p in newtons for vertical speed ``w`` (m/s), eqs. (9)-(10).
+
+    h' = 0 for |w| <= V (R_c - R)/L (no contact), else (L/R)|w/V| - R';
+    alpha' = (w - dR_c/dt)/V for w > 0 and (w + dR_c/dt)/V for w <= 0;
+    F_p = -rho pi R^2 V^2 [1 - (R'/(R' + h'))^2] (1 + h')/(1 + 2 h') alpha'.
+    F_p is zero inside the threshold, continuous at it, and odd in w.
+    """
+    return planing_force_from(w, planing_constants(p))
+
+
+def dynamics(t, x, u, p: PlantParams = PlantParams()):
+    """dx/dt of the nominal plant with planing and no disturbance, eq. (13). Shapes (4,),(2,)->(4,)."""
+    del t  # time-invariant
+    m = plant_matrices(p)
+    return m.A @ x + m.B @ u + m.Cg + m.Dp * planing_force(x[2], p)
+
+
+def validate_plant_params(p: PlantParams, name: str = "plant") -> None:
+    """Raise ValueError for non-physical constants (before compilation)."""
+    if not isinstance(p, PlantParams):
+        raise ValueError(f"{name}: expected PlantParams, got {type(p).__name__}")
+    for field in PlantParams._fields:
+        val = getattr(p, field)
+        if np.ndim(val) != 0:
+            raise ValueError(f"{name}.{field}: expected a scalar, got shape {np.shape(val)}")
+        v.check_finite(f"{name}.{field}", val)
+    for field in ("V", "sigma", "cx0", "Rn", "R", "L", "n", "k", "rho"):
+        v.check_positive(f"{name}.{field}", getattr(p, field))
+    v.check_nonnegative(f"{name}.g", p.g)
+    v.check_interval(f"{name}.fin_arm", p.fin_arm, 0.0, 1.0, closed="(]")
+    if all(v.is_concrete(getattr(p, f)) for f in PlantParams._fields):
+        beta = 1.92 / p.sigma - 3.0
+        if beta <= 0:
+            raise ValueError(f"{name}.sigma: 1.92/sigma - 3 must be > 0 (sigma < 0.64), got sigma={p.sigma}")
+        kappa1 = (p.L / p.Rn) / beta - 1.0
+        c1 = 1.0 - 4.5 * p.sigma / (1.0 + p.sigma)
+        if kappa1 <= 0 or 1.0 - c1 * kappa1 ** (40.0 / 17.0) <= 0:
+            raise ValueError(
+                f"{name}: cavity model (eqs. 11-12) undefined for L/Rn={p.L / p.Rn:.4g}, sigma={p.sigma}: "
+                "need kappa_1 > 0 and kappa_2^2 > 0"
+            )
+        Rc = float(cavity_geometry(p).Rc)
+        if Rc <= p.R:
+            raise ValueError(
+                f"{name}: cavity radius R_c={Rc:.6g} m must exceed body radius R={p.R} m "
+                "(eq. 10 needs R' = (R_c - R)/R > 0)"
+            )

@@ -1,0 +1,89 @@
+"""Named controller presets: a ``ControllerConfig`` (structure) plus ``ControllerParams``.
+
+``paper``: eqs. 17-37 as printed wherever they are well defined, with the readings of
+``shared/paper_notes.md`` where they are not (see ``scvjax.controller``). Section IV gives
+G, the 4-9-1 network, the centres (-4..4 in every input) and the width 5. The quantities
+it does not give are chosen once here and kept for every case (``PAPER_UNSPECIFIED``):
+they are not tuned to make any figure resemble the paper.
+
+``paper_no_rbf``: the same with the RBF network replaced by a fixed gamma (Fig. 11).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Dict, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from scvjax.controller import ControllerConfig, ControllerParams
+from scvjax.plant import PlantParams
+
+PAPER_G = ((5.5, -75.0, 1.0, 0.0), (0.0, 4.0, 0.0, 1.0))
+PAPER_CENTRES = np.tile(np.arange(-4.0, 5.0), (4, 1))  # (4, 9)
+PAPER_WIDTH = 5.0
+
+# Quantities the paper leaves unspecified, and the values this project uses for them.
+PAPER_UNSPECIFIED = {
+    "Gamma": "0.01 I (2x2): unit-free scale chosen small so that the adaptive laws act over seconds",
+    "xi": "1.0",
+    "eta": "0.01 1/s",
+    "alpha": "0.05",
+    "w0": "zeros ('arbitrary' in the paper; zero is the neutral choice)",
+    "fixed_gamma": "1.0 (the baseline's constant gamma)",
+    "boundary_layer": "1.0 (only used by the 'sat'/'tanh' options)",
+}
+
+
+class Preset(NamedTuple):
+    name: str
+    description: str
+    config: ControllerConfig
+    params: ControllerParams
+
+
+def paper_params(dtype=None) -> ControllerParams:
+    f = lambda a: jnp.asarray(a, dtype=dtype)
+    return ControllerParams(
+        G=f(PAPER_G),
+        Gamma=f(0.01 * np.eye(2)),
+        xi=f(1.0),
+        centres=f(PAPER_CENTRES),
+        widths=f(np.full(9, PAPER_WIDTH)),
+        eta=f(0.01),
+        alpha=f(0.05),
+        w0=f(np.zeros(9)),
+        boundary_layer=f(1.0),
+        fixed_gamma=f(1.0),
+        input_scale=f(np.ones(4)),
+        u_max=f(np.full(2, np.inf)),
+        rate_max=f(np.full(2, np.inf)),
+        model=PlantParams(),
+    )
+
+
+def _paper() -> Preset:
+    return Preset("paper", "eqs. 17-37 as printed, with the notes' readings", ControllerConfig(), paper_params())
+
+
+def _paper_no_rbf() -> Preset:
+    return Preset("paper_no_rbf", "the paper preset with a fixed gamma instead of the RBF network (Fig. 11)",
+                  ControllerConfig(use_rbf=False), paper_params())
+
+
+PRESETS: Dict[str, Callable[[], Preset]] = {
+    "paper": _paper,
+    "paper_no_rbf": _paper_no_rbf,
+}
+
+
+def get_preset(name: str) -> Preset:
+    """The named preset (fresh arrays each call)."""
+    if name not in PRESETS:
+        raise ValueError(f"preset: unknown preset {name!r}; expected one of {tuple(PRESETS)}")
+    return PRESETS[name]()
+
+
+def without_rbf(preset: Preset) -> Preset:
+    """The fixed-gain baseline of a preset (same gains, gamma = params.fixed_gamma)."""
+    return preset._replace(name=preset.name + "_no_rbf", config=dataclasses.replace(preset.config, use_rbf=False))

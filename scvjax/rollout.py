@@ -1,0 +1,255 @@
+"""Closed-loop rollout: digital controller + zero-order hold + RK4 plant, in one ``lax.scan``.
+
+At each control sample t_k = k dt (k = 0..T-1):
+  1. the reference gives x_d(t_k), u_d(t_k);
+  2. the controller maps (x_k, x_d, u_d) to u_k and advances its own states
+     (int e, M1_hat, M2_hat, RBF weights, centres and widths);
+  3. u_k is held over [t_k, t_k + dt] while the true plant
+     dx/dt = A x + B u_k + C_g + D_p F_p(w) + f(t, x) is integrated with RK4 (or Euler)
+     in ``substeps`` sub-steps.
+The true plant (``plant``) and the controller's model (``controller.model``) are separate:
+the paper's model uncertainty is ``plant.cx0`` differing from ``controller.model.cx0``.
+
+Divergence: if the new state leaves ``SimConfig.state_bound`` or anything becomes
+non-finite, the run is frozen at its last valid state (every later output repeats it), the
+flag ``diverged`` is set and ``diverged_step`` records the step k whose update failed. No NaN
+or inf leaves the rollout, and the frozen state is finite, so gradients stay finite too.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from scvjax import _validation as v
+from scvjax import controller as ctl
+from scvjax import metrics as met
+from scvjax.disturbance import Disturbance, disturbance_at, no_disturbance, validate_disturbance
+from scvjax.integrators import INTEGRATORS, integrate_interval
+from scvjax.plant import PlantParams, plant_matrices, planing_constants, planing_force_from, validate_plant_params
+from scvjax.reference import Reference, paper_reference, reference_at, validate_reference
+
+PAPER_X0 = (0.0, 0.0, 2.0, 0.0)  # x(0) of Section IV: [z m, theta rad, w m/s, q rad/s]
+DEFAULT_STATE_BOUND = (1.0e3, 0.5 * math.pi, 1.0e3, 1.0e3)  # |z| m, |theta| rad, |w| m/s, |q| rad/s
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static simulation settings (not a pytree node: changing them recompiles).
+
+    dt: control period and ZOH interval, s. The default 1 ms resolves the fastest plant
+      dynamics: the planing region has real eigenvalues of order +100 1/s at w = 2 m/s
+      (notes, point 9), i.e. a 10 ms time scale. See docs/model.md for the dt study.
+    horizon: simulated time, s; the number of steps is ceil(horizon/dt) (the last step may
+      overrun a non-multiple horizon by less than dt).
+    """
+
+    dt: float = 1.0e-3
+    horizon: float = 10.0
+    integrator: str = "rk4"
+    substeps: int = 1
+    state_bound: tuple = DEFAULT_STATE_BOUND
+    record: bool = True
+    record_every: int = 1
+    reach_tol: float = 0.1      # m, threshold of the reach-time metric
+    settle_time: float = 2.0    # s, start of the window of rms_z_settled
+
+    def __post_init__(self):
+        for f in ("dt", "horizon", "reach_tol"):
+            val = getattr(self, f)
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
+                raise ValueError(f"SimConfig.{f}: must be a finite number > 0, got {val!r}")
+        if not isinstance(self.settle_time, (int, float)) or not math.isfinite(self.settle_time) or self.settle_time < 0:
+            raise ValueError(f"SimConfig.settle_time: must be a finite number >= 0, got {self.settle_time!r}")
+        v.check_choice("SimConfig.integrator", self.integrator, INTEGRATORS)
+        for f in ("substeps", "record_every"):
+            val = getattr(self, f)
+            if isinstance(val, bool) or not isinstance(val, int) or val < 1:
+                raise ValueError(f"SimConfig.{f}: must be an int >= 1, got {val!r}")
+        if not isinstance(self.record, bool):
+            raise ValueError(f"SimConfig.record: must be a bool, got {self.record!r}")
+        sb = self.state_bound
+        if (not isinstance(sb, tuple) or len(sb) != 4
+                or not all(isinstance(b, (int, float)) and b > 0 for b in sb)):
+            raise ValueError(f"SimConfig.state_bound: must be a tuple of 4 numbers > 0 (|z|, |theta|, |w|, |q|), got {sb!r}")
+        if self.n_steps % self.record_every:
+            raise ValueError(
+                f"SimConfig.record_every: must divide the number of steps {self.n_steps} "
+                f"(horizon {self.horizon} s / dt {self.dt} s), got {self.record_every}")
+
+    @property
+    def n_steps(self) -> int:
+        return max(1, int(math.ceil(self.horizon / self.dt - 1e-9)))
+
+
+class Rollout(NamedTuple):
+    """Time-major closed-loop trajectory and its metrics.
+
+    With T = n_steps and K = record_every: t, x, x_d, F_p have T/K + 1 samples
+    (t = 0, K dt, ..., T dt); u, s, gamma_hat and the adaptive estimates have T/K samples at
+    t[:-1] (the value used over [t_k, t_k + dt)). All are None when ``record=False``.
+    """
+
+    t: Optional[jnp.ndarray]          # (T+1,) s
+    x: Optional[jnp.ndarray]          # (T+1, 4) [z m, theta rad, w m/s, q rad/s]
+    x_d: Optional[jnp.ndarray]        # (T+1, 4) reference state
+    F_p: Optional[jnp.ndarray]        # (T+1,) planing force of the true plant, N
+    u: Optional[jnp.ndarray]          # (T, 2) [delta_f, delta_c] rad
+    s: Optional[jnp.ndarray]          # (T, 2) sliding variable
+    gamma_hat: Optional[jnp.ndarray]  # (T,) switching gain
+    M1_hat: Optional[jnp.ndarray]     # (T, 4, 2)
+    M2_hat: Optional[jnp.ndarray]     # (T, 2, 2)
+    weights: Optional[jnp.ndarray]    # (T, N)
+    centres: Optional[jnp.ndarray]    # (T, 4, N)
+    widths: Optional[jnp.ndarray]     # (T, N)
+    metrics: met.Metrics
+    diverged: jnp.ndarray             # () bool
+    diverged_step: jnp.ndarray        # () int32, step whose update failed; -1 if none
+
+
+def _all_finite(tree):
+    leaves = [jnp.all(jnp.isfinite(l)) for l in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(jnp.asarray(l).dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves))
+
+
+def _tree_where(c, a, b):
+    return jax.tree_util.tree_map(lambda p, q: jnp.where(c, p, q), a, b)
+
+
+def _cast(tree, dtype):
+    def f(l):
+        a = jnp.asarray(l)
+        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+    return jax.tree_util.tree_map(f, tree)
+
+
+def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.ControllerConfig, sim: SimConfig):
+    dtype = jnp.asarray(x0).dtype
+    plant, cparams, x0, reference, disturbance = _cast((plant, cparams, x0, reference, disturbance), dtype)
+    dt = jnp.asarray(sim.dt, dtype)
+    T, K = sim.n_steps, sim.record_every
+    pm = plant_matrices(plant)
+    pc = planing_constants(plant)
+    consts = ctl.prepare(cparams, config, reference.A_d, reference.B_d)
+    bound = jnp.asarray(sim.state_bound, dtype)
+
+    def one_step(carry, k):
+        x, cs, diverged, div_step, acc, last_out = carry
+        t = k.astype(dtype) * dt
+        rp = reference_at(t, reference)
+        cs_new, out = ctl.step(cs, t, x, rp.x_d, rp.u_d, cparams, config, consts, dt)
+
+        def f(tt, xx):
+            F = planing_force_from(xx[2], pc)
+            return pm.A @ xx + pm.B @ out.u + pm.Cg + pm.Dp * F + disturbance_at(tt, F, disturbance, pm.Dp)
+
+        x_new = integrate_interval(f, t, x, dt, method=sim.integrator, substeps=sim.substeps)
+        ok = _all_finite((x_new, cs_new, out)) & jnp.all(jnp.abs(x_new) <= bound)
+        failed_now = (~ok) & (~diverged)
+        div_new = diverged | (~ok)
+        div_step = jnp.where(failed_now, k, div_step).astype(jnp.int32)
+        x_next = jnp.where(div_new, x, x_new)
+        cs_next = _tree_where(div_new, cs, cs_new)
+        rec = _tree_where(div_new, last_out, out)
+        acc = met.accumulate(acc, k, t, out.e, out.u, dt, ~div_new,
+                             reach_tol=sim.reach_tol, settle_time=sim.settle_time)
+        snap = (rec.u, rec.s, rec.gamma_hat, cs.M1T.T, cs.M2, cs.rbf.weights, cs.rbf.centres, cs.rbf.widths)
+        return (x_next, cs_next, div_new, div_step, acc, rec), snap
+
+    def block(carry, b):
+        k0 = b * K
+        carry, snap = one_step(carry, k0)
+        if K > 1:
+            carry, _ = jax.lax.scan(lambda c, k: (one_step(c, k)[0], None), carry, k0 + jnp.arange(1, K))
+        out = (carry[0], snap) if sim.record else None
+        return carry, out
+
+    cs0 = ctl.init(cparams, config, reference.A_d, reference.B_d)
+    zero_out = ctl.ControlOutput(u=jnp.zeros(2, dtype), s=jnp.zeros(2, dtype),
+                                 gamma_hat=jnp.zeros((), dtype), e=jnp.zeros(4, dtype))
+    carry0 = (x0, cs0, jnp.asarray(False), jnp.asarray(-1, jnp.int32), met.init(dtype), zero_out)
+    carry, outs = jax.lax.scan(block, carry0, jnp.arange(T // K))
+    _, _, diverged, div_step, acc, _ = carry
+    metrics = met.finalize(acc, T, dt, diverged)
+    if not sim.record:
+        return Rollout(None, None, None, None, None, None, None, None, None, None, None, None,
+                       metrics, diverged, div_step)
+    xs_after, (u, s, gam, M1, M2, w, c, sg) = outs
+    x = jnp.concatenate([x0[None], xs_after], axis=0)
+    t = jnp.arange(T // K + 1, dtype=dtype) * (K * dt)
+    x_d = jax.vmap(lambda tt: reference_at(tt, reference).x_d)(t)
+    F_p = jax.vmap(lambda w_: planing_force_from(w_, pc))(x[:, 2])
+    return Rollout(t=t, x=x, x_d=x_d, F_p=F_p, u=u, s=s, gamma_hat=gam, M1_hat=M1, M2_hat=M2,
+                   weights=w, centres=c, widths=sg, metrics=metrics, diverged=diverged, diverged_step=div_step)
+
+
+_rollout_jit = jax.jit(_rollout_impl, static_argnames=("config", "sim"))
+
+
+def validate_inputs(plant, controller, x0, reference, disturbance, config, sim) -> None:
+    if not isinstance(sim, SimConfig):
+        raise ValueError(f"sim: expected SimConfig, got {type(sim).__name__}")
+    validate_plant_params(plant, "plant")
+    ctl.validate_controller_params(controller, config, "controller")
+    v.check_shape("x0", x0, (4,))
+    v.check_finite("x0", x0)
+    if v.is_concrete(x0):
+        x0a = np.asarray(x0)
+        if np.any(np.abs(x0a) > np.asarray(sim.state_bound)):
+            raise ValueError(f"x0: must lie within SimConfig.state_bound {sim.state_bound}, got {x0a.tolist()}")
+    validate_reference(reference, "reference")
+    validate_disturbance(disturbance, "disturbance")
+
+
+def rollout(plant: PlantParams, controller: ctl.ControllerParams, x0=None, *,
+            reference: Reference | None = None, disturbance: Disturbance | None = None,
+            config: ctl.ControllerConfig | None = None, sim: SimConfig | None = None) -> Rollout:
+    """Simulate the closed loop (jitted; compiled once per (config, sim, shapes, dtype)).
+
+    Args:
+      plant: the true plant's constants (``PlantParams``); e.g. ``cx0`` +-10 % for the
+        paper's model uncertainty.
+      controller: tunable quantities (``ControllerParams``, e.g. from ``scvjax.get_preset``).
+      x0: initial state (4,) [z, theta, w, q]; default the paper's [0, 0, 2, 0]. Its dtype
+        sets the precision of the whole rollout (float32 or float64).
+      reference: default ``paper_reference()`` (z_d = 2 sin t + 20).
+      disturbance: default none; ``planing_disturbance(0.1)`` is the paper's 10 % F_p.
+      config: controller structure (``ControllerConfig``), default the paper's.
+      sim: ``SimConfig`` (dt, horizon, integrator, recording).
+
+    Returns a ``Rollout`` (time-major arrays, ``metrics``, ``diverged``, ``diverged_step``).
+    Inputs are validated before compilation (``ValueError`` naming the parameter); inside
+    ``jax.vmap``/``jax.grad`` only shapes can be checked.
+
+    Example::
+
+        >>> import jax, scvjax
+        >>> preset = scvjax.get_preset("paper")
+        >>> sim = scvjax.SimConfig(horizon=0.5)
+        >>> out = scvjax.rollout(scvjax.PlantParams(), preset.params, config=preset.config, sim=sim,
+        ...                      disturbance=scvjax.planing_disturbance(0.1))
+        >>> out.x.shape, bool(out.diverged) in (True, False)
+        ((501, 4), True)
+        >>> cx0s = jax.numpy.array([0.738, 0.82, 0.902])   # paper's -10 %, nominal, +10 %
+        >>> batch = jax.vmap(lambda c: scvjax.rollout(scvjax.PlantParams(cx0=c), preset.params,
+        ...                  config=preset.config, sim=sim).metrics.iae_z)(cx0s)
+        >>> batch.shape
+        (3,)
+    """
+    config = ctl.ControllerConfig() if config is None else config
+    sim = SimConfig() if sim is None else sim
+    reference = paper_reference() if reference is None else reference
+    disturbance = no_disturbance() if disturbance is None else disturbance
+    if x0 is None:
+        x0 = jnp.asarray(PAPER_X0)
+    elif not isinstance(x0, jax.core.Tracer):
+        x0 = jnp.asarray(x0)
+        if not jnp.issubdtype(x0.dtype, jnp.floating):
+            x0 = x0.astype(jnp.asarray(0.0).dtype)
+    validate_inputs(plant, controller, x0, reference, disturbance, config, sim)
+    return _rollout_jit(plant, controller, x0, reference, disturbance, config=config, sim=sim)
