@@ -9,7 +9,7 @@ Architecture (one concept per module):
   controller   eqs. 17-37: the adaptive sliding-mode controller (pure init/step)
   integrators  RK4 / Euler over a zero-order-hold interval
   metrics      IAE/ISE/ITAE, reach time, control effort, chattering (accumulated in the scan)
-  rollout      the closed loop in one lax.scan: ``rollout`` is the entry point
+  closed_loop  the closed loop in one lax.scan: ``rollout`` is the entry point
   presets      named (config, params) pairs: 'paper', 'paper_no_rbf'
 """
 from scvjax.controller import ControllerConfig, ControllerParams, ControllerState, ControlOutput
@@ -20,7 +20,7 @@ from scvjax.plant import (CavityGeometry, PlantMatrices, PlantParams, cavity_geo
                           planing_force)
 from scvjax.presets import PRESETS, Preset, get_preset, without_rbf
 from scvjax.reference import Reference, paper_reference, reference_at, sine_reference, smooth_step_reference
-from scvjax.rollout import PAPER_X0, Rollout, SimConfig, rollout
+from scvjax.closed_loop import PAPER_X0, Rollout, SimConfig, rollout
 
 __all__ = [
     "PlantParams", "PlantMatrices", "CavityGeometry", "plant_matrices", "planing_force", "cavity_geometry",

@@ -31,6 +31,10 @@ Options (``ControllerConfig``, static) beyond the paper, all off in the ``paper`
     ``input_scale`` either way (point 6);
   * actuator saturation |u_i| <= u_max_i and rate limit |du_i/dt| <= rate_max_i (inf: none);
   * ``use_rbf=False``: the fixed-gain baseline with gamma = ``fixed_gamma``;
+  * ``adaptation='gb'`` uses (G B)^T s instead of B_d^T G^T s in eq. (35): the regressor
+    that makes the Lyapunov cross term s^T G B M1_tilde^T x cancel when eq. (16) fails
+    (with eq. 16, Q^T B_d^T = Gamma B^T, so the two coincide only where the paper's
+    matching holds);
   * ``adapt_M=False`` freezes M1_hat, M2_hat at their nominal values;
     ``adapt_rbf_shape=False`` freezes the centres and widths (eq. 30 off).
 """
@@ -49,6 +53,7 @@ from scvjax.plant import PlantParams, plant_matrices, planing_constants, planing
 SWITCHING = ("sign", "sat", "tanh")
 RBF_INPUTS = ("state", "error")
 GAIN_NORMS = ("spectral", "frobenius")
+ADAPTATION = ("paper", "gb")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +68,7 @@ class ControllerConfig:
     adapt_M: bool = True           # eq. (35) on/off
     adapt_rbf_shape: bool = True   # eq. (30) on/off
     gain_norm: str = "spectral"    # norm of G in ||G|| gamma
+    adaptation: str = "paper"      # regressor of eq. (35): 'paper' B_d^T G^T s, 'gb' (G B)^T s
 
     def __post_init__(self):
         for f in ("integral", "feedforward", "use_rbf", "adapt_M", "adapt_rbf_shape"):
@@ -71,6 +77,7 @@ class ControllerConfig:
         v.check_choice("ControllerConfig.switching", self.switching, SWITCHING)
         v.check_choice("ControllerConfig.rbf_input", self.rbf_input, RBF_INPUTS)
         v.check_choice("ControllerConfig.gain_norm", self.gain_norm, GAIN_NORMS)
+        v.check_choice("ControllerConfig.adaptation", self.adaptation, ADAPTATION)
 
 
 class ControllerParams(NamedTuple):
@@ -113,7 +120,7 @@ class ControllerConstants(NamedTuple):
     GB_inv: jnp.ndarray     # (2, 2) (G B)^-1 of the nominal model
     G_norm: jnp.ndarray     # () ||G||
     GAd: jnp.ndarray        # (2, 4) G A_d
-    BdT_GT: jnp.ndarray     # (2, 2) B_d^T G^T
+    adapt_T: jnp.ndarray    # (2, 2) B_d^T G^T ('paper') or (G B)^T ('gb'): eq. (35) uses adapt_T s
     ff_gain: jnp.ndarray    # (2, 4) -(GB)^-1 G, multiplies C_g + D_p F_p
     Cg: jnp.ndarray         # (4,)
     Dp: jnp.ndarray         # (4,)
@@ -145,7 +152,7 @@ def prepare(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> Con
         GB_inv=GB_inv,
         G_norm=gain_norm(params.G, config.gain_norm),
         GAd=params.G @ A_d,
-        BdT_GT=B_d.T @ params.G.T,
+        adapt_T=(B_d.T @ params.G.T) if config.adaptation == "paper" else GB.T,
         ff_gain=-GB_inv @ params.G,
         Cg=m.Cg,
         Dp=m.Dp,
@@ -210,7 +217,7 @@ def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, confi
     # Adaptive laws, explicit Euler at the control period.
     e_int = state.e_int + dt * e
     if config.adapt_M:
-        g = params.Gamma @ (k.BdT_GT @ s)                  # (2,)
+        g = params.Gamma @ (k.adapt_T @ s)                  # (2,)
         M1T = state.M1T - dt * jnp.outer(g, x)             # eq. (35)
         M2 = state.M2 - dt * jnp.outer(g, u_d)
     else:
