@@ -65,7 +65,7 @@ def main(argv=None):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, ax = plt.subplots(1, 2, layout="constrained", figsize=(10, 3.6))
     for method, mk in (("rk4", "o-"), ("euler", "s--")):
         rr = [r for r in rows if r["method"] == method]
         ax[0].loglog([r["dt"] * 1e3 for r in rr[:-1] if True], [max(r["study_max_dz_vs_finest_m"], 1e-16) for r in rr[:-1]], mk, label=method)

@@ -7,6 +7,11 @@ it does not give are chosen once here and kept for every case (``PAPER_UNSPECIFI
 they are not tuned to make any figure resemble the paper.
 
 ``paper_no_rbf``: the same with the RBF network replaced by a fixed gamma (Fig. 11).
+
+``recommended``: the smallest set of documented deviations from ``paper`` found to make the
+controller track the paper's scenario for c_x0 +-10 % with the 10 % planing disturbance
+(``RECOMMENDED_DEVIATIONS``; each is justified by a run of ``python -m experiments.ablation``,
+see docs/model.md). ``recommended_no_rbf`` is its fixed-gain baseline.
 """
 from __future__ import annotations
 
@@ -33,6 +38,24 @@ PAPER_UNSPECIFIED = {
     "fixed_gamma": "1.0 (the baseline's constant gamma)",
     "boundary_layer": "1.0 (only used by the 'sat'/'tanh' options)",
 }
+
+
+# Deviations of 'recommended' from 'paper' (structure and chosen values), with the reason.
+RECOMMENDED_DEVIATIONS = {
+    "integral": "off: with the simulated A_d the integral term of eq. (19) cancels the 5.5 1/s damping "
+                "G gives e_z (notes point 4); with it the depth error does not converge",
+    "feedforward": "on: cancels the nominal C_g + D_p F_p that the reference model (15) omits (point 3); "
+                   "without it the unstable planing dynamics diverge within 0.13 s",
+    "switching": "'sat' with boundary layer 2.0: the exact sign law chatters (total variation of u ~1e5 rad "
+                 "in 10 s at dt = 1 ms)",
+    "input_scale": "[0.2, 1, 0.2, 1]: maps z (to ~22 m) and w into the centres' range -4..4 (point 6); "
+                   "unscaled, the network output stays ~0 at the start and the loop diverges",
+    "Gamma": "1e-6 I (the paper gives none): larger gains (1e-2, 1e-4) make eq. (35) destabilise the loop",
+    "xi": "0.1 (the paper gives none): xi = 1 diverges for c_x0 - 10 %",
+    "fixed_gamma": "5.0 for the no-RBF baseline: a constant of the order of the bound the network learns "
+                   "(gamma_hat peaks at 5.5-7 in these runs)",
+}
+RECOMMENDED_INPUT_SCALE = (0.2, 1.0, 0.2, 1.0)
 
 
 class Preset(NamedTuple):
@@ -71,9 +94,30 @@ def _paper_no_rbf() -> Preset:
                   ControllerConfig(use_rbf=False), paper_params())
 
 
+RECOMMENDED_CONFIG = ControllerConfig(integral=False, feedforward=True, switching="sat")
+
+
+def recommended_params(dtype=None) -> ControllerParams:
+    f = lambda a: jnp.asarray(a, dtype=dtype)
+    return paper_params(dtype)._replace(
+        Gamma=f(1e-6 * np.eye(2)), xi=f(0.1), boundary_layer=f(2.0), fixed_gamma=f(5.0),
+        input_scale=f(RECOMMENDED_INPUT_SCALE))
+
+
+def _recommended() -> Preset:
+    return Preset("recommended", "paper + the deviations in RECOMMENDED_DEVIATIONS", RECOMMENDED_CONFIG,
+                  recommended_params())
+
+
+def _recommended_no_rbf() -> Preset:
+    return without_rbf(_recommended())
+
+
 PRESETS: Dict[str, Callable[[], Preset]] = {
     "paper": _paper,
     "paper_no_rbf": _paper_no_rbf,
+    "recommended": _recommended,
+    "recommended_no_rbf": _recommended_no_rbf,
 }
 
 

@@ -1,0 +1,462 @@
+"""Reproduce the paper's simulation study (Figs. 4-12) with a verdict on every claim.
+
+    python -m experiments.reproduce_paper [--out results/paper] [--horizon 10] [--dt 0.001]
+                                          [--gains FILE] [--preset NAME ...] [--docs-dir DIR]
+
+Scenario (Section IV): z_d = 2 sin t + 20 from x(0) = [0, 0, 2, 0], G = [[5.5, -75, 1, 0],
+[0, 4, 0, 1]], 4-9-1 RBF network with centres -4..4 and width 5; the plant with c_x0 nominal,
++10 % and -10 %, and an extra 10 % of the planing force acting through D_p. Every preset is
+run with its RBF network and with the fixed-gain baseline (``use_rbf=False``).
+
+Writes, in --out: one folder of PNG figures per preset (fig04 ... fig12), ``summary.json``
+(``runs`` and ``claims``) and ``summary.md``. Every claim is decided from the trajectories by
+the criterion stated next to it (``CRITERIA``).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import scvjax
+from scvjax import closed_loop
+from scvjax.presets import PRESETS, without_rbf
+from experiments._common import save_figure, write_atomic, write_json
+
+CASES = (("nominal", 1.0), ("+10%", 1.1), ("-10%", 0.9))  # c_x0 multipliers
+DISTURBANCE_FRACTION = 0.1
+TRACK_TOL = 0.2  # m: "tracks the reference" = |e_z| < 10 % of the sine amplitude
+CRITERIA = {
+    "dive": "first time z >= 19 m (95 % of the 20 m depth) is <= 0.75 s in every case",
+    "track": f"|e_z| stays below {TRACK_TOL} m from some time <= 1.5 s on, in every case",
+    "converge": "RMS of e_z over the last 2 s <= 0.02 m (1 % of the 2 m amplitude) in every case",
+    "coincide": "max over t and over theta, w, q of |x(+-10 %) - x(nominal)| <= 10 % of that state's "
+                "peak |x(nominal)|",
+    "smaller_input": "with RBF, max |u_i| is smaller than without for both inputs, and |u_i| is smaller at "
+                     ">= 95 % of the instants, in every case",
+}
+CLAIM_TEXT = {
+    "dive": "dives to 20 m in about 0.5 s (Figs. 4-5)",
+    "track": "tracks the reference within about 1 s for nominal and +-10 % (Fig. 4)",
+    "converge": "the tracking error converges to zero (Fig. 5)",
+    "coincide": "theta, w, q (and F_p) nearly coincide across +-10 % (Figs. 6-7)",
+    "smaller_input": "the control input with the RBF network is smaller than without it, in amplitude and at "
+                     "the same instants (Figs. 10-11)",
+}
+
+
+def _case_plants(cx0s):
+    return jnp.asarray(cx0s)
+
+
+def run_preset(preset, sim, x0, dist):
+    """Run a preset on the three cases in one vmapped call; returns numpy trajectories."""
+    nominal = scvjax.PlantParams()
+    cx0s = jnp.asarray([nominal.cx0 * m for _, m in CASES])
+    scvjax.closed_loop.validate_inputs(nominal, preset.params, x0, scvjax.paper_reference(), dist, preset.config, sim)
+
+    def one(cx0):
+        return closed_loop._rollout_jit(nominal._replace(cx0=cx0), preset.params, x0, scvjax.paper_reference(),
+                                        dist, config=preset.config, sim=sim)
+    out = jax.jit(jax.vmap(one))(cx0s)
+    return jax.tree_util.tree_map(np.asarray, out), np.asarray(cx0s)
+
+
+def _valid_len(out, i):
+    """Number of valid samples of x in case i (up to the frozen part)."""
+    k = int(out.diverged_step[i])
+    return out.x.shape[1] if k < 0 else k + 1
+
+
+def claims_for(name, rbf, fixed, dt):
+    res = {}
+    div_any = bool(np.any(rbf.diverged))
+    # dive
+    t_dive = []
+    for i in range(len(CASES)):
+        n = _valid_len(rbf, i)
+        hit = np.nonzero(rbf.x[i, :n, 0] >= 19.0)[0]
+        t_dive.append(float(rbf.t[i, hit[0]]) if len(hit) else None)
+    ok = all(t is not None and t <= 0.75 for t in t_dive)
+    res["dive"] = (dict(t_reach_19m_s=dict(zip([c for c, _ in CASES], t_dive))), ok)
+    # track
+    reach = [float(r) for r in rbf.metrics.reach_time]
+    reached = [bool(r) for r in rbf.metrics.reached]
+    ok = all(reached) and max(reach) <= 1.5
+    res["track"] = (dict(reach_time_s={c: (reach[i] if reached[i] else None) for i, (c, _) in enumerate(CASES)}), ok)
+    # converge
+    T = rbf.t.shape[1] - 1
+    last = int(round(2.0 / (rbf.t[0, 1] - rbf.t[0, 0])))
+    rms = []
+    for i in range(len(CASES)):
+        if rbf.diverged[i]:
+            rms.append(None)
+            continue
+        e = rbf.x[i, -last:, 0] - rbf.x_d[i, -last:, 0]
+        rms.append(float(np.sqrt(np.mean(e**2))))
+    ok = all(r is not None and r <= 0.02 for r in rms)
+    res["converge"] = (dict(rms_e_z_last_2s_m=dict(zip([c for c, _ in CASES], rms))), ok)
+    # coincide
+    if div_any:
+        res["coincide"] = (dict(relative_deviation=None, note="a case diverged"), False)
+    else:
+        dev = {}
+        for j, s in ((1, "theta"), (2, "w"), (3, "q")):
+            peak = np.max(np.abs(rbf.x[0, :, j]))
+            dev[s] = float(max(np.max(np.abs(rbf.x[i, :, j] - rbf.x[0, :, j])) for i in (1, 2)) / peak)
+        res["coincide"] = (dict(relative_deviation=dev), max(dev.values()) <= 0.1)
+    # smaller input
+    if div_any or bool(np.any(fixed.diverged)):
+        res["smaller_input"] = (dict(note="a case diverged (with RBF: %s, without: %s)" % (
+            [bool(d) for d in rbf.diverged], [bool(d) for d in fixed.diverged])), False)
+    else:
+        ratio = (rbf.metrics.u_max_abs / fixed.metrics.u_max_abs)  # (cases, 2)
+        frac = np.mean(np.abs(rbf.u) <= np.abs(fixed.u), axis=1)  # (cases, 2)
+        ok = bool(np.all(ratio < 1.0) and np.all(frac >= 0.95))
+        res["smaller_input"] = (dict(max_abs_u_ratio_rbf_over_fixed={c: ratio[i].tolist() for i, (c, _) in enumerate(CASES)},
+                                     fraction_of_instants_smaller={c: frac[i].tolist() for i, (c, _) in enumerate(CASES)}), ok)
+    return [dict(claim=CLAIM_TEXT[k], key=k, preset=name, criterion=CRITERIA[k], measured=m, holds=bool(h))
+            for k, (m, h) in res.items()]
+
+
+def run_entries(name, controller, out, cx0s, dt):
+    rows = []
+    for i, (case, _) in enumerate(CASES):
+        k = int(out.diverged_step[i])
+        metrics = {f: np.asarray(getattr(out.metrics, f))[i] for f in out.metrics._fields}
+        rows.append(dict(preset=name, controller=controller, case=case, cx0=float(cx0s[i]),
+                         diverged=bool(out.diverged[i]), diverged_step=k,
+                         diverged_at_s=(k + 1) * dt if k >= 0 else None, metrics=metrics))
+    return rows
+
+
+# ----------------------------------------------------------------------------------------- plots
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+STYLE = {"nominal": dict(color="k", lw=1.4), "+10%": dict(color="tab:red", lw=1.0, ls="--"),
+         "-10%": dict(color="tab:blue", lw=1.0, ls="-.")}
+
+
+def _series(ax, out, i, y, n_y, case, label=True, tcol=None):
+    n = min(_valid_len(out, i), n_y)
+    t = out.t[i, :n]
+    ax.plot(t, y[:n], label=f"c_x0 {case}" if label else None, **STYLE[case])
+    if out.diverged[i]:
+        ax.plot(t[-1], y[n - 1], "x", color=STYLE[case]["color"], ms=9, mew=2)
+        ax.axvline(t[-1], color=STYLE[case]["color"], lw=0.6, ls=":")
+
+
+def _finish(fig, ax, title, out):
+    div = [c for i, (c, _) in enumerate(CASES) if out.diverged[i]]
+    if div:
+        title += "  [x: diverged: " + ", ".join(div) + "]"
+    fig.suptitle(title, fontsize=10)
+    for a in np.atleast_1d(ax).ravel():
+        a.grid(alpha=0.3)
+    np.atleast_1d(ax).ravel()[0].legend(fontsize=8, loc="best")
+
+
+def make_figures(folder: Path, name, rbf, fixed):
+    plt = _plt()
+    folder.mkdir(parents=True, exist_ok=True)
+    nC = len(CASES)
+    files = []
+
+    def save(fig, fname):
+        save_figure(fig, folder / fname)
+        plt.close(fig)
+        files.append(str(folder / fname))
+
+    fig, ax = plt.subplots(layout="constrained", figsize=(7, 3.6))
+    for i, (c, _) in enumerate(CASES):
+        _series(ax, rbf, i, rbf.x[i, :, 0], rbf.x.shape[1], c)
+    ax.plot(rbf.t[0], rbf.x_d[0, :, 0], color="tab:green", lw=1, ls=":", label="z_d")
+    ax.set(xlabel="t (s)", ylabel="depth z (m)")
+    ax.invert_yaxis()
+    _finish(fig, ax, f"Fig. 4 ({name}): depth vs reference", rbf)
+    save(fig, "fig04_depth.png")
+
+    fig, ax = plt.subplots(layout="constrained", figsize=(7, 3.2))
+    for i, (c, _) in enumerate(CASES):
+        _series(ax, rbf, i, rbf.x[i, :, 0] - rbf.x_d[i, :, 0], rbf.x.shape[1], c)
+    ax.set(xlabel="t (s)", ylabel="e_z = z - z_d (m)")
+    _finish(fig, ax, f"Fig. 5 ({name}): depth error", rbf)
+    save(fig, "fig05_error.png")
+
+    fig, ax = plt.subplots(3, 1, layout="constrained", figsize=(7, 6.5), sharex=True)
+    for j, (lab, unit) in enumerate((("theta", "rad"), ("w", "m/s"), ("q", "rad/s"))):
+        for i, (c, _) in enumerate(CASES):
+            _series(ax[j], rbf, i, rbf.x[i, :, j + 1], rbf.x.shape[1], c)
+        ax[j].set(ylabel=f"{lab} ({unit})")
+    ax[-1].set(xlabel="t (s)")
+    _finish(fig, ax, f"Fig. 6 ({name}): pitch, vertical speed, pitch rate", rbf)
+    save(fig, "fig06_states.png")
+
+    fig, ax = plt.subplots(layout="constrained", figsize=(7, 3.2))
+    for i, (c, _) in enumerate(CASES):
+        _series(ax, rbf, i, rbf.F_p[i], rbf.F_p.shape[1], c)
+    ax.set(xlabel="t (s)", ylabel="F_p (N)")
+    _finish(fig, ax, f"Fig. 7 ({name}): planing force (without the 10 % extra)", rbf)
+    save(fig, "fig07_planing.png")
+
+    fig, ax = plt.subplots(2, 1, layout="constrained", figsize=(7, 4.8), sharex=True)
+    for j in range(2):
+        for i, (c, _) in enumerate(CASES):
+            _series(ax[j], rbf, i, rbf.s[i, :, j], rbf.s.shape[1], c)
+        ax[j].set(ylabel=f"s{j + 1}")
+    ax[-1].set(xlabel="t (s)")
+    _finish(fig, ax, f"Fig. 8 ({name}): switching functions", rbf)
+    save(fig, "fig08_switching.png")
+
+    fig, ax = plt.subplots(layout="constrained", figsize=(7, 3.2))
+    for i, (c, _) in enumerate(CASES):
+        _series(ax, rbf, i, rbf.gamma_hat[i], rbf.gamma_hat.shape[1], c)
+    ax.axhline(float(fixed.gamma_hat[0, 0]), color="tab:gray", lw=1, ls="--", label="fixed gamma (no RBF)")
+    ax.set(xlabel="t (s)", ylabel="gamma_hat")
+    _finish(fig, ax, f"Fig. 9 ({name}): RBF compensation gamma_hat", rbf)
+    save(fig, "fig09_gamma.png")
+
+    fig, ax = plt.subplots(2, 2, layout="constrained", figsize=(10, 5.5), sharex=True, sharey="row")
+    for col, (out, lab) in enumerate(((rbf, "with RBF (Fig. 10)"), (fixed, "without RBF (Fig. 11)"))):
+        for j, nm in enumerate(("delta_f", "delta_c")):
+            for i, (c, _) in enumerate(CASES):
+                _series(ax[j, col], out, i, out.u[i, :, j], out.u.shape[1], c)
+            ax[j, col].set(ylabel=f"{nm} (rad)" if col == 0 else None)
+        ax[0, col].set_title(lab + ("  [x: diverged]" if np.any(out.diverged) else ""), fontsize=9)
+        ax[1, col].set(xlabel="t (s)")
+    for a in ax.ravel():
+        a.grid(alpha=0.3)
+    ax[0, 0].legend(fontsize=8)
+    fig.suptitle(f"Figs. 10-11 ({name}): control inputs, same axes", fontsize=10)
+    save(fig, "fig10_11_control.png")
+
+    fig, ax = plt.subplots(1, 2, layout="constrained", figsize=(11, 4))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (c, _) in enumerate(CASES):
+        n = min(_valid_len(rbf, i), rbf.M1_hat.shape[1])
+        for r in range(4):
+            for q in range(2):
+                ax[0].plot(rbf.t[i, :n], rbf.M1_hat[i, :n, r, q], color=colours[(2 * r + q) % len(colours)],
+                           ls=STYLE[c].get("ls", "-"), lw=0.9, label=f"M1[{r},{q}]" if i == 0 else None)
+        for r in range(2):
+            for q in range(2):
+                ax[1].plot(rbf.t[i, :n], rbf.M2_hat[i, :n, r, q], color=colours[(2 * r + q) % len(colours)],
+                           ls=STYLE[c].get("ls", "-"), lw=0.9, label=f"M2[{r},{q}]" if i == 0 else None)
+    ax[0].set(xlabel="t (s)", ylabel="M1_hat entries", title="M1_hat (solid nominal, -- +10 %, -. -10 %)")
+    ax[1].set(xlabel="t (s)", ylabel="M2_hat entries", title="M2_hat")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7, ncol=2)
+    div = [c for i, (c, _) in enumerate(CASES) if rbf.diverged[i]]
+    fig.suptitle(f"Fig. 12 ({name}): adaptive estimates" + (f"  [diverged: {', '.join(div)}]" if div else ""),
+                 fontsize=10)
+    save(fig, "fig12_estimates.png")
+
+    if np.any(rbf.diverged):
+        kmax = int(np.max(rbf.diverged_step)) + 2
+        n = min(rbf.x.shape[1], int(kmax * 1.5) + 5)
+        fig, ax = plt.subplots(2, 3, layout="constrained", figsize=(11, 5), sharex=True)
+        panels = [(rbf.x[..., 0], "z (m)"), (rbf.x[..., 1], "theta (rad)"), (rbf.x[..., 2], "w (m/s)"),
+                  (rbf.x[..., 3], "q (rad/s)"), (rbf.F_p, "F_p (N)"), (rbf.u[..., 0], "delta_f (rad)")]
+        for a, (y, lab) in zip(ax.ravel(), panels):
+            for i, (c, _) in enumerate(CASES):
+                _series(a, rbf, i, y[i], min(n, y.shape[1]), c)
+            a.set(ylabel=lab)
+            a.set_xlim(0, rbf.t[0, n - 1])
+        for a in ax[-1]:
+            a.set(xlabel="t (s)")
+        _finish(fig, ax, f"{name}: the first {rbf.t[0, n - 1]:.3f} s, up to the divergence", rbf)
+        save(fig, "divergence_zoom.png")
+    return files
+
+
+# ----------------------------------------------------------------------------------------- report
+def explain(name, rbf, fixed, dt, sim):
+    """A paragraph of what happened, computed from the runs."""
+    lines = []
+    for lab, out in (("with the RBF network", rbf), ("with the fixed gamma", fixed)):
+        parts = []
+        for i, (c, _) in enumerate(CASES):
+            if out.diverged[i]:
+                k = int(out.diverged_step[i])
+                x = out.x[i, k]
+                bound = np.asarray(sim.state_bound)
+                parts.append(f"{c}: diverged at t = {(k + 1) * dt:.3f} s (last valid state z={x[0]:.2f} m, "
+                             f"theta={x[1]:.2f} rad, w={x[2]:.1f} m/s, q={x[3]:.1f} rad/s; |F_p| up to "
+                             f"{np.max(np.abs(out.F_p[i, :k + 1])):.0f} N; |delta_f| up to "
+                             f"{np.max(np.abs(out.u[i, :k + 1, 0])):.1f} rad)")
+            else:
+                m = out.metrics
+                parts.append(f"{c}: no divergence, reach time {float(m.reach_time[i]):.2f} s "
+                             f"({'reached' if m.reached[i] else 'never within tolerance'}), RMS e_z after "
+                             f"{sim.settle_time:g} s = {float(m.rms_z_settled[i]):.4f} m, max |delta_f| = "
+                             f"{float(m.u_max_abs[i, 0]):.2f} rad")
+        lines.append(f"- {lab}: " + "; ".join(parts) + ".")
+    return "\n".join(lines)
+
+
+MECHANISM = {
+    "paper": (
+        "Mechanism (checked against points 4-6 of the notes and by `python -m experiments.ablation`): the "
+        "reference model (15) as simulated omits C_g + D_p F_p (point 3), so the large planing force at "
+        "the start (x(0) has w = 2 m/s, above the 1.64 m/s immersion threshold, F_p = -920 N) is left "
+        "to gamma; the RBF input is the raw state, far from the centres -4..4 once z or w grow (point 6), "
+        "so gamma_hat decays to ~0 within 30 ms; the integral term of eq. (19) cancels the damping of "
+        "e_z (point 4); and eq. (35) with the chosen Gamma = 0.01 I moves M1_hat fast while |s1| ~ 110. "
+        "The planing force in this model depends on the nose vertical speed w and feeds it back with "
+        "a positive gain (d3 F_p has the sign of w, linearised eigenvalues ~ +100 1/s, point 9): w and q "
+        "run away and the pitch leaves +-pi/2 within ~55 ms in every case. The divergence time does not "
+        "depend on dt (docs/model.md, dt study)."),
+    "recommended": (
+        "What changed: the deviations listed in docs/model.md (no integral term, feedforward of the "
+        "nominal gravity and planing terms, 'sat' boundary layer, RBF input scaled into the centres' "
+        "range, Gamma = 1e-6 I, xi = 0.1). The ablation runs (`python -m experiments.ablation`) show "
+        "each one is needed in this scenario."),
+}
+
+
+def fmt(v):
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k}: {fmt(x)}" for k, x in v.items())
+    if isinstance(v, list):
+        return "[" + ", ".join(fmt(x) for x in v) + "]"
+    return str(v)
+
+
+def claims_table(claims):
+    rows = ["| preset | claim | measured | holds |", "|---|---|---|---|"]
+    for c in claims:
+        rows.append(f"| {c['preset']} | {c['claim']} | {fmt(c['measured'])} | {'yes' if c['holds'] else '**no**'} |")
+    return "\n".join(rows)
+
+
+def runs_table(runs):
+    rows = ["| preset | controller | case | diverged (s) | reach (s) | RMS e_z settled (m) | IAE z (m s) | "
+            "max abs delta_f, delta_c (rad) | TV u (rad) |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        m = r["metrics"]
+        rows.append(f"| {r['preset']} | {r['controller']} | {r['case']} | {fmt(r['diverged_at_s'])} | "
+                    f"{fmt(float(m['reach_time'])) if bool(m['reached']) else 'not reached'} | "
+                    f"{fmt(float(m['rms_z_settled']))} | {fmt(float(m['iae_z']))} | "
+                    f"{fmt([float(x) for x in m['u_max_abs']])} | {fmt([float(x) for x in m['u_tv']])} |")
+    return "\n".join(rows)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m experiments.reproduce_paper", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=Path("results/paper"), help="output folder (default results/paper)")
+    ap.add_argument("--horizon", type=float, default=10.0, help="simulated time in s (default 10, the paper's)")
+    ap.add_argument("--dt", type=float, default=scvjax.SimConfig().dt, help="control period in s (default 0.001)")
+    ap.add_argument("--gains", type=Path, action="append", default=[], help="gains file(s) to run as extra presets")
+    ap.add_argument("--preset", nargs="+", default=None, help=f"presets to run (default: paper recommended); "
+                                                              f"choices: {', '.join(PRESETS)}")
+    ap.add_argument("--docs-dir", type=Path, default=None, help="also write small key figures and the claims "
+                                                                 "table here (used for the README)")
+    args = ap.parse_args(argv)
+    if not (math.isfinite(args.horizon) and args.horizon >= 2.5):
+        ap.error(f"--horizon: must be a finite number >= 2.5 s (the claims use the last 2 s), got {args.horizon}")
+    if not (math.isfinite(args.dt) and 0 < args.dt <= 0.01):
+        ap.error(f"--dt: must lie in (0, 0.01] s, got {args.dt}")
+    names = args.preset if args.preset is not None else ["paper", "recommended"]
+    for n in names:
+        if n not in PRESETS:
+            ap.error(f"--preset: unknown preset {n!r}; choices: {', '.join(PRESETS)}")
+        if n.endswith("_no_rbf"):
+            ap.error(f"--preset: {n!r} is a baseline; name its base preset, the baseline is run with it")
+    presets = [scvjax.get_preset(n) for n in names]
+    from scvjax.gains_io import load_gains
+    for g in args.gains:
+        try:
+            presets.append(load_gains(g))
+        except ValueError as e:
+            ap.error(f"--gains: {e}")
+
+    jax.config.update("jax_enable_x64", True)
+    t_start = time.perf_counter()
+    sim = scvjax.SimConfig(dt=args.dt, horizon=args.horizon, reach_tol=TRACK_TOL, settle_time=2.0)
+    x0 = jnp.asarray(scvjax.PAPER_X0)
+    dist = scvjax.planing_disturbance(DISTURBANCE_FRACTION)
+    runs, claims, paragraphs, figures = [], [], {}, {}
+    total = 2 * len(presets)
+    done = 0
+    for pre in presets:
+        outs = {}
+        for controller, p in (("rbf", pre), ("fixed", without_rbf(pre))):
+            t0 = time.perf_counter()
+            out, cx0s = run_preset(p, sim, x0, dist)
+            outs[controller] = out
+            done += 1
+            print(f"[{done}/{total}] {pre.name} ({'RBF' if controller == 'rbf' else 'fixed gamma'}): 3 cases x "
+                  f"{sim.n_steps} steps in {time.perf_counter() - t0:.1f} s; diverged: "
+                  f"{[bool(d) for d in out.diverged]}", flush=True)
+            runs += run_entries(pre.name, controller, out, cx0s, args.dt)
+        claims += claims_for(pre.name, outs["rbf"], outs["fixed"], args.dt)
+        paragraphs[pre.name] = explain(pre.name, outs["rbf"], outs["fixed"], args.dt, sim)
+        t0 = time.perf_counter()
+        figures[pre.name] = make_figures(args.out / pre.name, pre.name, outs["rbf"], outs["fixed"])
+        print(f"      figures for {pre.name} in {time.perf_counter() - t0:.1f} s -> {args.out / pre.name}", flush=True)
+        if args.docs_dir is not None:
+            import shutil
+            args.docs_dir.mkdir(parents=True, exist_ok=True)
+            for f in ("fig04_depth.png", "fig10_11_control.png", "divergence_zoom.png"):
+                src = args.out / pre.name / f
+                if src.exists():
+                    _small_copy(src, args.docs_dir / f"{pre.name}_{f}")
+
+    wall = time.perf_counter() - t_start
+    settings = dict(horizon_s=args.horizon, dt_s=args.dt, x0=list(scvjax.PAPER_X0), reference="z_d = 2 sin t + 20",
+                    disturbance=f"{DISTURBANCE_FRACTION:g} F_p through D_p",
+                    cases={c: m for c, m in CASES}, track_tol_m=TRACK_TOL, presets=[p.name for p in presets],
+                    criteria=CRITERIA)
+    write_json(args.out / "summary.json", dict(settings=settings, runs=runs, claims=claims, wall_s=wall,
+                                              figures=figures))
+    md = [f"# Reproduction of the paper's simulation study\n",
+          f"Command: `python -m experiments.reproduce_paper {' '.join(sys.argv[1:]) if argv is None else ' '.join(argv)}`"
+          f" (wall time {wall:.0f} s). Horizon {args.horizon:g} s, dt {args.dt * 1e3:g} ms, x(0) = [0, 0, 2, 0], "
+          f"z_d = 2 sin t + 20, c_x0 nominal / +10 % / -10 %, extra {DISTURBANCE_FRACTION:.0%} of F_p through D_p.\n",
+          "## Claims\n", claims_table(claims), "", "Criteria:", ""]
+    md += [f"- {CLAIM_TEXT[k]}: {v}" for k, v in CRITERIA.items()]
+    md += ["", "## Runs\n", runs_table(runs), ""]
+    for pre in presets:
+        md += [f"## {pre.name}\n", paragraphs[pre.name], ""]
+        if pre.name in MECHANISM:
+            md += [MECHANISM[pre.name], ""]
+        md += [f"Figures: `{args.out / pre.name}/`", ""]
+    write_atomic(args.out / "summary.md", "\n".join(md) + "\n")
+    if args.docs_dir is not None:
+        write_atomic(args.docs_dir / "claims.md", claims_table(claims) + "\n")
+    print(f"wrote {args.out / 'summary.json'}, {args.out / 'summary.md'} and the figures in {wall:.1f} s")
+    print(claims_table(claims))
+    return 0
+
+
+def _small_copy(src: Path, dst: Path):
+    plt = _plt()
+    img = plt.imread(src)
+    h, w = img.shape[:2]
+    fig = plt.figure(figsize=(w / 110 * 0.6, h / 110 * 0.6), dpi=110)
+    ax = fig.add_axes([0, 0, 1, 1])
+    ax.imshow(img)
+    ax.axis("off")
+    save_figure(fig, dst, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

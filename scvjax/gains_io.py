@@ -1,0 +1,169 @@
+"""Gains files: a preset's ControllerConfig + ControllerParams as checked JSON.
+
+Format (``format`` = "scvjax-gains", ``version`` = 1)::
+
+    {"format": "scvjax-gains", "version": 1, "name": "...", "base_preset": "recommended",
+     "config": {ControllerConfig fields}, "params": {ControllerParams fields; "model": {PlantParams}},
+     "sha256": hex digest of the canonical JSON of everything else}
+
+Loading validates the schema (unknown keys, missing keys, shapes, non-finite numbers,
+checksum) and raises ``ValueError`` naming the path of the offending entry. Infinite
+actuator limits are stored as the string "inf".
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from scvjax.controller import ControllerConfig, ControllerParams, validate_controller_params
+from scvjax.plant import PlantParams
+from scvjax.presets import Preset
+
+FORMAT = "scvjax-gains"
+VERSION = 1
+_TOP = ("format", "version", "name", "base_preset", "config", "params", "sha256")
+_INF_OK = ("u_max", "rate_max")
+
+
+def _enc(a):
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 0:
+        v = float(a)
+        return "inf" if v == math.inf else v
+    return [_enc(x) for x in a]
+
+
+def _canonical(d) -> str:
+    return json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def gains_to_dict(preset: Preset) -> dict:
+    params = {f: _enc(getattr(preset.params, f)) for f in ControllerParams._fields if f != "model"}
+    params["model"] = {f: float(getattr(preset.params.model, f)) for f in PlantParams._fields}
+    body = {"format": FORMAT, "version": VERSION, "name": preset.name, "base_preset": preset.name,
+            "config": dataclasses.asdict(preset.config), "params": params}
+    body["sha256"] = hashlib.sha256(_canonical(body).encode()).hexdigest()
+    return body
+
+
+def save_gains(path, preset: Preset, *, base_preset: str | None = None) -> None:
+    """Write ``preset`` atomically (temporary file + rename) to ``path``."""
+    import os
+    import tempfile
+    d = gains_to_dict(preset)
+    if base_preset is not None:
+        d.pop("sha256")
+        d["base_preset"] = base_preset
+        d["sha256"] = hashlib.sha256(_canonical(d).encode()).hexdigest()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps(d, indent=2, allow_nan=False) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _dec(path: str, value, shape, allow_inf: bool):
+    if isinstance(value, str):
+        if allow_inf and value == "inf":
+            return math.inf
+        raise ValueError(f"{path}: expected a number, got {value!r}")
+    a = np.asarray(value, dtype=object)
+    if a.shape != tuple(shape):
+        raise ValueError(f"{path}: expected shape {tuple(shape)}, got {a.shape}")
+    flat = []
+    for i, x in enumerate(a.reshape(-1)):
+        if allow_inf and x == "inf":
+            flat.append(math.inf)
+            continue
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise ValueError(f"{path}[{i}]: expected a number, got {x!r}")
+        if not math.isfinite(x):
+            raise ValueError(f"{path}[{i}]: must be finite, got {x!r}")
+        flat.append(float(x))
+    return np.asarray(flat, dtype=float).reshape(shape)
+
+
+def gains_from_dict(d: dict, *, source: str = "gains") -> Preset:
+    if not isinstance(d, dict):
+        raise ValueError(f"{source}: expected a JSON object, got {type(d).__name__}")
+    for k in d:
+        if k not in _TOP:
+            raise ValueError(f"{source}.{k}: unknown key (expected {_TOP})")
+    for k in _TOP:
+        if k not in d:
+            raise ValueError(f"{source}.{k}: missing key")
+    if d["format"] != FORMAT:
+        raise ValueError(f"{source}.format: expected {FORMAT!r}, got {d['format']!r}")
+    if d["version"] != VERSION:
+        raise ValueError(f"{source}.version: expected {VERSION}, got {d['version']!r}")
+    body = {k: v for k, v in d.items() if k != "sha256"}
+    digest = hashlib.sha256(_canonical(body).encode()).hexdigest()
+    if d["sha256"] != digest:
+        raise ValueError(f"{source}.sha256: checksum mismatch (file corrupt or edited by hand)")
+    cfg_fields = {f.name for f in dataclasses.fields(ControllerConfig)}
+    cfg = d["config"]
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{source}.config: expected an object")
+    for k in cfg:
+        if k not in cfg_fields:
+            raise ValueError(f"{source}.config.{k}: unknown key")
+    for k in cfg_fields:
+        if k not in cfg:
+            raise ValueError(f"{source}.config.{k}: missing key")
+    config = ControllerConfig(**cfg)
+    p = d["params"]
+    if not isinstance(p, dict):
+        raise ValueError(f"{source}.params: expected an object")
+    for k in p:
+        if k not in ControllerParams._fields:
+            raise ValueError(f"{source}.params.{k}: unknown key")
+    for k in ControllerParams._fields:
+        if k not in p:
+            raise ValueError(f"{source}.params.{k}: missing key")
+    c = np.asarray(p["centres"], dtype=object)
+    if c.ndim != 2 or c.shape[0] != 4:
+        raise ValueError(f"{source}.params.centres: expected shape (4, N), got {c.shape}")
+    N = c.shape[1]
+    shapes = dict(G=(2, 4), Gamma=(2, 2), xi=(), centres=(4, N), widths=(N,), eta=(), alpha=(), w0=(N,),
+                  boundary_layer=(), fixed_gamma=(), input_scale=(4,), u_max=(2,), rate_max=(2,))
+    vals = {k: jnp.asarray(_dec(f"{source}.params.{k}", p[k], shp, k in _INF_OK)) for k, shp in shapes.items()}
+    m = p["model"]
+    if not isinstance(m, dict):
+        raise ValueError(f"{source}.params.model: expected an object")
+    for k in m:
+        if k not in PlantParams._fields:
+            raise ValueError(f"{source}.params.model.{k}: unknown key")
+    for k in PlantParams._fields:
+        if k not in m:
+            raise ValueError(f"{source}.params.model.{k}: missing key")
+    model = PlantParams(**{k: float(_dec(f"{source}.params.model.{k}", m[k], (), False)) for k in PlantParams._fields})
+    params = ControllerParams(model=model, **vals)
+    validate_controller_params(params, config, f"{source}.params")
+    return Preset(str(d["name"]), f"loaded from {source}", config, params)
+
+
+def load_gains(path) -> Preset:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ValueError(f"gains file {path}: cannot be read ({e.strerror})") from None
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"gains file {path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    return gains_from_dict(d, source=str(path))
