@@ -40,7 +40,7 @@ def _enc(a):
 
 
 def _canonical(d) -> str:
-    return json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=True)
 
 
 def gains_to_dict(preset: Preset) -> dict:
@@ -69,6 +69,7 @@ def save_gains(path, preset: Preset, *, base_preset: str | None = None) -> None:
             f.write(json.dumps(d, indent=2, allow_nan=False) + "\n")
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

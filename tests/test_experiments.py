@@ -1,0 +1,81 @@
+"""The experiments run end to end on short horizons and write what they promise."""
+import json
+
+import numpy as np
+import pytest
+
+from experiments import reproduce_paper
+
+
+@pytest.fixture(scope="module")
+def paper_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    rc = reproduce_paper.main(["--out", str(out), "--horizon", "2.5", "--dt", "0.002"])
+    assert rc == 0
+    return out
+
+
+FIGS = ["fig04_depth.png", "fig05_error.png", "fig06_states.png", "fig07_planing.png", "fig08_switching.png",
+        "fig09_gamma.png", "fig10_11_control.png", "fig12_estimates.png"]
+
+
+def test_writes_every_file(paper_run):
+    for preset in ("paper", "recommended"):
+        for f in FIGS:
+            p = paper_run / preset / f
+            assert p.exists() and p.stat().st_size > 5000, p
+            assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (paper_run / "paper" / "divergence_zoom.png").exists()  # the faithful preset diverges
+    assert (paper_run / "summary.md").read_text().startswith("# Reproduction")
+
+
+def test_summary_schema_and_claims_come_from_runs(paper_run):
+    s = json.loads((paper_run / "summary.json").read_text())
+    assert set(s) >= {"settings", "runs", "claims"}
+    assert len(s["runs"]) == 2 * 2 * 3  # presets x controllers x cases
+    for r in s["runs"]:
+        assert set(r) >= {"preset", "controller", "case", "cx0", "diverged", "metrics"}
+        assert r["controller"] in ("rbf", "fixed") and r["case"] in ("nominal", "+10%", "-10%")
+        assert set(r["metrics"]) >= {"iae_z", "ise_z", "itae_z", "reach_time", "rms_z_settled", "u_max_abs", "u_tv"}
+    keys = {(c["preset"], c["key"]) for c in s["claims"]}
+    assert keys == {(p, k) for p in ("paper", "recommended") for k in reproduce_paper.CRITERIA}
+    for c in s["claims"]:
+        assert set(c) >= {"claim", "preset", "measured", "holds"}
+        assert isinstance(c["holds"], bool)
+    # Claims are computed, not written: the faithful preset diverges, so nothing of it holds,
+    # and the track claim matches the runs' own reach metric.
+    paper_runs = [r for r in s["runs"] if r["preset"] == "paper" and r["controller"] == "rbf"]
+    assert all(r["diverged"] for r in paper_runs)
+    assert not any(c["holds"] for c in s["claims"] if c["preset"] == "paper")
+    rec = {r["case"]: r for r in s["runs"] if r["preset"] == "recommended" and r["controller"] == "rbf"}
+    track = next(c for c in s["claims"] if c["preset"] == "recommended" and c["key"] == "track")
+    for case, r in rec.items():
+        want = r["metrics"]["reach_time"] if r["metrics"]["reached"] else None
+        assert track["measured"]["reach_time_s"][case] == pytest.approx(want) if want is not None else \
+            track["measured"]["reach_time_s"][case] is None
+    assert track["holds"] == all(r["metrics"]["reached"] and r["metrics"]["reach_time"] <= 1.5 for r in rec.values())
+
+
+def test_cli_rejects_bad_flags(tmp_path, capsys):
+    for argv, msg in ((["--horizon", "-1"], "--horizon"), (["--dt", "0"], "--dt"), (["--preset", "nope"], "--preset"),
+                      (["--gains", str(tmp_path / "missing.json")], "--gains")):
+        with pytest.raises(SystemExit):
+            reproduce_paper.main(["--out", str(tmp_path)] + argv)
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "summary.json").exists()
+
+
+def test_gains_file_runs_as_extra_preset(tmp_path):
+    import scvjax
+    from scvjax.gains_io import save_gains
+    g = tmp_path / "g.json"
+    save_gains(g, scvjax.get_preset("recommended")._replace(name="mine"))
+    rc = reproduce_paper.main(["--out", str(tmp_path / "o"), "--horizon", "2.5", "--dt", "0.005", "--preset",
+                               "recommended", "--gains", str(g)])
+    assert rc == 0
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    mine = [r for r in s["runs"] if r["preset"] == "mine"]
+    ref = [r for r in s["runs"] if r["preset"] == "recommended"]
+    assert len(mine) == 6
+    for a, b in zip(mine, ref):
+        assert a["metrics"]["iae_z"] == b["metrics"]["iae_z"]  # same gains, same result
