@@ -233,7 +233,7 @@ def rollout(plant: PlantParams, controller: ctl.ControllerParams, x0=None, *,
         >>> sim = scvjax.SimConfig(horizon=0.5)
         >>> out = scvjax.rollout(scvjax.PlantParams(), preset.params, config=preset.config, sim=sim,
         ...                      disturbance=scvjax.planing_disturbance(0.1))
-        >>> out.x.shape, bool(out.diverged) in (True, False)
+        >>> out.x.shape, bool(out.diverged)   # the faithful preset diverges within 60 ms
         ((501, 4), True)
         >>> cx0s = jax.numpy.array([0.738, 0.82, 0.902])   # paper's -10 %, nominal, +10 %
         >>> batch = jax.vmap(lambda c: scvjax.rollout(scvjax.PlantParams(cx0=c), preset.params,
