@@ -46,6 +46,10 @@ class SimConfig:
       (notes, point 9), i.e. a 10 ms time scale. See docs/model.md for the dt study.
     horizon: simulated time, s; the number of steps is ceil(horizon/dt) (the last step may
       overrun a non-multiple horizon by less than dt).
+    record_every: the scan runs in blocks of this many steps and records the first sample of
+      each block; with ``checkpoint=True`` every block is recomputed in the backward pass
+      (``jax.checkpoint``), so reverse-mode memory grows with T / record_every + record_every
+      instead of T (use record=False and record_every ~ sqrt(T) for gradients of long runs).
     """
 
     dt: float = 1.0e-3
@@ -57,6 +61,9 @@ class SimConfig:
     record_every: int = 1
     reach_tol: float = 0.1      # m, threshold of the reach-time metric
     settle_time: float = 2.0    # s, start of the window of rms_z_settled
+    u_soft_limit: tuple = (math.inf, math.inf)  # rad, limits of the u_excess_sq metric
+    x_soft_limit: tuple = (math.inf, math.inf, math.inf, math.inf)  # limits of the x_excess_sq metric
+    checkpoint: bool = False    # rematerialise each block of record_every steps in the backward pass
 
     def __post_init__(self):
         for f in ("dt", "horizon", "reach_tol"):
@@ -70,8 +77,17 @@ class SimConfig:
             val = getattr(self, f)
             if isinstance(val, bool) or not isinstance(val, int) or val < 1:
                 raise ValueError(f"SimConfig.{f}: must be an int >= 1, got {val!r}")
-        if not isinstance(self.record, bool):
-            raise ValueError(f"SimConfig.record: must be a bool, got {self.record!r}")
+        for f in ("record", "checkpoint"):
+            if not isinstance(getattr(self, f), bool):
+                raise ValueError(f"SimConfig.{f}: must be a bool, got {getattr(self, f)!r}")
+        xl = self.x_soft_limit
+        if (not isinstance(xl, tuple) or len(xl) != 4
+                or not all(isinstance(b, (int, float)) and not math.isnan(b) and b > 0 for b in xl)):
+            raise ValueError(f"SimConfig.x_soft_limit: must be a tuple of 4 numbers > 0 (inf allowed), got {xl!r}")
+        ul = self.u_soft_limit
+        if (not isinstance(ul, tuple) or len(ul) != 2
+                or not all(isinstance(b, (int, float)) and not math.isnan(b) and b > 0 for b in ul)):
+            raise ValueError(f"SimConfig.u_soft_limit: must be a tuple of 2 numbers > 0 (inf allowed), got {ul!r}")
         sb = self.state_bound
         if (not isinstance(sb, tuple) or len(sb) != 4
                 or not all(isinstance(b, (int, float)) and b > 0 for b in sb)):
@@ -137,6 +153,8 @@ def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.Con
     pc = planing_constants(plant)
     consts = ctl.prepare(cparams, config, reference.A_d, reference.B_d)
     bound = jnp.asarray(sim.state_bound, dtype)
+    u_soft = jnp.asarray(sim.u_soft_limit, dtype)
+    x_soft = jnp.asarray(sim.x_soft_limit, dtype)
 
     def one_step(carry, k):
         x, cs, diverged, div_step, acc, last_out = carry
@@ -156,8 +174,8 @@ def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.Con
         x_next = jnp.where(div_new, x, x_new)
         cs_next = _tree_where(div_new, cs, cs_new)
         rec = _tree_where(div_new, last_out, out)
-        acc = met.accumulate(acc, k, t, out.e, out.u, dt, ~div_new,
-                             reach_tol=sim.reach_tol, settle_time=sim.settle_time)
+        acc = met.accumulate(acc, k, t, out.e, out.u, dt, ~div_new, reach_tol=sim.reach_tol,
+                             settle_time=sim.settle_time, u_soft_limit=u_soft, x=x, x_soft_limit=x_soft)
         snap = (rec.u, rec.s, rec.gamma_hat, cs.M1T.T, cs.M2, cs.rbf.weights, cs.rbf.centres, cs.rbf.widths)
         return (x_next, cs_next, div_new, div_step, acc, rec), snap
 
@@ -169,6 +187,8 @@ def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.Con
         out = (carry[0], snap) if sim.record else None
         return carry, out
 
+    if sim.checkpoint:
+        block = jax.checkpoint(block)
     cs0 = ctl.init(cparams, config, reference.A_d, reference.B_d)
     zero_out = ctl.ControlOutput(u=jnp.zeros(2, dtype), s=jnp.zeros(2, dtype),
                                  gamma_hat=jnp.zeros((), dtype), e=jnp.zeros(4, dtype))

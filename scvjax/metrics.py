@@ -11,6 +11,11 @@ divergence count (a diverged run is flagged, its metrics cover the valid part).
   rms_z_settled: RMS of e_z over t >= settle_time (m)
   u_max_abs, u_abs_int = sum |u| dt, u_sq_int = sum u^2 dt, u_tv = sum |u_k - u_(k-1)|
   (per input, rad, rad s, rad^2 s, rad)
+  u_excess_sq = sum relu(|u| - u_soft_limit)^2 dt (per input, rad^2 s): a smooth penalty
+              for exceeding actuator limits (zero with the default infinite limits)
+  x_excess_sq = sum_j sum relu(|x_j| - x_soft_limit_j)^2 / x_soft_limit_j^2 dt (s): a smooth
+              barrier on the state approaching the divergence bounds; it counts the valid
+              part of a diverging run too, so it gives a gradient away from divergence
 """
 from __future__ import annotations
 
@@ -33,6 +38,8 @@ class Metrics(NamedTuple):
     u_abs_int: jnp.ndarray      # (2,) rad s
     u_sq_int: jnp.ndarray       # (2,) rad^2 s
     u_tv: jnp.ndarray           # (2,) rad
+    u_excess_sq: jnp.ndarray    # (2,) rad^2 s
+    x_excess_sq: jnp.ndarray    # () s
 
 
 class MetricAccumulator(NamedTuple):
@@ -47,6 +54,8 @@ class MetricAccumulator(NamedTuple):
     u_sq: jnp.ndarray       # (2,)
     u_tv: jnp.ndarray       # (2,)
     u_last: jnp.ndarray     # (2,)
+    u_excess: jnp.ndarray   # (2,)
+    x_excess: jnp.ndarray   # ()
     n_valid: jnp.ndarray    # () int32, number of valid steps
 
 
@@ -55,15 +64,20 @@ def init(dtype) -> MetricAccumulator:
     z0 = jnp.zeros((), dtype)
     return MetricAccumulator(iae=z2, ise=z2, itae=z2, last_violation=jnp.asarray(-1, jnp.int32),
                              settled_sq=z0, settled_n=z0, u_max_abs=z2, u_abs=z2, u_sq=z2, u_tv=z2,
-                             u_last=z2, n_valid=jnp.asarray(0, jnp.int32))
+                             u_last=z2, u_excess=z2, x_excess=z0, n_valid=jnp.asarray(0, jnp.int32))
 
 
-def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, settle_time) -> MetricAccumulator:
+def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, settle_time,
+               u_soft_limit=jnp.inf, x=None, x_soft_limit=jnp.inf) -> MetricAccumulator:
     """Add sample k (time t, error e (4,), input u (2,)) when ``valid``."""
     ez = jnp.stack([e[0], e[1]])
     a = jnp.abs(ez)
     w = jnp.where(valid, dt, 0.0)
     first = acc.n_valid == 0
+    if x is None:
+        x_exc = jnp.zeros_like(acc.x_excess)
+    else:
+        x_exc = jnp.sum(jnp.maximum(jnp.abs(x) - x_soft_limit, 0.0) ** 2 / x_soft_limit**2)
     violation = valid & (a[0] >= reach_tol)
     settled = valid & (t >= settle_time - 1e-9 * dt)
     return MetricAccumulator(
@@ -78,6 +92,8 @@ def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, sett
         u_sq=acc.u_sq + w * u**2,
         u_tv=acc.u_tv + jnp.where(valid & ~first, jnp.abs(u - acc.u_last), 0.0),
         u_last=jnp.where(valid, u, acc.u_last),
+        u_excess=acc.u_excess + w * jnp.maximum(jnp.abs(u) - u_soft_limit, 0.0) ** 2,
+        x_excess=acc.x_excess + w * x_exc,
         n_valid=acc.n_valid + valid.astype(jnp.int32),
     )
 
@@ -91,4 +107,5 @@ def finalize(acc: MetricAccumulator, n_steps: int, dt, diverged) -> Metrics:
         iae_theta=acc.iae[1], ise_theta=acc.ise[1], itae_theta=acc.itae[1],
         reach_time=reach_time, reached=reached, rms_z_settled=rms,
         u_max_abs=acc.u_max_abs, u_abs_int=acc.u_abs, u_sq_int=acc.u_sq, u_tv=acc.u_tv,
+        u_excess_sq=acc.u_excess, x_excess_sq=acc.x_excess,
     )

@@ -1,0 +1,76 @@
+"""Atomic, checksummed checkpoints of a tuning run (raw parameters + optimiser state + history).
+
+File layout (one ``.npz``): arrays ``leaf_0 .. leaf_{n-1}`` (the flattened pytree) and
+``meta``, a JSON string with the step, the history, the run's fingerprint (a hash of every
+setting that changes the result) and a SHA-256 of the leaves. Written to a temporary file in
+the same folder and renamed, so a crash leaves either the old or the new checkpoint, never a
+half-written one. Loading checks the checksum, the fingerprint and the tree structure and
+raises ``ValueError`` without touching the file.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import jax
+import numpy as np
+
+
+def _digest(leaves) -> str:
+    h = hashlib.sha256()
+    for a in leaves:
+        a = np.ascontiguousarray(a)
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def save(path, tree, *, step: int, fingerprint: str, history: list) -> None:
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+    meta = dict(step=int(step), fingerprint=fingerprint, history=history, sha256=_digest(leaves),
+                n_leaves=len(leaves))
+    buf = io.BytesIO()
+    np.savez(buf, meta=np.asarray(json.dumps(meta)), **{f"leaf_{i}": a for i, a in enumerate(leaves)})
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buf.getvalue())
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load(path, like, *, fingerprint: str):
+    """(tree with the structure of ``like``, step, history) from ``path``; ValueError if unusable."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            leaves = [z[f"leaf_{i}"] for i in range(int(meta["n_leaves"]))]
+    except (OSError, ValueError, KeyError, json.JSONDecodeError, EOFError) as e:
+        raise ValueError(f"checkpoint {path}: unreadable or truncated ({type(e).__name__}: {e})") from None
+    except Exception as e:  # zipfile.BadZipFile and friends
+        raise ValueError(f"checkpoint {path}: unreadable or truncated ({type(e).__name__}: {e})") from None
+    if _digest(leaves) != meta.get("sha256"):
+        raise ValueError(f"checkpoint {path}: checksum mismatch (corrupt file)")
+    if meta.get("fingerprint") != fingerprint:
+        raise ValueError(f"checkpoint {path}: written by a run with different settings (fingerprint "
+                         f"{meta.get('fingerprint')!r} != {fingerprint!r}); use another --out or drop --resume")
+    ref_leaves, treedef = jax.tree_util.tree_flatten(like)
+    if len(ref_leaves) != len(leaves) or any(np.shape(a) != np.shape(b) for a, b in zip(ref_leaves, leaves)):
+        raise ValueError(f"checkpoint {path}: parameter structure does not match this run")
+    tree = jax.tree_util.tree_unflatten(treedef, [np.asarray(a, dtype=np.asarray(b).dtype)
+                                                  for a, b in zip(leaves, ref_leaves)])
+    return tree, int(meta["step"]), list(meta["history"])

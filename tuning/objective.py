@@ -1,0 +1,131 @@
+"""Robust tuning objective over a batch of uncertainty samples, vmapped in one call.
+
+Per sample i (metrics from ``scvjax.metrics``, accumulated over the horizon H):
+
+  c_i = w_ise_z ISE_z + w_ise_theta ISE_theta + w_iae_z IAE_z          (tracking)
+      + w_effort sum_j int u_j^2 dt                                     (control effort)
+      + w_tv sum_j TV(u_j)                                              (chattering)
+      + w_excess sum_j int relu(|u_j| - u_soft_limit_j)^2 dt            (actuator limits)
+      + w_state x_excess_sq                                             (smooth state barrier)
+
+A sample that diverges at step k gets the bounded cost P (1 + (T - k)/T) + w_state
+x_excess_sq, P = ``divergence_penalty``, in place of c_i: larger than any tracked sample's
+cost and finite. The penalty is constant in the parameters; the state-barrier term, which
+accumulates over the valid part of the run, is what gives a diverging sample a gradient
+(away from the state bounds). The soft limits are carried to the rollout by ``sim_for``.
+
+Aggregation over the batch: ``mean``; ``cvar`` (mean of the worst ceil(alpha n) costs);
+``smooth_max`` (tau logsumexp(c / tau) - tau log n, between the mean and the max).
+``log_loss`` returns log(aggregate).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from scvjax import closed_loop
+from scvjax.controller import ControllerConfig, ControllerParams
+from scvjax.reference import Reference, paper_reference
+from scvjax.uncertainty import Scenario
+
+AGGREGATIONS = ("mean", "cvar", "smooth_max")
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectiveConfig:
+    w_ise_z: float = 1.0          # 1/(m^2 s)
+    w_ise_theta: float = 0.0      # 1/(rad^2 s)
+    w_iae_z: float = 0.0          # 1/(m s)
+    w_effort: float = 1e-3        # 1/(rad^2 s)
+    w_tv: float = 0.0             # 1/rad
+    w_excess: float = 0.0         # 1/(rad^2 s)
+    w_state: float = 10.0         # 1/s
+    u_soft_limit: tuple = (math.inf, math.inf)  # rad
+    x_soft_limit: tuple = (math.inf, 0.5, 60.0, 20.0)  # m, rad, m/s, rad/s
+    divergence_penalty: float = 1.0e3
+    aggregation: str = "cvar"
+    cvar_alpha: float = 0.25
+    smooth_max_tau: float = 1.0
+    log_loss: bool = False
+
+    def __post_init__(self):
+        for f in ("w_ise_z", "w_ise_theta", "w_iae_z", "w_effort", "w_tv", "w_excess", "w_state"):
+            val = getattr(self, f)
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val < 0:
+                raise ValueError(f"ObjectiveConfig.{f}: must be a finite number >= 0, got {val!r}")
+        if not (isinstance(self.divergence_penalty, (int, float)) and math.isfinite(self.divergence_penalty)
+                and self.divergence_penalty > 0):
+            raise ValueError(f"ObjectiveConfig.divergence_penalty: must be a finite number > 0, got {self.divergence_penalty!r}")
+        if self.aggregation not in AGGREGATIONS:
+            raise ValueError(f"ObjectiveConfig.aggregation: unknown option {self.aggregation!r}; expected one of {AGGREGATIONS}")
+        if not (isinstance(self.cvar_alpha, (int, float)) and 0 < self.cvar_alpha <= 1):
+            raise ValueError(f"ObjectiveConfig.cvar_alpha: must lie in (0, 1], got {self.cvar_alpha!r}")
+        if not (isinstance(self.smooth_max_tau, (int, float)) and math.isfinite(self.smooth_max_tau) and self.smooth_max_tau > 0):
+            raise ValueError(f"ObjectiveConfig.smooth_max_tau: must be a finite number > 0, got {self.smooth_max_tau!r}")
+        if not isinstance(self.log_loss, bool):
+            raise ValueError(f"ObjectiveConfig.log_loss: must be a bool, got {self.log_loss!r}")
+
+
+def sim_for(obj: ObjectiveConfig, sim: closed_loop.SimConfig) -> closed_loop.SimConfig:
+    """``sim`` with the objective's soft limits (the metrics they need are accumulated in the scan)."""
+    return dataclasses.replace(sim, u_soft_limit=tuple(obj.u_soft_limit), x_soft_limit=tuple(obj.x_soft_limit))
+
+
+class CostTerms(NamedTuple):
+    tracking: jnp.ndarray    # (n,)
+    effort: jnp.ndarray      # (n,)
+    chattering: jnp.ndarray  # (n,)
+    excess: jnp.ndarray      # (n,)
+    state: jnp.ndarray       # (n,)
+    cost: jnp.ndarray        # (n,) total per sample (penalty for diverged ones)
+    diverged: jnp.ndarray    # (n,) bool
+
+
+def sample_costs(out: closed_loop.Rollout, obj: ObjectiveConfig, n_steps: int) -> CostTerms:
+    m = out.metrics
+    tracking = obj.w_ise_z * m.ise_z + obj.w_ise_theta * m.ise_theta + obj.w_iae_z * m.iae_z
+    effort = obj.w_effort * jnp.sum(m.u_sq_int, axis=-1)
+    chatter = obj.w_tv * jnp.sum(m.u_tv, axis=-1)
+    excess = obj.w_excess * jnp.sum(m.u_excess_sq, axis=-1)
+    state = obj.w_state * m.x_excess_sq
+    normal = tracking + effort + chatter + excess
+    remaining = (n_steps - out.diverged_step.astype(normal.dtype)) / n_steps
+    penalty = obj.divergence_penalty * (1.0 + remaining)
+    cost = jnp.where(out.diverged, penalty, normal) + state
+    return CostTerms(tracking, effort, chatter, excess, state, cost, out.diverged)
+
+
+def aggregate(costs, obj: ObjectiveConfig):
+    n = costs.shape[0]
+    if obj.aggregation == "mean":
+        val = jnp.mean(costs)
+    elif obj.aggregation == "cvar":
+        k = max(1, int(math.ceil(obj.cvar_alpha * n)))
+        val = jnp.mean(jax.lax.top_k(costs, k)[0])
+    else:
+        tau = obj.smooth_max_tau
+        val = tau * (jax.scipy.special.logsumexp(costs / tau) - math.log(n))
+    return jnp.log(val) if obj.log_loss else val
+
+
+def batch_rollout(params: ControllerParams, scenarios: Scenario, *, config: ControllerConfig,
+                  sim: closed_loop.SimConfig, reference: Reference | None = None) -> closed_loop.Rollout:
+    """vmap of the jitted closed loop over a batch of scenarios (no validation: callers validate)."""
+    reference = paper_reference() if reference is None else reference
+
+    def one(plant, dist, x0):
+        return closed_loop._rollout_jit(plant, params, x0, reference, dist, config=config, sim=sim)
+    return jax.vmap(one)(scenarios.plant, scenarios.disturbance, scenarios.x0)
+
+
+def robust_loss(params: ControllerParams, scenarios: Scenario, *, config: ControllerConfig,
+                sim: closed_loop.SimConfig, obj: ObjectiveConfig, reference: Reference | None = None):
+    """(aggregate loss, CostTerms) for ``params`` over ``scenarios``."""
+    sim = sim_for(obj, sim)
+    out = batch_rollout(params, scenarios, config=config, sim=sim, reference=reference)
+    terms = sample_costs(out, obj, sim.n_steps)
+    return aggregate(terms.cost, obj), terms

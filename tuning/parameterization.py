@@ -1,0 +1,136 @@
+"""The one place where unconstrained raw parameters become valid controller gains.
+
+raw (a dict of arrays, unconstrained)  ->  ControllerParams (valid by construction)
+
+  G              G = [G_left | H B_2^-1], with G_left = raw (2, 2) free and H = G B (2x2)
+                 = R(phi1) diag(s1, s2) R(phi2), s1 = exp(l), s2 = s1 (1/kappa + (1 - 1/kappa)
+                 sigmoid(r)): det(GB) > 0 and cond(GB) <= kappa (= 1e6) for every raw value,
+                 so (GB)^-1 in eq. (21) always exists (the guard). B_2 = rows 2:4 of the
+                 nominal B, invertible for every valid plant.
+  Gamma          L L^T with L lower triangular, diag(L) = exp(raw): SPD
+  xi, widths, boundary_layer, fixed_gamma, input_scale     exp(raw): > 0
+  eta, alpha     sigmoid(raw): in (0, 1)
+  centres, w0    free
+
+``to_raw`` is the inverse on valid gains (used for initialisation); ``from_raw(to_raw(p))``
+reproduces ``p`` to rounding. A ``mask`` (field -> bool) selects what is tuned; the rest stays
+at its base value.
+"""
+from __future__ import annotations
+
+from typing import Dict, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from scvjax.controller import ControllerParams
+from scvjax.plant import plant_matrices
+
+KAPPA_MAX = 1.0e6
+TUNABLE = ("G", "Gamma", "xi", "centres", "widths", "eta", "alpha", "w0", "boundary_layer", "fixed_gamma",
+           "input_scale")
+POSITIVE = ("xi", "widths", "boundary_layer", "fixed_gamma", "input_scale")
+UNIT = ("eta", "alpha")
+FREE = ("centres", "w0")
+FULL_MASK = {f: True for f in TUNABLE}
+DEFAULT_MASK = {f: f in ("G", "Gamma", "xi", "centres", "widths", "eta", "alpha", "w0", "boundary_layer")
+                for f in TUNABLE}
+
+
+def _rot(phi):
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+
+
+def _logit(p):
+    p = np.clip(np.asarray(p, float), 1e-12, 1 - 1e-12)
+    return np.log(p) - np.log1p(-p)
+
+
+def _B2(model):
+    return plant_matrices(model).B[2:4, :]
+
+
+def gb_from_raw(r):
+    s1 = jnp.exp(r["gb_log_s1"])
+    s2 = s1 * (1.0 / KAPPA_MAX + (1.0 - 1.0 / KAPPA_MAX) * jax.nn.sigmoid(r["gb_ratio"]))
+    return _rot(r["gb_phi1"]) @ jnp.diag(jnp.stack([s1, s2])) @ _rot(r["gb_phi2"])
+
+
+def from_raw(raw: Mapping[str, jnp.ndarray], base: ControllerParams) -> ControllerParams:
+    """Valid ControllerParams from raw values; fields absent from ``raw`` keep ``base``."""
+    upd = {}
+    if "G" in raw:
+        r = raw["G"]
+        H = gb_from_raw(r)
+        G_right = H @ jnp.linalg.inv(_B2(base.model))
+        upd["G"] = jnp.concatenate([r["left"], G_right], axis=1)
+    if "Gamma" in raw:
+        r = raw["Gamma"]
+        L = jnp.stack([jnp.stack([jnp.exp(r[0]), 0.0 * r[0]]), jnp.stack([r[1], jnp.exp(r[2])])])
+        upd["Gamma"] = L @ L.T
+    for f in POSITIVE:
+        if f in raw:
+            upd[f] = jnp.exp(raw[f])
+    for f in UNIT:
+        if f in raw:
+            upd[f] = jax.nn.sigmoid(raw[f])
+    for f in FREE:
+        if f in raw:
+            upd[f] = raw[f]
+    return base._replace(**upd)
+
+
+def to_raw(params: ControllerParams, mask: Mapping[str, bool] = DEFAULT_MASK) -> Dict[str, object]:
+    """Raw values that map back to ``params`` (for the fields selected by ``mask``)."""
+    unknown = set(mask) - set(TUNABLE)
+    if unknown:
+        raise ValueError(f"mask: unknown fields {sorted(unknown)}; tunable fields are {TUNABLE}")
+    raw = {}
+    for f, on in mask.items():
+        if not on:
+            continue
+        val = np.asarray(getattr(params, f), float)
+        if f == "G":
+            B2 = np.asarray(_B2(params.model))
+            H = val[:, 2:4] @ B2
+            if np.linalg.det(H) <= 0:
+                raise ValueError("G: the parameterisation needs det(G B) > 0 (the paper's G has det(GB) = 5.6e4)")
+            U, S, Vt = np.linalg.svd(H)
+            if np.linalg.det(U) < 0:  # det(U) det(Vt) = +1 here; make both rotations
+                U[:, 1] *= -1
+                Vt[1, :] *= -1
+            ratio = (S[1] / S[0] - 1.0 / KAPPA_MAX) / (1.0 - 1.0 / KAPPA_MAX)
+            raw[f] = {"left": jnp.asarray(val[:, :2]), "gb_log_s1": jnp.asarray(np.log(S[0])),
+                      "gb_ratio": jnp.asarray(_logit(ratio)), "gb_phi1": jnp.asarray(np.arctan2(U[1, 0], U[0, 0])),
+                      "gb_phi2": jnp.asarray(np.arctan2(Vt[1, 0], Vt[0, 0]))}
+        elif f == "Gamma":
+            L = np.linalg.cholesky(val)
+            raw[f] = jnp.asarray([np.log(L[0, 0]), L[1, 0], np.log(L[1, 1])])
+        elif f in POSITIVE:
+            if np.any(val <= 0):
+                raise ValueError(f"{f}: must be > 0 to be tuned in log space, got {val.tolist()}")
+            raw[f] = jnp.asarray(np.log(val))
+        elif f in UNIT:
+            if np.any(val <= 0) or np.any(val >= 1):
+                raise ValueError(f"{f}: must lie in (0, 1) to be tuned, got {val.tolist()}")
+            raw[f] = jnp.asarray(_logit(val))
+        else:
+            raw[f] = jnp.asarray(val)
+    return raw
+
+
+def validate_mask(mask) -> Dict[str, bool]:
+    if not isinstance(mask, Mapping):
+        raise ValueError(f"mask: expected a mapping field -> bool, got {type(mask).__name__}")
+    out = {}
+    for k, val in mask.items():
+        if k not in TUNABLE:
+            raise ValueError(f"mask.{k}: unknown field; tunable fields are {TUNABLE}")
+        if not isinstance(val, bool):
+            raise ValueError(f"mask.{k}: must be a bool, got {val!r}")
+        out[k] = val
+    if not any(out.values()):
+        raise ValueError("mask: selects nothing to tune")
+    return out
