@@ -88,8 +88,10 @@ def check_spd(name: str, x: Any) -> None:
         raise ValueError(f"{name}: must be finite, got {_fmt(v)}")
     if not np.allclose(v, v.T, rtol=1e-6, atol=1e-12 * max(1.0, float(np.abs(v).max()))):
         raise ValueError(f"{name}: must be symmetric positive definite; it is not symmetric: {_fmt(v)}")
-    eig = np.linalg.eigvalsh(0.5 * (v + v.T))
-    if not np.all(eig > 0):
+    try:  # Cholesky: exact test of positive definiteness, free of the cancellation of eigvalsh
+        np.linalg.cholesky(0.5 * (v + v.T))
+    except np.linalg.LinAlgError:
+        eig = np.linalg.eigvalsh(0.5 * (v + v.T))
         raise ValueError(
             f"{name}: must be symmetric positive definite; smallest eigenvalue is {eig.min():.6g}"
-        )
+        ) from None

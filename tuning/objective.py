@@ -40,7 +40,7 @@ class ObjectiveConfig:
     w_ise_z: float = 1.0          # 1/(m^2 s)
     w_ise_theta: float = 0.0      # 1/(rad^2 s)
     w_iae_z: float = 0.0          # 1/(m s)
-    w_effort: float = 1e-3        # 1/(rad^2 s)
+    w_effort: float = 1.0         # 1/(rad^2 s)
     w_tv: float = 0.0             # 1/rad
     w_excess: float = 0.0         # 1/(rad^2 s)
     w_state: float = 10.0         # 1/s

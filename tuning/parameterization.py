@@ -7,10 +7,14 @@ raw (a dict of arrays, unconstrained)  ->  ControllerParams (valid by constructi
                  sigmoid(r)): det(GB) > 0 and cond(GB) <= kappa (= 1e6) for every raw value,
                  so (GB)^-1 in eq. (21) always exists (the guard). B_2 = rows 2:4 of the
                  nominal B, invertible for every valid plant.
-  Gamma          L L^T with L lower triangular, diag(L) = exp(raw): SPD
+  Gamma          D C D, D = diag(exp(d1), exp(d2)), C = [[1, rho], [rho, 1]], rho = 0.99 tanh(r):
+                 SPD with a correlation bounded away from +-1, so it stays SPD in floating point
+                 at any scale (its Cholesky factor is computed without cancellation)
   xi, widths, boundary_layer, fixed_gamma, input_scale     exp(raw): > 0
   eta, alpha     sigmoid(raw): in (0, 1)
   centres, w0    free
+Every raw argument of exp/sigmoid is clipped to +-RAW_CLIP (30) first, so that extreme raw
+values saturate instead of overflowing to inf or rounding alpha to exactly 1.
 
 ``to_raw`` is the inverse on valid gains (used for initialisation); ``from_raw(to_raw(p))``
 reproduces ``p`` to rounding. A ``mask`` (field -> bool) selects what is tuned; the rest stays
@@ -28,6 +32,8 @@ from scvjax.controller import ControllerParams
 from scvjax.plant import plant_matrices
 
 KAPPA_MAX = 1.0e6
+RAW_CLIP = 30.0
+RHO_MAX = 0.99
 TUNABLE = ("G", "Gamma", "xi", "centres", "widths", "eta", "alpha", "w0", "boundary_layer", "fixed_gamma",
            "input_scale")
 POSITIVE = ("xi", "widths", "boundary_layer", "fixed_gamma", "input_scale")
@@ -52,9 +58,13 @@ def _B2(model):
     return plant_matrices(model).B[2:4, :]
 
 
+def _c(x):
+    return jnp.clip(x, -RAW_CLIP, RAW_CLIP)
+
+
 def gb_from_raw(r):
-    s1 = jnp.exp(r["gb_log_s1"])
-    s2 = s1 * (1.0 / KAPPA_MAX + (1.0 - 1.0 / KAPPA_MAX) * jax.nn.sigmoid(r["gb_ratio"]))
+    s1 = jnp.exp(_c(r["gb_log_s1"]))
+    s2 = s1 * (1.0 / KAPPA_MAX + (1.0 - 1.0 / KAPPA_MAX) * jax.nn.sigmoid(_c(r["gb_ratio"])))
     return _rot(r["gb_phi1"]) @ jnp.diag(jnp.stack([s1, s2])) @ _rot(r["gb_phi2"])
 
 
@@ -68,14 +78,16 @@ def from_raw(raw: Mapping[str, jnp.ndarray], base: ControllerParams) -> Controll
         upd["G"] = jnp.concatenate([r["left"], G_right], axis=1)
     if "Gamma" in raw:
         r = raw["Gamma"]
-        L = jnp.stack([jnp.stack([jnp.exp(r[0]), 0.0 * r[0]]), jnp.stack([r[1], jnp.exp(r[2])])])
-        upd["Gamma"] = L @ L.T
+        d = jnp.exp(_c(r[0:2]))
+        rho = RHO_MAX * jnp.tanh(r[2])
+        off = rho * d[0] * d[1]
+        upd["Gamma"] = jnp.stack([jnp.stack([d[0] ** 2, off]), jnp.stack([off, d[1] ** 2])])
     for f in POSITIVE:
         if f in raw:
-            upd[f] = jnp.exp(raw[f])
+            upd[f] = jnp.exp(_c(raw[f]))
     for f in UNIT:
         if f in raw:
-            upd[f] = jax.nn.sigmoid(raw[f])
+            upd[f] = jax.nn.sigmoid(_c(raw[f]))
     for f in FREE:
         if f in raw:
             upd[f] = raw[f]
@@ -106,8 +118,11 @@ def to_raw(params: ControllerParams, mask: Mapping[str, bool] = DEFAULT_MASK) ->
                       "gb_ratio": jnp.asarray(_logit(ratio)), "gb_phi1": jnp.asarray(np.arctan2(U[1, 0], U[0, 0])),
                       "gb_phi2": jnp.asarray(np.arctan2(Vt[1, 0], Vt[0, 0]))}
         elif f == "Gamma":
-            L = np.linalg.cholesky(val)
-            raw[f] = jnp.asarray([np.log(L[0, 0]), L[1, 0], np.log(L[1, 1])])
+            dd = np.sqrt(np.diag(val))
+            rho = val[0, 1] / (dd[0] * dd[1])
+            if abs(rho) >= RHO_MAX:
+                raise ValueError(f"Gamma: correlation {rho:.4g} outside the tunable range |rho| < {RHO_MAX}")
+            raw[f] = jnp.asarray([np.log(dd[0]), np.log(dd[1]), np.arctanh(rho / RHO_MAX)])
         elif f in POSITIVE:
             if np.any(val <= 0):
                 raise ValueError(f"{f}: must be > 0 to be tuned in log space, got {val.tolist()}")

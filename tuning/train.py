@@ -178,7 +178,7 @@ def make_problem(cfg: TuneConfig):
         return robust_loss(p, scenarios, config=train_cfg, sim=sim, obj=obj)
 
     if cfg.schedule == "cosine":
-        lr = optax.warmup_cosine_decay_schedule(0.0, cfg.learning_rate, max(cfg.warmup, 0), max(cfg.steps, 1),
+        lr = optax.warmup_cosine_decay_schedule(0.0, cfg.learning_rate, cfg.warmup, max(cfg.steps, cfg.warmup + 1),
                                                 end_value=0.1 * cfg.learning_rate)
     else:
         lr = optax.constant_schedule(cfg.learning_rate)

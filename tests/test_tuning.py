@@ -1,0 +1,227 @@
+"""Tuning layer: parameterisation, objective gradient, recovery, resume, bad files."""
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import jax.flatten_util
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import scvjax
+from scvjax.controller import validate_controller_params
+from scvjax.uncertainty import UncertaintySpec, sample_scenarios
+from tuning.objective import ObjectiveConfig, batch_rollout, robust_loss
+from tuning.parameterization import FULL_MASK, KAPPA_MAX, TUNABLE, from_raw, to_raw
+from tuning.train import TuneConfig, tune
+
+BASE = scvjax.get_preset("recommended")
+
+
+def _raw_like(draw_floats):
+    raw = to_raw(BASE.params, FULL_MASK)
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(draw_floats(np.shape(a))), raw)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.1, 30.0))
+def test_raw_to_gains_is_always_valid(seed, scale):
+    rng = np.random.default_rng(seed)
+    raw = _raw_like(lambda shp: rng.standard_normal(shp) * scale)
+    p = from_raw(raw, BASE.params)
+    if not all(np.all(np.isfinite(np.asarray(getattr(p, f)))) for f in TUNABLE):
+        # exp overflow at extreme raw values is the only way out of the valid set; it must be
+        # reported as non-finite (validation rejects it), never silently produce bad gains
+        with pytest.raises(ValueError):
+            validate_controller_params(p, BASE.config)
+        return
+    validate_controller_params(p, BASE.config)  # SPD Gamma, invertible GB, positive widths, alpha in [0,1)
+    GB = np.asarray(p.G) @ np.asarray(scvjax.plant_matrices(p.model).B[:, :])
+    assert np.linalg.cond(GB) <= KAPPA_MAX * (1 + 1e-6)
+    np.linalg.cholesky(np.asarray(p.Gamma))  # SPD
+    assert 0 < float(p.eta) < 1 and 0 < float(p.alpha) < 1 and np.all(np.asarray(p.widths) > 0)
+
+
+def test_to_raw_inverts_from_raw():
+    for name in ("paper", "recommended"):
+        p = scvjax.get_preset(name).params
+        q = from_raw(to_raw(p, FULL_MASK), p)
+        for f in TUNABLE:
+            np.testing.assert_allclose(np.asarray(getattr(q, f)), np.asarray(getattr(p, f)), rtol=1e-12, atol=1e-15)
+
+
+SIM = scvjax.SimConfig(horizon=0.1, record=False, checkpoint=True, record_every=10)
+SMOOTH = dataclasses.replace(BASE.config, switching="tanh")
+OBJ = ObjectiveConfig(aggregation="smooth_max", smooth_max_tau=50.0, w_effort=1e-2, w_state=1.0,
+                      x_soft_limit=(float("inf"), 0.01, 5.0, 1.0))
+
+
+def test_objective_gradient_matches_finite_differences():
+    scen = sample_scenarios(jax.random.PRNGKey(0), 3, UncertaintySpec(x0_halfwidth=(0.5, 0.0, 0.2, 0.0)))
+    raw = to_raw(BASE.params._replace(w0=jnp.full(9, 0.2)), FULL_MASK)
+    f = jax.jit(lambda r: robust_loss(from_raw(r, BASE.params), scen, config=SMOOTH, sim=SIM, obj=OBJ)[0])
+    g = jax.grad(f)(raw)
+    flat, unravel = jax.flatten_util.ravel_pytree(raw)
+    gflat, _ = jax.flatten_util.ravel_pytree(g)
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        d = rng.standard_normal(flat.shape)
+        d /= np.linalg.norm(d)
+        eps = 1e-5
+        fd = (f(unravel(flat + eps * d)) - f(unravel(flat - eps * d))) / (2 * eps)
+        ad = float(gflat @ d)
+        assert abs(ad) > 1e-8
+        assert abs(ad - float(fd)) <= 1e-5 * abs(float(fd)), (ad, float(fd))
+
+
+def test_gradient_through_checkpointed_scan_equals_plain():
+    scen = sample_scenarios(jax.random.PRNGKey(3), 2)
+    raw = to_raw(BASE.params, FULL_MASK)
+    plain = dataclasses.replace(SIM, checkpoint=False)
+    ga = jax.grad(lambda r: robust_loss(from_raw(r, BASE.params), scen, config=SMOOTH, sim=SIM, obj=OBJ)[0])(raw)
+    gb = jax.grad(lambda r: robust_loss(from_raw(r, BASE.params), scen, config=SMOOTH, sim=plain, obj=OBJ)[0])(raw)
+    for a, b in zip(jax.tree_util.tree_leaves(ga), jax.tree_util.tree_leaves(gb)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-14)
+
+
+def test_parameter_recovery():
+    """Gains that generated a target trajectory are recovered from a perturbed start."""
+    sim = scvjax.SimConfig(horizon=0.3, record=True)
+    cfg = SMOOTH
+    x0 = jnp.asarray(scvjax.PAPER_X0)
+    true = BASE.params._replace(xi=jnp.asarray(0.3), boundary_layer=jnp.asarray(1.5))
+    run = lambda p: scvjax.closed_loop._rollout_jit(scvjax.PlantParams(), p, x0, scvjax.paper_reference(),
+                                                   scvjax.planing_disturbance(0.1), config=cfg, sim=sim)
+    target = run(true)
+    mask = {"xi": True, "boundary_layer": True}
+
+    def loss(raw):
+        out = run(from_raw(raw, true))
+        return jnp.mean((out.x - target.x) ** 2 / jnp.asarray([1.0, 1e-4, 1.0, 1e-2])) + \
+            jnp.mean((out.u - target.u) ** 2)
+    raw_true = to_raw(true, mask)
+    raw = to_raw(true._replace(xi=jnp.asarray(0.45), boundary_layer=jnp.asarray(1.1)), mask)
+    g_true = np.abs(jax.flatten_util.ravel_pytree(jax.grad(loss)(raw_true))[0])
+    g_start = np.abs(jax.flatten_util.ravel_pytree(jax.grad(loss)(raw))[0])
+    assert np.all(g_true < 1e-6 * g_start.max())  # stationary at the truth (to the rounding of to_raw)
+    opt = optax.adam(0.05)
+    st_ = opt.init(raw)
+    vg = jax.jit(jax.value_and_grad(loss))
+    for _ in range(150):
+        _, g = vg(raw)
+        upd, st_ = opt.update(g, st_, raw)
+        raw = optax.apply_updates(raw, upd)
+    rec = from_raw(raw, true)
+    assert float(rec.xi) == pytest.approx(0.3, rel=2e-2)
+    assert float(rec.boundary_layer) == pytest.approx(1.5, rel=2e-2)
+
+
+TINY = dict(steps=4, batch=2, horizon=0.2, checkpoint_every=2, holdout=4, resample_every=2, learning_rate=0.02,
+            warmup=1)
+
+
+def test_short_tuning_run_lowers_the_loss(tmp_path):
+    cfg = TuneConfig(**dict(TINY, steps=6, objective=dict(aggregation="mean")))
+    res = tune(cfg, tmp_path, progress=False)
+    losses = [h["loss"] for h in res.history]
+    assert len(losses) == 6 and all(np.isfinite(losses))
+    # same batch for steps 0-1: the second loss is lower than the first
+    assert losses[1] < losses[0]
+    # and the tuned gains do better than the start on that batch under the exact law
+    from tuning.train import make_problem, training_sim
+    _, _, _, _, sampler = make_problem(cfg)
+    sc = sampler(0)
+    before = robust_loss(res.start, sc, config=res.config, sim=training_sim(cfg), obj=cfg.objective_config)[0]
+    after = robust_loss(res.params, sc, config=res.config, sim=training_sim(cfg), obj=cfg.objective_config)[0]
+    assert float(after) < float(before)
+
+
+def test_resume_after_interrupt_equals_uninterrupted(tmp_path):
+    cfg = TuneConfig(**TINY)
+    full = tune(cfg, tmp_path / "a", progress=False)
+
+    class Stop(Exception):
+        pass
+
+    def interrupt(step):
+        if step == 3:  # after the checkpoint at step 2, before the one at 4
+            raise Stop
+    with pytest.raises(Stop):
+        tune(cfg, tmp_path / "b", progress=False, on_step=interrupt)
+    res = tune(cfg, tmp_path / "b", resume=True, progress=False)
+    for a, b in zip(jax.tree_util.tree_leaves(full.params), jax.tree_util.tree_leaves(res.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert [h["loss"] for h in res.history] == [h["loss"] for h in full.history]
+
+
+def test_bad_checkpoints_are_refused_and_kept(tmp_path):
+    cfg = TuneConfig(**dict(TINY, steps=2))
+    tune(cfg, tmp_path, progress=False)
+    ck = tmp_path / "checkpoint.npz"
+    good = ck.read_bytes()
+    with pytest.raises(ValueError, match="pass --resume"):
+        tune(cfg, tmp_path, progress=False)
+    with pytest.raises(ValueError, match="different settings"):
+        tune(dataclasses.replace(cfg, learning_rate=0.5), tmp_path, resume=True, progress=False)
+    ck.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match="unreadable or truncated"):
+        tune(cfg, tmp_path, resume=True, progress=False)
+    assert ck.read_bytes() == good[: len(good) // 2]  # not overwritten
+    # flip one byte inside an array: the checksum catches it
+    import io
+    import zipfile
+    zin = zipfile.ZipFile(io.BytesIO(good))
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zout:
+        for item in zin.infolist():
+            data = zin.read(item.filename)
+            if item.filename == "leaf_0.npy":
+                data = data[:-1] + bytes([data[-1] ^ 0xFF])
+            zout.writestr(item, data)
+    ck.write_bytes(buf.getvalue())
+    with pytest.raises(ValueError, match="checksum mismatch"):
+        tune(cfg, tmp_path, resume=True, progress=False)
+    with pytest.raises(ValueError, match="no checkpoint"):
+        tune(cfg, tmp_path / "empty", resume=True, progress=False)
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(steps=0), r"TuneConfig.steps: must be an int >= 1"),
+    (dict(preset="nope"), r"TuneConfig.preset: unknown preset"),
+    (dict(tune=("G", "bogus")), r"mask.bogus: unknown field"),
+    (dict(spec=dict(cx0_rel=(0.1, -0.1))), r"UncertaintySpec.cx0_rel"),
+    (dict(objective=dict(aggregation="max")), r"ObjectiveConfig.aggregation"),
+    (dict(objective=dict(colour=1)), r"TuneConfig.objective"),
+    (dict(surrogate="sign"), r"TuneConfig.surrogate"),
+])
+def test_bad_tune_config(kw, match):
+    with pytest.raises(ValueError, match=match):
+        TuneConfig(**kw)
+
+
+def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
+    from tuning.__main__ import main
+    cfgfile = tmp_path / "c.json"
+    cfgfile.write_text(json.dumps(dict(TINY, steps=2)))
+    out = tmp_path / "run"
+    assert main(["--out", str(out), "--config", str(cfgfile), "--no-progress"]) == 0
+    for f in ("gains.json", "history.json", "loss_curve.png", "report.json", "report.md", "checkpoint.npz"):
+        assert (out / f).exists(), f
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep) >= {"before", "after", "improvement", "holdout_samples"}
+    assert rep["holdout_samples"] == 4 and rep["switching"] == "sat"
+    hist = json.loads((out / "history.json").read_text())["history"]
+    assert set(hist[0]) >= {"loss", "tracking", "effort", "grad_norm", "step_time_s"}
+    from scvjax.gains_io import load_gains
+    pre = load_gains(out / "gains.json")
+    assert pre.config == BASE.config
+    # a second run into the same folder without --resume refuses and overwrites nothing
+    before = (out / "gains.json").read_bytes()
+    assert main(["--out", str(out), "--config", str(cfgfile), "--no-progress"]) == 2
+    assert "pass --resume" in capsys.readouterr().err
+    assert (out / "gains.json").read_bytes() == before
+    cfgfile.write_text("{not json")
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "x"), "--config", str(cfgfile)])
