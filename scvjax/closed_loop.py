@@ -64,6 +64,7 @@ class SimConfig:
     u_soft_limit: tuple = (math.inf, math.inf)  # rad, limits of the u_excess_sq metric
     x_soft_limit: tuple = (math.inf, math.inf, math.inf, math.inf)  # limits of the x_excess_sq metric
     checkpoint: bool = False    # rematerialise each block of record_every steps in the backward pass
+    unroll: int = 1             # lax.scan unroll factor (speed only; results are identical)
 
     def __post_init__(self):
         for f in ("dt", "horizon", "reach_tol"):
@@ -73,7 +74,7 @@ class SimConfig:
         if not isinstance(self.settle_time, (int, float)) or not math.isfinite(self.settle_time) or self.settle_time < 0:
             raise ValueError(f"SimConfig.settle_time: must be a finite number >= 0, got {self.settle_time!r}")
         v.check_choice("SimConfig.integrator", self.integrator, INTEGRATORS)
-        for f in ("substeps", "record_every"):
+        for f in ("substeps", "record_every", "unroll"):
             val = getattr(self, f)
             if isinstance(val, bool) or not isinstance(val, int) or val < 1:
                 raise ValueError(f"SimConfig.{f}: must be an int >= 1, got {val!r}")
@@ -183,7 +184,8 @@ def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.Con
         k0 = b * K
         carry, snap = one_step(carry, k0)
         if K > 1:
-            carry, _ = jax.lax.scan(lambda c, k: (one_step(c, k)[0], None), carry, k0 + jnp.arange(1, K))
+            carry, _ = jax.lax.scan(lambda c, k: (one_step(c, k)[0], None), carry, k0 + jnp.arange(1, K),
+                                    unroll=min(sim.unroll, K - 1))
         out = (carry[0], snap) if sim.record else None
         return carry, out
 
@@ -193,7 +195,7 @@ def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.Con
     zero_out = ctl.ControlOutput(u=jnp.zeros(2, dtype), s=jnp.zeros(2, dtype),
                                  gamma_hat=jnp.zeros((), dtype), e=jnp.zeros(4, dtype))
     carry0 = (x0, cs0, jnp.asarray(False), jnp.asarray(-1, jnp.int32), met.init(dtype), zero_out)
-    carry, outs = jax.lax.scan(block, carry0, jnp.arange(T // K))
+    carry, outs = jax.lax.scan(block, carry0, jnp.arange(T // K), unroll=min(sim.unroll, T // K) if K == 1 else 1)
     _, _, diverged, div_step, acc, _ = carry
     metrics = met.finalize(acc, T, dt, diverged)
     if not sim.record:

@@ -225,3 +225,22 @@ def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
     cfgfile.write_text("{not json")
     with pytest.raises(SystemExit):
         main(["--out", str(tmp_path / "x"), "--config", str(cfgfile)])
+
+
+def test_cmaes_baseline_minimises_a_quadratic():
+    pytest.importorskip("cma")
+    from tuning.cmaes import run_cmaes
+    target = jnp.arange(5.0)
+    res = run_cmaes(lambda x: jnp.sum((x - target) ** 2), np.zeros(5), sigma0=1.0, budget_s=5.0, max_generations=200)
+    assert res.best_loss < 1e-6
+    assert [e["rollouts"] for e in res.trace] == sorted(e["rollouts"] for e in res.trace)
+
+
+@pytest.mark.slow
+def test_tuning_race_runs(tmp_path):
+    pytest.importorskip("cma")
+    from experiments.tuning_race import main
+    assert main(["--out", str(tmp_path), "--budget", "2", "--horizon", "0.1", "--batch", "2"]) == 0
+    d = json.loads((tmp_path / "race.json").read_text())
+    assert set(d) >= {"cma_best_loss", "grad_best_loss", "speedup_wall", "gradient", "cmaes"}
+    assert (tmp_path / "race.png").exists()

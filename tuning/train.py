@@ -65,6 +65,7 @@ class TuneConfig:
     holdout: int = 256
     holdout_seed: int = 1_000_003
     max_nonfinite: int = 10
+    remat: bool = True            # jax.checkpoint on sqrt(T)-step blocks (memory ~ sqrt(T))
 
     def __post_init__(self):
         def posint(f, lo=1):
@@ -84,6 +85,8 @@ class TuneConfig:
             raise ValueError(f"TuneConfig.preset: unknown preset {self.preset!r}; expected one of {tuple(scvjax.PRESETS)}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"TuneConfig.schedule: unknown option {self.schedule!r}; expected one of {SCHEDULES}")
+        if not isinstance(self.remat, bool):
+            raise ValueError(f"TuneConfig.remat: must be a bool, got {self.remat!r}")
         if self.surrogate not in SURROGATES:
             raise ValueError(f"TuneConfig.surrogate: unknown option {self.surrogate!r}; expected one of {SURROGATES}")
         a = self.anneal
@@ -160,7 +163,8 @@ class TuneResult(NamedTuple):
 
 def training_sim(cfg: TuneConfig) -> scvjax.SimConfig:
     n = scvjax.SimConfig(dt=cfg.dt, horizon=cfg.horizon).n_steps
-    return scvjax.SimConfig(dt=cfg.dt, horizon=cfg.horizon, record=False, checkpoint=True, record_every=block_size(n))
+    return scvjax.SimConfig(dt=cfg.dt, horizon=cfg.horizon, record=False, checkpoint=cfg.remat,
+                            record_every=block_size(n))
 
 
 def make_problem(cfg: TuneConfig):

@@ -1,0 +1,158 @@
+"""Vectorised robustness sweeps: one controller over many scenarios, chunked and sharded.
+
+``sweep(params, scenarios, config=..., sim=...)`` runs the closed loop for every scenario
+and returns per-sample metrics (and, if asked, decimated depth trajectories). The samples
+are processed in chunks of ``chunk_size`` (memory stays bounded whatever the count; the last
+chunk is padded so that one program is compiled), and each chunk is sharded across every
+JAX device present along the sample axis (a 1-D ``Mesh`` named 'samples' with
+``NamedSharding``; XLA partitions the vmapped rollout). The chunk is padded to a multiple of
+the device count, so the number of samples need not divide it. Inputs are built with
+``jax.make_array_from_callback`` from the host copy of the chunk, which is what a multi-host
+run under ``jax.distributed`` needs (each process provides its addressable shards); results
+are gathered with ``multihost_utils.process_allgather`` when there are several processes.
+
+``resume_dir``: each finished chunk is saved atomically as ``chunk_<i>.npz``; a rerun with
+the same directory loads finished chunks instead of recomputing them.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from scvjax import closed_loop
+from scvjax.controller import ControllerConfig, ControllerParams
+from scvjax.reference import Reference, paper_reference
+from scvjax.uncertainty import Scenario, scenario_count
+
+
+class SweepResult(NamedTuple):
+    metrics: dict            # field -> (n, ...) numpy arrays (scvjax.metrics.Metrics fields)
+    diverged: np.ndarray     # (n,) bool
+    diverged_step: np.ndarray  # (n,) int, -1 if none
+    depth: Optional[np.ndarray]  # (n, T/K + 1) decimated z, m (only with trajectories=True)
+    t: Optional[np.ndarray]      # (T/K + 1,) s
+    devices: int
+    chunks: int
+    chunks_loaded: int       # chunks read back from resume_dir instead of recomputed
+    wall_s: float
+
+
+def _pad(a, n_to):
+    a = np.asarray(a)
+    if a.shape[0] == n_to:
+        return a
+    return np.concatenate([a, np.repeat(a[-1:], n_to - a.shape[0], axis=0)], axis=0)
+
+
+def _fingerprint(params, config, sim, scenarios, trajectories, decimate):
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves((params, scenarios)):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
+    h.update(repr((config, sim, trajectories, decimate)).encode())
+    return h.hexdigest()[:16]
+
+
+def _save_chunk(path: Path, arrays: dict, fingerprint: str):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, __fingerprint__=np.asarray(fingerprint), **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _load_chunk(path: Path, fingerprint: str):
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["__fingerprint__"]) != fingerprint:
+                raise ValueError(f"{path}: written by a different sweep (other gains, samples or settings); "
+                                 "use another resume directory")
+            return {k: z[k] for k in z.files if k != "__fingerprint__"}
+    except ValueError:
+        raise
+    except Exception:
+        return None  # unreadable (e.g. truncated by a crash before the rename): recompute it
+
+
+def sweep(params: ControllerParams, scenarios: Scenario, *, config: ControllerConfig,
+          sim: closed_loop.SimConfig | None = None, reference: Reference | None = None, chunk_size: int = 1024,
+          trajectories: bool = False, decimate: int = 50, devices=None, resume_dir: str | Path | None = None,
+          progress: Callable[[int, int], None] | None = None) -> SweepResult:
+    """Run ``params`` on every scenario of the batch ``scenarios``; see the module docstring."""
+    sim = closed_loop.SimConfig() if sim is None else sim
+    reference = paper_reference() if reference is None else reference
+    n = scenario_count(scenarios)
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size: must be an int >= 1, got {chunk_size!r}")
+    if trajectories and (not isinstance(decimate, int) or decimate < 1 or sim.n_steps % decimate):
+        raise ValueError(f"decimate: must be an int >= 1 dividing the {sim.n_steps} steps, got {decimate!r}")
+    first = jax.tree_util.tree_map(lambda a: np.asarray(a)[0], scenarios)
+    closed_loop.validate_inputs(first.plant, params, first.x0, reference, first.disturbance, config, sim)
+    devs = list(jax.devices() if devices is None else devices)
+    nd = len(devs)
+    mesh = Mesh(np.asarray(devs), ("samples",))
+    shard = NamedSharding(mesh, P("samples"))
+    chunk = min(chunk_size, n)
+    chunk = int(math.ceil(chunk / nd) * nd)
+    run_sim = dataclasses.replace(sim, record=trajectories, record_every=decimate if trajectories else sim.record_every)
+
+    def one(plant, dist, x0):
+        out = closed_loop._rollout_jit(plant, params, x0, reference, dist, config=config, sim=run_sim)
+        z = out.x[:, 0] if trajectories else jnp.zeros((0,), out.metrics.iae_z.dtype)
+        return out.metrics, out.diverged, out.diverged_step, z
+
+    fn = jax.jit(jax.vmap(one), out_shardings=shard)
+    host = jax.tree_util.tree_map(np.asarray, (scenarios.plant, scenarios.disturbance, scenarios.x0))
+    fp = _fingerprint(params, config, sim, scenarios, trajectories, decimate) if resume_dir is not None else ""
+    rdir = Path(resume_dir) if resume_dir is not None else None
+    parts, loaded = [], 0
+    n_chunks = int(math.ceil(n / chunk))
+    t0 = time.perf_counter()
+    for c in range(n_chunks):
+        lo, hi = c * chunk, min((c + 1) * chunk, n)
+        got = _load_chunk(rdir / f"chunk_{c:05d}.npz", fp) if rdir is not None and (rdir / f"chunk_{c:05d}.npz").exists() else None
+        if got is not None:
+            parts.append(got)
+            loaded += 1
+        else:
+            local = jax.tree_util.tree_map(lambda a: _pad(a[lo:hi], chunk), host)
+            args = jax.tree_util.tree_map(
+                lambda a: jax.make_array_from_callback(a.shape, NamedSharding(mesh, P("samples", *([None] * (a.ndim - 1)))),
+                                                       lambda idx, a=a: a[idx]), local)
+            m, d, k, z = fn(*args)
+            if jax.process_count() > 1:  # pragma: no cover - multi-host only
+                from jax.experimental import multihost_utils
+                m, d, k, z = multihost_utils.process_allgather((m, d, k, z), tiled=True)
+            arrays = {f"m_{f}": np.asarray(getattr(m, f))[: hi - lo] for f in m._fields}
+            arrays.update(diverged=np.asarray(d)[: hi - lo], diverged_step=np.asarray(k)[: hi - lo],
+                          depth=np.asarray(z)[: hi - lo])
+            if rdir is not None:
+                _save_chunk(rdir / f"chunk_{c:05d}.npz", arrays, fp)
+            parts.append(arrays)
+        if progress is not None:
+            progress(c + 1, n_chunks)
+    cat = {k: np.concatenate([p[k] for p in parts], axis=0) for k in parts[0]}
+    metrics = {k[2:]: v for k, v in cat.items() if k.startswith("m_")}
+    t = (np.arange(sim.n_steps // decimate + 1) * decimate * sim.dt) if trajectories else None
+    return SweepResult(metrics=metrics, diverged=cat["diverged"], diverged_step=cat["diverged_step"],
+                       depth=cat["depth"] if trajectories else None, t=t, devices=nd, chunks=n_chunks,
+                       chunks_loaded=loaded, wall_s=time.perf_counter() - t0)

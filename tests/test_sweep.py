@@ -1,0 +1,118 @@
+"""Robustness sweeps: chunking, sharding, resume, determinism, isolation of diverging samples."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import scvjax
+from scvjax.sweep import sweep
+from scvjax.uncertainty import UncertaintySpec, grid_scenarios, sample_scenarios, take
+
+PRE = scvjax.get_preset("recommended")
+SIM = scvjax.SimConfig(horizon=0.3)
+
+
+def _same(a, b, rtol=0.0):
+    """Equal results; rtol > 0 where batch shapes differ (XLA's vectorised loops may round the
+    last bit differently for a different batch size)."""
+    for k in a.metrics:
+        np.testing.assert_allclose(a.metrics[k].astype(float), b.metrics[k].astype(float), rtol=rtol, atol=0,
+                                   err_msg=k)
+    np.testing.assert_array_equal(a.diverged, b.diverged)
+    np.testing.assert_array_equal(a.diverged_step, b.diverged_step)
+
+
+def test_chunked_equals_unchunked_and_seed_is_deterministic():
+    sc = sample_scenarios(jax.random.PRNGKey(5), 7, UncertaintySpec(x0_halfwidth=(1.0, 0, 0.5, 0)))
+    whole = sweep(PRE.params, sc, config=PRE.config, sim=SIM, chunk_size=64)
+    parts = sweep(PRE.params, sc, config=PRE.config, sim=SIM, chunk_size=3)
+    assert parts.chunks == 3 and whole.chunks == 1
+    _same(whole, parts, rtol=1e-12)
+    again = sweep(PRE.params, sample_scenarios(jax.random.PRNGKey(5), 7, UncertaintySpec(x0_halfwidth=(1.0, 0, 0.5, 0))),
+                  config=PRE.config, sim=SIM, chunk_size=3)
+    _same(parts, again)
+    # equal to the single rollouts
+    for i in (0, 6):
+        s = take(sc, i)
+        one = scvjax.rollout(s.plant, PRE.params, s.x0, config=PRE.config, sim=SIM, disturbance=s.disturbance)
+        assert float(one.metrics.ise_z) == pytest.approx(float(whole.metrics["ise_z"][i]), rel=1e-12)
+
+
+def test_diverging_sample_does_not_disturb_the_others():
+    sc = grid_scenarios([0.0, 0.1], [0.1])
+    # make the second sample diverge: a huge initial pitch rate
+    x0 = np.asarray(sc.x0).copy()
+    x0[1, 3] = 900.0
+    bad = sc._replace(x0=jnp.asarray(x0))
+    res = sweep(PRE.params, bad, config=PRE.config, sim=SIM)
+    good = sweep(PRE.params, sc, config=PRE.config, sim=SIM)  # same batch shape, both samples fine
+    alone = sweep(PRE.params, take(sc, np.array([0])), config=PRE.config, sim=SIM)
+    assert res.diverged.tolist() == [False, True] and good.diverged.tolist() == [False, False]
+    for k in res.metrics:
+        np.testing.assert_array_equal(res.metrics[k][0], good.metrics[k][0], err_msg=k)  # bitwise
+        np.testing.assert_allclose(res.metrics[k][0].astype(float), alone.metrics[k][0].astype(float), rtol=1e-12)
+        assert np.all(np.isfinite(res.metrics[k].astype(float)))
+
+
+def test_trajectories_decimated():
+    sc = grid_scenarios([-0.1, 0.0, 0.1], [0.1])
+    res = sweep(PRE.params, sc, config=PRE.config, sim=SIM, trajectories=True, decimate=30)
+    assert res.depth.shape == (3, 11) and res.t.shape == (11,)
+    one = scvjax.rollout(scvjax.PlantParams(), PRE.params, config=PRE.config, sim=SIM,
+                         disturbance=scvjax.planing_disturbance(0.1))
+    np.testing.assert_allclose(res.depth[1], np.asarray(one.x[::30, 0]), rtol=1e-12)
+    with pytest.raises(ValueError, match="decimate"):
+        sweep(PRE.params, sc, config=PRE.config, sim=SIM, trajectories=True, decimate=7)
+
+
+def test_resume_skips_finished_chunks(tmp_path):
+    sc = sample_scenarios(jax.random.PRNGKey(1), 6)
+    a = sweep(PRE.params, sc, config=PRE.config, sim=SIM, chunk_size=2, resume_dir=tmp_path)
+    assert a.chunks_loaded == 0 and len(list(tmp_path.glob("chunk_*.npz"))) == 3
+    (tmp_path / "chunk_00001.npz").unlink()  # as if the run had been killed during chunk 1
+    b = sweep(PRE.params, sc, config=PRE.config, sim=SIM, chunk_size=2, resume_dir=tmp_path)
+    assert b.chunks_loaded == 2
+    _same(a, b)
+    with pytest.raises(ValueError, match="different sweep"):
+        sweep(PRE.params._replace(xi=jnp.asarray(0.2)), sc, config=PRE.config, sim=SIM, chunk_size=2,
+              resume_dir=tmp_path)
+
+
+SHARDED = textwrap.dedent("""
+    import os, sys, json
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np, scvjax
+    from scvjax.sweep import sweep
+    from scvjax.uncertainty import sample_scenarios
+    assert len(jax.devices()) == 2
+    pre = scvjax.get_preset("recommended")
+    sc = sample_scenarios(jax.random.PRNGKey(2), 5)   # 5 samples on 2 devices
+    sim = scvjax.SimConfig(horizon=0.3)
+    two = sweep(pre.params, sc, config=pre.config, sim=sim, chunk_size=4)
+    one = sweep(pre.params, sc, config=pre.config, sim=sim, chunk_size=4, devices=jax.devices()[:1])
+    assert two.devices == 2 and one.devices == 1
+    out = {k: [two.metrics[k].tolist(), one.metrics[k].tolist()] for k in two.metrics}
+    out["diverged"] = [two.diverged.tolist(), one.diverged.tolist()]
+    print(json.dumps(out))
+""")
+
+
+def test_sharded_equals_unsharded_in_subprocess(tmp_path):
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    r = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True, env=env, timeout=600,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    for k, (two, one) in out.items():
+        np.testing.assert_allclose(np.asarray(two, float), np.asarray(one, float), rtol=1e-12, err_msg=k)
+        assert len(two) == 5

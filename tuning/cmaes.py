@@ -1,0 +1,64 @@
+"""Derivative-free baseline: CMA-ES (the ``cma`` package) on exactly the tuning objective.
+
+The search space is the same flattened raw parameter vector as the gradient tuner's
+(``tuning.parameterization``), the objective the same robust loss on the same samples, and
+every population is evaluated in one vmapped call (population x samples rollouts).
+Requires the optional ``cma`` package (``pip install -e ".[bench]"``).
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+
+
+class CMAResult(NamedTuple):
+    best_x: np.ndarray
+    best_loss: float
+    trace: list  # dicts: generation, wall_s, rollouts, best_loss, mean_loss
+
+
+def run_cmaes(loss_flat: Callable, x0: np.ndarray, *, sigma0: float = 0.3, popsize: int | None = None,
+              budget_s: float = 60.0, max_generations: int = 10_000, samples_per_eval: int = 1, seed: int = 0,
+              progress: Callable[[dict], None] | None = None) -> CMAResult:
+    """Minimise ``loss_flat`` (a function of a flat vector) from ``x0`` within ``budget_s`` seconds.
+
+    The clock starts after the population evaluator is compiled (the compile time is reported
+    in the first trace entry as ``compile_s``).
+    """
+    try:
+        import cma
+    except ImportError as e:  # pragma: no cover
+        raise ImportError("the CMA-ES baseline needs the 'cma' package: pip install -e '.[bench]'") from e
+    es = cma.CMAEvolutionStrategy(np.asarray(x0, float), sigma0,
+                                  {"seed": seed + 1, "verbose": -9, **({"popsize": popsize} if popsize else {})})
+    lam = es.popsize
+    evaluate = jax.jit(jax.vmap(loss_flat))
+    t0 = time.perf_counter()
+    jax.block_until_ready(evaluate(jnp.asarray(np.tile(x0, (lam, 1)))))
+    compile_s = time.perf_counter() - t0
+    trace = []
+    best_loss, best_x = np.inf, np.asarray(x0, float)
+    start = time.perf_counter()
+    rollouts = 0
+    for gen in range(max_generations):
+        X = np.asarray(es.ask())
+        f = np.asarray(evaluate(jnp.asarray(X)), float)
+        f_cma = np.where(np.isfinite(f), f, 1e30)
+        es.tell(list(X), f_cma.tolist())
+        rollouts += lam * samples_per_eval
+        i = int(np.argmin(f_cma))
+        if f_cma[i] < best_loss:
+            best_loss, best_x = float(f_cma[i]), X[i].copy()
+        entry = dict(generation=gen + 1, wall_s=time.perf_counter() - start, rollouts=rollouts,
+                     best_loss=best_loss, mean_loss=float(np.mean(f_cma)), compile_s=compile_s if gen == 0 else None)
+        trace.append(entry)
+        if progress is not None:
+            progress(entry)
+        if entry["wall_s"] >= budget_s:
+            break
+    return CMAResult(best_x=best_x, best_loss=best_loss, trace=trace)
