@@ -1,6 +1,6 @@
 """Gradient tuning (optax) against CMA-ES on the same objective, start and budget.
 
-    python -m experiments.tuning_race [--out results/tuning_race] [--budget 60] [--horizon 3]
+    python -m experiments.tuning_race [--out results/tuning_race] [--budget 120] [--horizon 3]
                                       [--batch 32] [--preset recommended] [--learning-rate 0.3]
 
 Both optimise the full tunable set (``tuning.parameterization.FULL_MASK``) from the preset's
@@ -30,7 +30,7 @@ from experiments._common import save_figure, write_json
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m experiments.tuning_race", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("results/tuning_race"))
-    ap.add_argument("--budget", type=float, default=60.0, help="wall seconds per method (default 60)")
+    ap.add_argument("--budget", type=float, default=120.0, help="wall seconds per method (default 120)")
     ap.add_argument("--horizon", type=float, default=3.0)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--preset", default="recommended")

@@ -116,3 +116,25 @@ def test_sharded_equals_unsharded_in_subprocess(tmp_path):
     for k, (two, one) in out.items():
         np.testing.assert_allclose(np.asarray(two, float), np.asarray(one, float), rtol=1e-12, err_msg=k)
         assert len(two) == 5
+
+
+def test_robustness_cli(tmp_path):
+    from experiments.robustness import main
+    out = tmp_path / "r"
+    argv = ["--out", str(out), "--samples", "6", "--horizon", "2.5", "--chunk", "4", "--grid", "-0.2", "0.2", "3",
+            "0", "0.1", "2"]
+    assert main(argv) == 0
+    s = json.loads((out / "sweep.json").read_text())
+    assert set(s) >= {"samples", "devices", "success_rate", "diverged", "tracked_poorly", "percentiles", "worst",
+                      "wall_s", "grid", "stable_cx0_rel_range"}
+    assert s["samples"] == 6 and s["devices"] >= 1 and 0 <= s["success_rate"] <= 1
+    assert s["diverged"] + s["tracked_poorly"] <= 6
+    assert set(s["percentiles"]["ise_z"]) == {"p1", "p5", "p25", "p50", "p75", "p95", "p99"}
+    for f in ("envelope.png", "histograms.png", "heatmap.png"):
+        assert (out / f).stat().st_size > 5000
+    # resume: nothing recomputed, same numbers
+    assert main(argv + ["--resume"]) == 0
+    s2 = json.loads((out / "sweep.json").read_text())
+    assert s2["chunks_loaded"] == 2 and s2["percentiles"] == s["percentiles"]
+    with pytest.raises(SystemExit):
+        main(["--out", str(out), "--samples", "0"])
