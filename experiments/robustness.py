@@ -12,7 +12,8 @@ A sample *succeeds* when it does not diverge and its RMS depth error after 2 s i
 
 Writes sweep.json (samples, devices, success_rate, diverged, tracked_poorly, percentiles of
 every metric, worst samples with their parameters, wall_s, the grid and the c_x0 range over
-which the controller stays stable), envelope.png, histograms.png and heatmap.png.
+which the controller stays stable for every disturbance level of the grid, and for each level),
+envelope.png, histograms.png and heatmap.png.
 """
 from __future__ import annotations
 
@@ -191,6 +192,8 @@ def main(argv=None):
         summary["grid"] = dict(cx0_rel=cx.tolist(), planing_fraction=fr.tolist(), diverged=gdiv.tolist(),
                                rms_z_settled=np.where(gdiv, np.nan, grms).tolist(), wall_s=time.perf_counter() - t1)
         summary["stable_cx0_rel_range"] = rng
+        summary["stable_cx0_rel_range_by_disturbance"] = {
+            f"{f:g}": stable_range(cx, fr[j:j + 1], gdiv[:, j:j + 1]) for j, f in enumerate(fr)}
         print(f"grid {len(cx)} x {len(fr)}: stable c_x0 range around nominal {rng}", flush=True)
         fig, ax = plt.subplots(figsize=(8, 4.2), layout="constrained")
         val = np.where(gdiv, np.nan, np.log10(np.maximum(grms, 1e-6)))
@@ -199,7 +202,8 @@ def main(argv=None):
         if gdiv.any() and (~gdiv).any() and len(fr) > 1:
             ax.contour(cx * 100, fr * 100, gdiv.T.astype(float), levels=[0.5], colors="red", linewidths=1.5)
         ax.plot([], [], color="red", label="divergence boundary")
-        ax.scatter(*np.meshgrid(cx * 100, fr * 100), c=np.where(gdiv.T, "red", "none"), s=8, marker="x")
+        CX, FR = np.meshgrid(cx * 100, fr * 100, indexing="ij")
+        ax.scatter(CX[gdiv], FR[gdiv], color="red", s=10, marker="x", label="diverged")
         ax.axvspan(-10, 10, color="white", alpha=0.15, label="paper's +-10 %")
         ax.set(xlabel="c_x0 change (%)", ylabel="planing disturbance (% of F_p)",
                title=f"{pre.name}: stable c_x0 range {None if rng is None else [round(100 * r) for r in rng]} %")
