@@ -138,3 +138,18 @@ def test_robustness_cli(tmp_path):
     assert s2["chunks_loaded"] == 2 and s2["percentiles"] == s["percentiles"]
     with pytest.raises(SystemExit):
         main(["--out", str(out), "--samples", "0"])
+
+
+def test_numpy_baseline_matches_jax_rollout():
+    """The benchmark's NumPy and SciPy loops implement the same closed loop as scvjax.rollout."""
+    from experiments._numpy_loop import numpy_rollout, scipy_rollout
+    sim = scvjax.SimConfig(horizon=0.2)
+    for cx, fr in ((0.82, 0.1), (0.9, 0.0)):
+        ref = scvjax.rollout(scvjax.PlantParams(cx0=cx), PRE.params, config=PRE.config, sim=sim,
+                             disturbance=scvjax.planing_disturbance(fr))
+        xn = numpy_rollout(PRE.params, PRE.config, [cx], fr, sim.n_steps)[0]
+        np.testing.assert_allclose(xn, np.asarray(ref.x[-1]), rtol=1e-9, atol=1e-9)
+    xs = scipy_rollout(PRE.params, PRE.config, 0.82, 0.1, 50)
+    ref = scvjax.rollout(scvjax.PlantParams(), PRE.params, config=PRE.config, sim=scvjax.SimConfig(horizon=0.05),
+                         disturbance=scvjax.planing_disturbance(0.1))
+    np.testing.assert_allclose(xs, np.asarray(ref.x[-1]), rtol=1e-4, atol=1e-5)
