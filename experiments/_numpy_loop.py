@@ -7,6 +7,8 @@ suite checks it against ``scvjax.rollout``.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 import scvjax
@@ -19,6 +21,12 @@ def _consts(p):
     return dict(A=np.asarray(m.A), B=np.asarray(m.B), Cg=np.asarray(m.Cg), Dp=np.asarray(m.Dp),
                 q_ref=p.rho * np.pi * p.R**2 * p.V**2, V=p.V, LR=p.L / p.R, Rp=float(c.R_prime),
                 Rcd=float(c.Rc_dot), thr=float(c.w_threshold))
+
+
+@functools.lru_cache(maxsize=None)
+def _plant_consts(cx0: float):
+    """Constants of the true plant for one c_x0 (cached: set-up is not what is benchmarked)."""
+    return _consts(scvjax.PlantParams(cx0=cx0))
 
 
 def _fp(w, c):
@@ -42,7 +50,7 @@ def numpy_rollout(params, cfg, cx0, frac, n_steps, dt=1e-3, x0=scvjax.PAPER_X0):
     cx0 = np.atleast_1d(np.asarray(cx0, float))
     frac = np.broadcast_to(np.asarray(frac, float), cx0.shape)
     Bn = cx0.size
-    plants = [_consts(scvjax.PlantParams(cx0=float(c))) for c in cx0]
+    plants = [_plant_consts(float(c)) for c in cx0]
     A = np.stack([p["A"] for p in plants]); Bm = np.stack([p["B"] for p in plants])
     Cg = plants[0]["Cg"]; Dp = np.stack([p["Dp"] for p in plants])
     pc = {k: np.asarray([p[k] for p in plants]) for k in ("q_ref", "V", "LR", "Rp", "Rcd", "thr")}
@@ -103,7 +111,7 @@ def scipy_rollout(params, cfg, cx0, frac, n_steps, dt=1e-3, x0=scvjax.PAPER_X0, 
     over each control interval with u held. Returns the final state (4,)."""
     from scipy.integrate import solve_ivp
     _check(cfg)
-    p = _consts(scvjax.PlantParams(cx0=float(cx0)))
+    p = _plant_consts(float(cx0))
     nom = _consts(params.model)
     G = np.asarray(params.G); Gam = np.asarray(params.Gamma)
     ref = scvjax.paper_reference()

@@ -52,10 +52,6 @@ CLAIM_TEXT = {
 }
 
 
-def _case_plants(cx0s):
-    return jnp.asarray(cx0s)
-
-
 def run_preset(preset, sim, x0, dist):
     """Run a preset on the three cases in one vmapped call; returns numpy trajectories."""
     nominal = scvjax.PlantParams()
@@ -412,7 +408,6 @@ def main(argv=None):
         figures[pre.name] = make_figures(args.out / pre.name, pre.name, outs["rbf"], outs["fixed"])
         print(f"      figures for {pre.name} in {time.perf_counter() - t0:.1f} s -> {args.out / pre.name}", flush=True)
         if args.docs_dir is not None:
-            import shutil
             args.docs_dir.mkdir(parents=True, exist_ok=True)
             for f in ("fig04_depth.png", "fig10_11_control.png", "divergence_zoom.png"):
                 src = args.out / pre.name / f
