@@ -123,12 +123,13 @@ TINY = dict(steps=4, batch=2, horizon=0.2, checkpoint_every=2, holdout=4, resamp
 
 
 def test_short_tuning_run_lowers_the_loss(tmp_path):
-    cfg = TuneConfig(**dict(TINY, steps=6, objective=dict(aggregation="mean")))
+    cfg = TuneConfig(**dict(TINY, steps=6, resample_every=100, anneal=(1.0, 1.0), schedule="constant",
+                            objective=dict(aggregation="mean")))
     res = tune(cfg, tmp_path, progress=False)
     losses = [h["loss"] for h in res.history]
     assert len(losses) == 6 and all(np.isfinite(losses))
-    # same batch for steps 0-1: the second loss is lower than the first
-    assert losses[1] < losses[0]
+    # one fixed batch, a fixed surrogate width: the training loss goes down
+    assert losses[1] < losses[0] and losses[-1] < losses[0]
     # and the tuned gains do better than the start on that batch under the exact law
     from tuning.train import make_problem, training_sim
     _, _, _, _, sampler = make_problem(cfg)

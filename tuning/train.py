@@ -238,7 +238,7 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
         t0 = time.perf_counter()
         scen = sampler(step)
         (loss, terms), g = vg(raw, scen, jnp.asarray(anneal_scale(cfg, step)))
-        gnorm = optax.global_norm(g)
+        gnorm = optax.tree.norm(g) if hasattr(optax, "tree") and hasattr(optax.tree, "norm") else optax.global_norm(g)
         raw, opt_state = update(g, opt_state, raw)
         jax.block_until_ready(raw)
         skipped = not bool(jnp.isfinite(gnorm)) or not bool(jnp.isfinite(loss))
