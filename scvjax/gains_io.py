@@ -21,6 +21,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from scvjax._io import write_atomic
 from scvjax.controller import ControllerConfig, ControllerParams, validate_controller_params
 from scvjax.plant import PlantParams
 from scvjax.presets import Preset
@@ -43,10 +44,10 @@ def _canonical(d) -> str:
     return json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=True)
 
 
-def gains_to_dict(preset: Preset) -> dict:
+def gains_to_dict(preset: Preset, base_preset: str | None = None) -> dict:
     params = {f: _enc(getattr(preset.params, f)) for f in ControllerParams._fields if f != "model"}
     params["model"] = {f: float(getattr(preset.params.model, f)) for f in PlantParams._fields}
-    body = {"format": FORMAT, "version": VERSION, "name": preset.name, "base_preset": preset.name,
+    body = {"format": FORMAT, "version": VERSION, "name": preset.name, "base_preset": base_preset or preset.name,
             "config": dataclasses.asdict(preset.config), "params": params}
     body["sha256"] = hashlib.sha256(_canonical(body).encode()).hexdigest()
     return body
@@ -54,27 +55,8 @@ def gains_to_dict(preset: Preset) -> dict:
 
 def save_gains(path, preset: Preset, *, base_preset: str | None = None) -> None:
     """Write ``preset`` atomically (temporary file + rename) to ``path``."""
-    import os
-    import tempfile
-    d = gains_to_dict(preset)
-    if base_preset is not None:
-        d.pop("sha256")
-        d["base_preset"] = base_preset
-        d["sha256"] = hashlib.sha256(_canonical(d).encode()).hexdigest()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(json.dumps(d, indent=2, allow_nan=False) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    d = gains_to_dict(preset, base_preset)
+    write_atomic(path, json.dumps(d, indent=2, allow_nan=False) + "\n")
 
 
 def _dec(path: str, value, shape, allow_inf: bool):
@@ -98,15 +80,20 @@ def _dec(path: str, value, shape, allow_inf: bool):
     return np.asarray(flat, dtype=float).reshape(shape)
 
 
+def _check_keys(obj, allowed, path: str) -> None:
+    """obj must be a JSON object with exactly the keys ``allowed``."""
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(obj).__name__}")
+    for k in obj:
+        if k not in allowed:
+            raise ValueError(f"{path}.{k}: unknown key (expected {tuple(allowed)})")
+    for k in allowed:
+        if k not in obj:
+            raise ValueError(f"{path}.{k}: missing key")
+
+
 def gains_from_dict(d: dict, *, source: str = "gains") -> Preset:
-    if not isinstance(d, dict):
-        raise ValueError(f"{source}: expected a JSON object, got {type(d).__name__}")
-    for k in d:
-        if k not in _TOP:
-            raise ValueError(f"{source}.{k}: unknown key (expected {_TOP})")
-    for k in _TOP:
-        if k not in d:
-            raise ValueError(f"{source}.{k}: missing key")
+    _check_keys(d, _TOP, source)
     if d["format"] != FORMAT:
         raise ValueError(f"{source}.format: expected {FORMAT!r}, got {d['format']!r}")
     if d["version"] != VERSION:
@@ -115,26 +102,11 @@ def gains_from_dict(d: dict, *, source: str = "gains") -> Preset:
     digest = hashlib.sha256(_canonical(body).encode()).hexdigest()
     if d["sha256"] != digest:
         raise ValueError(f"{source}.sha256: checksum mismatch (file corrupt or edited by hand)")
-    cfg_fields = {f.name for f in dataclasses.fields(ControllerConfig)}
     cfg = d["config"]
-    if not isinstance(cfg, dict):
-        raise ValueError(f"{source}.config: expected an object")
-    for k in cfg:
-        if k not in cfg_fields:
-            raise ValueError(f"{source}.config.{k}: unknown key")
-    for k in cfg_fields:
-        if k not in cfg:
-            raise ValueError(f"{source}.config.{k}: missing key")
+    _check_keys(cfg, [f.name for f in dataclasses.fields(ControllerConfig)], f"{source}.config")
     config = ControllerConfig(**cfg)
     p = d["params"]
-    if not isinstance(p, dict):
-        raise ValueError(f"{source}.params: expected an object")
-    for k in p:
-        if k not in ControllerParams._fields:
-            raise ValueError(f"{source}.params.{k}: unknown key")
-    for k in ControllerParams._fields:
-        if k not in p:
-            raise ValueError(f"{source}.params.{k}: missing key")
+    _check_keys(p, ControllerParams._fields, f"{source}.params")
     c = np.asarray(p["centres"], dtype=object)
     if c.ndim != 2 or c.shape[0] != 4:
         raise ValueError(f"{source}.params.centres: expected shape (4, N), got {c.shape}")
@@ -143,14 +115,7 @@ def gains_from_dict(d: dict, *, source: str = "gains") -> Preset:
                   boundary_layer=(), fixed_gamma=(), input_scale=(4,), u_max=(2,), rate_max=(2,))
     vals = {k: jnp.asarray(_dec(f"{source}.params.{k}", p[k], shp, k in _INF_OK)) for k, shp in shapes.items()}
     m = p["model"]
-    if not isinstance(m, dict):
-        raise ValueError(f"{source}.params.model: expected an object")
-    for k in m:
-        if k not in PlantParams._fields:
-            raise ValueError(f"{source}.params.model.{k}: unknown key")
-    for k in PlantParams._fields:
-        if k not in m:
-            raise ValueError(f"{source}.params.model.{k}: missing key")
+    _check_keys(m, PlantParams._fields, f"{source}.params.model")
     model = PlantParams(**{k: float(_dec(f"{source}.params.model.{k}", m[k], (), False)) for k in PlantParams._fields})
     params = ControllerParams(model=model, **vals)
     validate_controller_params(params, config, f"{source}.params")

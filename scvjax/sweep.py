@@ -18,9 +18,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import math
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable, NamedTuple, Optional
@@ -31,6 +30,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from scvjax import closed_loop
+from scvjax._io import write_atomic
 from scvjax.controller import ControllerConfig, ControllerParams
 from scvjax.reference import Reference, paper_reference
 from scvjax.uncertainty import Scenario, scenario_count
@@ -65,19 +65,9 @@ def _fingerprint(params, config, sim, scenarios, trajectories, decimate):
 
 
 def _save_chunk(path: Path, arrays: dict, fingerprint: str):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, __fingerprint__=np.asarray(fingerprint), **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    buf = io.BytesIO()
+    np.savez(buf, __fingerprint__=np.asarray(fingerprint), **arrays)
+    write_atomic(path, buf.getvalue())
 
 
 def _load_chunk(path: Path, fingerprint: str):

@@ -12,12 +12,12 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import jax
 import numpy as np
+
+from scvjax._io import write_atomic
 
 
 def _digest(leaves) -> str:
@@ -36,20 +36,7 @@ def save(path, tree, *, step: int, fingerprint: str, history: list) -> None:
                 n_leaves=len(leaves))
     buf = io.BytesIO()
     np.savez(buf, meta=np.asarray(json.dumps(meta)), **{f"leaf_{i}": a for i, a in enumerate(leaves)})
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.getvalue())
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_atomic(path, buf.getvalue())
 
 
 def load(path, like, *, fingerprint: str):
