@@ -245,3 +245,25 @@ def test_tuning_race_runs(tmp_path):
     d = json.loads((tmp_path / "race.json").read_text())
     assert set(d) >= {"cma_best_loss", "grad_best_loss", "speedup_wall", "gradient", "cmaes"}
     assert (tmp_path / "race.png").exists()
+
+
+def test_non_finite_gradients_are_skipped_counted_and_stop_the_run(tmp_path, monkeypatch):
+    import tuning.train as tr
+    real = tr.make_problem
+
+    def poisoned(cfg):
+        base, raw0, loss_fn, opt, sampler = real(cfg)
+
+        def bad_loss(raw, scen, scale):
+            val, terms = loss_fn(raw, scen, scale)
+            return val * jnp.nan, terms  # every gradient is NaN
+        return base, raw0, bad_loss, opt, sampler
+    monkeypatch.setattr(tr, "make_problem", poisoned)
+    cfg = TuneConfig(**dict(TINY, steps=10, max_nonfinite=3))
+    res = tr.tune(cfg, tmp_path, progress=False)
+    assert res.stopped is not None and "3 consecutive non-finite gradients" in res.stopped
+    assert len(res.history) == 3 and all(h["skipped"] for h in res.history)
+    assert res.history[-1]["total_skipped"] == 3
+    for a, b in zip(jax.tree_util.tree_leaves(res.params), jax.tree_util.tree_leaves(res.start)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)  # last good gains kept
+    assert (tmp_path / "checkpoint.npz").exists()
