@@ -267,3 +267,22 @@ def test_non_finite_gradients_are_skipped_counted_and_stop_the_run(tmp_path, mon
     for a, b in zip(jax.tree_util.tree_leaves(res.params), jax.tree_util.tree_leaves(res.start)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)  # last good gains kept
     assert (tmp_path / "checkpoint.npz").exists()
+
+
+def test_gradients_of_the_others_unaffected_by_a_diverging_sample():
+    from scvjax.uncertainty import grid_scenarios, take
+    from tuning.objective import sample_costs, sim_for
+    sc = grid_scenarios([0.0, 0.05], [0.1])
+    x0 = np.asarray(sc.x0).copy()
+    x0[1, 3] = 900.0  # the second sample diverges at once
+    bad = sc._replace(x0=jnp.asarray(x0))
+    sim = sim_for(OBJ, SIM)
+
+    def costs(G, scen):
+        out = batch_rollout(BASE.params._replace(G=G), scen, config=SMOOTH, sim=sim)
+        return sample_costs(out, OBJ, sim.n_steps).cost
+    J = jax.jacrev(costs)(BASE.params.G, bad)           # (2, 2, 4): per-sample gradients
+    J_alone = jax.jacrev(costs)(BASE.params.G, take(sc, np.array([0])))
+    assert bool(batch_rollout(BASE.params, bad, config=SMOOTH, sim=sim).diverged[1])
+    assert np.all(np.isfinite(np.asarray(J)))
+    np.testing.assert_allclose(np.asarray(J[0]), np.asarray(J_alone[0]), rtol=1e-10, atol=1e-12)
