@@ -30,8 +30,8 @@ PAPER_WIDTH = 5.0
 
 # Quantities the paper leaves unspecified, and the values this project uses for them.
 PAPER_UNSPECIFIED = {
-    "Gamma": "0.01 I (2x2): unit-free scale chosen small so that the adaptive laws act over seconds",
-    "xi": "1.0",
+    "Gamma": "0.01 I (2x2): a small round value, chosen before any run",
+    "xi": "1.0 (a neutral unit value)",
     "eta": "0.01 1/s",
     "alpha": "0.05",
     "w0": "zeros ('arbitrary' in the paper; zero is the neutral choice)",
