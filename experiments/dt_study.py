@@ -12,7 +12,6 @@ the largest depth difference of (b) from the finest dt. Writes ``dt_study.json``
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 from pathlib import Path
 

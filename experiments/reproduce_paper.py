@@ -15,7 +15,6 @@ the criterion stated next to it (``CRITERIA``).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 import time
@@ -71,7 +70,7 @@ def _valid_len(out, i):
     return out.x.shape[1] if k < 0 else k + 1
 
 
-def claims_for(name, rbf, fixed, dt):
+def claims_for(name, rbf, fixed):
     res = {}
     div_any = bool(np.any(rbf.diverged))
     # dive
@@ -88,7 +87,6 @@ def claims_for(name, rbf, fixed, dt):
     ok = all(reached) and max(reach) <= 1.5
     res["track"] = (dict(reach_time_s={c: (reach[i] if reached[i] else None) for i, (c, _) in enumerate(CASES)}), ok)
     # converge
-    T = rbf.t.shape[1] - 1
     last = int(round(2.0 / (rbf.t[0, 1] - rbf.t[0, 0])))
     rms = []
     for i in range(len(CASES)):
@@ -167,7 +165,6 @@ def _finish(fig, ax, title, out):
 def make_figures(folder: Path, name, rbf, fixed):
     plt = _plt()
     folder.mkdir(parents=True, exist_ok=True)
-    nC = len(CASES)
     files = []
 
     def save(fig, fname):
@@ -288,7 +285,6 @@ def explain(name, rbf, fixed, dt, sim):
             if out.diverged[i]:
                 k = int(out.diverged_step[i])
                 x = out.x[i, k]
-                bound = np.asarray(sim.state_bound)
                 parts.append(f"{c}: diverged at t = {(k + 1) * dt:.3f} s (last valid state z={x[0]:.2f} m, "
                              f"theta={x[1]:.2f} rad, w={x[2]:.1f} m/s, q={x[3]:.1f} rad/s; |F_p| up to "
                              f"{np.max(np.abs(out.F_p[i, :k + 1])):.0f} N; |delta_f| up to "
@@ -402,7 +398,7 @@ def main(argv=None):
                   f"{sim.n_steps} steps in {time.perf_counter() - t0:.1f} s; diverged: "
                   f"{[bool(d) for d in out.diverged]}", flush=True)
             runs += run_entries(pre.name, controller, out, cx0s, args.dt)
-        claims += claims_for(pre.name, outs["rbf"], outs["fixed"], args.dt)
+        claims += claims_for(pre.name, outs["rbf"], outs["fixed"])
         paragraphs[pre.name] = explain(pre.name, outs["rbf"], outs["fixed"], args.dt, sim)
         t0 = time.perf_counter()
         figures[pre.name] = make_figures(args.out / pre.name, pre.name, outs["rbf"], outs["fixed"])
@@ -421,7 +417,7 @@ def main(argv=None):
                     criteria=CRITERIA)
     write_json(args.out / "summary.json", dict(settings=settings, runs=runs, claims=claims, wall_s=wall,
                                               figures=figures))
-    md = [f"# Reproduction of the paper's simulation study\n",
+    md = ["# Reproduction of the paper's simulation study\n",
           f"Command: `python -m experiments.reproduce_paper {' '.join(sys.argv[1:]) if argv is None else ' '.join(argv)}`"
           f" (wall time {wall:.0f} s). Horizon {args.horizon:g} s, dt {args.dt * 1e3:g} ms, x(0) = [0, 0, 2, 0], "
           f"z_d = 2 sin t + 20, c_x0 nominal / +10 % / -10 %, extra {DISTURBANCE_FRACTION:.0%} of F_p through D_p.\n",

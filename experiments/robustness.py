@@ -18,6 +18,7 @@ envelope.png, histograms.png and heatmap.png.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -185,7 +186,7 @@ def main(argv=None):
         if args.float32:
             gs = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a, gs)
         t1 = time.perf_counter()
-        gr = sweep(pre.params, gs, config=pre.config, sim=dataclass_replace(sim, record=False), chunk_size=args.chunk)
+        gr = sweep(pre.params, gs, config=pre.config, sim=dataclasses.replace(sim, record=False), chunk_size=args.chunk)
         gdiv = gr.diverged.reshape(len(cx), len(fr))
         grms = gr.metrics["rms_z_settled"].reshape(len(cx), len(fr))
         rng = stable_range(cx, fr, gdiv)
@@ -214,11 +215,6 @@ def main(argv=None):
     write_json(args.out / "sweep.json", summary)
     print(f"wrote {args.out}/sweep.json, envelope.png, histograms.png" + ("" if args.no_grid else ", heatmap.png"))
     return 0
-
-
-def dataclass_replace(obj, **kw):
-    import dataclasses
-    return dataclasses.replace(obj, **kw)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ best loss CMA-ES reaches, the time each method needs to reach it and their ratio
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import time
 from pathlib import Path
@@ -42,9 +41,8 @@ def main(argv=None):
     if args.batch < 1:
         ap.error("--batch: must be >= 1")
     jax.config.update("jax_enable_x64", True)
-    import scvjax
     from tuning.cmaes import run_cmaes
-    from tuning.parameterization import FULL_MASK, TUNABLE
+    from tuning.parameterization import TUNABLE
     from tuning.train import TuneConfig, make_problem
     try:
         cfg = TuneConfig(preset=args.preset, horizon=args.horizon, batch=args.batch, seed=args.seed,

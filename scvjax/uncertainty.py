@@ -25,10 +25,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from scvjax import _validation as v
+from scvjax.closed_loop import PAPER_X0
 from scvjax.disturbance import Disturbance, band_limited_noise, no_disturbance
 from scvjax.plant import PlantParams
 
-PAPER_X0 = (0.0, 0.0, 2.0, 0.0)
 N_NOISE = 8  # sinusoids per band-limited noise realisation
 
 

@@ -4,8 +4,6 @@ The faithful preset leaves the state bounds within ~60 ms (a result, see docs/mo
 tests that need a long non-diverging run use no integral term, feedforward, tanh switching
 and a small adaptation gain Gamma.
 """
-import dataclasses
-
 import jax.numpy as jnp
 
 import scvjax

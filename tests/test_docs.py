@@ -3,7 +3,6 @@ import doctest
 import re
 from pathlib import Path
 
-import scvjax
 from scvjax import closed_loop
 
 ROOT = Path(__file__).resolve().parents[1]

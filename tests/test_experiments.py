@@ -1,7 +1,6 @@
 """The experiments run end to end on short horizons and write what they promise."""
 import json
 
-import numpy as np
 import pytest
 
 from experiments import reproduce_paper

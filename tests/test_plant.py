@@ -9,7 +9,7 @@ from scvjax.plant import PlantParams, cavity_geometry, plant_matrices, planing_f
 
 def closed_forms(cx0=0.82, fin_arm=0.75):
     """Independent numpy transcription of the notes' closed forms."""
-    g, V, sigma, Rn, R, L, n, k, rho = 9.81, 75.0, 0.03, 0.0191, 0.0508, 1.8, 0.5, 2.0, 1000.0
+    V, sigma, Rn, R, L, n, k, rho = 75.0, 0.03, 0.0191, 0.0508, 1.8, 0.5, 2.0, 1000.0
     a = 7 / 9
     b = 17 / 36 * L
     S = 11 / 60 * R**2 + 133 / 405 * L**2

@@ -9,7 +9,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = dict(steps=24, batch=2, horizon=0.2, checkpoint_every=2, holdout=4, resample_every=2, warmup=1,

@@ -1,8 +1,5 @@
 """Bad input raises ValueError naming the parameter and the constraint, before compilation."""
-import dataclasses
-
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
 import scvjax

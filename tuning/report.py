@@ -1,8 +1,6 @@
 """Held-out comparison of starting and tuned gains under the exact switching law."""
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -59,7 +57,7 @@ def compare(start, tuned, config, cfg, obj):
 
 def report_markdown(rep, command):
     b, a = rep["before"], rep["after"]
-    lines = [f"# Tuning report\n", f"Command: `{command}`\n",
+    lines = ["# Tuning report\n", f"Command: `{command}`\n",
              f"Held-out: {rep['holdout_samples']} samples (seed {rep['holdout_seed']}), exact switching law "
              f"'{rep['switching']}', robust aggregation '{rep['aggregation']}'.\n",
              f"**improvement** (robust cost before / after) = **{rep['improvement']:.3g}**; divergences "
@@ -70,7 +68,7 @@ def report_markdown(rep, command):
     for k, v in b.items():
         if isinstance(v, dict):
             lines.append(f"| {k} | {v['mean']:.4g} | {v['p95']:.4g} | {a[k]['mean']:.4g} | {a[k]['p95']:.4g} |")
-    lines += ["", f"| | before | after |", "|---|---|---|",
+    lines += ["", "| | before | after |", "|---|---|---|",
               f"| robust cost | {b['robust_cost']:.4g} | {a['robust_cost']:.4g} |",
               f"| mean cost | {b['mean_cost']:.4g} | {a['mean_cost']:.4g} |",
               f"| diverged | {b['diverged']} / {b['samples']} | {a['diverged']} / {a['samples']} |"]
