@@ -53,6 +53,46 @@ def cpu_peak():
     return p32, p64, desc
 
 
+TWO_DEVICE_CHILD = r"""
+import os, sys, time, json
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=%(nd)d"
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+import scvjax
+from scvjax.uncertainty import sample_scenarios
+from tuning.objective import batch_rollout
+pre = scvjax.get_preset("recommended")
+cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a).astype(jnp.float32)
+                                        if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, t)
+mesh = Mesh(np.asarray(jax.devices()), ("samples",))
+sim = scvjax.SimConfig(horizon=%(steps)d * 1e-3, record=False)
+params = cast(pre.params)
+out = {}
+for B in %(batches)r:
+    sc = cast(sample_scenarios(jax.random.PRNGKey(0), B))
+    sc = jax.tree_util.tree_map(lambda a: jax.device_put(a, NamedSharding(mesh, P("samples", *([None] * (a.ndim - 1))))), sc)
+    f = jax.jit(lambda s: batch_rollout(params, s, config=pre.config, sim=sim).metrics.ise_z)
+    jax.block_until_ready(f(sc))
+    ts = []
+    for _ in range(%(repeats)d):
+        t0 = time.perf_counter(); jax.block_until_ready(f(sc)); ts.append(time.perf_counter() - t0)
+    out[str(B)] = B * sim.n_steps / float(np.median(ts))
+print(json.dumps(dict(devices=len(jax.devices()), rates=out)))
+"""
+
+
+def two_device_forward(steps, batches, repeats):
+    """float32 forward on 2 forced host devices (one per core), batch sharded: {batch: rate}."""
+    import json
+    import subprocess
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    code = TWO_DEVICE_CHILD % dict(nd=2, steps=steps, batches=tuple(batches), repeats=repeats)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    if r.returncode != 0:
+        raise RuntimeError(f"two-device probe failed:\n{r.stderr[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
 def _cast(tree, dtype):
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a).astype(dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating)
                                   else a, tree)
@@ -109,6 +149,27 @@ def main(argv=None):
             print(f"forward {dtype} batch {B}: {fwd[dtype][str(B)]:.3g} sample-steps/s", flush=True)
     res["forward_sample_steps_per_s"] = fwd
     res["forward_steps"] = sim.n_steps
+    res["forward_path"] = ("tuning.objective.batch_rollout = scvjax.rollout_batch's jitted core (structure of arrays, "
+                           "batch as the minor axis), one CPU device")
+
+    # 1b. the same forward as jax.vmap of the one-sample rollout (the layout before the rewrite)
+    from scvjax import closed_loop
+    Bv = 256 if q else 4096
+    scv = _cast(sample_scenarios(jax.random.PRNGKey(0), Bv), "float32")
+    pv = _cast(pre.params, "float32")
+    refv = _cast(scvjax.paper_reference(), "float32")
+    fv = jax.jit(lambda s: jax.vmap(lambda pl, d, x: closed_loop._rollout_jit(
+        pl, pv, x, refv, d, config=pre.config, sim=sim).metrics.ise_z)(s.plant, s.disturbance, s.x0))
+    vm = Bv * sim.n_steps / _median_time(fv, scv, repeats=repeats)
+    res["vmap_forward_float32"] = {str(Bv): vm}
+    res["batched_over_vmap_float32"] = fwd["float32"][str(Bv)] / vm
+    print(f"vmap of the single rollout, float32 batch {Bv}: {vm:.3g} sample-steps/s "
+          f"(batched path {res['batched_over_vmap_float32']:.2f}x faster)", flush=True)
+
+    # 1c. two forced host devices, batch sharded (one XLA CPU device runs a step on one core)
+    two = two_device_forward(steps, (256, 4096) if not q else (16,), repeats)
+    res["forward_float32_two_devices"] = two["rates"]
+    print(f"2 host devices, float32: " + ", ".join(f"batch {b}: {r:.3g}" for b, r in two["rates"].items()), flush=True)
 
     # 2. grad / forward (float32, batch 256)
     Bg = 16 if q else 256

@@ -9,7 +9,9 @@ Architecture (one concept per module):
   controller   eqs. 17-37: the adaptive sliding-mode controller (pure init/step)
   integrators  RK4 / Euler over a zero-order-hold interval
   metrics      IAE/ISE/ITAE, reach time, control effort, chattering (accumulated in the scan)
-  closed_loop  the closed loop in one lax.scan: ``rollout`` is the entry point
+  closed_loop  the closed loop in one lax.scan: ``rollout`` (one sample) and ``rollout_batch``
+               (many, batch as the minor axis) are the entry points
+  _linalg      small products on arrays with trailing batch axes (structure of arrays)
   presets      named (config, params) pairs: 'paper', 'paper_no_rbf'
 """
 from scvjax.controller import ControllerConfig, ControllerParams, ControllerState, ControlOutput
@@ -20,13 +22,13 @@ from scvjax.plant import (CavityGeometry, PlantMatrices, PlantParams, cavity_geo
                           planing_force)
 from scvjax.presets import PRESETS, Preset, get_preset, without_rbf
 from scvjax.reference import Reference, paper_reference, reference_at, sine_reference, smooth_step_reference
-from scvjax.closed_loop import PAPER_X0, Rollout, SimConfig, rollout
+from scvjax.closed_loop import PAPER_X0, Rollout, SimConfig, rollout, rollout_batch
 
 __all__ = [
     "PlantParams", "PlantMatrices", "CavityGeometry", "plant_matrices", "planing_force", "cavity_geometry",
     "dynamics", "Reference", "paper_reference", "sine_reference", "smooth_step_reference", "reference_at",
     "Disturbance", "no_disturbance", "planing_disturbance", "sinusoidal_disturbance", "band_limited_noise",
     "ControllerConfig", "ControllerParams", "ControllerState", "ControlOutput", "Metrics",
-    "Preset", "PRESETS", "get_preset", "without_rbf", "SimConfig", "Rollout", "rollout", "PAPER_X0",
+    "Preset", "PRESETS", "get_preset", "without_rbf", "SimConfig", "Rollout", "rollout", "rollout_batch", "PAPER_X0",
 ]
 __version__ = "0.1.0"

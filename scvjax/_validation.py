@@ -30,10 +30,21 @@ def _fmt(v: np.ndarray) -> str:
     return np.array2string(v, precision=6, threshold=12)
 
 
-def check_shape(name: str, x: Any, shape: tuple) -> None:
+def check_shape(name: str, x: Any, shape: tuple, *, batched: bool = False) -> None:
+    """Exact shape; with ``batched`` also ``(B,) + shape`` (B is checked across leaves elsewhere)."""
     got = tuple(np.shape(x))
-    if got != tuple(shape):
-        raise ValueError(f"{name}: expected shape {tuple(shape)}, got {got}")
+    if got == tuple(shape) or (batched and len(got) == len(shape) + 1 and got[1:] == tuple(shape)):
+        return
+    extra = f" or (B, {', '.join(map(str, shape))})" if batched else ""
+    raise ValueError(f"{name}: expected shape {tuple(shape)}{extra}, got {got}")
+
+
+def first_bad(mask) -> str:
+    """' (sample i)' for the first False of a batched boolean mask; '' for a scalar one."""
+    m = np.asarray(mask)
+    if m.ndim == 0:
+        return ""
+    return f" (sample {int(np.argmin(m.reshape(m.shape[0], -1).all(axis=1)))})"
 
 
 def check_finite(name: str, x: Any) -> None:
@@ -86,12 +97,15 @@ def check_spd(name: str, x: Any) -> None:
         return
     if not np.all(np.isfinite(v)):
         raise ValueError(f"{name}: must be finite, got {_fmt(v)}")
-    if not np.allclose(v, v.T, rtol=1e-6, atol=1e-12 * max(1.0, float(np.abs(v).max()))):
+    vt = np.swapaxes(v, -1, -2)  # v may be a stack (B, n, n) of matrices
+    if not np.allclose(v, vt, rtol=1e-6, atol=1e-12 * max(1.0, float(np.abs(v).max()))):
         raise ValueError(f"{name}: must be symmetric positive definite; it is not symmetric: {_fmt(v)}")
+    sym = 0.5 * (v + vt)
     try:  # Cholesky: exact test of positive definiteness, free of the cancellation of eigvalsh
-        np.linalg.cholesky(0.5 * (v + v.T))
+        np.linalg.cholesky(sym)
     except np.linalg.LinAlgError:
-        eig = np.linalg.eigvalsh(0.5 * (v + v.T))
+        eig = np.linalg.eigvalsh(sym)
+        where = first_bad(eig.min(axis=-1) > 0) if sym.ndim == 3 else ""
         raise ValueError(
-            f"{name}: must be symmetric positive definite; smallest eigenvalue is {eig.min():.6g}"
+            f"{name}: must be symmetric positive definite; smallest eigenvalue is {eig.min():.6g}{where}"
         ) from None

@@ -25,12 +25,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from scvjax import _linalg as la
 from scvjax import _validation as v
 from scvjax import controller as ctl
 from scvjax import metrics as met
-from scvjax.disturbance import Disturbance, disturbance_at, no_disturbance, validate_disturbance
+from scvjax.disturbance import Disturbance, no_disturbance, validate_disturbance
+from scvjax.disturbance import prepare as prepare_disturbance, time_signal as dist_signal
 from scvjax.integrators import INTEGRATORS, integrate_interval
 from scvjax.plant import PlantParams, plant_matrices, planing_constants, planing_force_from, validate_plant_params
+from scvjax.plant import rhs as plant_rhs
 from scvjax.reference import Reference, paper_reference, reference_at, validate_reference
 
 PAPER_X0 = (0.0, 0.0, 2.0, 0.0)  # x(0) of Section IV: [z m, theta rad, w m/s, q rad/s]
@@ -128,10 +131,19 @@ class Rollout(NamedTuple):
     diverged_step: jnp.ndarray        # () int32, step whose update failed; -1 if none
 
 
-def _all_finite(tree):
-    leaves = [jnp.all(jnp.isfinite(l)) for l in jax.tree_util.tree_leaves(tree)
-              if jnp.issubdtype(jnp.asarray(l).dtype, jnp.inexact)]
-    return jnp.all(jnp.stack(leaves))
+def _all_finite(tree, nb: int = 0):
+    """Per sample: every inexact leaf finite (reduced over all but the ``nb`` trailing batch axes)."""
+    # sum of x * 0 over a sample is NaN iff one of its entries is inf or NaN; the sums are
+    # unrolled element-wise adds (``la.lsum``), which XLA vectorises along the batch.
+    ok = jnp.asarray(True)
+    for l in jax.tree_util.tree_leaves(tree):
+        l = jnp.asarray(l)
+        if jnp.issubdtype(l.dtype, jnp.inexact):
+            z = l * 0
+            while z.ndim > nb:
+                z = la.lsum(z)
+            ok = ok & jnp.isfinite(z)
+    return ok
 
 
 def _tree_where(c, a, b):
@@ -145,17 +157,29 @@ def _cast(tree, dtype):
     return jax.tree_util.tree_map(f, tree)
 
 
-def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.ControllerConfig, sim: SimConfig):
+def _simulate(plant, cparams, x0, reference, disturbance, *, config: ctl.ControllerConfig, sim: SimConfig,
+              batch_shape: tuple = ()):
+    """The closed loop on inputs whose leaves end in ``batch_shape`` (or size-1 axes: shared).
+
+    ``batch_shape = ()`` is one sample; ``(B,)`` steps B samples with the batch as the minor
+    axis of every array (structure of arrays, ``scvjax._linalg``). Returns a Rollout whose
+    leaves keep the batch axes last (the public entry points reorder them).
+    """
     dtype = jnp.asarray(x0).dtype
     plant, cparams, x0, reference, disturbance = _cast((plant, cparams, x0, reference, disturbance), dtype)
+    nb = len(batch_shape)
+    ones = (1,) * nb
+    full = lambda a, natural: jnp.broadcast_to(a, natural + batch_shape)
     dt = jnp.asarray(sim.dt, dtype)
     T, K = sim.n_steps, sim.record_every
     pm = plant_matrices(plant)
     pc = planing_constants(plant)
     consts = ctl.prepare(cparams, config, reference.A_d, reference.B_d)
-    bound = jnp.asarray(sim.state_bound, dtype)
-    u_soft = jnp.asarray(sim.u_soft_limit, dtype)
-    x_soft = jnp.asarray(sim.x_soft_limit, dtype)
+    dsig = prepare_disturbance(disturbance)
+    dist_Dp = disturbance.planing_fraction * pm.Dp
+    bound = jnp.asarray(sim.state_bound, dtype).reshape((4,) + ones)
+    u_soft = jnp.asarray(sim.u_soft_limit, dtype).reshape((2,) + ones)
+    x_soft = jnp.asarray(sim.x_soft_limit, dtype).reshape((4,) + ones)
 
     def one_step(carry, k):
         x, cs, diverged, div_step, acc, last_out = carry
@@ -165,10 +189,11 @@ def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.Con
 
         def f(tt, xx):
             F = planing_force_from(xx[2], pc)
-            return pm.A @ xx + pm.B @ out.u + pm.Cg + pm.Dp * F + disturbance_at(tt, F, disturbance, pm.Dp)
+            # eq. (13) + f(t, x) of eq. (14): extra planing fraction + time signal
+            return plant_rhs(pm, xx, out.u, F) + (dist_Dp * F + dist_signal(tt, dsig))
 
         x_new = integrate_interval(f, t, x, dt, method=sim.integrator, substeps=sim.substeps)
-        ok = _all_finite((x_new, cs_new, out)) & jnp.all(jnp.abs(x_new) <= bound)
+        ok = _all_finite((x_new, cs_new, out), nb) & la.lall(jnp.abs(x_new) <= bound)
         failed_now = (~ok) & (~diverged)
         div_new = diverged | (~ok)
         div_step = jnp.where(failed_now, k, div_step).astype(jnp.int32)
@@ -177,7 +202,7 @@ def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.Con
         rec = _tree_where(div_new, last_out, out)
         acc = met.accumulate(acc, k, t, out.e, out.u, dt, ~div_new, reach_tol=sim.reach_tol,
                              settle_time=sim.settle_time, u_soft_limit=u_soft, x=x, x_soft_limit=x_soft)
-        snap = (rec.u, rec.s, rec.gamma_hat, cs.M1T.T, cs.M2, cs.rbf.weights, cs.rbf.centres, cs.rbf.widths)
+        snap = (rec.u, rec.s, rec.gamma_hat, la.tr(cs.M1T), cs.M2, cs.rbf.weights, cs.rbf.centres, cs.rbf.widths)
         return (x_next, cs_next, div_new, div_step, acc, rec), snap
 
     def block(carry, b):
@@ -192,9 +217,12 @@ def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.Con
     if sim.checkpoint:
         block = jax.checkpoint(block)
     cs0 = ctl.init(cparams, config, reference.A_d, reference.B_d)
-    zero_out = ctl.ControlOutput(u=jnp.zeros(2, dtype), s=jnp.zeros(2, dtype),
-                                 gamma_hat=jnp.zeros((), dtype), e=jnp.zeros(4, dtype))
-    carry0 = (x0, cs0, jnp.asarray(False), jnp.asarray(-1, jnp.int32), met.init(dtype), zero_out)
+    cs0 = jax.tree_util.tree_map(lambda a: full(a, a.shape[:a.ndim - nb]), cs0)
+    x0 = full(x0, (4,))
+    zero_out = ctl.ControlOutput(u=jnp.zeros((2,) + batch_shape, dtype), s=jnp.zeros((2,) + batch_shape, dtype),
+                                 gamma_hat=jnp.zeros(batch_shape, dtype), e=jnp.zeros((4,) + batch_shape, dtype))
+    carry0 = (x0, cs0, jnp.zeros(batch_shape, bool), jnp.full(batch_shape, -1, jnp.int32),
+              met.init(dtype, batch_shape), zero_out)
     carry, outs = jax.lax.scan(block, carry0, jnp.arange(T // K), unroll=min(sim.unroll, T // K) if K == 1 else 1)
     _, _, diverged, div_step, acc, _ = carry
     metrics = met.finalize(acc, T, dt, diverged)
@@ -204,28 +232,121 @@ def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.Con
     xs_after, (u, s, gam, M1, M2, w, c, sg) = outs
     x = jnp.concatenate([x0[None], xs_after], axis=0)
     t = jnp.arange(T // K + 1, dtype=dtype) * (K * dt)
-    x_d = jax.vmap(lambda tt: reference_at(tt, reference).x_d)(t)
-    F_p = jax.vmap(lambda w_: planing_force_from(w_, pc))(x[:, 2])
+    x_d = jax.vmap(lambda tt: full(reference_at(tt, reference).x_d, (4,)))(t)
+    F_p = planing_force_from(x[:, 2], jax.tree_util.tree_map(lambda a: a[None], pc))
     return Rollout(t=t, x=x, x_d=x_d, F_p=F_p, u=u, s=s, gamma_hat=gam, M1_hat=M1, M2_hat=M2,
                    weights=w, centres=c, widths=sg, metrics=metrics, diverged=diverged, diverged_step=div_step)
+
+
+def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.ControllerConfig, sim: SimConfig):
+    """One sample (every leaf has its natural shape)."""
+    return _simulate(plant, cparams, x0, reference, disturbance, config=config, sim=sim)
 
 
 _rollout_jit = jax.jit(_rollout_impl, static_argnames=("config", "sim"))
 
 
-def validate_inputs(plant, controller, x0, reference, disturbance, config, sim) -> None:
+# Natural number of axes of every input leaf (one sample); a batched leaf has one more, leading.
+_NATURAL_NDIM = dict(
+    plant=PlantParams(*([0] * len(PlantParams._fields))),
+    controller=ctl.ControllerParams(G=2, Gamma=2, xi=0, centres=2, widths=1, eta=0, alpha=0, w0=1,
+                                    boundary_layer=0, fixed_gamma=0, input_scale=1, u_max=1, rate_max=1,
+                                    model=PlantParams(*([0] * len(PlantParams._fields)))),
+    x0=1,
+    reference=Reference(*([0] * 6), A_d=2, B_d=2),
+    disturbance=Disturbance(planing_fraction=0, sine_amplitude=1, sine_freq=0, sine_phase=0, noise_amplitude=1,
+                            noise_freqs=1, noise_phases=2),
+)
+_ARGS = ("plant", "controller", "x0", "reference", "disturbance")
+
+
+def batch_size_of(plant, controller, x0, reference, disturbance) -> int:
+    """The common leading batch size B of the batched leaves (1 if none is batched).
+
+    A leaf is batched when it has one axis more than its natural (one-sample) shape; the
+    natural ranks are in ``_NATURAL_NDIM``. Raises ValueError naming the leaf on any other rank
+    or on a batch size that differs from the others'.
+    """
+    sizes = {}
+    for arg, tree in zip(_ARGS, (plant, controller, x0, reference, disturbance)):
+        paths = jax.tree_util.tree_flatten_with_path(tree)[0]
+        nats = jax.tree_util.tree_leaves(_NATURAL_NDIM[arg])
+        if len(paths) != len(nats):
+            raise ValueError(f"{arg}: unexpected structure (expected the fields of {type(_NATURAL_NDIM[arg]).__name__})")
+        for (path, leaf), nat in zip(paths, nats):
+            name = arg + "".join(f".{getattr(k, 'name', getattr(k, 'idx', k))}" for k in path)
+            nd = np.ndim(leaf)
+            if nd == nat + 1:
+                sizes[name] = int(np.shape(leaf)[0])
+            elif nd != nat:
+                raise ValueError(f"{name}: expected {nat} axes (shared by all samples) or {nat + 1} (leading batch "
+                                 f"axis), got shape {np.shape(leaf)}")
+    if not sizes:
+        return 1
+    B = next(iter(sizes.values()))
+    for name, b in sizes.items():
+        if b != B:
+            first = next(iter(sizes))
+            raise ValueError(f"{name}: batch size {b} differs from {first}'s {B} (leading axes must agree)")
+    return B
+
+
+def _to_minor(tree, natural, B):
+    """Leading batch axis -> trailing (batched leaves); a trailing size-1 axis (shared leaves)."""
+    def f(leaf, nat):
+        a = jnp.asarray(leaf)
+        return jnp.moveaxis(a, 0, -1) if a.ndim == nat + 1 else a[..., None]
+    return jax.tree_util.tree_map(f, tree, natural)
+
+
+def _to_major(out: Rollout, B: int) -> Rollout:
+    """Batch axis last -> first (the layout ``jax.vmap`` of ``rollout`` gives)."""
+    def f(a):
+        return None if a is None else jnp.moveaxis(jnp.broadcast_to(a, a.shape[:-1] + (B,)), -1, 0)
+    t = None if out.t is None else jnp.broadcast_to(out.t, (B,) + out.t.shape)
+    fields = {k: jax.tree_util.tree_map(f, getattr(out, k)) for k in Rollout._fields if k != "t"}
+    return Rollout(t=t, **fields)
+
+
+def _rollout_batch_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.ControllerConfig,
+                        sim: SimConfig):
+    args = (plant, cparams, x0, reference, disturbance)
+    B = batch_size_of(*args)
+    minor = [_to_minor(a, _NATURAL_NDIM[n], B) for n, a in zip(_ARGS, args)]
+    out = _simulate(*minor, config=config, sim=sim, batch_shape=(B,))
+    return _to_major(out, B)
+
+
+_rollout_batch_jit = jax.jit(_rollout_batch_impl, static_argnames=("config", "sim"))
+
+
+def validate_inputs(plant, controller, x0, reference, disturbance, config, sim, *, batched: bool = False) -> None:
+    """Named ValueErrors for bad inputs; ``batched``: leaves may carry a leading sample axis."""
     if not isinstance(sim, SimConfig):
         raise ValueError(f"sim: expected SimConfig, got {type(sim).__name__}")
-    validate_plant_params(plant, "plant")
-    ctl.validate_controller_params(controller, config, "controller")
-    v.check_shape("x0", x0, (4,))
+    if batched:  # ranks and a common batch size first (the per-field checks below assume them)
+        for arg, val, typ in (("plant", plant, PlantParams), ("controller", controller, ctl.ControllerParams),
+                              ("reference", reference, Reference), ("disturbance", disturbance, Disturbance)):
+            if not isinstance(val, typ):
+                raise ValueError(f"{arg}: expected {typ.__name__}, got {type(val).__name__}")
+        if reference.A_d is None or reference.B_d is None or any(
+                getattr(disturbance, f) is None for f in Disturbance._fields):
+            validate_reference(reference, "reference", batched=True)
+            validate_disturbance(disturbance, "disturbance", batched=True)
+        batch_size_of(plant, controller, x0, reference, disturbance)
+    validate_plant_params(plant, "plant", batched=batched)
+    ctl.validate_controller_params(controller, config, "controller", batched=batched)
+    v.check_shape("x0", x0, (4,), batched=batched)
     v.check_finite("x0", x0)
     if v.is_concrete(x0):
         x0a = np.asarray(x0)
-        if np.any(np.abs(x0a) > np.asarray(sim.state_bound)):
-            raise ValueError(f"x0: must lie within SimConfig.state_bound {sim.state_bound}, got {x0a.tolist()}")
-    validate_reference(reference, "reference")
-    validate_disturbance(disturbance, "disturbance")
+        inside = np.all(np.abs(x0a) <= np.asarray(sim.state_bound), axis=-1)
+        if not np.all(inside):
+            bad = x0a if x0a.ndim == 1 else x0a[int(np.argmin(inside))]
+            raise ValueError(f"x0: must lie within SimConfig.state_bound {sim.state_bound}, got {bad.tolist()}"
+                             f"{v.first_bad(inside)}")
+    validate_reference(reference, "reference", batched=batched)
+    validate_disturbance(disturbance, "disturbance", batched=batched)
 
 
 def rollout(plant: PlantParams, controller: ctl.ControllerParams, x0=None, *,
@@ -275,3 +396,42 @@ def rollout(plant: PlantParams, controller: ctl.ControllerParams, x0=None, *,
             x0 = x0.astype(jnp.asarray(0.0).dtype)
     validate_inputs(plant, controller, x0, reference, disturbance, config, sim)
     return _rollout_jit(plant, controller, x0, reference, disturbance, config=config, sim=sim)
+
+
+def rollout_batch(plant: PlantParams, controller: ctl.ControllerParams, x0=None, *,
+                  reference: Reference | None = None, disturbance: Disturbance | None = None,
+                  config: ctl.ControllerConfig | None = None, sim: SimConfig | None = None) -> Rollout:
+    """Simulate B closed loops at once (jitted; the fast path for batches).
+
+    Every input leaf either has its one-sample shape (shared by all samples) or one extra
+    leading axis of size B (one value per sample), e.g. ``PlantParams(cx0=jnp.array([...]))``
+    with everything else shared, or a batch of ``Scenario`` leaves. The result is what
+    ``jax.vmap(rollout)`` over the batched leaves returns: every Rollout field with a leading
+    batch axis (``t`` included), equal to it to rounding. Internally the samples are stepped as a
+    structure of arrays, the batch being the minor axis of every array (``scvjax._linalg``),
+    which is several times faster than vmap on CPU (docs/BENCHMARKS.md).
+
+    Defaults as in ``rollout``. Inputs are validated before compilation (ValueError naming the
+    parameter and, for a per-sample value, the first offending sample).
+
+    Example::
+
+        >>> import jax.numpy as jnp, scvjax
+        >>> pre = scvjax.get_preset("recommended")
+        >>> out = scvjax.rollout_batch(scvjax.PlantParams(cx0=jnp.array([0.738, 0.82, 0.902])), pre.params,
+        ...                            config=pre.config, sim=scvjax.SimConfig(horizon=0.2, record=False))
+        >>> out.metrics.ise_z.shape, out.diverged.shape
+        ((3,), (3,))
+    """
+    config = ctl.ControllerConfig() if config is None else config
+    sim = SimConfig() if sim is None else sim
+    reference = paper_reference() if reference is None else reference
+    disturbance = no_disturbance() if disturbance is None else disturbance
+    if x0 is None:
+        x0 = jnp.asarray(PAPER_X0)
+    elif not isinstance(x0, jax.core.Tracer):
+        x0 = jnp.asarray(x0)
+        if not jnp.issubdtype(x0.dtype, jnp.floating):
+            x0 = x0.astype(jnp.asarray(0.0).dtype)
+    validate_inputs(plant, controller, x0, reference, disturbance, config, sim, batched=True)
+    return _rollout_batch_jit(plant, controller, x0, reference, disturbance, config=config, sim=sim)

@@ -46,6 +46,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from scvjax import _linalg as la
 from scvjax import _validation as v
 from scvjax import rbf
 from scvjax.plant import PlantParams, plant_matrices, planing_constants, planing_force_from, validate_plant_params
@@ -127,17 +128,14 @@ class ControllerConstants(NamedTuple):
     planing: object         # PlaningConstants of the nominal model
 
 
-def _inv2(M):
-    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
-    adj = jnp.stack([jnp.stack([M[1, 1], -M[0, 1]]), jnp.stack([-M[1, 0], M[0, 0]])])
-    return adj / det
+_inv2 = la.inv2
 
 
 def gain_norm(G, kind: str = "spectral"):
     """||G||: spectral norm (largest singular value, closed form for 2 rows) or Frobenius."""
     if kind == "frobenius":
-        return jnp.sqrt(jnp.sum(G**2))
-    P = G @ G.T
+        return jnp.sqrt(la.lsum(la.sumsq(G)))
+    P = la.mm(G, la.tr(G))
     tr = P[0, 0] + P[1, 1]
     det = P[0, 0] * P[1, 1] - P[0, 1] * P[1, 0]
     disc = jnp.maximum((0.5 * tr) ** 2 - det, 0.0)
@@ -146,14 +144,14 @@ def gain_norm(G, kind: str = "spectral"):
 
 def prepare(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> ControllerConstants:
     m = plant_matrices(params.model)
-    GB = params.G @ m.B
+    GB = la.mm(params.G, m.B)
     GB_inv = _inv2(GB)
     return ControllerConstants(
         GB_inv=GB_inv,
         G_norm=gain_norm(params.G, config.gain_norm),
-        GAd=params.G @ A_d,
-        adapt_T=(B_d.T @ params.G.T) if config.adaptation == "paper" else GB.T,
-        ff_gain=-GB_inv @ params.G,
+        GAd=la.mm(params.G, A_d),
+        adapt_T=la.tr(la.mm(params.G, B_d)) if config.adaptation == "paper" else la.tr(GB),
+        ff_gain=-la.mm(GB_inv, params.G),
         Cg=m.Cg,
         Dp=m.Dp,
         planing=planing_constants(params.model),
@@ -163,20 +161,22 @@ def prepare(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> Con
 def nominal_M(params: ControllerParams, A_d, B_d):
     """M1^T = (GB)^-1 G (A_d - A), M2 = (GB)^-1 G B_d of the nominal model (eq. 21)."""
     m = plant_matrices(params.model)
-    GB_inv = _inv2(params.G @ m.B)
-    return GB_inv @ params.G @ (A_d - m.A), GB_inv @ params.G @ B_d
+    GB_inv = _inv2(la.mm(params.G, m.B))
+    GBG = la.mm(GB_inv, params.G)
+    return la.mm(GBG, A_d - m.A), la.mm(GBG, B_d)
 
 
 def init(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> ControllerState:
     M1T, M2 = nominal_M(params, A_d, B_d)
     dtype = M1T.dtype
+    bshape = M1T.shape[2:]  # trailing batch axes, if any
     return ControllerState(
-        e_int=jnp.zeros(4, dtype),
+        e_int=jnp.zeros((4,) + bshape, dtype),
         M1T=M1T,
         M2=M2,
         rbf=rbf.init(jnp.asarray(params.w0, dtype), jnp.asarray(params.centres, dtype),
                      jnp.asarray(params.widths, dtype)),
-        u_prev=jnp.zeros(2, dtype),
+        u_prev=jnp.zeros((2,) + bshape, dtype),
     )
 
 
@@ -184,21 +184,25 @@ def switching_direction(s, config: ControllerConfig, boundary_layer):
     """sgn(s)/||sgn(s)|| (exact, 0 at s = 0) or its boundary-layer surrogate."""
     if config.switching == "sign":
         sg = jnp.sign(s)
-        n2 = jnp.sum(sg**2)
+        n2 = la.sumsq(sg)
         return sg / jnp.sqrt(jnp.where(n2 > 0, n2, 1.0))
     r = s / boundary_layer
     psi = jnp.clip(r, -1.0, 1.0) if config.switching == "sat" else jnp.tanh(r)
-    return psi / jnp.sqrt(jnp.maximum(1.0, jnp.sum(psi**2)))
+    return psi / jnp.sqrt(jnp.maximum(1.0, la.sumsq(psi)))
 
 
 def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, config: ControllerConfig,
          k: ControllerConstants, dt):
-    """One control sample: returns (next state, output). Pure; dt in s."""
+    """One control sample: returns (next state, output). Pure; dt in s.
+
+    Shapes as in the class definitions, each optionally followed by the same trailing batch
+    axes (x (4, ...), params.G (2, 4, ...), ...; see ``scvjax._linalg``).
+    """
     del t
     e = x - x_d
-    s = params.G @ e
+    s = la.mv(params.G, e)
     if config.integral:
-        s = s - k.GAd @ state.e_int
+        s = s - la.mv(k.GAd, state.e_int)
 
     if config.use_rbf:
         rin = (x if config.rbf_input == "state" else e) * params.input_scale
@@ -207,24 +211,24 @@ def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, confi
         gamma_hat = jnp.asarray(params.fixed_gamma, x.dtype)
 
     direction = switching_direction(s, config, params.boundary_layer)
-    u = state.M1T @ x + state.M2 @ u_d - k.GB_inv @ (k.G_norm * gamma_hat * direction)
+    u = la.mv(state.M1T, x) + la.mv(state.M2, u_d) - la.mv(k.GB_inv, k.G_norm * gamma_hat * direction)
     if config.feedforward:
         F_nom = planing_force_from(x[2], k.planing)
-        u = u + k.ff_gain @ (k.Cg + k.Dp * F_nom)
+        u = u + la.mv(k.ff_gain, k.Cg + k.Dp * F_nom)
     u = jnp.clip(u, -params.u_max, params.u_max)
     u = jnp.clip(u, state.u_prev - params.rate_max * dt, state.u_prev + params.rate_max * dt)
 
     # Adaptive laws, explicit Euler at the control period.
     e_int = state.e_int + dt * e
     if config.adapt_M:
-        g = params.Gamma @ (k.adapt_T @ s)                  # (2,)
-        M1T = state.M1T - dt * jnp.outer(g, x)             # eq. (35)
-        M2 = state.M2 - dt * jnp.outer(g, u_d)
+        g = la.mv(params.Gamma, la.mv(k.adapt_T, s))       # (2,)
+        M1T = state.M1T - dt * la.outer(g, x)              # eq. (35)
+        M2 = state.M2 - dt * la.outer(g, u_d)
     else:
         M1T, M2 = state.M1T, state.M2
     if config.use_rbf:
         # ||s|| with a safe gradient at s = 0 (d||s||/ds is undefined there).
-        s_sq = jnp.sum(s**2)
+        s_sq = la.sumsq(s)
         s_norm = jnp.where(s_sq > 0, jnp.sqrt(jnp.where(s_sq > 0, s_sq, 1.0)), 0.0)
         new_rbf = rbf.update(state.rbf, rin, phi, s_norm, params.xi, params.eta, params.alpha, dt,
                              adapt_shape=config.adapt_rbf_shape)
@@ -234,25 +238,32 @@ def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, confi
     return new_state, ControlOutput(u=u, s=s, gamma_hat=gamma_hat, e=e)
 
 
-def validate_controller_params(p: ControllerParams, config: ControllerConfig, name: str = "controller") -> None:
-    """Shapes, finiteness and constraints of the tunable quantities (before compilation)."""
+def validate_controller_params(p: ControllerParams, config: ControllerConfig, name: str = "controller", *,
+                               batched: bool = False) -> None:
+    """Shapes, finiteness and constraints of the tunable quantities (before compilation).
+
+    ``batched``: every field may also carry one leading sample axis (``rollout_batch``).
+    """
     if not isinstance(p, ControllerParams):
         raise ValueError(f"{name}: expected ControllerParams, got {type(p).__name__}")
     if not isinstance(config, ControllerConfig):
         raise ValueError(f"config: expected ControllerConfig, got {type(config).__name__}")
-    v.check_shape(f"{name}.G", p.G, (2, 4))
-    v.check_shape(f"{name}.Gamma", p.Gamma, (2, 2))
+    b = batched
+    v.check_shape(f"{name}.G", p.G, (2, 4), batched=b)
+    v.check_shape(f"{name}.Gamma", p.Gamma, (2, 2), batched=b)
     c_shape = np.shape(p.centres)
-    if len(c_shape) != 2 or c_shape[0] != 4 or c_shape[1] < 1:
-        raise ValueError(f"{name}.centres: expected shape (4, N) with N >= 1, got {c_shape}")
-    N = c_shape[1]
-    v.check_shape(f"{name}.widths", p.widths, (N,))
-    v.check_shape(f"{name}.w0", p.w0, (N,))
+    nat = c_shape[1:] if (b and len(c_shape) == 3) else c_shape
+    if len(nat) != 2 or nat[0] != 4 or nat[1] < 1:
+        raise ValueError(f"{name}.centres: expected shape (4, N) with N >= 1{' or (B, 4, N)' if b else ''}, "
+                         f"got {c_shape}")
+    N = nat[1]
+    v.check_shape(f"{name}.widths", p.widths, (N,), batched=b)
+    v.check_shape(f"{name}.w0", p.w0, (N,), batched=b)
     for f in ("xi", "eta", "alpha", "boundary_layer", "fixed_gamma"):
-        v.check_shape(f"{name}.{f}", getattr(p, f), ())
-    v.check_shape(f"{name}.input_scale", p.input_scale, (4,))
-    v.check_shape(f"{name}.u_max", p.u_max, (2,))
-    v.check_shape(f"{name}.rate_max", p.rate_max, (2,))
+        v.check_shape(f"{name}.{f}", getattr(p, f), (), batched=b)
+    v.check_shape(f"{name}.input_scale", p.input_scale, (4,), batched=b)
+    v.check_shape(f"{name}.u_max", p.u_max, (2,), batched=b)
+    v.check_shape(f"{name}.rate_max", p.rate_max, (2,), batched=b)
     for f in ("G", "Gamma", "xi", "centres", "widths", "eta", "alpha", "w0", "boundary_layer",
               "fixed_gamma", "input_scale"):
         v.check_finite(f"{name}.{f}", getattr(p, f))
@@ -266,12 +277,18 @@ def validate_controller_params(p: ControllerParams, config: ControllerConfig, na
     v.check_positive(f"{name}.input_scale", p.input_scale)
     v.check_positive(f"{name}.u_max", p.u_max, allow_inf=True)
     v.check_positive(f"{name}.rate_max", p.rate_max, allow_inf=True)
-    validate_plant_params(p.model, f"{name}.model")
+    validate_plant_params(p.model, f"{name}.model", batched=b)
     if v.is_concrete(p.G) and all(v.is_concrete(getattr(p.model, f)) for f in PlantParams._fields):
-        GB = np.asarray(p.G) @ np.asarray(plant_matrices(p.model).B)
+        Bm = np.asarray(plant_matrices(p.model).B)             # (4, 2) or (4, 2, B): batch last
+        Bm = np.moveaxis(Bm, -1, 0) if Bm.ndim == 3 else Bm
+        GB = np.matmul(np.asarray(p.G), Bm)                     # (2, 2) or (B, 2, 2)
         cond = np.linalg.cond(GB)
-        if not np.isfinite(cond) or cond > 1e12:
+        bad = ~np.isfinite(cond) | (cond > 1e12)
+        if np.any(bad):
+            i = int(np.argmax(np.atleast_1d(bad)))
+            GBi, ci = (GB[i], np.atleast_1d(cond)[i]) if GB.ndim == 3 else (GB, cond)
+            at = f" (sample {i})" if GB.ndim == 3 else ""
             raise ValueError(
-                f"{name}.G: G B must be invertible (eq. 21 uses (GB)^-1); G B = {GB.tolist()} "
-                f"has condition number {cond:.3g} (> 1e12)"
+                f"{name}.G: G B must be invertible (eq. 21 uses (GB)^-1); G B = {GBi.tolist()} "
+                f"has condition number {ci:.3g} (> 1e12){at}"
             )

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from scvjax import _linalg as la
 from scvjax import _validation as v
 
 
@@ -78,28 +79,75 @@ def band_limited_noise(key, amplitude, f_max: float = 5.0, n_components: int = 1
     return base._replace(noise_amplitude=amplitude, noise_freqs=freqs, noise_phases=phases)
 
 
+class TimeSignal(NamedTuple):
+    """The state-independent part of f(t, x), precomputed once per rollout (``prepare``)."""
+
+    sine_amplitude: jnp.ndarray  # (4, ...) units of dx/dt
+    sine_omega: jnp.ndarray      # (...) rad/s, 2 pi sine_freq
+    sine_phase: jnp.ndarray      # (...) rad
+    noise_gain: jnp.ndarray      # (4, ...) noise_amplitude sqrt(2/K)
+    noise_omega: jnp.ndarray     # (K, ...) rad/s
+    cos_phase: jnp.ndarray       # (K, 4, ...) cos of the noise phases
+    sin_phase: jnp.ndarray       # (K, 4, ...) sin of the noise phases
+    active: jnp.ndarray          # () bool: any non-zero amplitude (else the signal is 0)
+
+
+def prepare(dist: Disturbance) -> TimeSignal:
+    """Constants of the time signal; leaves may carry trailing batch axes."""
+    K = dist.noise_freqs.shape[0]
+    two_pi = 2.0 * jnp.pi
+    return TimeSignal(
+        sine_amplitude=jnp.asarray(dist.sine_amplitude),
+        sine_omega=two_pi * jnp.asarray(dist.sine_freq),
+        sine_phase=jnp.asarray(dist.sine_phase),
+        noise_gain=dist.noise_amplitude * jnp.sqrt(2.0 / K),
+        noise_omega=two_pi * dist.noise_freqs,
+        cos_phase=jnp.cos(dist.noise_phases),
+        sin_phase=jnp.sin(dist.noise_phases),
+        active=jnp.any(dist.sine_amplitude != 0) | jnp.any(dist.noise_amplitude != 0),
+    )
+
+
+def _signal(t, c: TimeSignal):
+    f = c.sine_amplitude * jnp.sin(c.sine_omega * t + c.sine_phase)
+    # sin(w_j t + phi_jc) = sin(w_j t) cos(phi_jc) + cos(w_j t) sin(phi_jc): 2K transcendentals
+    # per time instead of 4K (sin is a scalar library call on CPU, the dominant cost otherwise).
+    st = jnp.sin(c.noise_omega * t)[:, None]
+    ct = jnp.cos(c.noise_omega * t)[:, None]
+    waves = la.lsum(st * c.cos_phase + ct * c.sin_phase)  # (4, ...)
+    return f + c.noise_gain * waves
+
+
+def time_signal(t, c: TimeSignal):
+    """sine + band-limited noise at time t (4, ...); skipped (zeros) when no amplitude is set.
+
+    The skip is a ``lax.cond`` on one flag for the whole batch (under ``jax.vmap`` of a single
+    rollout it becomes a select and both sides are computed, with the same result).
+    """
+    shape = jax.eval_shape(_signal, t, c)
+    return jax.lax.cond(c.active, _signal, lambda t_, c_: jnp.zeros(shape.shape, shape.dtype), t, c)
+
+
 def disturbance_at(t, F_p, dist: Disturbance, Dp):
     """f(t, x) (4,) given the planing force F_p (N) at x and the coupling D_p (4,)."""
-    f = dist.planing_fraction * Dp * F_p
-    f = f + dist.sine_amplitude * jnp.sin(2.0 * jnp.pi * dist.sine_freq * t + dist.sine_phase)
-    K = dist.noise_freqs.shape[0]
-    waves = jnp.sin(2.0 * jnp.pi * dist.noise_freqs[:, None] * t + dist.noise_phases)  # (K, 4)
-    f = f + dist.noise_amplitude * jnp.sqrt(2.0 / K) * jnp.sum(waves, axis=0)
-    return f
+    return dist.planing_fraction * Dp * F_p + time_signal(t, prepare(dist))
 
 
-def validate_disturbance(d: Disturbance, name: str = "disturbance") -> None:
+def validate_disturbance(d: Disturbance, name: str = "disturbance", *, batched: bool = False) -> None:
+    """``batched``: every field may also carry one leading sample axis (``rollout_batch``)."""
     if not isinstance(d, Disturbance):
         raise ValueError(f"{name}: expected a Disturbance (see scvjax.no_disturbance), got {type(d).__name__}")
     for f in ("sine_amplitude", "noise_amplitude", "noise_freqs", "noise_phases"):
         if getattr(d, f) is None:
             raise ValueError(f"{name}.{f}: must be set; build disturbances with the constructors in scvjax.disturbance")
-    v.check_shape(f"{name}.sine_amplitude", d.sine_amplitude, (4,))
-    v.check_shape(f"{name}.noise_amplitude", d.noise_amplitude, (4,))
+    for f in ("planing_fraction", "sine_freq", "sine_phase"):
+        v.check_shape(f"{name}.{f}", getattr(d, f), (), batched=batched)
+    v.check_shape(f"{name}.sine_amplitude", d.sine_amplitude, (4,), batched=batched)
+    v.check_shape(f"{name}.noise_amplitude", d.noise_amplitude, (4,), batched=batched)
     K = np.shape(d.noise_freqs)
-    if len(K) != 1:
-        raise ValueError(f"{name}.noise_freqs: expected shape (K,), got {K}")
-    v.check_shape(f"{name}.noise_phases", d.noise_phases, (K[0], 4))
+    if not (len(K) == 1 or (batched and len(K) == 2)):
+        raise ValueError(f"{name}.noise_freqs: expected shape (K,){' or (B, K)' if batched else ''}, got {K}")
+    v.check_shape(f"{name}.noise_phases", d.noise_phases, (K[-1], 4), batched=batched)
     for f in Disturbance._fields:
         v.check_finite(f"{name}.{f}", getattr(d, f))
     v.check_nonnegative(f"{name}.noise_amplitude", d.noise_amplitude)

@@ -23,6 +23,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from scvjax import _linalg as la
+
 
 class Metrics(NamedTuple):
     iae_z: jnp.ndarray          # m s
@@ -59,17 +61,22 @@ class MetricAccumulator(NamedTuple):
     n_valid: jnp.ndarray    # () int32, number of valid steps
 
 
-def init(dtype) -> MetricAccumulator:
-    z2 = jnp.zeros(2, dtype)
-    z0 = jnp.zeros((), dtype)
-    return MetricAccumulator(iae=z2, ise=z2, itae=z2, last_violation=jnp.asarray(-1, jnp.int32),
+def init(dtype, batch_shape: tuple = ()) -> MetricAccumulator:
+    """Zero accumulator; ``batch_shape`` trailing batch axes (structure of arrays)."""
+    z2 = jnp.zeros((2,) + batch_shape, dtype)
+    z0 = jnp.zeros(batch_shape, dtype)
+    return MetricAccumulator(iae=z2, ise=z2, itae=z2, last_violation=jnp.full(batch_shape, -1, jnp.int32),
                              settled_sq=z0, settled_n=z0, u_max_abs=z2, u_abs=z2, u_sq=z2, u_tv=z2,
-                             u_last=z2, u_excess=z2, x_excess=z0, n_valid=jnp.asarray(0, jnp.int32))
+                             u_last=z2, u_excess=z2, x_excess=z0, n_valid=jnp.zeros(batch_shape, jnp.int32))
 
 
 def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, settle_time,
                u_soft_limit=jnp.inf, x=None, x_soft_limit=jnp.inf) -> MetricAccumulator:
-    """Add sample k (time t, error e (4,), input u (2,)) when ``valid``."""
+    """Add sample k (time t, error e (4,), input u (2,)) when ``valid``.
+
+    e, u, x and ``valid`` may carry trailing batch axes; the soft limits then need matching
+    (size-1) trailing axes, e.g. ``x_soft_limit`` of shape (4, 1).
+    """
     ez = jnp.stack([e[0], e[1]])
     a = jnp.abs(ez)
     w = jnp.where(valid, dt, 0.0)
@@ -77,7 +84,7 @@ def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, sett
     if x is None:
         x_exc = jnp.zeros_like(acc.x_excess)
     else:
-        x_exc = jnp.sum(jnp.maximum(jnp.abs(x) - x_soft_limit, 0.0) ** 2 / x_soft_limit**2)
+        x_exc = la.lsum(jnp.maximum(jnp.abs(x) - x_soft_limit, 0.0) ** 2 / x_soft_limit**2)
     violation = valid & (a[0] >= reach_tol)
     settled = valid & (t >= settle_time - 1e-9 * dt)
     return MetricAccumulator(

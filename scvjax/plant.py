@@ -27,6 +27,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from scvjax import _linalg as la
 from scvjax import _validation as v
 
 
@@ -73,6 +74,7 @@ class PlaningConstants(NamedTuple):
     R_prime: jnp.ndarray      # -
     Rc_dot: jnp.ndarray       # m/s
     w_threshold: jnp.ndarray  # m/s
+    inv_V: jnp.ndarray        # 1/V, s/m (multiplications instead of divisions in the loop)
 
 
 def shape_constants(p: PlantParams):
@@ -112,8 +114,11 @@ def plant_matrices(p: PlantParams) -> PlantMatrices:
     mass_scale = p.rho * jnp.pi * p.R**2 * p.L  # kg per unit normalised mass
     d3 = (S - b * p.L) / (den * mass_scale)
     d4 = (a * p.L - b) / (den * mass_scale)
-    zero = jnp.zeros_like(jnp.asarray(a33))
-    one = jnp.ones_like(zero)
+    # Common (batch) shape of all constants: leaves may carry trailing batch axes.
+    bshape = jnp.broadcast_shapes(*(jnp.shape(getattr(p, f)) for f in PlantParams._fields))
+    dtype = jnp.result_type(a33)
+    zero = jnp.zeros(bshape, dtype)
+    one = jnp.ones(bshape, dtype)
     V = p.V * one
     A = jnp.stack(
         [
@@ -166,6 +171,7 @@ def planing_constants(p: PlantParams) -> PlaningConstants:
         R_prime=cav.R_prime,
         Rc_dot=cav.Rc_dot,
         w_threshold=cav.w_threshold,
+        inv_V=1.0 / jnp.asarray(p.V),
     )
 
 
@@ -173,10 +179,12 @@ def planing_force_from(w, c: PlaningConstants):
     """F_p (N) for vertical speed w (m/s) from precomputed constants; see ``planing_force``."""
     aw = jnp.abs(w)
     immersed = aw > c.w_threshold
-    h = jnp.where(immersed, c.L_over_R * aw / c.V - c.R_prime, 0.0)  # immersion depth h', -
-    alpha = jnp.where(w > 0, (w - c.Rc_dot) / c.V, (w + c.Rc_dot) / c.V)  # alpha', rad
-    ratio = c.R_prime / (c.R_prime + h)
-    return -c.q_ref * (1.0 - ratio**2) * ((1.0 + h) / (1.0 + 2.0 * h)) * alpha
+    h = jnp.where(immersed, c.L_over_R * aw * c.inv_V - c.R_prime, 0.0)  # immersion depth h', -
+    alpha = (w - jnp.where(w > 0, c.Rc_dot, -c.Rc_dot)) * c.inv_V  # alpha', rad
+    # [1 - (R'/(R'+h'))^2] (1+h')/(1+2h') = h' (2R'+h') (1+h') / ((R'+h')^2 (1+2h')): one division
+    # (fewer expensive operations lets XLA fuse the closed-loop step into fewer kernels).
+    Rh = c.R_prime + h
+    return -c.q_ref * alpha * (h * (c.R_prime + Rh) * (1.0 + h)) / (Rh * Rh * (1.0 + 2.0 * h))
 
 
 def planing_force(w, p: PlantParams = PlantParams()):
@@ -190,40 +198,78 @@ def planing_force(w, p: PlantParams = PlantParams()):
     return planing_force_from(w, planing_constants(p))
 
 
+def rhs(m: PlantMatrices, x, u, F):
+    """A x + B u + C_g + D_p F of eq. (13), written on the fixed sparsity of eq. (13).
+
+    A = [[0, a12, a13, 0], [0, 0, 0, a24], [0, 0, a33, a34], [0, 0, a43, a44]] (a12 = -V,
+    a13 = a24 = 1), B has rows 2-3 only, C_g = [0, 0, g, 0], D_p = [0, 0, d3, d4]
+    (``plant_matrices``). The structural zeros are skipped (exactly the dense product for a
+    finite x); trailing batch axes allowed. ``tests/test_plant.py`` checks it against
+    ``la.mv``.
+    """
+    A, B = m.A, m.B
+    z, th, w, q = x[0], x[1], x[2], x[3]
+    dz = A[0, 1] * th + A[0, 2] * w
+    dth = A[1, 3] * q
+    dw = ((A[2, 2] * w + A[2, 3] * q) + (B[2, 0] * u[0] + B[2, 1] * u[1]) + m.Cg[2]) + m.Dp[2] * F
+    dq = ((A[3, 2] * w + A[3, 3] * q) + (B[3, 0] * u[0] + B[3, 1] * u[1])) + m.Dp[3] * F
+    del z
+    return jnp.stack([dz, dth, dw, dq])
+
+
 def dynamics(t, x, u, p: PlantParams = PlantParams()):
-    """dx/dt of the nominal plant with planing and no disturbance, eq. (13). Shapes (4,),(2,)->(4,)."""
+    """dx/dt of the nominal plant with planing and no disturbance, eq. (13). Shapes (4,),(2,)->(4,).
+
+    Trailing batch axes are allowed everywhere (x (4, ...), u (2, ...), PlantParams leaves (...)).
+    """
     del t  # time-invariant
     m = plant_matrices(p)
-    return m.A @ x + m.B @ u + m.Cg + m.Dp * planing_force(x[2], p)
+    return la.mv(m.A, x) + la.mv(m.B, u) + m.Cg + m.Dp * planing_force(x[2], p)
 
 
-def validate_plant_params(p: PlantParams, name: str = "plant") -> None:
-    """Raise ValueError for non-physical constants (before compilation)."""
+def validate_plant_params(p: PlantParams, name: str = "plant", *, batched: bool = False) -> None:
+    """Raise ValueError for non-physical constants (before compilation).
+
+    ``batched``: a field may also be a 1-D array (one value per sample); the message then
+    names the first offending sample.
+    """
     if not isinstance(p, PlantParams):
         raise ValueError(f"{name}: expected PlantParams, got {type(p).__name__}")
     for field in PlantParams._fields:
         val = getattr(p, field)
-        if np.ndim(val) != 0:
-            raise ValueError(f"{name}.{field}: expected a scalar, got shape {np.shape(val)}")
+        if np.ndim(val) != 0 and not (batched and np.ndim(val) == 1):
+            what = "a scalar or a 1-D array (one value per sample)" if batched else "a scalar"
+            raise ValueError(f"{name}.{field}: expected {what}, got shape {np.shape(val)}")
         v.check_finite(f"{name}.{field}", val)
     for field in ("V", "sigma", "cx0", "Rn", "R", "L", "n", "k", "rho"):
         v.check_positive(f"{name}.{field}", getattr(p, field))
     v.check_nonnegative(f"{name}.g", p.g)
     v.check_interval(f"{name}.fin_arm", p.fin_arm, 0.0, 1.0, closed="(]")
     if all(v.is_concrete(getattr(p, f)) for f in PlantParams._fields):
-        beta = 1.92 / p.sigma - 3.0
-        if beta <= 0:
-            raise ValueError(f"{name}.sigma: 1.92/sigma - 3 must be > 0 (sigma < 0.64), got sigma={p.sigma}")
-        kappa1 = (p.L / p.Rn) / beta - 1.0
-        c1 = 1.0 - 4.5 * p.sigma / (1.0 + p.sigma)
-        if kappa1 <= 0 or 1.0 - c1 * kappa1 ** (40.0 / 17.0) <= 0:
+        q = PlantParams(*(np.asarray(getattr(p, f), float) for f in PlantParams._fields))
+        n = max([1] + [a.shape[0] for a in q if a.ndim == 1])
+        q = PlantParams(*(np.broadcast_to(a, (n,)) for a in q))  # element-wise checks, one row per sample
+        beta = 1.92 / q.sigma - 3.0
+        if np.any(beta <= 0):
+            i = int(np.argmax(beta <= 0))
+            at = f" (sample {i})" if batched and np.ndim(p.sigma) == 1 else ""
+            raise ValueError(f"{name}.sigma: 1.92/sigma - 3 must be > 0 (sigma < 0.64), got sigma={q.sigma[i]}{at}")
+        kappa1 = (q.L / q.Rn) / beta - 1.0
+        c1 = 1.0 - 4.5 * q.sigma / (1.0 + q.sigma)
+        with np.errstate(invalid="ignore"):
+            bad = (kappa1 <= 0) | ~(1.0 - c1 * np.abs(kappa1) ** (40.0 / 17.0) > 0)
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            at = f" (sample {i})" if batched and n > 1 else ""
             raise ValueError(
-                f"{name}: cavity model (eqs. 11-12) undefined for L/Rn={p.L / p.Rn:.4g}, sigma={p.sigma}: "
-                "need kappa_1 > 0 and kappa_2^2 > 0"
+                f"{name}: cavity model (eqs. 11-12) undefined for L/Rn={q.L[i] / q.Rn[i]:.4g}, sigma={q.sigma[i]}: "
+                f"need kappa_1 > 0 and kappa_2^2 > 0{at}"
             )
-        Rc = float(cavity_geometry(p).Rc)
-        if Rc <= p.R:
+        Rc = np.asarray(cavity_geometry(q).Rc, float)
+        if np.any(Rc <= q.R):
+            i = int(np.argmax(Rc <= q.R))
+            at = f" (sample {i})" if batched and n > 1 else ""
             raise ValueError(
-                f"{name}: cavity radius R_c={Rc:.6g} m must exceed body radius R={p.R} m "
-                "(eq. 10 needs R' = (R_c - R)/R > 0)"
+                f"{name}: cavity radius R_c={Rc[i]:.6g} m must exceed body radius R={q.R[i]} m "
+                f"(eq. 10 needs R' = (R_c - R)/R > 0){at}"
             )

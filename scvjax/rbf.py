@@ -18,7 +18,8 @@ the control period dt so that, for a fixed momentum alpha, the update converges 
 dc/dt = eta Dc / (1 - alpha) as dt -> 0 (the result does not depend on dt at first order).
 
 v is the network input (the state x in the paper, scaled element-wise by ``input_scale``).
-Shapes: v (D,), centres (D, N), widths (N,), weights (N,).
+Shapes: v (D,), centres (D, N), widths (N,), weights (N,), each optionally followed by the
+same trailing batch axes (``scvjax._linalg``).
 """
 from __future__ import annotations
 
@@ -26,43 +27,52 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from scvjax import _linalg as la
+
 
 class RBFState(NamedTuple):
     weights: jnp.ndarray        # (N,) w_hat, units of gamma (same as E: m/s^2-ish)
     centres: jnp.ndarray        # (D, N) c_i, units of the scaled input
     widths: jnp.ndarray         # (N,) sigma_i, units of the scaled input
-    centres_prev: jnp.ndarray   # (D, N) c_i at the previous sample (momentum term)
-    widths_prev: jnp.ndarray    # (N,)
+    centres_step: jnp.ndarray   # (D, N) c_i(k-1) - c_i(k-2), the momentum term of eq. (30)
+    widths_step: jnp.ndarray    # (N,) sigma_i(k-1) - sigma_i(k-2)
 
 
 def init(weights, centres, widths) -> RBFState:
     return RBFState(weights=weights, centres=centres, widths=widths,
-                    centres_prev=centres, widths_prev=widths)
+                    centres_step=jnp.zeros_like(centres), widths_step=jnp.zeros_like(widths))
 
 
 def features(v, centres, widths):
     """phi(v) (N,) of eq. (29)."""
-    d2 = jnp.sum((v[:, None] - centres) ** 2, axis=0)
-    return jnp.exp(-d2 / (2.0 * widths**2))
+    inv = 1.0 / widths
+    d2 = la.sumsq(v[:, None] - centres)
+    return jnp.exp(-0.5 * d2 * (inv * inv))
 
 
 def output(state: RBFState, v):
     """gamma_hat = w^T phi(v) (eq. 28), with phi returned for the updates."""
     phi = features(v, state.centres, state.widths)
-    return jnp.dot(state.weights, phi), phi
+    return la.lsum(state.weights * phi), phi
 
 
 def update(state: RBFState, v, phi, s_norm, xi, eta, alpha, dt, *, adapt_shape: bool = True) -> RBFState:
-    """One control sample of eqs. (37) (explicit Euler) and (30)."""
-    w_new = state.weights + dt * xi * s_norm * phi
+    """One control sample of eqs. (37) (explicit Euler) and (30).
+
+    Written with one reciprocal 1/sigma_i per centre and no other division (divisions are
+    "expensive" operations that XLA keeps as separate kernels when they have several users).
+    """
+    w_new = state.weights + (dt * xi) * (s_norm * phi)
     if not adapt_shape:
         return state._replace(weights=w_new)
+    inv = 1.0 / state.widths                                # (N,)
+    inv2 = inv * inv
     diff = v[:, None] - state.centres                       # (D, N)
-    d2 = jnp.sum(diff**2, axis=0)                           # (N,)
-    g = s_norm * state.weights * phi                        # (N,)
-    dc = g * diff / state.widths**2                         # (D, N)
-    dsig = g * d2 / state.widths**3                         # (N,)
-    c_new = state.centres + eta * dt * dc + alpha * (state.centres - state.centres_prev)
-    s_new = state.widths + eta * dt * dsig + alpha * (state.widths - state.widths_prev)
+    d2 = la.sumsq(diff)                                     # (N,)
+    g = (eta * dt) * (s_norm * state.weights * phi) * inv2  # (N,) eta dt ||s|| w_i phi_i / sigma_i^2
+    c_new = state.centres + g * diff + alpha * state.centres_step
+    s_new = state.widths + (g * d2) * inv + alpha * state.widths_step
+    # The last increment is carried instead of the previous value (same numbers: c(k) - c(k-1)
+    # is exactly what the next step would compute), which saves a copy of the centres per step.
     return RBFState(weights=w_new, centres=c_new, widths=s_new,
-                    centres_prev=state.centres, widths_prev=state.widths)
+                    centres_step=c_new - state.centres, widths_step=s_new - state.widths)

@@ -78,7 +78,10 @@ def smooth_step_reference(z_from: float = 0.0, z_to: float = 20.0, t_start: floa
 
 
 def reference_at(t, ref: Reference) -> ReferencePoint:
-    """x_d(t), dx_d/dt and u_d(t) of the reference (pure, jit/vmap/grad compatible)."""
+    """x_d(t), dx_d/dt and u_d(t) of the reference (pure, jit/vmap/grad compatible).
+
+    The Reference leaves may carry trailing batch axes (A_d (4, 4, ...)); the outputs then do.
+    """
     st = jnp.sin(ref.omega * t)
     ct = jnp.cos(ref.omega * t)
     r = jnp.clip((t - ref.t_start) / ref.duration, 0.0, 1.0)
@@ -92,30 +95,31 @@ def reference_at(t, ref: Reference) -> ReferencePoint:
     zero = jnp.zeros_like(z)
     x_d = jnp.stack([z, zero, zd, zero])
     xd_dot = jnp.stack([zd, zero, zdd, zero])
-    ud1 = zdd - (ref.A_d @ x_d)[2]
+    ud1 = zdd - (ref.A_d[2, 0] * z + ref.A_d[2, 2] * zd)  # (A_d x_d)_2; theta_d = q_d = 0
     u_d = jnp.stack([ud1, zero])
     return ReferencePoint(x_d=x_d, xd_dot=xd_dot, u_d=u_d)
 
 
-def validate_reference(ref: Reference, name: str = "reference") -> None:
+def validate_reference(ref: Reference, name: str = "reference", *, batched: bool = False) -> None:
+    """``batched``: every field may also carry one leading sample axis (``rollout_batch``)."""
     if not isinstance(ref, Reference):
         raise ValueError(f"{name}: expected a Reference (see scvjax.paper_reference), got {type(ref).__name__}")
     if ref.A_d is None or ref.B_d is None:
         raise ValueError(f"{name}: A_d and B_d must be set; build references with "
                          "sine_reference/paper_reference/smooth_step_reference")
-    v.check_shape(f"{name}.A_d", ref.A_d, (4, 4))
-    v.check_shape(f"{name}.B_d", ref.B_d, (4, 2))
+    v.check_shape(f"{name}.A_d", ref.A_d, (4, 4), batched=batched)
+    v.check_shape(f"{name}.B_d", ref.B_d, (4, 2), batched=batched)
     for f in Reference._fields:
         val = getattr(ref, f)
         v.check_finite(f"{name}.{f}", val)
-        if f not in ("A_d", "B_d") and np.ndim(val) != 0:
-            raise ValueError(f"{name}.{f}: expected a scalar, got shape {np.shape(val)}")
+        if f not in ("A_d", "B_d"):
+            v.check_shape(f"{name}.{f}", val, (), batched=batched)
     v.check_positive(f"{name}.duration", ref.duration)
     if v.is_concrete(ref.B_d):
         Bd = np.asarray(ref.B_d)
-        if not np.array_equal(Bd, _B_d()):
+        if not np.all(Bd == _B_d()):
             raise ValueError(f"{name}.B_d: must be e_3 e_1^T (u_d1 drives w_d), got {Bd.tolist()}")
     if v.is_concrete(ref.A_d):
         Ad = np.asarray(ref.A_d)
-        if Ad[0, 2] != 1.0 or np.any(Ad[[1, 3]] != 0) or Ad[0, [0, 1, 3]].any():
+        if np.any(Ad[..., 0, 2] != 1.0) or np.any(Ad[..., [1, 3], :] != 0) or Ad[..., 0, [0, 1, 3]].any():
             raise ValueError(f"{name}.A_d: rows 0, 1, 3 must encode z_d' = w_d, theta_d' = 0, q_d' = 0")

@@ -5,7 +5,7 @@ and returns per-sample metrics (and, if asked, decimated depth trajectories). Th
 are processed in chunks of ``chunk_size`` (memory stays bounded whatever the count; the last
 chunk is padded so that one program is compiled), and each chunk is sharded across every
 JAX device present along the sample axis (a 1-D ``Mesh`` named 'samples' with
-``NamedSharding``; XLA partitions the vmapped rollout). The chunk is padded to a multiple of
+``NamedSharding``; XLA partitions the batched rollout, ``scvjax.rollout_batch``'s core). The chunk is padded to a multiple of
 the device count, so the number of samples need not divide it. Inputs are built with
 ``jax.make_array_from_callback`` from the host copy of the chunk, which is what a multi-host
 run under ``jax.distributed`` needs (each process provides its addressable shards); results
@@ -95,8 +95,9 @@ def sweep(params: ControllerParams, scenarios: Scenario, *, config: ControllerCo
         raise ValueError(f"chunk_size: must be an int >= 1, got {chunk_size!r}")
     if trajectories and (not isinstance(decimate, int) or decimate < 1 or sim.n_steps % decimate):
         raise ValueError(f"decimate: must be an int >= 1 dividing the {sim.n_steps} steps, got {decimate!r}")
-    first = jax.tree_util.tree_map(lambda a: np.asarray(a)[0], scenarios)
-    closed_loop.validate_inputs(first.plant, params, first.x0, reference, first.disturbance, config, sim)
+    # every sample is validated (vectorised checks; the message names the first bad sample)
+    closed_loop.validate_inputs(scenarios.plant, params, scenarios.x0, reference, scenarios.disturbance, config, sim,
+                                batched=True)
     devs = list(jax.devices() if devices is None else devices)
     nd = len(devs)
     mesh = Mesh(np.asarray(devs), ("samples",))
@@ -105,12 +106,12 @@ def sweep(params: ControllerParams, scenarios: Scenario, *, config: ControllerCo
     chunk = int(math.ceil(chunk / nd) * nd)
     run_sim = dataclasses.replace(sim, record=trajectories, record_every=decimate if trajectories else sim.record_every)
 
-    def one(plant, dist, x0):
-        out = closed_loop._rollout_jit(plant, params, x0, reference, dist, config=config, sim=run_sim)
-        z = out.x[:, 0] if trajectories else jnp.zeros((0,), out.metrics.iae_z.dtype)
+    def batch(plant, dist, x0):
+        out = closed_loop._rollout_batch_impl(plant, params, x0, reference, dist, config=config, sim=run_sim)
+        z = out.x[:, :, 0] if trajectories else jnp.zeros((x0.shape[0], 0), out.metrics.iae_z.dtype)
         return out.metrics, out.diverged, out.diverged_step, z
 
-    fn = jax.jit(jax.vmap(one), out_shardings=shard)
+    fn = jax.jit(batch, out_shardings=shard)
     host = jax.tree_util.tree_map(np.asarray, (scenarios.plant, scenarios.disturbance, scenarios.x0))
     fp = _fingerprint(params, config, sim, scenarios, trajectories, decimate) if resume_dir is not None else ""
     rdir = Path(resume_dir) if resume_dir is not None else None

@@ -1,4 +1,4 @@
-"""Robust tuning objective over a batch of uncertainty samples, vmapped in one call.
+"""Robust tuning objective over a batch of uncertainty samples, simulated in one batched call.
 
 Per sample i (metrics from ``scvjax.metrics``, accumulated over the horizon H):
 
@@ -114,12 +114,14 @@ def aggregate(costs, obj: ObjectiveConfig):
 
 def batch_rollout(params: ControllerParams, scenarios: Scenario, *, config: ControllerConfig,
                   sim: closed_loop.SimConfig, reference: Reference | None = None) -> closed_loop.Rollout:
-    """vmap of the jitted closed loop over a batch of scenarios (no validation: callers validate)."""
-    reference = paper_reference() if reference is None else reference
+    """The closed loop over a batch of scenarios in one call (no validation: callers validate).
 
-    def one(plant, dist, x0):
-        return closed_loop._rollout_jit(plant, params, x0, reference, dist, config=config, sim=sim)
-    return jax.vmap(one)(scenarios.plant, scenarios.disturbance, scenarios.x0)
+    Uses the structure-of-arrays batched rollout (``scvjax.rollout_batch``'s jitted core), equal
+    to ``jax.vmap`` of the single rollout to rounding; leading batch axis on every output.
+    """
+    reference = paper_reference() if reference is None else reference
+    return closed_loop._rollout_batch_jit(scenarios.plant, params, scenarios.x0, reference, scenarios.disturbance,
+                                          config=config, sim=sim)
 
 
 def robust_loss(params: ControllerParams, scenarios: Scenario, *, config: ControllerConfig,
