@@ -154,7 +154,7 @@ def main(argv=None):
 
     # 1b. the same forward as jax.vmap of the one-sample rollout (the layout before the rewrite)
     from scvjax import closed_loop
-    Bv = 256 if q else 4096
+    Bv = 16 if q else 4096
     scv = _cast(sample_scenarios(jax.random.PRNGKey(0), Bv), "float32")
     pv = _cast(pre.params, "float32")
     refv = _cast(scvjax.paper_reference(), "float32")
@@ -167,7 +167,7 @@ def main(argv=None):
           f"(batched path {res['batched_over_vmap_float32']:.2f}x faster)", flush=True)
 
     # 1c. two forced host devices, batch sharded (one XLA CPU device runs a step on one core)
-    two = two_device_forward(steps, (256, 4096) if not q else (16,), repeats)
+    two = two_device_forward(steps, (256, 1024, 4096) if not q else (16,), repeats)
     res["forward_float32_two_devices"] = two["rates"]
     print(f"2 host devices, float32: " + ", ".join(f"batch {b}: {r:.3g}" for b, r in two["rates"].items()), flush=True)
 
@@ -187,7 +187,7 @@ def main(argv=None):
     print(f"value_and_grad / forward = {t_g / t_f:.2f} (batch {Bg}, {simg.n_steps} steps)", flush=True)
 
     # 3. gradient memory and 4. compile time against horizon (compile only)
-    horizons = (100, 200) if q else (1000, 10_000, 100_000)
+    horizons = (100,) if q else (1000, 10_000, 100_000)  # quick: one horizon (compiles dominate)
     mem, comp = {}, {}
     Bm = 16 if q else 256
     scm = _cast(sample_scenarios(jax.random.PRNGKey(2), Bm), "float32")
@@ -206,10 +206,14 @@ def main(argv=None):
                   f"(compile {time.perf_counter() - t0:.1f} s)", flush=True)
         s_ = scvjax.SimConfig(horizon=n * 1e-3, record=False)
         f, scf = forward_fn(s_, "float32", Bm)
-        t0 = time.perf_counter()
-        f.lower(scf).compile()
-        comp[str(n)] = time.perf_counter() - t0
-        print(f"forward compile, {n} steps: {comp[str(n)]:.2f} s", flush=True)
+        ts = []
+        for _ in range(1 if q else 3):  # trace + lower + compile, from scratch each time
+            jax.clear_caches()  # else a repeated lowering is served from JAX's in-memory executable cache
+            t0 = time.perf_counter()
+            f.lower(scf).compile()
+            ts.append(time.perf_counter() - t0)
+        comp[str(n)] = float(np.median(ts))
+        print(f"forward compile, {n} steps: {comp[str(n)]:.2f} s (median of {len(ts)})", flush=True)
     res["grad_peak_bytes"] = mem
     res["grad_peak_bytes_setup"] = dict(batch=Bm, dtype="float32", source="XLA memory_analysis of the compiled "
                                         "value_and_grad: arguments + outputs + temporaries")

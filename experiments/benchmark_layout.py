@@ -3,7 +3,7 @@
     python -m experiments.benchmark_layout
 
 Steps 4096 copies of the plant (eq. 13 with planing, fixed input) for 1000 RK4 steps in
-float32, once with the state as (N, 4) (the layout ``jax.vmap`` gives the closed loop today)
+float32, once with the state as (N, 4) (the layout ``jax.vmap`` of the one-sample rollout gives)
 and once as (4, N) with the small matrix products written out, and prints sample-steps/s
 (median of 5 after compilation). It isolates the effect of the layout of the batch axis on
 this CPU (docs/BENCHMARKS.md).
@@ -21,7 +21,7 @@ A = jnp.asarray(m.A, jnp.float32); B = jnp.asarray(m.B, jnp.float32); Dp = jnp.a
 pc = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), pc)
 N = 4096; T = 1000; dt = 1e-3
 u = jnp.full((N, 2), 0.01, jnp.float32)
-def f_bm(x):  # batch-major (N, 4), the current layout under vmap
+def f_bm(x):  # batch-major (N, 4), the layout under vmap
     F = planing_force_from(x[:, 2], pc)
     return x @ A.T + u @ B.T + Dp[None] * F[:, None]
 def f_sm(x):  # state-major (4, N): batch on the minor axis, products expanded by hand

@@ -14,20 +14,32 @@ Writes sweep.json (samples, devices, success_rate, diverged, tracked_poorly, per
 every metric, worst samples with their parameters, wall_s, the grid and the c_x0 range over
 which the controller stays stable for every disturbance level of the grid, and for each level),
 envelope.png, histograms.png and heatmap.png.
+
+Run as a command, it gives XLA one host device per CPU core (``XLA_FLAGS=
+--xla_force_host_platform_device_count=<cores>``, unless XLA_FLAGS already sets a device
+count) and the sweep shards every chunk over them: one XLA CPU device runs the batched loop on
+one core, and two devices give 1.96x the throughput of one on this 2-core machine
+(``python -m experiments.benchmark_sweep``, docs/results.md). Imported, it changes nothing.
 """
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import math
-import time
-from pathlib import Path
+import os
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+if __name__ == "__main__" and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
 
-from experiments._common import save_figure, write_json
+import argparse  # noqa: E402  (after the device count is fixed, before JAX starts)
+import dataclasses  # noqa: E402
+import math  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from experiments._common import save_figure, write_json  # noqa: E402
 
 SPECS = {
     "paper": dict(cx0_rel=(-0.1, 0.1), planing_fraction=(0.0, 0.1)),

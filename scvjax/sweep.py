@@ -17,6 +17,7 @@ the same directory loads finished chunks instead of recomputing them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import io
 import math
@@ -83,6 +84,15 @@ def _load_chunk(path: Path, fingerprint: str):
         return None  # unreadable (e.g. truncated by a crash before the rename): recompute it
 
 
+@functools.partial(jax.jit, static_argnames=("config", "sim"))
+def _sweep_chunk(params, reference, plant, dist, x0, *, config, sim):
+    """One chunk (module level, so that repeated sweeps reuse the compiled program; the
+    outputs follow the inputs' sharding along the sample axis)."""
+    out = closed_loop._rollout_batch_impl(plant, params, x0, reference, dist, config=config, sim=sim)
+    z = out.x[:, :, 0] if sim.record else jnp.zeros((x0.shape[0], 0), out.metrics.iae_z.dtype)
+    return out.metrics, out.diverged, out.diverged_step, z
+
+
 def sweep(params: ControllerParams, scenarios: Scenario, *, config: ControllerConfig,
           sim: closed_loop.SimConfig | None = None, reference: Reference | None = None, chunk_size: int = 1024,
           trajectories: bool = False, decimate: int = 50, devices=None, resume_dir: str | Path | None = None,
@@ -101,17 +111,11 @@ def sweep(params: ControllerParams, scenarios: Scenario, *, config: ControllerCo
     devs = list(jax.devices() if devices is None else devices)
     nd = len(devs)
     mesh = Mesh(np.asarray(devs), ("samples",))
-    shard = NamedSharding(mesh, P("samples"))
     chunk = min(chunk_size, n)
     chunk = int(math.ceil(chunk / nd) * nd)
     run_sim = dataclasses.replace(sim, record=trajectories, record_every=decimate if trajectories else sim.record_every)
 
-    def batch(plant, dist, x0):
-        out = closed_loop._rollout_batch_impl(plant, params, x0, reference, dist, config=config, sim=run_sim)
-        z = out.x[:, :, 0] if trajectories else jnp.zeros((x0.shape[0], 0), out.metrics.iae_z.dtype)
-        return out.metrics, out.diverged, out.diverged_step, z
-
-    fn = jax.jit(batch, out_shardings=shard)
+    fn = lambda plant, dist, x0: _sweep_chunk(params, reference, plant, dist, x0, config=config, sim=run_sim)
     host = jax.tree_util.tree_map(np.asarray, (scenarios.plant, scenarios.disturbance, scenarios.x0))
     fp = _fingerprint(params, config, sim, scenarios, trajectories, decimate) if resume_dir is not None else ""
     rdir = Path(resume_dir) if resume_dir is not None else None

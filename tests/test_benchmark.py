@@ -1,6 +1,8 @@
 """The benchmark harness runs (--quick) and writes the promised JSON keys. No timing is asserted."""
 import json
 
+import pytest
+
 from experiments.benchmark import main
 
 
@@ -18,3 +20,15 @@ def test_quick_benchmark_schema(tmp_path):
         assert set(v) == {"checkpoint", "no_checkpoint"} and all(x > 0 for x in v.values())
     assert set(d["compile_s"]) == set(d["grad_peak_bytes"])
     assert d["flops_per_sample_step"] > 0 and 0 < d["roofline_fraction"] < 1
+    assert d["batched_over_vmap_float32"] > 0
+    assert all(v > 0 for v in d["forward_float32_two_devices"].values())
+
+
+@pytest.mark.slow
+def test_profile_harness_runs(tmp_path):
+    from experiments.benchmark_profile import main as profile_main
+    out = tmp_path / "p.json"
+    assert profile_main(["--batch", "8", "--steps", "4", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    for k in ("forward", "value_and_grad"):
+        assert d[k]["while_body_fusions"] > 0 and d[k]["bytes_accessed_per_sample_step"] > 0

@@ -1,4 +1,4 @@
-"""The examples in the README and in rollout's docstring run as written."""
+"""The examples in the README and in the docstrings of rollout and rollout_batch run as written."""
 import doctest
 import re
 from pathlib import Path
@@ -8,13 +8,14 @@ from scvjax import closed_loop
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_rollout_docstring_example():
+def test_rollout_docstring_examples():
     finder = doctest.DocTestFinder()
     runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
-    tests = finder.find(closed_loop.rollout, "rollout", globs={})
-    assert tests and tests[0].examples
-    for t in tests:
-        runner.run(t)
+    for fn in (closed_loop.rollout, closed_loop.rollout_batch):
+        tests = finder.find(fn, fn.__name__, globs={})
+        assert tests and tests[0].examples
+        for t in tests:
+            runner.run(t)
     assert runner.failures == 0
 
 

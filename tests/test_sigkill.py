@@ -12,7 +12,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = dict(steps=24, batch=2, horizon=0.2, checkpoint_every=2, holdout=4, resample_every=2, warmup=1,
-           learning_rate=0.02)
+           learning_rate=0.02, remat=False)  # remat off: half the compile time, irrelevant to the resume
 
 
 def _ckpt_step(path):

@@ -118,8 +118,10 @@ def test_parameter_recovery():
     assert float(rec.boundary_layer) == pytest.approx(1.5, rel=2e-2)
 
 
+# remat off: it halves the compile time of these runs; the checkpointed gradient is checked against
+# the plain one in test_gradient_through_checkpointed_scan_equals_plain.
 TINY = dict(steps=4, batch=2, horizon=0.2, checkpoint_every=2, holdout=4, resample_every=2, learning_rate=0.02,
-            warmup=1)
+            warmup=1, remat=False)
 
 
 def test_short_tuning_run_lowers_the_loss(tmp_path):
@@ -139,6 +141,7 @@ def test_short_tuning_run_lowers_the_loss(tmp_path):
     assert float(after) < float(before)
 
 
+@pytest.mark.slow  # 40 s; the default suite checks resume bitwise through a real SIGKILL (test_sigkill.py)
 def test_resume_after_interrupt_equals_uninterrupted(tmp_path):
     cfg = TuneConfig(**TINY)
     full = tune(cfg, tmp_path / "a", progress=False)

@@ -16,7 +16,9 @@ def evaluate(params, config, scenarios, sim, obj, *, chunk: int = CHUNK):
     """Per-sample metrics, costs and the robust cost (exact law: ``config`` as given)."""
     sim = sim_for(obj, sim)
     n = int(scenarios.x0.shape[0])
-    f = jax.jit(lambda sc: batch_rollout(params, sc, config=config, sim=sim))
+    # batch_rollout is a module-level jit with static (config, sim): the start and the tuned gains
+    # (same shapes) share one compiled program, and so do repeated evaluations in one process
+    f = lambda sc: batch_rollout(params, sc, config=config, sim=sim)
     outs = []
     for i in range(0, n, chunk):
         idx = np.arange(i, min(i + chunk, n))
