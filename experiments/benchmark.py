@@ -169,7 +169,7 @@ def main(argv=None):
     # 1c. two forced host devices, batch sharded (one XLA CPU device runs a step on one core)
     two = two_device_forward(steps, (256, 1024, 4096) if not q else (16,), repeats)
     res["forward_float32_two_devices"] = two["rates"]
-    print(f"2 host devices, float32: " + ", ".join(f"batch {b}: {r:.3g}" for b, r in two["rates"].items()), flush=True)
+    print("2 host devices, float32: " + ", ".join(f"batch {b}: {r:.3g}" for b, r in two["rates"].items()), flush=True)
 
     # 2. grad / forward (float32, batch 256)
     Bg = 16 if q else 256

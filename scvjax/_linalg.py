@@ -21,14 +21,6 @@ def mv(A, x):
     return out
 
 
-def vm(x, A):
-    """x^T A: x (m, ...), A (m, n, ...) -> (n, ...)."""
-    out = x[0] * A[0]
-    for i in range(1, A.shape[0]):
-        out = out + x[i] * A[i]
-    return out
-
-
 def mm(A, B):
     """A B: A (m, k, ...), B (k, n, ...) -> (m, n, ...)."""
     out = A[:, 0, None] * B[0][None]

@@ -126,7 +126,6 @@ def test_linalg_helpers_match_numpy_with_batch_axes():
     rng = np.random.default_rng(1)
     A, Bm, x = rng.normal(size=(3, 4, 5)), rng.normal(size=(4, 2, 5)), rng.normal(size=(4, 5))
     np.testing.assert_allclose(la.mv(A, x), np.einsum("ijb,jb->ib", A, x), rtol=1e-13)
-    np.testing.assert_allclose(la.vm(A[:, 0], A), np.einsum("ib,ijb->jb", A[:, 0], A), rtol=1e-13)
     np.testing.assert_allclose(la.mm(A, Bm), np.einsum("ikb,knb->inb", A, Bm), rtol=1e-13)
     np.testing.assert_allclose(la.outer(x[:2], x), np.einsum("ib,jb->ijb", x[:2], x), rtol=1e-13)
     M = rng.normal(size=(2, 2, 5)) + 3 * np.eye(2)[:, :, None]
