@@ -5,8 +5,9 @@ and returns per-sample metrics (and, if asked, decimated depth trajectories). Th
 are processed in chunks of ``chunk_size`` (memory stays bounded whatever the count; the last
 chunk is padded so that one program is compiled), and each chunk is sharded across every
 JAX device present along the sample axis (a 1-D ``Mesh`` named 'samples' with
-``NamedSharding``; XLA partitions the batched rollout, ``scvjax.rollout_batch``'s core). The chunk is padded to a multiple of
-the device count, so the number of samples need not divide it. Inputs are built with
+``NamedSharding``; XLA partitions the batched rollout, the core of ``scvjax.rollout_batch``).
+The chunk is padded to a multiple of the device count, so the number of samples need not
+divide it. Inputs are built with
 ``jax.make_array_from_callback`` from the host copy of the chunk, which is what a multi-host
 run under ``jax.distributed`` needs (each process provides its addressable shards); results
 are gathered with ``multihost_utils.process_allgather`` when there are several processes.
