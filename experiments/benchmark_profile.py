@@ -24,12 +24,12 @@ import tempfile
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
+
+from experiments.benchmark import _cast as cast
 
 
 def _cast(tree):
-    return jax.tree_util.tree_map(lambda a: jnp.asarray(a).astype(jnp.float32)
-                                  if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, tree)
+    return cast(tree, "float32")
 
 
 def _analyse(f, args, samples, steps, top):

@@ -269,6 +269,9 @@ def batch_size_of(plant, controller, x0, reference, disturbance) -> int:
     """
     sizes = {}
     for arg, tree in zip(_ARGS, (plant, controller, x0, reference, disturbance)):
+        typ = type(_NATURAL_NDIM[arg])
+        if typ is not int and not isinstance(tree, typ):
+            raise ValueError(f"{arg}: expected {typ.__name__}, got {type(tree).__name__}")
         paths = jax.tree_util.tree_flatten_with_path(tree)[0]
         nats = jax.tree_util.tree_leaves(_NATURAL_NDIM[arg])
         if len(paths) != len(nats):
@@ -324,15 +327,10 @@ def validate_inputs(plant, controller, x0, reference, disturbance, config, sim, 
     """Named ValueErrors for bad inputs; ``batched``: leaves may carry a leading sample axis."""
     if not isinstance(sim, SimConfig):
         raise ValueError(f"sim: expected SimConfig, got {type(sim).__name__}")
-    if batched:  # ranks and a common batch size first (the per-field checks below assume them)
-        for arg, val, typ in (("plant", plant, PlantParams), ("controller", controller, ctl.ControllerParams),
-                              ("reference", reference, Reference), ("disturbance", disturbance, Disturbance)):
-            if not isinstance(val, typ):
-                raise ValueError(f"{arg}: expected {typ.__name__}, got {type(val).__name__}")
-        if reference.A_d is None or reference.B_d is None or any(
-                getattr(disturbance, f) is None for f in Disturbance._fields):
-            validate_reference(reference, "reference", batched=True)
-            validate_disturbance(disturbance, "disturbance", batched=True)
+    # reference and disturbance first: the rank and batch-size check needs their fields set
+    validate_reference(reference, "reference", batched=batched)
+    validate_disturbance(disturbance, "disturbance", batched=batched)
+    if batched:  # ranks and a common batch size before the per-field checks, which assume them
         batch_size_of(plant, controller, x0, reference, disturbance)
     validate_plant_params(plant, "plant", batched=batched)
     ctl.validate_controller_params(controller, config, "controller", batched=batched)
@@ -345,8 +343,21 @@ def validate_inputs(plant, controller, x0, reference, disturbance, config, sim, 
             bad = x0a if x0a.ndim == 1 else x0a[int(np.argmin(inside))]
             raise ValueError(f"x0: must lie within SimConfig.state_bound {sim.state_bound}, got {bad.tolist()}"
                              f"{v.first_bad(inside)}")
-    validate_reference(reference, "reference", batched=batched)
-    validate_disturbance(disturbance, "disturbance", batched=batched)
+
+
+def _with_defaults(x0, reference, disturbance, config, sim):
+    """The defaults of ``rollout`` / ``rollout_batch``; a non-float x0 becomes the default float."""
+    config = ctl.ControllerConfig() if config is None else config
+    sim = SimConfig() if sim is None else sim
+    reference = paper_reference() if reference is None else reference
+    disturbance = no_disturbance() if disturbance is None else disturbance
+    if x0 is None:
+        x0 = jnp.asarray(PAPER_X0)
+    elif not isinstance(x0, jax.core.Tracer):
+        x0 = jnp.asarray(x0)
+        if not jnp.issubdtype(x0.dtype, jnp.floating):
+            x0 = x0.astype(jnp.asarray(0.0).dtype)
+    return x0, reference, disturbance, config, sim
 
 
 def rollout(plant: PlantParams, controller: ctl.ControllerParams, x0=None, *,
@@ -384,16 +395,7 @@ def rollout(plant: PlantParams, controller: ctl.ControllerParams, x0=None, *,
         >>> batch.shape
         (3,)
     """
-    config = ctl.ControllerConfig() if config is None else config
-    sim = SimConfig() if sim is None else sim
-    reference = paper_reference() if reference is None else reference
-    disturbance = no_disturbance() if disturbance is None else disturbance
-    if x0 is None:
-        x0 = jnp.asarray(PAPER_X0)
-    elif not isinstance(x0, jax.core.Tracer):
-        x0 = jnp.asarray(x0)
-        if not jnp.issubdtype(x0.dtype, jnp.floating):
-            x0 = x0.astype(jnp.asarray(0.0).dtype)
+    x0, reference, disturbance, config, sim = _with_defaults(x0, reference, disturbance, config, sim)
     validate_inputs(plant, controller, x0, reference, disturbance, config, sim)
     return _rollout_jit(plant, controller, x0, reference, disturbance, config=config, sim=sim)
 
@@ -423,15 +425,6 @@ def rollout_batch(plant: PlantParams, controller: ctl.ControllerParams, x0=None,
         >>> out.metrics.ise_z.shape, out.diverged.shape
         ((3,), (3,))
     """
-    config = ctl.ControllerConfig() if config is None else config
-    sim = SimConfig() if sim is None else sim
-    reference = paper_reference() if reference is None else reference
-    disturbance = no_disturbance() if disturbance is None else disturbance
-    if x0 is None:
-        x0 = jnp.asarray(PAPER_X0)
-    elif not isinstance(x0, jax.core.Tracer):
-        x0 = jnp.asarray(x0)
-        if not jnp.issubdtype(x0.dtype, jnp.floating):
-            x0 = x0.astype(jnp.asarray(0.0).dtype)
+    x0, reference, disturbance, config, sim = _with_defaults(x0, reference, disturbance, config, sim)
     validate_inputs(plant, controller, x0, reference, disturbance, config, sim, batched=True)
     return _rollout_batch_jit(plant, controller, x0, reference, disturbance, config=config, sim=sim)

@@ -128,9 +128,6 @@ class ControllerConstants(NamedTuple):
     planing: object         # PlaningConstants of the nominal model
 
 
-_inv2 = la.inv2
-
-
 def gain_norm(G, kind: str = "spectral"):
     """||G||: spectral norm (largest singular value, closed form for 2 rows) or Frobenius."""
     if kind == "frobenius":
@@ -145,7 +142,7 @@ def gain_norm(G, kind: str = "spectral"):
 def prepare(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> ControllerConstants:
     m = plant_matrices(params.model)
     GB = la.mm(params.G, m.B)
-    GB_inv = _inv2(GB)
+    GB_inv = la.inv2(GB)
     return ControllerConstants(
         GB_inv=GB_inv,
         G_norm=gain_norm(params.G, config.gain_norm),
@@ -161,7 +158,7 @@ def prepare(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> Con
 def nominal_M(params: ControllerParams, A_d, B_d):
     """M1^T = (GB)^-1 G (A_d - A), M2 = (GB)^-1 G B_d of the nominal model (eq. 21)."""
     m = plant_matrices(params.model)
-    GB_inv = _inv2(la.mm(params.G, m.B))
+    GB_inv = la.inv2(la.mm(params.G, m.B))
     GBG = la.mm(GB_inv, params.G)
     return la.mm(GBG, A_d - m.A), la.mm(GBG, B_d)
 

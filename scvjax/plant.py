@@ -208,12 +208,11 @@ def rhs(m: PlantMatrices, x, u, F):
     ``la.mv``.
     """
     A, B = m.A, m.B
-    z, th, w, q = x[0], x[1], x[2], x[3]
+    th, w, q = x[1], x[2], x[3]  # dx/dt does not depend on z
     dz = A[0, 1] * th + A[0, 2] * w
     dth = A[1, 3] * q
     dw = ((A[2, 2] * w + A[2, 3] * q) + (B[2, 0] * u[0] + B[2, 1] * u[1]) + m.Cg[2]) + m.Dp[2] * F
     dq = ((A[3, 2] * w + A[3, 3] * q) + (B[3, 0] * u[0] + B[3, 1] * u[1])) + m.Dp[3] * F
-    del z
     return jnp.stack([dz, dth, dw, dq])
 
 
@@ -252,7 +251,7 @@ def validate_plant_params(p: PlantParams, name: str = "plant", *, batched: bool 
         beta = 1.92 / q.sigma - 3.0
         if np.any(beta <= 0):
             i = int(np.argmax(beta <= 0))
-            at = f" (sample {i})" if batched and np.ndim(p.sigma) == 1 else ""
+            at = f" (sample {i})" if batched and n > 1 else ""
             raise ValueError(f"{name}.sigma: 1.92/sigma - 3 must be > 0 (sigma < 0.64), got sigma={q.sigma[i]}{at}")
         kappa1 = (q.L / q.Rn) / beta - 1.0
         c1 = 1.0 - 4.5 * q.sigma / (1.0 + q.sigma)
