@@ -1,19 +1,27 @@
 """Robustness sweep: for which uncertainties does a controller still work?
 
-    python -m experiments.robustness [--out results/robustness] [--samples 10000] [--gains FILE]
-        [--preset recommended] [--spec paper|wide] [--grid CX0_LO CX0_HI N_CX0 D_LO D_HI N_D]
-        [--horizon 10] [--dt 0.001] [--chunk 2048] [--seed 0] [--tol 0.1] [--resume]
+    python -m experiments.robustness [--scenario admissible|paper|FILE] [--out results/robustness]
+        [--samples 10000] [--gains FILE | --preset NAME] [--spec paper|wide] [--seed 0]
+        [--grid CX0_LO CX0_HI N_CX0 D_LO D_HI N_D] [--no-grid] [--horizon S] [--dt S] [--chunk 2048]
+        [--tol M] [--lqr-anchor] [--resume] [--float32]
 
-Monte Carlo over the uncertainty set (``--spec paper``: c_x0 +-10 %, planing disturbance
-0-10 %; ``wide``: c_x0 +-30 %, disturbance 0-20 %, x0 perturbed by +-1 m in z and +-0.5 m/s
-in w), then a grid over c_x0 x disturbance (default -50 %..+50 % in 41 steps x 0..20 % in 5).
-A sample *succeeds* when it does not diverge and its RMS depth error after 2 s is at most
-``--tol`` m; it *tracks poorly* when it does not diverge but misses that tolerance.
+Monte Carlo over the scenario's uncertainty set (``--spec`` replaces it: ``paper``: c_x0
++-10 %, planing disturbance 0-10 %; ``wide``: c_x0 +-30 %, disturbance 0-20 %, x0 perturbed
+by +-1 m in z and +-0.5 m/s in w), then a grid over c_x0 x disturbance (default -50 %..+50 %
+in 41 steps x 0..20 % in 5). Every rollout uses the exact laws (switching law of the gains,
+exact actuator clip), the scenario's manoeuvre, start, actuators, horizon and RMS window. A
+sample is *stable* when it does not diverge, *succeeds* when it is stable and its RMS depth
+error in the window is at most ``--tol`` m (default: the scenario's), *tracks poorly* when it
+is stable but misses that tolerance, and is *in validity* when it stayed in the small-angle
+range of the model (|theta| <= 0.35 rad, |w|/V <= 0.15) — counted separately.
 
-Writes sweep.json (samples, devices, success_rate, diverged, tracked_poorly, percentiles of
-every metric, worst samples with their parameters, wall_s, the grid and the c_x0 range over
-which the controller stays stable for every disturbance level of the grid, and for each level),
-envelope.png, histograms.png and heatmap.png.
+Writes sweep.json (samples, devices, success_rate, stable_rate, diverged, tracked_poorly,
+validity_rate, planing_fraction (median, p95), max_abs_u and max_abs_rate per input,
+percentiles of every metric, worst samples with their parameters, wall_s, the grid and the c_x0
+range over which the controller stays stable for every disturbance level of the grid, and for
+each level; with ``--lqr-anchor``, the untuned LQR of ``experiments.lqr_anchor`` on the same
+samples), envelope.png, histograms.png and heatmap.png, and manifest.json (the files this run
+wrote; an old heatmap is removed under ``--no-grid``).
 
 Run as a command, it gives XLA one host device per CPU core (``XLA_FLAGS=
 --xla_force_host_platform_device_count=<cores>``, unless XLA_FLAGS already sets a device
@@ -30,6 +38,7 @@ if __name__ == "__main__" and "xla_force_host_platform_device_count" not in os.e
                                + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
 
 import argparse  # noqa: E402  (after the device count is fixed, before JAX starts)
+import sys  # noqa: E402
 import dataclasses  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
@@ -39,7 +48,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments._common import save_figure, write_json  # noqa: E402
+from experiments._common import check_out_dir, save_figure, write_json  # noqa: E402
 
 SPECS = {
     "paper": dict(cx0_rel=(-0.1, 0.1), planing_fraction=(0.0, 0.1)),
@@ -50,7 +59,8 @@ PCTS = (1, 5, 25, 50, 75, 95, 99)
 
 def classify(res, tol):
     div = res.diverged.astype(bool)
-    poor = (~div) & (res.metrics["rms_z_settled"] > tol)
+    rms = res.metrics["rms_z_settled"]
+    poor = (~div) & ~(rms <= tol)
     return div, poor, (~div) & (~poor)
 
 
@@ -65,44 +75,80 @@ def stable_range(cx0_rel, fractions, diverged_grid):
         lo -= 1
     while hi + 1 < len(ok) and ok[hi + 1]:
         hi += 1
-    return [float(cx0_rel[lo]), float(cx0_rel[hi])]
+    return [round(float(cx0_rel[lo]), 6), round(float(cx0_rel[hi]), 6)]
+
+
+def _pcts(a):
+    a = np.asarray(a, float)
+    a = a[np.isfinite(a)]
+    return {f"p{p}": (float(np.percentile(a, p)) if a.size else None) for p in PCTS}
+
+
+def _per_input(a, ok):
+    a = np.asarray(a, float)[ok]
+    if a.size == 0:
+        return None
+    return dict(median=np.median(a, axis=0).tolist(), p95=np.percentile(a, 95, axis=0).tolist(),
+                max=a.max(axis=0).tolist())
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(prog="python -m experiments.robustness", description=__doc__.split("\n\n")[1])
+    ap.add_argument("--scenario", default="admissible",
+                    help="scenario name (admissible, paper) or JSON file of Scenario fields (default admissible)")
+    ap.add_argument("--out", type=Path, default=Path("results/robustness"), help="output folder")
+    ap.add_argument("--samples", type=int, default=10_000, help="Monte Carlo samples (default 10000)")
+    ap.add_argument("--gains", type=Path, default=None, help="gains file (e.g. from python -m tuning)")
+    ap.add_argument("--preset", default="recommended", help="preset when no --gains (default recommended)")
+    ap.add_argument("--spec", choices=tuple(SPECS), default=None,
+                    help="uncertainty set replacing the scenario's (default: the scenario's)")
+    ap.add_argument("--grid", type=float, nargs=6, default=[-0.5, 0.5, 41, 0.0, 0.2, 5],
+                    metavar=("CX0_LO", "CX0_HI", "N_CX0", "D_LO", "D_HI", "N_D"),
+                    help="c_x0 change x planing disturbance grid (default -0.5 0.5 41 0 0.2 5)")
+    ap.add_argument("--no-grid", action="store_true", help="skip the grid (and remove an old heatmap.png)")
+    ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
+    ap.add_argument("--dt", type=float, default=None, help="control period, s (default: the scenario's)")
+    ap.add_argument("--chunk", type=int, default=2048, help="samples per compiled chunk (default 2048)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo samples (default 0)")
+    ap.add_argument("--tol", type=float, default=None, help="success: RMS e_z in the window <= tol, m "
+                    "(default: the scenario's, 0.01 for admissible, 0.1 for paper)")
+    ap.add_argument("--lqr-anchor", action="store_true",
+                    help="also run the untuned LQR anchor (experiments.lqr_anchor, needs scipy) on the same samples "
+                         "(dive scenarios with actuators only)")
+    ap.add_argument("--resume", action="store_true", help="reuse finished chunks in OUT/chunks")
+    ap.add_argument("--float32", action="store_true", help="run in float32 (faster; default float64)")
+    return ap
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m experiments.robustness", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("results/robustness"))
-    ap.add_argument("--samples", type=int, default=10_000)
-    ap.add_argument("--gains", type=Path, default=None, help="gains file (e.g. from python -m tuning)")
-    ap.add_argument("--preset", default="recommended")
-    ap.add_argument("--spec", choices=tuple(SPECS), default="paper")
-    ap.add_argument("--grid", type=float, nargs=6, default=[-0.5, 0.5, 41, 0.0, 0.2, 5],
-                    metavar=("CX0_LO", "CX0_HI", "N_CX0", "D_LO", "D_HI", "N_D"))
-    ap.add_argument("--no-grid", action="store_true")
-    ap.add_argument("--horizon", type=float, default=10.0)
-    ap.add_argument("--dt", type=float, default=1e-3)
-    ap.add_argument("--chunk", type=int, default=2048)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--tol", type=float, default=0.1, help="success: RMS e_z after 2 s <= tol (m)")
-    ap.add_argument("--resume", action="store_true", help="reuse finished chunks in OUT/chunks")
-    ap.add_argument("--float32", action="store_true", help="run in float32 (faster; default float64)")
+    ap = build_parser()
     args = ap.parse_args(argv)
     if args.samples < 1:
         ap.error(f"--samples: must be >= 1, got {args.samples}")
     if args.chunk < 1:
         ap.error(f"--chunk: must be >= 1, got {args.chunk}")
-    if not (math.isfinite(args.tol) and args.tol > 0):
+    if args.tol is not None and not (math.isfinite(args.tol) and args.tol > 0):
         ap.error(f"--tol: must be > 0, got {args.tol}")
     g = args.grid
     if not (g[0] < g[1] and g[0] > -1 and g[2] >= 2 and g[3] <= g[4] and g[5] >= 1 and float(g[2]).is_integer()
             and float(g[5]).is_integer()):
         ap.error(f"--grid: need CX0_LO < CX0_HI, CX0_LO > -1, integer N_CX0 >= 2, D_LO <= D_HI, integer N_D >= 1; got {g}")
+    check_out_dir(args.out, ap)
+    if args.lqr_anchor:
+        try:
+            import scipy  # noqa: F401
+        except ImportError:
+            ap.error("--lqr-anchor: needs scipy (pip install -e '.[bench]')")
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     import scvjax
-    from scvjax.sweep import sweep
-    from scvjax.uncertainty import UncertaintySpec, grid_scenarios, sample_scenarios
+    from scvjax.scenario import get_scenario
+    from scvjax.uncertainty import UncertaintySpec
     try:
-        sim = scvjax.SimConfig(dt=args.dt, horizon=args.horizon)
+        sc = get_scenario(args.scenario)
+        kw = {k: getattr(args, k) for k in ("horizon", "dt") if getattr(args, k) is not None}
+        if kw:
+            sc = dataclasses.replace(sc, **kw)
         if args.gains is not None:
             from scvjax.gains_io import load_gains
             pre = load_gains(args.gains)
@@ -110,14 +156,52 @@ def main(argv=None):
             pre = scvjax.get_preset(args.preset)
     except ValueError as e:
         ap.error(str(e))
-    decimate = 50 if sim.n_steps % 50 == 0 else 1
-    from tqdm.auto import tqdm
+    if args.lqr_anchor and not (sc.manoeuvre == "dive" and sc.actuators):
+        ap.error(f"--lqr-anchor: the anchor flies dives through actuators; scenario {sc.name} has neither")
+    tol = sc.tol if args.tol is None else args.tol
+    spec = sc.uncertainty if args.spec is None else UncertaintySpec(**SPECS[args.spec])
+    for w in sc.feasibility().warnings():
+        print(f"scenario {sc.name}: {w}", flush=True)
+    written = []
     t0 = time.perf_counter()
-    spec = UncertaintySpec(**SPECS[args.spec])
-    scen = sample_scenarios(jax.random.PRNGKey(args.seed), args.samples, spec)
+    scen = sc.samples(jax.random.PRNGKey(args.seed), args.samples, spec)
     if args.float32:
         scen = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a, scen)
-    bar = tqdm(total=1, desc=f"Monte Carlo ({args.samples} samples)", unit="chunk")
+    try:
+        res, decimate, mc_wall = _monte_carlo(args, sc, pre, scen)
+    except ValueError as e:
+        ap.error(str(e))
+    summary = _summary(args, sc, pre, scen, res, tol, spec, mc_wall)
+    div, poor, ok = classify(res, tol)
+    succ = "undefined (empty RMS window)" if summary["success_rate"] is None else f"{ok.mean():.1%}"
+    print(f"Monte Carlo: {args.samples} samples in {mc_wall:.1f} s on {res.devices} device(s): success "
+          f"{succ}, stable {1 - div.mean():.1%}, diverged {div.sum()}, tracked poorly {poor.sum()}, "
+          f"in validity {summary['validity_rate']:.1%}", flush=True)
+    if args.lqr_anchor:
+        summary["lqr_anchor"] = _lqr_anchor(sc, scen, tol)
+        a = summary["lqr_anchor"]
+        print(f"LQR anchor on the same samples: success {a['success_rate']:.1%}, stable {a['stable_rate']:.1%}, "
+              f"RMS median {a['rms_z_settled_median_m']}", flush=True)
+    written += _figures(args, sc, pre, res, div, decimate)
+    if not args.no_grid:
+        written += _grid(args, sc, pre, summary, tol)
+    elif (args.out / "heatmap.png").exists():
+        (args.out / "heatmap.png").unlink()
+    summary["total_wall_s"] = time.perf_counter() - t0
+    write_json(args.out / "sweep.json", summary)
+    written.append("sweep.json")
+    write_json(args.out / "manifest.json", dict(command="python -m experiments.robustness " +
+                                                " ".join(sys.argv[1:] if argv is None else argv), files=written))
+    print(f"wrote {args.out}: " + ", ".join(written))
+    return 0
+
+
+def _monte_carlo(args, sc, pre, scen):
+    from tqdm.auto import tqdm
+    from scvjax.sweep import sweep
+    sim = sc.sim()
+    decimate = 50 if sim.n_steps % 50 == 0 else 1
+    bar = tqdm(total=1, desc=f"Monte Carlo ({args.samples} samples; the first chunk compiles)", unit="chunk")
 
     def prog(done, total):
         bar.total = total
@@ -127,108 +211,162 @@ def main(argv=None):
     if not args.resume and chunks_dir.exists():
         for f in chunks_dir.glob("chunk_*.npz"):
             f.unlink()
-    try:
-        res = sweep(pre.params, scen, config=pre.config, sim=sim, chunk_size=args.chunk, trajectories=True,
-                    decimate=decimate, resume_dir=chunks_dir, progress=prog)
-    except ValueError as e:
-        ap.error(str(e))
+    t0 = time.perf_counter()
+    res = sweep(pre.params, scen, config=pre.config, sim=sim, reference=sc.reference(), chunk_size=args.chunk,
+                trajectories=True, decimate=decimate, resume_dir=chunks_dir, progress=prog)
     bar.close()
-    mc_wall = time.perf_counter() - t0
-    div, poor, ok = classify(res, args.tol)
+    return res, decimate, time.perf_counter() - t0
+
+
+def _summary(args, sc, pre, scen, res, tol, spec, mc_wall):
+    div, poor, ok = classify(res, tol)
+    stable = ~div
+    m = res.metrics
     params_of = lambda i: dict(cx0=float(np.asarray(scen.plant.cx0)[i]),
                                planing_fraction=float(np.asarray(scen.disturbance.planing_fraction)[i]),
                                x0=np.asarray(scen.x0)[i].tolist())
-    cost = np.where(div, np.inf, res.metrics["rms_z_settled"])
+    cost = np.where(div, np.inf, np.nan_to_num(m["rms_z_settled"], nan=np.inf))
     worst = [dict(index=int(i), status="diverged" if div[i] else ("tracked poorly" if poor[i] else "success"),
-                  diverged_at_s=(int(res.diverged_step[i]) + 1) * args.dt if div[i] else None,
-                  rms_z_settled=None if div[i] else float(res.metrics["rms_z_settled"][i]), **params_of(i))
+                  diverged_at_s=(int(res.diverged_step[i]) + 1) * sc.dt if div[i] else None,
+                  rms_z_settled=None if div[i] else float(m["rms_z_settled"][i]), **params_of(i))
              for i in np.argsort(-np.where(np.isinf(cost), 1e300 - res.diverged_step, cost))[:10]]
     pct = {}
-    for k, v in res.metrics.items():
+    for k, v in m.items():
         a = v.astype(float)
         a = a.sum(axis=-1) if a.ndim == 2 else a
-        sel = a[~div] if (~div).any() else a
-        pct[k] = {f"p{p}": float(np.percentile(sel, p)) for p in PCTS}
-    summary = dict(controller=pre.name, spec=args.spec, spec_ranges=SPECS[args.spec], samples=args.samples,
-                   devices=res.devices, chunk=args.chunk, precision="float32" if args.float32 else "float64",
-                   success_rate=float(ok.mean()), diverged=int(div.sum()), tracked_poorly=int(poor.sum()),
-                   tolerance_m=args.tol, percentiles=pct, percentiles_over="non-diverged samples", worst=worst,
-                   wall_s=mc_wall, chunks_loaded=res.chunks_loaded, horizon_s=args.horizon, dt_s=args.dt)
-    print(f"Monte Carlo: {args.samples} samples in {mc_wall:.1f} s on {res.devices} device(s): success "
-          f"{ok.mean():.1%}, diverged {div.sum()}, tracked poorly {poor.sum()}", flush=True)
+        pct[k] = _pcts(a[stable])
+    valid = np.asarray(m["in_validity"], bool) & stable
+    plan = np.asarray(m["planing_time"], float)[stable]
+    success = None if sc.window_empty else float(ok.mean())
+    return dict(
+        scenario=sc.to_dict(), controller=pre.name, spec="scenario" if args.spec is None else args.spec,
+        spec_ranges=dataclasses.asdict(spec), samples=args.samples, seed=args.seed, devices=res.devices,
+        chunk=args.chunk, precision="float32" if args.float32 else "float64", switching=pre.config.switching,
+        saturation="exact", success_rate=success, stable_rate=float(stable.mean()),
+        diverged=int(div.sum()), tracked_poorly=int(poor.sum()), tolerance_m=tol,
+        validity_rate=float(valid.mean()), outside_validity=int((stable & ~valid).sum()),
+        planing_fraction=dict(median=float(np.median(plan)) if plan.size else None,
+                              p95=float(np.percentile(plan, 95)) if plan.size else None),
+        max_abs_u=_per_input(m["u_max_abs"], stable), max_abs_rate=_per_input(m["rate_max_abs"], stable),
+        percentiles=pct, percentiles_over="stable (non-diverged) samples", worst=worst, wall_s=mc_wall,
+        chunks_loaded=res.chunks_loaded, horizon_s=sc.horizon, dt_s=sc.dt, rms_window_start_s=sc.window_start)
 
+
+def _lqr_anchor(sc, scen, tol):
+    from experiments.lqr_anchor import simulate_lqr
+    t0 = time.perf_counter()
+    out = {}
+    for label, kw in (("integrated", dict(command="integrated")), ("increment", dict(command="increment"))):
+        r = simulate_lqr(np.asarray(scen.plant.cx0, float), np.asarray(scen.disturbance.planing_fraction, float),
+                         height=sc.height, duration=sc.duration, t_start=sc.t_start, U=float(sc.u_max[0]),
+                         R=float(sc.rate_max[0]), tau=float(sc.tau[0]), dt=sc.dt, horizon=sc.horizon,
+                         settle_time=sc.window_start, **kw)
+        st = ~r.diverged
+        rms = r.rms_z_settled
+        out[label] = dict(
+            stable_rate=float(st.mean()), success_rate=float((st & (rms <= tol)).mean()),
+            rms_z_settled_median_m=float(np.nanmedian(rms)) if st.any() else None,
+            rms_z_settled_p95_m=float(np.nanpercentile(rms, 95)) if st.any() else None,
+            max_abs_u=_per_input(r.max_abs_u, st), max_abs_rate=_per_input(r.max_abs_rate, st),
+            validity_rate=float((st & (r.theta_max_abs <= 0.35) & (r.w_over_V_max <= 0.15)).mean()),
+            planing_fraction_median=float(np.median(r.planing_fraction_time[st])) if st.any() else None)
+    res = dict(out["integrated"], command="integrated", wall_s=time.perf_counter() - t0,
+               increment_command=out["increment"],
+               note="untuned LQR, Q = diag(1, 100, 1, 1, 1, 1, 0.25), R = I, on the nominal linearisation at trim "
+                    "(experiments.lqr_anchor); 'integrated': the controller integrates its rate command into the "
+                    "position command; 'increment': c = delta + v dt on the measured position")
+    return res
+
+
+def _figures(args, sc, pre, res, div, decimate):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from scvjax.reference import reference_at
     z = res.depth
     fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
     if (~div).any():
         zs = z[~div]
-        ax.fill_between(res.t, zs.min(0), zs.max(0), color="tab:blue", alpha=0.3, label=f"envelope, {int((~div).sum())} non-diverged")
+        ax.fill_between(res.t, zs.min(0), zs.max(0), color="tab:blue", alpha=0.3,
+                        label=f"envelope, {int((~div).sum())} non-diverged")
         ax.plot(res.t, np.percentile(zs, 50, axis=0), color="tab:blue", lw=1, label="median")
-    ax.plot(res.t, 20 + 2 * np.sin(res.t), "k:", lw=1, label="z_d")
+    ref = sc.reference()
+    zd = np.asarray(jax.vmap(lambda t: reference_at(t, ref).x_d[0])(jnp.asarray(res.t)))
+    ax.plot(res.t, zd, "k:", lw=1, label="z_d")
     for i in np.nonzero(div)[0][:20]:
         k = int(res.diverged_step[i]) // decimate + 1
         ax.plot(res.t[:k], z[i, :k], color="tab:red", lw=0.6, alpha=0.6)
     if div.any():
         ax.plot([], [], color="tab:red", lw=0.6, label=f"diverged ({int(div.sum())}; first 20 shown up to divergence)")
     ax.invert_yaxis()
-    ax.set(xlabel="t (s)", ylabel="depth z (m)", title=f"{pre.name}: depth over {args.samples} samples ({args.spec} set)")
+    ax.set(xlabel="t (s)", ylabel="depth z (m)", title=f"{pre.name} on {sc.name}: depth over {args.samples} samples")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     save_figure(fig, args.out / "envelope.png")
     plt.close(fig)
 
-    keys = ["ise_z", "iae_z", "reach_time", "rms_z_settled", "u_max_abs", "u_sq_int", "u_tv", "ise_theta"]
+    keys = [("ise_z", "m^2 s"), ("rms_z_settled", "m"), ("u_max_abs", "rad, sum of inputs"),
+            ("rate_max_abs", "rad/s, sum of inputs"), ("u_sq_int", "rad^2 s, sum of inputs"),
+            ("u_tv", "rad, sum of inputs"), ("theta_max_abs", "rad"), ("planing_time", "fraction of the run")]
     fig, axs = plt.subplots(2, 4, figsize=(13, 5.5), layout="constrained")
-    for a, k in zip(axs.ravel(), keys):
+    for a, (k, unit) in zip(axs.ravel(), keys):
         v = res.metrics[k].astype(float)
         v = v.sum(axis=-1) if v.ndim == 2 else v
-        a.hist(v[~div], bins=50, color="tab:blue")
-        a.set(title=k + (" (sum of inputs)" if res.metrics[k].ndim == 2 else ""), yscale="log")
+        v = v[~div]
+        v = v[np.isfinite(v)]
+        a.hist(v, bins=50, color="tab:blue")
+        a.set(title=k, xlabel=unit, ylabel="samples", yscale="log")
         a.grid(alpha=0.3)
-    fig.suptitle(f"{pre.name}: metric histograms over non-diverged samples ({int(div.sum())} diverged)", fontsize=10)
+    fig.suptitle(f"{pre.name} on {sc.name}: metric histograms over stable samples ({int(div.sum())} diverged)",
+                 fontsize=10)
     save_figure(fig, args.out / "histograms.png")
     plt.close(fig)
+    return ["envelope.png", "histograms.png"]
 
-    if not args.no_grid:
-        cx = np.linspace(g[0], g[1], int(g[2]))
-        fr = np.linspace(g[3], g[4], int(g[5]))
-        gs = grid_scenarios(cx, fr)
-        if args.float32:
-            gs = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a, gs)
-        t1 = time.perf_counter()
-        gr = sweep(pre.params, gs, config=pre.config, sim=dataclasses.replace(sim, record=False), chunk_size=args.chunk)
-        gdiv = gr.diverged.reshape(len(cx), len(fr))
-        grms = gr.metrics["rms_z_settled"].reshape(len(cx), len(fr))
-        rng = stable_range(cx, fr, gdiv)
-        summary["grid"] = dict(cx0_rel=cx.tolist(), planing_fraction=fr.tolist(), diverged=gdiv.tolist(),
-                               rms_z_settled=np.where(gdiv, np.nan, grms).tolist(), wall_s=time.perf_counter() - t1)
-        summary["stable_cx0_rel_range"] = rng
-        summary["stable_cx0_rel_range_by_disturbance"] = {
-            f"{f:g}": stable_range(cx, fr[j:j + 1], gdiv[:, j:j + 1]) for j, f in enumerate(fr)}
-        print(f"grid {len(cx)} x {len(fr)}: stable c_x0 range around nominal {rng}", flush=True)
-        fig, ax = plt.subplots(figsize=(8, 4.2), layout="constrained")
-        val = np.where(gdiv, np.nan, np.log10(np.maximum(grms, 1e-6)))
-        im = ax.pcolormesh(cx * 100, fr * 100, val.T, shading="nearest", cmap="viridis")
-        fig.colorbar(im, ax=ax, label="log10 RMS e_z after 2 s (m); blank: diverged")
-        if gdiv.any() and (~gdiv).any() and len(fr) > 1:
-            ax.contour(cx * 100, fr * 100, gdiv.T.astype(float), levels=[0.5], colors="red", linewidths=1.5)
+
+def _grid(args, sc, pre, summary, tol):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scvjax.sweep import sweep
+    g = args.grid
+    cx = np.linspace(g[0], g[1], int(g[2]))
+    fr = np.linspace(g[3], g[4], int(g[5]))
+    gs = sc.grid(cx, fr)
+    if args.float32:
+        gs = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a, gs)
+    t1 = time.perf_counter()
+    gr = sweep(pre.params, gs, config=pre.config, sim=sc.sim(record=False), reference=sc.reference(),
+               chunk_size=args.chunk)
+    gdiv = gr.diverged.reshape(len(cx), len(fr))
+    grms = gr.metrics["rms_z_settled"].reshape(len(cx), len(fr))
+    rng = stable_range(cx, fr, gdiv)
+    summary["grid"] = dict(cx0_rel=cx.tolist(), planing_fraction=fr.tolist(), diverged=gdiv.tolist(),
+                           rms_z_settled=np.where(gdiv, np.nan, grms).tolist(), wall_s=time.perf_counter() - t1)
+    summary["stable_cx0_rel_range"] = rng
+    summary["stable_cx0_rel_range_by_disturbance"] = {
+        f"{f:g}": stable_range(cx, fr[j:j + 1], gdiv[:, j:j + 1]) for j, f in enumerate(fr)}
+    print(f"grid {len(cx)} x {len(fr)}: stable c_x0 range around nominal {rng}", flush=True)
+    fig, ax = plt.subplots(figsize=(8, 4.2), layout="constrained")
+    val = np.where(gdiv, np.nan, np.log10(np.maximum(grms, 1e-6)))
+    im = ax.pcolormesh(cx * 100, fr * 100, val.T, shading="nearest", cmap="viridis")
+    fig.colorbar(im, ax=ax, label=f"log10 RMS e_z after {sc.window_start:g} s (m); blank: diverged")
+    if gdiv.any() and (~gdiv).any() and len(fr) > 1:
+        ax.contour(cx * 100, fr * 100, gdiv.T.astype(float), levels=[0.5], colors="red", linewidths=1.5)
         ax.plot([], [], color="red", label="divergence boundary")
-        CX, FR = np.meshgrid(cx * 100, fr * 100, indexing="ij")
+    CX, FR = np.meshgrid(cx * 100, fr * 100, indexing="ij")
+    if gdiv.any():
         ax.scatter(CX[gdiv], FR[gdiv], color="red", s=10, marker="x", label="diverged")
-        ax.axvspan(-10, 10, color="white", alpha=0.15, label="paper's +-10 %")
-        ax.set(xlabel="c_x0 change (%)", ylabel="planing disturbance (% of F_p)",
-               title=f"{pre.name}: stable c_x0 range {None if rng is None else [round(100 * r) for r in rng]} %")
-        ax.legend(fontsize=8, loc="upper right")
-        save_figure(fig, args.out / "heatmap.png")
-        plt.close(fig)
-    summary["total_wall_s"] = time.perf_counter() - t0
-    write_json(args.out / "sweep.json", summary)
-    print(f"wrote {args.out}/sweep.json, envelope.png, histograms.png" + ("" if args.no_grid else ", heatmap.png"))
-    return 0
+    ax.axvline(-10, color="white", ls="--", lw=1)
+    ax.axvline(10, color="white", ls="--", lw=1, label="paper's +-10 %")
+    ax.set(xlabel="c_x0 change (%)", ylabel="planing disturbance (% of F_p)",
+           title=f"{pre.name} on {sc.name}: stable c_x0 range "
+                 f"{None if rng is None else [round(100 * r, 1) for r in rng]} %")
+    ax.legend(fontsize=8, loc="upper right", facecolor="0.8")
+    save_figure(fig, args.out / "heatmap.png")
+    plt.close(fig)
+    return ["heatmap.png"]
 
 
 if __name__ == "__main__":
-    import sys
     sys.exit(main())

@@ -23,34 +23,44 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from experiments._common import save_figure, write_json
+from experiments._common import check_out_dir, save_figure, write_json
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m experiments.tuning_race", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("results/tuning_race"))
+    ap.add_argument("--out", type=Path, default=Path("results/tuning_race"), help="output folder")
     ap.add_argument("--budget", type=float, default=120.0, help="wall seconds per method (default 120)")
-    ap.add_argument("--horizon", type=float, default=3.0)
-    ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--preset", default="recommended")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenario", default="paper", help="scenario name or JSON file (default paper, as in "
+                    "docs/results.md)")
+    ap.add_argument("--horizon", type=float, default=3.0, help="simulated time, s (default 3)")
+    ap.add_argument("--batch", type=int, default=32, help="training samples (default 32)")
+    ap.add_argument("--preset", default="recommended", help="starting preset (default recommended)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the training batch (default 0)")
     ap.add_argument("--learning-rate", type=float, default=0.3, help="adam step size (default 0.3)")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.budget) and args.budget > 0):
         ap.error("--budget: must be > 0")
     if args.batch < 1:
         ap.error("--batch: must be >= 1")
+    check_out_dir(args.out, ap)
+    try:
+        import cma  # noqa: F401  (checked before the gradient half runs)
+    except ImportError:
+        ap.error("the CMA-ES half needs the cma package: pip install -e '.[bench]'")
     jax.config.update("jax_enable_x64", True)
     from tuning.cmaes import run_cmaes
     from tuning.parameterization import TUNABLE
-    from tuning.train import TuneConfig, make_problem
+    from tuning.train import DEFAULT_TUNE_SPEC, TuneConfig, make_problem
     try:
-        cfg = TuneConfig(preset=args.preset, horizon=args.horizon, batch=args.batch, seed=args.seed,
+        spec = DEFAULT_TUNE_SPEC if args.scenario == "paper" else None
+        cfg = TuneConfig(scenario=args.scenario, spec=spec, keep_best=False,
+                         preset=args.preset, horizon=args.horizon, batch=args.batch, seed=args.seed,
                          tune=TUNABLE, steps=10_000, resample_every=10**9, learning_rate=args.learning_rate,
                          schedule="constant", anneal=(1.0, 1.0), remat=False)
     except ValueError as e:
         ap.error(str(e))
-    base, raw0, loss_fn, _, sampler = make_problem(cfg)
+    prob = make_problem(cfg)
+    base, raw0, loss_fn, sampler = prob.base, prob.raw0, prob.loss_fn, prob.sampler
     scen = sampler(0)  # one fixed batch for both methods
     scale = jnp.asarray(1.0)
     flat0, unravel = jax.flatten_util.ravel_pytree(raw0)

@@ -109,3 +109,29 @@ def check_spd(name: str, x: Any) -> None:
         raise ValueError(
             f"{name}: must be symmetric positive definite; smallest eigenvalue is {eig.min():.6g}{where}"
         ) from None
+
+
+def check_dtypes(trees: dict) -> None:
+    """Every leaf a real number of a supported precision: float16/bfloat16, complex, strings and
+    objects are refused with the leaf's path (tracers are checked by dtype only)."""
+    for top, tree in trees.items():
+        if tree is None:
+            continue
+        for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+            name = top + "".join(f".{getattr(k, 'name', getattr(k, 'idx', k))}" for k in path)
+            if isinstance(leaf, (str, bytes)):
+                raise ValueError(f"{name}: must be a number, got the string {leaf!r}")
+            dt = getattr(leaf, "dtype", None)
+            if dt is None:
+                try:
+                    dt = np.asarray(leaf).dtype
+                except Exception:  # pragma: no cover - exotic objects
+                    raise ValueError(f"{name}: must be a number or an array, got {type(leaf).__name__}") from None
+            dt = np.dtype(dt)
+            if (dt.kind == "f" and dt.itemsize < 4) or str(dt) == "bfloat16":
+                raise ValueError(f"{name}: {dt} is not supported (too coarse for the closed loop); use float32 or "
+                                 "float64")
+            if dt.kind == "c":
+                raise ValueError(f"{name}: must be real, got complex dtype {dt} (use float32 or float64)")
+            if dt.kind in "OUSV":
+                raise ValueError(f"{name}: must be numeric, got {type(leaf).__name__} of dtype {dt}")

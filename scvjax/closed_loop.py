@@ -27,16 +27,20 @@ import numpy as np
 
 from scvjax import _linalg as la
 from scvjax import _validation as v
+from scvjax import actuator as act
 from scvjax import controller as ctl
 from scvjax import metrics as met
+from scvjax.actuator import Actuator, validate_actuator
 from scvjax.disturbance import Disturbance, no_disturbance, validate_disturbance
 from scvjax.disturbance import prepare as prepare_disturbance, time_signal as dist_signal
 from scvjax.integrators import INTEGRATORS, integrate_interval
 from scvjax.plant import PlantParams, plant_matrices, planing_constants, planing_force_from, validate_plant_params
 from scvjax.plant import rhs as plant_rhs
-from scvjax.reference import Reference, paper_reference, reference_at, validate_reference
+from scvjax.reference import PAPER_X0, Reference, paper_reference, reference_at, validate_reference
 
-PAPER_X0 = (0.0, 0.0, 2.0, 0.0)  # x(0) of Section IV: [z m, theta rad, w m/s, q rad/s]
+DT_MAX = 5.0e-3      # s: RK4 resolves the 10 ms planing time scale below this (dt study: docs/model.md)
+MAX_STEPS = 2_000_000  # default limit on horizon / dt
+SATURATION = ("exact", "smooth")
 DEFAULT_STATE_BOUND = (1.0e3, 0.5 * math.pi, 1.0e3, 1.0e3)  # |z| m, |theta| rad, |w| m/s, |q| rad/s
 
 
@@ -68,8 +72,16 @@ class SimConfig:
     x_soft_limit: tuple = (math.inf, math.inf, math.inf, math.inf)  # limits of the x_excess_sq metric
     checkpoint: bool = False    # rematerialise each block of record_every steps in the backward pass
     unroll: int = 1             # lax.scan unroll factor (speed only; results are identical)
+    saturation: str = "exact"   # actuator amplitude law: 'exact' clip, or 'smooth' (training surrogate)
+    max_steps: int = MAX_STEPS  # refuse longer runs unless raised explicitly
 
     def __post_init__(self):
+        for f in ("dt", "horizon", "reach_tol", "settle_time"):  # accept NumPy / JAX scalars as numbers
+            val = getattr(self, f)
+            if not isinstance(val, (bool, int, float)) and np.ndim(val) == 0 and v.is_concrete(val):
+                a = np.asarray(val)
+                if np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer):
+                    object.__setattr__(self, f, float(a))
         for f in ("dt", "horizon", "reach_tol"):
             val = getattr(self, f)
             if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
@@ -77,6 +89,17 @@ class SimConfig:
         if not isinstance(self.settle_time, (int, float)) or not math.isfinite(self.settle_time) or self.settle_time < 0:
             raise ValueError(f"SimConfig.settle_time: must be a finite number >= 0, got {self.settle_time!r}")
         v.check_choice("SimConfig.integrator", self.integrator, INTEGRATORS)
+        v.check_choice("SimConfig.saturation", self.saturation, SATURATION)
+        if self.dt > DT_MAX:
+            raise ValueError(f"SimConfig.dt: must be <= {DT_MAX} s to resolve the planing dynamics (eigenvalues "
+                             f"of order 100 1/s, a 10 ms time scale; docs/model.md), got {self.dt!r}")
+        if self.dt > self.horizon:
+            raise ValueError(f"SimConfig.dt: must not exceed the horizon {self.horizon!r} s, got {self.dt!r}")
+        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise ValueError(f"SimConfig.max_steps: must be an int >= 1, got {self.max_steps!r}")
+        if self.n_steps > self.max_steps:
+            raise ValueError(f"SimConfig: horizon {self.horizon} s / dt {self.dt} s is {self.n_steps} steps, more than "
+                             f"max_steps = {self.max_steps}; raise SimConfig.max_steps to allow it")
         for f in ("substeps", "record_every", "unroll"):
             val = getattr(self, f)
             if isinstance(val, bool) or not isinstance(val, int) or val < 1:
@@ -118,7 +141,7 @@ class Rollout(NamedTuple):
     x: Optional[jnp.ndarray]          # (T+1, 4) [z m, theta rad, w m/s, q rad/s]
     x_d: Optional[jnp.ndarray]        # (T+1, 4) reference state
     F_p: Optional[jnp.ndarray]        # (T+1,) planing force of the true plant, N
-    u: Optional[jnp.ndarray]          # (T, 2) [delta_f, delta_c] rad
+    u: Optional[jnp.ndarray]          # (T, 2) [delta_f, delta_c] applied (servo position at t_k), rad
     s: Optional[jnp.ndarray]          # (T, 2) sliding variable
     gamma_hat: Optional[jnp.ndarray]  # (T,) switching gain
     M1_hat: Optional[jnp.ndarray]     # (T, 4, 2)
@@ -129,6 +152,7 @@ class Rollout(NamedTuple):
     metrics: met.Metrics
     diverged: jnp.ndarray             # () bool
     diverged_step: jnp.ndarray        # () int32, step whose update failed; -1 if none
+    u_cmd: Optional[jnp.ndarray] = None  # (T, 2) the controller's command before any saturation, rad
 
 
 def _all_finite(tree, nb: int = 0):
@@ -157,16 +181,22 @@ def _cast(tree, dtype):
     return jax.tree_util.tree_map(f, tree)
 
 
-def _simulate(plant, cparams, x0, reference, disturbance, *, config: ctl.ControllerConfig, sim: SimConfig,
-              batch_shape: tuple = ()):
+def _simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, config: ctl.ControllerConfig,
+              sim: SimConfig, batch_shape: tuple = ()):
     """The closed loop on inputs whose leaves end in ``batch_shape`` (or size-1 axes: shared).
 
     ``batch_shape = ()`` is one sample; ``(B,)`` steps B samples with the batch as the minor
     axis of every array (structure of arrays, ``scvjax._linalg``). Returns a Rollout whose
     leaves keep the batch axes last (the public entry points reorder them).
+
+    ``actuator=None``: the controller's output drives the plant directly, held over the
+    interval (the paper). An ``Actuator``: the plant sees the servo position of
+    ``scvjax.actuator`` (its exact response at every RK4 stage), which starts at
+    ``actuator.u0`` and follows the saturated command.
     """
     dtype = jnp.asarray(x0).dtype
-    plant, cparams, x0, reference, disturbance = _cast((plant, cparams, x0, reference, disturbance), dtype)
+    plant, cparams, x0, reference, disturbance, actuator = _cast(
+        (plant, cparams, x0, reference, disturbance, actuator), dtype)
     nb = len(batch_shape)
     ones = (1,) * nb
     full = lambda a, natural: jnp.broadcast_to(a, natural + batch_shape)
@@ -180,30 +210,53 @@ def _simulate(plant, cparams, x0, reference, disturbance, *, config: ctl.Control
     bound = jnp.asarray(sim.state_bound, dtype).reshape((4,) + ones)
     u_soft = jnp.asarray(sim.u_soft_limit, dtype).reshape((2,) + ones)
     x_soft = jnp.asarray(sim.x_soft_limit, dtype).reshape((4,) + ones)
+    servo = actuator is not None
+    smooth = sim.saturation == "smooth"
 
     def one_step(carry, k):
-        x, cs, diverged, div_step, acc, last_out = carry
+        x, cs, delta, diverged, div_step, acc, last_out = carry
         t = k.astype(dtype) * dt
         rp = reference_at(t, reference)
         cs_new, out = ctl.step(cs, t, x, rp.x_d, rp.u_d, cparams, config, consts, dt)
 
-        def f(tt, xx):
-            F = planing_force_from(xx[2], pc)
-            # eq. (13) + f(t, x) of eq. (14): extra planing fraction + time signal
-            return plant_rhs(pm, xx, out.u, F) + (dist_Dp * F + dist_signal(tt, dsig))
+        if servo:
+            c = act.saturate(out.u, actuator, smooth=smooth)
 
-        x_new = integrate_interval(f, t, x, dt, method=sim.integrator, substeps=sim.substeps)
-        ok = _all_finite((x_new, cs_new, out), nb) & la.lall(jnp.abs(x_new) <= bound)
+            def f(h, xx):
+                F = planing_force_from(xx[2], pc)
+                u_h = act.position(delta, c, h, actuator)
+                return plant_rhs(pm, xx, u_h, F) + (dist_Dp * F + dist_signal(t + h, dsig))
+
+            x_new = integrate_interval(f, jnp.zeros((), dtype), x, dt, method=sim.integrator,
+                                       substeps=sim.substeps)
+            delta_new = act.position(delta, c, dt, actuator)
+            u_applied = delta
+            rate = act.start_rate(delta, c, actuator, dt)
+        else:
+            def f(tt, xx):
+                F = planing_force_from(xx[2], pc)
+                # eq. (13) + f(t, x) of eq. (14): extra planing fraction + time signal
+                return plant_rhs(pm, xx, out.u, F) + (dist_Dp * F + dist_signal(tt, dsig))
+
+            x_new = integrate_interval(f, t, x, dt, method=sim.integrator, substeps=sim.substeps)
+            delta_new = out.u
+            u_applied = out.u
+            rate = None
+        ok = _all_finite((x_new, cs_new, out, delta_new), nb) & la.lall(jnp.abs(x_new) <= bound)
         failed_now = (~ok) & (~diverged)
         div_new = diverged | (~ok)
         div_step = jnp.where(failed_now, k, div_step).astype(jnp.int32)
         x_next = jnp.where(div_new, x, x_new)
         cs_next = _tree_where(div_new, cs, cs_new)
-        rec = _tree_where(div_new, last_out, out)
-        acc = met.accumulate(acc, k, t, out.e, out.u, dt, ~div_new, reach_tol=sim.reach_tol,
-                             settle_time=sim.settle_time, u_soft_limit=u_soft, x=x, x_soft_limit=x_soft)
-        snap = (rec.u, rec.s, rec.gamma_hat, la.tr(cs.M1T), cs.M2, cs.rbf.weights, cs.rbf.centres, cs.rbf.widths)
-        return (x_next, cs_next, div_new, div_step, acc, rec), snap
+        delta_next = jnp.where(div_new, delta, delta_new)
+        rec = _tree_where(div_new, last_out, out._replace(u=u_applied))
+        planing = jnp.abs(x[2]) > pc.w_threshold
+        acc = met.accumulate(acc, k, t, out.e, u_applied, dt, ~div_new, reach_tol=sim.reach_tol,
+                             settle_time=sim.settle_time, u_soft_limit=u_soft, x=x, x_soft_limit=x_soft,
+                             u_cmd=out.u_raw, rate=rate, planing=planing, inv_V=pc.inv_V)
+        snap = (rec.u, rec.u_raw, rec.s, rec.gamma_hat, la.tr(cs.M1T), cs.M2, cs.rbf.weights, cs.rbf.centres,
+                cs.rbf.widths)
+        return (x_next, cs_next, delta_next, div_new, div_step, acc, rec), snap
 
     def block(carry, b):
         k0 = b * K
@@ -216,31 +269,36 @@ def _simulate(plant, cparams, x0, reference, disturbance, *, config: ctl.Control
 
     if sim.checkpoint:
         block = jax.checkpoint(block)
-    cs0 = ctl.init(cparams, config, reference.A_d, reference.B_d)
+    u0 = None if actuator is None else actuator.u0
+    cs0 = ctl.init(cparams, config, reference.A_d, reference.B_d, u0=u0)
     cs0 = jax.tree_util.tree_map(lambda a: full(a, a.shape[:a.ndim - nb]), cs0)
     x0 = full(x0, (4,))
-    zero_out = ctl.ControlOutput(u=jnp.zeros((2,) + batch_shape, dtype), s=jnp.zeros((2,) + batch_shape, dtype),
-                                 gamma_hat=jnp.zeros(batch_shape, dtype), e=jnp.zeros((4,) + batch_shape, dtype))
-    carry0 = (x0, cs0, jnp.zeros(batch_shape, bool), jnp.full(batch_shape, -1, jnp.int32),
+    z2 = jnp.zeros((2,) + batch_shape, dtype)
+    delta0 = z2 if actuator is None else full(actuator.u0, (2,))
+    zero_out = ctl.ControlOutput(u=delta0, u_raw=delta0, s=z2, gamma_hat=jnp.zeros(batch_shape, dtype),
+                                 e=jnp.zeros((4,) + batch_shape, dtype))
+    carry0 = (x0, cs0, delta0, jnp.zeros(batch_shape, bool), jnp.full(batch_shape, -1, jnp.int32),
               met.init(dtype, batch_shape), zero_out)
     carry, outs = jax.lax.scan(block, carry0, jnp.arange(T // K), unroll=min(sim.unroll, T // K) if K == 1 else 1)
-    _, _, diverged, div_step, acc, _ = carry
+    _, _, _, diverged, div_step, acc, _ = carry
     metrics = met.finalize(acc, T, dt, diverged)
     if not sim.record:
         return Rollout(None, None, None, None, None, None, None, None, None, None, None, None,
-                       metrics, diverged, div_step)
-    xs_after, (u, s, gam, M1, M2, w, c, sg) = outs
+                       metrics, diverged, div_step, None)
+    xs_after, (u, u_raw, s, gam, M1, M2, w, c, sg) = outs
     x = jnp.concatenate([x0[None], xs_after], axis=0)
     t = jnp.arange(T // K + 1, dtype=dtype) * (K * dt)
     x_d = jax.vmap(lambda tt: full(reference_at(tt, reference).x_d, (4,)))(t)
     F_p = planing_force_from(x[:, 2], jax.tree_util.tree_map(lambda a: a[None], pc))
     return Rollout(t=t, x=x, x_d=x_d, F_p=F_p, u=u, s=s, gamma_hat=gam, M1_hat=M1, M2_hat=M2,
-                   weights=w, centres=c, widths=sg, metrics=metrics, diverged=diverged, diverged_step=div_step)
+                   weights=w, centres=c, widths=sg, metrics=metrics, diverged=diverged, diverged_step=div_step,
+                   u_cmd=u_raw)
 
 
-def _rollout_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.ControllerConfig, sim: SimConfig):
+def _rollout_impl(plant, cparams, x0, reference, disturbance, actuator=None, *, config: ctl.ControllerConfig,
+                  sim: SimConfig):
     """One sample (every leaf has its natural shape)."""
-    return _simulate(plant, cparams, x0, reference, disturbance, config=config, sim=sim)
+    return _simulate(plant, cparams, x0, reference, disturbance, actuator, config=config, sim=sim)
 
 
 _rollout_jit = jax.jit(_rollout_impl, static_argnames=("config", "sim"))
@@ -253,14 +311,25 @@ _NATURAL_NDIM = dict(
                                     boundary_layer=0, fixed_gamma=0, input_scale=1, u_max=1, rate_max=1,
                                     model=PlantParams(*([0] * len(PlantParams._fields)))),
     x0=1,
-    reference=Reference(*([0] * 6), A_d=2, B_d=2),
+    reference=Reference(*([0] * 6), A_d=2, B_d=2, pitch=0, V=0, U_d=2),
     disturbance=Disturbance(planing_fraction=0, sine_amplitude=1, sine_freq=0, sine_phase=0, noise_amplitude=1,
                             noise_freqs=1, noise_phases=2),
+    actuator=Actuator(u_max=1, rate_max=1, tau=1, u0=1, smooth=0),
 )
-_ARGS = ("plant", "controller", "x0", "reference", "disturbance")
+_ARGS = ("plant", "controller", "x0", "reference", "disturbance", "actuator")
 
 
-def batch_size_of(plant, controller, x0, reference, disturbance) -> int:
+def _natural(arg, tree):
+    """The natural-rank table of ``arg``, with the optional (None) parts of ``tree`` left out."""
+    nat = _NATURAL_NDIM[arg]
+    if arg == "reference" and isinstance(tree, Reference) and tree.U_d is None:
+        nat = nat._replace(U_d=None)
+    if arg == "actuator" and tree is None:
+        return None
+    return nat
+
+
+def batch_size_of(plant, controller, x0, reference, disturbance, actuator=None) -> int:
     """The common leading batch size B of the batched leaves (1 if none is batched).
 
     A leaf is batched when it has one axis more than its natural (one-sample) shape; the
@@ -268,12 +337,14 @@ def batch_size_of(plant, controller, x0, reference, disturbance) -> int:
     or on a batch size that differs from the others'.
     """
     sizes = {}
-    for arg, tree in zip(_ARGS, (plant, controller, x0, reference, disturbance)):
+    for arg, tree in zip(_ARGS, (plant, controller, x0, reference, disturbance, actuator)):
+        if arg == "actuator" and tree is None:
+            continue
         typ = type(_NATURAL_NDIM[arg])
         if typ is not int and not isinstance(tree, typ):
             raise ValueError(f"{arg}: expected {typ.__name__}, got {type(tree).__name__}")
         paths = jax.tree_util.tree_flatten_with_path(tree)[0]
-        nats = jax.tree_util.tree_leaves(_NATURAL_NDIM[arg])
+        nats = jax.tree_util.tree_leaves(_natural(arg, tree))
         if len(paths) != len(nats):
             raise ValueError(f"{arg}: unexpected structure (expected the fields of {type(_NATURAL_NDIM[arg]).__name__})")
         for (path, leaf), nat in zip(paths, nats):
@@ -296,6 +367,9 @@ def batch_size_of(plant, controller, x0, reference, disturbance) -> int:
 
 def _to_minor(tree, natural, B):
     """Leading batch axis -> trailing (batched leaves); a trailing size-1 axis (shared leaves)."""
+    if tree is None:
+        return None
+
     def f(leaf, nat):
         a = jnp.asarray(leaf)
         return jnp.moveaxis(a, 0, -1) if a.ndim == nat + 1 else a[..., None]
@@ -311,11 +385,11 @@ def _to_major(out: Rollout, B: int) -> Rollout:
     return Rollout(t=t, **fields)
 
 
-def _rollout_batch_impl(plant, cparams, x0, reference, disturbance, *, config: ctl.ControllerConfig,
-                        sim: SimConfig):
-    args = (plant, cparams, x0, reference, disturbance)
+def _rollout_batch_impl(plant, cparams, x0, reference, disturbance, actuator=None, *,
+                        config: ctl.ControllerConfig, sim: SimConfig):
+    args = (plant, cparams, x0, reference, disturbance, actuator)
     B = batch_size_of(*args)
-    minor = [_to_minor(a, _NATURAL_NDIM[n], B) for n, a in zip(_ARGS, args)]
+    minor = [_to_minor(a, _natural(n, a), B) for n, a in zip(_ARGS, args)]
     out = _simulate(*minor, config=config, sim=sim, batch_shape=(B,))
     return _to_major(out, B)
 
@@ -323,15 +397,26 @@ def _rollout_batch_impl(plant, cparams, x0, reference, disturbance, *, config: c
 _rollout_batch_jit = jax.jit(_rollout_batch_impl, static_argnames=("config", "sim"))
 
 
-def validate_inputs(plant, controller, x0, reference, disturbance, config, sim, *, batched: bool = False) -> None:
-    """Named ValueErrors for bad inputs; ``batched``: leaves may carry a leading sample axis."""
+def validate_inputs(plant, controller, x0, reference, disturbance, config, sim, actuator=None, *,
+                    batched: bool = False) -> None:
+    """Named ValueErrors for bad inputs; ``batched``: leaves may carry a leading sample axis.
+
+    Checks of values run only on concrete inputs (inside a user's ``jit``/``vmap``/``grad``
+    the values are tracers: only shapes and types are checked there).
+    """
     if not isinstance(sim, SimConfig):
         raise ValueError(f"sim: expected SimConfig, got {type(sim).__name__}")
+    if not isinstance(config, ctl.ControllerConfig):
+        raise ValueError(f"config: expected ControllerConfig, got {type(config).__name__}")
+    v.check_dtypes(dict(plant=plant, controller=controller, x0=x0, reference=reference, disturbance=disturbance,
+                        actuator=actuator))
     # reference and disturbance first: the rank and batch-size check needs their fields set
     validate_reference(reference, "reference", batched=batched)
     validate_disturbance(disturbance, "disturbance", batched=batched)
+    if actuator is not None:
+        validate_actuator(actuator, "actuator", batched=batched)
     if batched:  # ranks and a common batch size before the per-field checks, which assume them
-        batch_size_of(plant, controller, x0, reference, disturbance)
+        batch_size_of(plant, controller, x0, reference, disturbance, actuator)
     validate_plant_params(plant, "plant", batched=batched)
     ctl.validate_controller_params(controller, config, "controller", batched=batched)
     v.check_shape("x0", x0, (4,), batched=batched)
@@ -354,6 +439,7 @@ def _with_defaults(x0, reference, disturbance, config, sim):
     if x0 is None:
         x0 = jnp.asarray(PAPER_X0)
     elif not isinstance(x0, jax.core.Tracer):
+        v.check_dtypes(dict(x0=x0))
         x0 = jnp.asarray(x0)
         if not jnp.issubdtype(x0.dtype, jnp.floating):
             x0 = x0.astype(jnp.asarray(0.0).dtype)
@@ -362,7 +448,8 @@ def _with_defaults(x0, reference, disturbance, config, sim):
 
 def rollout(plant: PlantParams, controller: ctl.ControllerParams, x0=None, *,
             reference: Reference | None = None, disturbance: Disturbance | None = None,
-            config: ctl.ControllerConfig | None = None, sim: SimConfig | None = None) -> Rollout:
+            actuator: Actuator | None = None, config: ctl.ControllerConfig | None = None,
+            sim: SimConfig | None = None, check: bool = True) -> Rollout:
     """Simulate the closed loop (jitted; compiled once per (config, sim, shapes, dtype)).
 
     Args:
@@ -373,8 +460,12 @@ def rollout(plant: PlantParams, controller: ctl.ControllerParams, x0=None, *,
         sets the precision of the whole rollout (float32 or float64).
       reference: default ``paper_reference()`` (z_d = 2 sin t + 20).
       disturbance: default none; ``planing_disturbance(0.1)`` is the paper's 10 % F_p.
+      actuator: default none (the paper: the command acts directly); an ``Actuator``
+        (``scvjax.actuator``: saturation, rate limit, servo lag, initial position).
       config: controller structure (``ControllerConfig``), default the paper's.
       sim: ``SimConfig`` (dt, horizon, integrator, recording).
+      check: validate the inputs first (default). ``False`` skips it, for hot loops whose
+        inputs were validated once (``tuning``, ``sweep``).
 
     Returns a ``Rollout`` (time-major arrays, ``metrics``, ``diverged``, ``diverged_step``).
     Inputs are validated before compilation (``ValueError`` naming the parameter); inside
@@ -396,18 +487,20 @@ def rollout(plant: PlantParams, controller: ctl.ControllerParams, x0=None, *,
         (3,)
     """
     x0, reference, disturbance, config, sim = _with_defaults(x0, reference, disturbance, config, sim)
-    validate_inputs(plant, controller, x0, reference, disturbance, config, sim)
-    return _rollout_jit(plant, controller, x0, reference, disturbance, config=config, sim=sim)
+    if check:
+        validate_inputs(plant, controller, x0, reference, disturbance, config, sim, actuator)
+    return _rollout_jit(plant, controller, x0, reference, disturbance, actuator, config=config, sim=sim)
 
 
 def rollout_batch(plant: PlantParams, controller: ctl.ControllerParams, x0=None, *,
                   reference: Reference | None = None, disturbance: Disturbance | None = None,
-                  config: ctl.ControllerConfig | None = None, sim: SimConfig | None = None) -> Rollout:
+                  actuator: Actuator | None = None, config: ctl.ControllerConfig | None = None,
+                  sim: SimConfig | None = None, check: bool = True) -> Rollout:
     """Simulate B closed loops at once (jitted; the fast path for batches).
 
     Every input leaf either has its one-sample shape (shared by all samples) or one extra
     leading axis of size B (one value per sample), e.g. ``PlantParams(cx0=jnp.array([...]))``
-    with everything else shared, or a batch of ``Scenario`` leaves. The result is what
+    with everything else shared, or a batch of ``Samples`` leaves. The result is what
     ``jax.vmap(rollout)`` over the batched leaves returns: every Rollout field with a leading
     batch axis (``t`` included), equal to it to rounding. Internally the samples are stepped as a
     structure of arrays, the batch being the minor axis of every array (``scvjax._linalg``),
@@ -426,5 +519,6 @@ def rollout_batch(plant: PlantParams, controller: ctl.ControllerParams, x0=None,
         ((3,), (3,))
     """
     x0, reference, disturbance, config, sim = _with_defaults(x0, reference, disturbance, config, sim)
-    validate_inputs(plant, controller, x0, reference, disturbance, config, sim, batched=True)
-    return _rollout_batch_jit(plant, controller, x0, reference, disturbance, config=config, sim=sim)
+    if check:
+        validate_inputs(plant, controller, x0, reference, disturbance, config, sim, actuator, batched=True)
+    return _rollout_batch_jit(plant, controller, x0, reference, disturbance, actuator, config=config, sim=sim)

@@ -109,7 +109,8 @@ class ControllerState(NamedTuple):
 
 
 class ControlOutput(NamedTuple):
-    u: jnp.ndarray          # (2,) applied input after saturation/rate limit, rad
+    u: jnp.ndarray          # (2,) output after the controller's own saturation/rate limit, rad
+    u_raw: jnp.ndarray      # (2,) the command before them (eq. 23), rad
     s: jnp.ndarray          # (2,) sliding variable
     gamma_hat: jnp.ndarray  # () switching gain gamma (RBF estimate or fixed)
     e: jnp.ndarray          # (4,) tracking error x - x_d
@@ -163,7 +164,9 @@ def nominal_M(params: ControllerParams, A_d, B_d):
     return la.mm(GBG, A_d - m.A), la.mm(GBG, B_d)
 
 
-def init(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> ControllerState:
+def init(params: ControllerParams, config: ControllerConfig, A_d, B_d, u0=None) -> ControllerState:
+    """Initial state; ``u0`` (2,) is the last input before t = 0 (rate limiter; default 0, the trim of
+    the actuators when there are any)."""
     M1T, M2 = nominal_M(params, A_d, B_d)
     dtype = M1T.dtype
     bshape = M1T.shape[2:]  # trailing batch axes, if any
@@ -173,7 +176,7 @@ def init(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> Contro
         M2=M2,
         rbf=rbf.init(jnp.asarray(params.w0, dtype), jnp.asarray(params.centres, dtype),
                      jnp.asarray(params.widths, dtype)),
-        u_prev=jnp.zeros((2,) + bshape, dtype),
+        u_prev=jnp.zeros((2,) + bshape, dtype) + (0.0 if u0 is None else jnp.asarray(u0, dtype)),
     )
 
 
@@ -212,6 +215,7 @@ def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, confi
     if config.feedforward:
         F_nom = planing_force_from(x[2], k.planing)
         u = u + la.mv(k.ff_gain, k.Cg + k.Dp * F_nom)
+    u_raw = u
     u = jnp.clip(u, -params.u_max, params.u_max)
     u = jnp.clip(u, state.u_prev - params.rate_max * dt, state.u_prev + params.rate_max * dt)
 
@@ -232,7 +236,7 @@ def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, confi
     else:
         new_rbf = state.rbf
     new_state = ControllerState(e_int=e_int, M1T=M1T, M2=M2, rbf=new_rbf, u_prev=u)
-    return new_state, ControlOutput(u=u, s=s, gamma_hat=gamma_hat, e=e)
+    return new_state, ControlOutput(u=u, u_raw=u_raw, s=s, gamma_hat=gamma_hat, e=e)
 
 
 def validate_controller_params(p: ControllerParams, config: ControllerConfig, name: str = "controller", *,

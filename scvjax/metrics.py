@@ -8,11 +8,19 @@ divergence count (a diverged run is flagged, its metrics cover the valid part).
   iae = sum |e| dt,  ise = sum e^2 dt,  itae = sum t |e| dt      (z in m, theta in rad)
   reach_time: first t after which |e_z| < reach_tol for every later sample (s);
               equals the horizon (and reached = False) when that never happens
-  rms_z_settled: RMS of e_z over t >= settle_time (m)
+  rms_z_settled: RMS of e_z over t >= settle_time (m); NaN when undefined (the run diverged,
+              or the window is empty because settle_time >= horizon)
   u_max_abs, u_abs_int = sum |u| dt, u_sq_int = sum u^2 dt, u_tv = sum |u_k - u_(k-1)|
   (per input, rad, rad s, rad^2 s, rad)
-  u_excess_sq = sum relu(|u| - u_soft_limit)^2 dt (per input, rad^2 s): a smooth penalty
-              for exceeding actuator limits (zero with the default infinite limits)
+  u_excess_sq = sum relu(|u_cmd| - u_soft_limit)^2 dt (per input, rad^2 s): a smooth penalty
+              on the controller's command *before* any saturation, so that it still sees a
+              command beyond a hard limit (zero with the default infinite limits)
+  rate_max_abs: peak |d delta/dt| (per input, rad/s): the servo's rate at the start of each
+              interval (its peak there); without a servo |u_k - u_(k-1)| / dt
+  theta_max_abs, w_over_V_max: peak |theta| (rad) and |w|/V (-): the small-angle model of
+              eq. (13) holds only for |theta| <= THETA_VALID and |w|/V <= W_OVER_V_VALID
+  in_validity: both peaks within those bounds (bool)
+  planing_time: fraction of the valid steps with |w| above the immersion threshold (planing)
   x_excess_sq = sum_j sum relu(|x_j| - x_soft_limit_j)^2 / x_soft_limit_j^2 dt (s): a smooth
               barrier on the state approaching the divergence bounds; it counts the valid
               part of a diverging run too, so it gives a gradient away from divergence
@@ -24,6 +32,10 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from scvjax import _linalg as la
+
+
+THETA_VALID = 0.35    # rad (20 deg): sin(theta), cos(theta) within 2 %, 6 % of theta, 1
+W_OVER_V_VALID = 0.15  # - (8.6 deg angle of attack): atan(w/V) within 0.75 % of w/V, linear fin lift
 
 
 class Metrics(NamedTuple):
@@ -42,6 +54,11 @@ class Metrics(NamedTuple):
     u_tv: jnp.ndarray           # (2,) rad
     u_excess_sq: jnp.ndarray    # (2,) rad^2 s
     x_excess_sq: jnp.ndarray    # () s
+    rate_max_abs: jnp.ndarray   # (2,) rad/s
+    theta_max_abs: jnp.ndarray  # () rad
+    w_over_V_max: jnp.ndarray   # () -
+    in_validity: jnp.ndarray    # () bool
+    planing_time: jnp.ndarray   # () fraction of valid steps, -
 
 
 class MetricAccumulator(NamedTuple):
@@ -59,6 +76,10 @@ class MetricAccumulator(NamedTuple):
     u_excess: jnp.ndarray   # (2,)
     x_excess: jnp.ndarray   # ()
     n_valid: jnp.ndarray    # () int32, number of valid steps
+    rate_max: jnp.ndarray   # (2,)
+    theta_max: jnp.ndarray  # ()
+    wv_max: jnp.ndarray     # ()
+    planing_n: jnp.ndarray  # ()
 
 
 def init(dtype, batch_shape: tuple = ()) -> MetricAccumulator:
@@ -67,12 +88,17 @@ def init(dtype, batch_shape: tuple = ()) -> MetricAccumulator:
     z0 = jnp.zeros(batch_shape, dtype)
     return MetricAccumulator(iae=z2, ise=z2, itae=z2, last_violation=jnp.full(batch_shape, -1, jnp.int32),
                              settled_sq=z0, settled_n=z0, u_max_abs=z2, u_abs=z2, u_sq=z2, u_tv=z2,
-                             u_last=z2, u_excess=z2, x_excess=z0, n_valid=jnp.zeros(batch_shape, jnp.int32))
+                             u_last=z2, u_excess=z2, x_excess=z0, n_valid=jnp.zeros(batch_shape, jnp.int32),
+                             rate_max=z2, theta_max=z0, wv_max=z0, planing_n=z0)
 
 
 def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, settle_time,
-               u_soft_limit=jnp.inf, x=None, x_soft_limit=jnp.inf) -> MetricAccumulator:
-    """Add sample k (time t, error e (4,), input u (2,)) when ``valid``.
+               u_soft_limit=jnp.inf, x=None, x_soft_limit=jnp.inf, u_cmd=None, rate=None, planing=None,
+               inv_V=None) -> MetricAccumulator:
+    """Add sample k (time t, error e (4,), applied input u (2,)) when ``valid``.
+
+    u_cmd: the command before saturation (default u); rate: |d delta/dt| (default
+    |u - u_last| / dt); planing: bool, |w| above the immersion threshold; inv_V: 1/V.
 
     e, u, x and ``valid`` may carry trailing batch axes; the soft limits then need matching
     (size-1) trailing axes, e.g. ``x_soft_limit`` of shape (4, 1).
@@ -85,6 +111,12 @@ def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, sett
         x_exc = jnp.zeros_like(acc.x_excess)
     else:
         x_exc = la.lsum(jnp.maximum(jnp.abs(x) - x_soft_limit, 0.0) ** 2 / x_soft_limit**2)
+    u_cmd = u if u_cmd is None else u_cmd
+    if rate is None:
+        rate = jnp.where(first, 0.0, jnp.abs(u - acc.u_last) / dt)
+    theta_abs = jnp.abs(x[1]) if x is not None else jnp.zeros_like(acc.theta_max)
+    wv = jnp.abs(x[2]) * inv_V if (x is not None and inv_V is not None) else jnp.zeros_like(acc.wv_max)
+    pl = jnp.where(valid & planing, 1.0, 0.0) if planing is not None else jnp.zeros_like(acc.planing_n)
     violation = valid & (a[0] >= reach_tol)
     settled = valid & (t >= settle_time - 1e-9 * dt)
     return MetricAccumulator(
@@ -99,20 +131,28 @@ def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, sett
         u_sq=acc.u_sq + w * u**2,
         u_tv=acc.u_tv + jnp.where(valid & ~first, jnp.abs(u - acc.u_last), 0.0),
         u_last=jnp.where(valid, u, acc.u_last),
-        u_excess=acc.u_excess + w * jnp.maximum(jnp.abs(u) - u_soft_limit, 0.0) ** 2,
+        u_excess=acc.u_excess + w * jnp.maximum(jnp.abs(u_cmd) - u_soft_limit, 0.0) ** 2,
         x_excess=acc.x_excess + w * x_exc,
         n_valid=acc.n_valid + valid.astype(jnp.int32),
+        rate_max=jnp.where(valid, jnp.maximum(acc.rate_max, rate), acc.rate_max),
+        theta_max=jnp.where(valid, jnp.maximum(acc.theta_max, theta_abs), acc.theta_max),
+        wv_max=jnp.where(valid, jnp.maximum(acc.wv_max, wv), acc.wv_max),
+        planing_n=acc.planing_n + pl,
     )
 
 
 def finalize(acc: MetricAccumulator, n_steps: int, dt, diverged) -> Metrics:
     reached = (~diverged) & (acc.last_violation < n_steps - 1)
     reach_time = jnp.where(reached, (acc.last_violation + 1) * dt, n_steps * dt)
-    rms = jnp.sqrt(acc.settled_sq / jnp.maximum(acc.settled_n, 1.0))
+    defined = (~diverged) & (acc.settled_n > 0)
+    rms = jnp.where(defined, jnp.sqrt(acc.settled_sq / jnp.maximum(acc.settled_n, 1.0)), jnp.nan)
     return Metrics(
         iae_z=acc.iae[0], ise_z=acc.ise[0], itae_z=acc.itae[0],
         iae_theta=acc.iae[1], ise_theta=acc.ise[1], itae_theta=acc.itae[1],
         reach_time=reach_time, reached=reached, rms_z_settled=rms,
         u_max_abs=acc.u_max_abs, u_abs_int=acc.u_abs, u_sq_int=acc.u_sq, u_tv=acc.u_tv,
         u_excess_sq=acc.u_excess, x_excess_sq=acc.x_excess,
+        rate_max_abs=acc.rate_max, theta_max_abs=acc.theta_max, w_over_V_max=acc.wv_max,
+        in_validity=(acc.theta_max <= THETA_VALID) & (acc.wv_max <= W_OVER_V_VALID),
+        planing_time=acc.planing_n / jnp.maximum(acc.n_valid, 1).astype(acc.planing_n.dtype),
     )

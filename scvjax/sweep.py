@@ -35,7 +35,7 @@ from scvjax import closed_loop
 from scvjax._io import write_atomic
 from scvjax.controller import ControllerConfig, ControllerParams
 from scvjax.reference import Reference, paper_reference
-from scvjax.uncertainty import Scenario, scenario_count
+from scvjax.uncertainty import Samples, scenario_count
 
 
 class SweepResult(NamedTuple):
@@ -57,9 +57,9 @@ def _pad(a, n_to):
     return np.concatenate([a, np.repeat(a[-1:], n_to - a.shape[0], axis=0)], axis=0)
 
 
-def _fingerprint(params, config, sim, scenarios, trajectories, decimate):
+def _fingerprint(params, config, sim, scenarios, trajectories, decimate, reference=None):
     h = hashlib.sha256()
-    for leaf in jax.tree_util.tree_leaves((params, scenarios)):
+    for leaf in jax.tree_util.tree_leaves((params, scenarios, reference)):
         a = np.ascontiguousarray(np.asarray(leaf))
         h.update(str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
     h.update(repr((config, sim, trajectories, decimate)).encode())
@@ -86,15 +86,16 @@ def _load_chunk(path: Path, fingerprint: str):
 
 
 @functools.partial(jax.jit, static_argnames=("config", "sim"))
-def _sweep_chunk(params, reference, plant, dist, x0, *, config, sim):
+def _sweep_chunk(params, reference, plant, dist, x0, actuator, *, config, sim):
     """One chunk (module level, so that repeated sweeps reuse the compiled program; the
     outputs follow the inputs' sharding along the sample axis)."""
-    out = closed_loop._rollout_batch_impl(plant, params, x0, reference, dist, config=config, sim=sim)
+    out = closed_loop.rollout_batch(plant, params, x0, reference=reference, disturbance=dist, actuator=actuator,
+                                    config=config, sim=sim, check=False)
     z = out.x[:, :, 0] if sim.record else jnp.zeros((x0.shape[0], 0), out.metrics.iae_z.dtype)
     return out.metrics, out.diverged, out.diverged_step, z
 
 
-def sweep(params: ControllerParams, scenarios: Scenario, *, config: ControllerConfig,
+def sweep(params: ControllerParams, scenarios: Samples, *, config: ControllerConfig,
           sim: closed_loop.SimConfig | None = None, reference: Reference | None = None, chunk_size: int = 1024,
           trajectories: bool = False, decimate: int = 50, devices=None, resume_dir: str | Path | None = None,
           progress: Callable[[int, int], None] | None = None) -> SweepResult:
@@ -108,7 +109,7 @@ def sweep(params: ControllerParams, scenarios: Scenario, *, config: ControllerCo
         raise ValueError(f"decimate: must be an int >= 1 dividing the {sim.n_steps} steps, got {decimate!r}")
     # every sample is validated (vectorised checks; the message names the first bad sample)
     closed_loop.validate_inputs(scenarios.plant, params, scenarios.x0, reference, scenarios.disturbance, config, sim,
-                                batched=True)
+                                scenarios.actuator, batched=True)
     devs = list(jax.devices() if devices is None else devices)
     nd = len(devs)
     mesh = Mesh(np.asarray(devs), ("samples",))
@@ -116,9 +117,10 @@ def sweep(params: ControllerParams, scenarios: Scenario, *, config: ControllerCo
     chunk = int(math.ceil(chunk / nd) * nd)
     run_sim = dataclasses.replace(sim, record=trajectories, record_every=decimate if trajectories else sim.record_every)
 
-    fn = lambda plant, dist, x0: _sweep_chunk(params, reference, plant, dist, x0, config=config, sim=run_sim)
-    host = jax.tree_util.tree_map(np.asarray, (scenarios.plant, scenarios.disturbance, scenarios.x0))
-    fp = _fingerprint(params, config, sim, scenarios, trajectories, decimate) if resume_dir is not None else ""
+    fn = lambda plant, dist, x0, a: _sweep_chunk(params, reference, plant, dist, x0, a, config=config, sim=run_sim)
+    host = jax.tree_util.tree_map(np.asarray, (scenarios.plant, scenarios.disturbance, scenarios.x0,
+                                               scenarios.actuator))
+    fp = _fingerprint(params, config, sim, scenarios, trajectories, decimate, reference) if resume_dir is not None else ""
     rdir = Path(resume_dir) if resume_dir is not None else None
     parts, loaded = [], 0
     n_chunks = int(math.ceil(n / chunk))

@@ -1,7 +1,10 @@
 """Uncertainty sets and seeded samplers: batches of scenarios (true plant, disturbance, x0).
 
-A ``Scenario`` is one closed-loop situation the controller must handle; a batch of them is a
-``Scenario`` whose leaves carry a leading sample axis (``n``), ready for ``jax.vmap``.
+A ``Samples`` is one closed-loop situation the controller must handle (true plant,
+disturbance, initial state and, with actuators, their initial positions); a batch of them
+is a ``Samples`` whose leaves carry a leading sample axis (``n``), ready for
+``scvjax.rollout_batch``. (``scvjax.scenario.Scenario`` is the whole study setting:
+manoeuvre, actuators, this uncertainty set, horizon.)
 
 ``UncertaintySpec`` declares the distribution (uniform on each range, independent):
 
@@ -18,24 +21,26 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from scvjax import _validation as v
-from scvjax.closed_loop import PAPER_X0
+from scvjax.actuator import Actuator
+from scvjax.reference import PAPER_X0
 from scvjax.disturbance import Disturbance, band_limited_noise, no_disturbance
 from scvjax.plant import PlantParams
 
 N_NOISE = 8  # sinusoids per band-limited noise realisation
 
 
-class Scenario(NamedTuple):
+class Samples(NamedTuple):
     plant: PlantParams        # true plant (leaves (n,) in a batch)
     disturbance: Disturbance  # (leaves with a leading (n,) in a batch)
     x0: jnp.ndarray           # (4,) or (n, 4)
+    actuator: Optional[Actuator] = None  # servos (leaves with a leading (n,) in a batch), None: none
 
 
 def _range(name, r):
@@ -86,7 +91,7 @@ def _stack_dist(n, fraction, key, spec: UncertaintySpec) -> Disturbance:
 
 
 def sample_scenarios(key, n: int, spec: UncertaintySpec = PAPER_SPEC, *, nominal: PlantParams = PlantParams(),
-                     x0: Sequence[float] = PAPER_X0) -> Scenario:
+                     x0: Sequence[float] = PAPER_X0) -> Samples:
     """``n`` scenarios drawn from ``spec`` with PRNG ``key`` (reproducible)."""
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n: must be an int >= 1, got {n!r}")
@@ -106,11 +111,11 @@ def sample_scenarios(key, n: int, spec: UncertaintySpec = PAPER_SPEC, *, nominal
     hw = jnp.asarray(spec.x0_halfwidth, float)
     x0s = jnp.asarray(x0, float) + hw * jax.random.uniform(ks[4], (n, 4), minval=-1.0, maxval=1.0)
     dist = _stack_dist(n, u(ks[5], spec.planing_fraction), ks[6], spec)
-    return Scenario(plant=plant, disturbance=dist, x0=x0s)
+    return Samples(plant=plant, disturbance=dist, x0=x0s)
 
 
 def grid_scenarios(cx0_rel: Sequence[float], planing_fraction: Sequence[float] = (0.1,), *,
-                   nominal: PlantParams = PlantParams(), x0: Sequence[float] = PAPER_X0) -> Scenario:
+                   nominal: PlantParams = PlantParams(), x0: Sequence[float] = PAPER_X0) -> Samples:
     """The Cartesian grid cx0_rel x planing_fraction (cx0_rel varies slowest)."""
     c = np.asarray(cx0_rel, float)
     f = np.asarray(planing_fraction, float)
@@ -125,13 +130,13 @@ def grid_scenarios(cx0_rel: Sequence[float], planing_fraction: Sequence[float] =
     plant = jax.tree_util.tree_map(lambda a: jnp.full((n,), float(a)), nominal)._replace(
         cx0=jnp.asarray(nominal.cx0 * (1.0 + C.ravel())))
     dist = _stack_dist(n, jnp.asarray(F.ravel()), jax.random.PRNGKey(0), UncertaintySpec())
-    return Scenario(plant=plant, disturbance=dist, x0=jnp.broadcast_to(jnp.asarray(x0, float), (n, 4)))
+    return Samples(plant=plant, disturbance=dist, x0=jnp.broadcast_to(jnp.asarray(x0, float), (n, 4)))
 
 
-def scenario_count(s: Scenario) -> int:
+def scenario_count(s: Samples) -> int:
     return int(np.shape(s.x0)[0]) if np.ndim(s.x0) == 2 else 1
 
 
-def take(s: Scenario, idx) -> Scenario:
+def take(s: Samples, idx) -> Samples:
     """Sub-batch (or single scenario for an int index)."""
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[idx], s)

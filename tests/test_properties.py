@@ -60,6 +60,9 @@ def test_random_valid_gains_give_finite_or_flagged_rollouts(G_scale, gamma, xi, 
                             w0=jnp.full(9, fixed / 9))
     out = closed_loop._rollout_jit(scvjax.PlantParams(cx0=cx0), p, jnp.asarray(scvjax.PAPER_X0), REF,
                                    scvjax.planing_disturbance(frac), config=PRE.config, sim=SIM)
-    for leaf in jax.tree_util.tree_leaves(out.metrics):
-        assert np.all(np.isfinite(np.asarray(leaf, float)))
+    for name, leaf in out.metrics._asdict().items():
+        if name == "rms_z_settled":  # undefined (NaN) when diverged or when the window is empty
+            assert np.isnan(float(leaf)) == (bool(out.diverged) or SIM.horizon <= SIM.settle_time)
+            continue
+        assert np.all(np.isfinite(np.asarray(leaf, float))), name
     assert bool(out.diverged) == (int(out.diverged_step) >= 0)

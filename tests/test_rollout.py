@@ -106,7 +106,10 @@ def test_divergence_is_flagged_and_frozen_without_nan():
     assert bool(out.diverged)
     k = int(out.diverged_step)
     assert 0 <= k < 200
-    for leaf in jax.tree_util.tree_leaves(out):
+    # no NaN in the trajectory or any defined metric; the RMS after settling of a diverged run is
+    # undefined, and reported as NaN (never 0)
+    assert np.isnan(float(out.metrics.rms_z_settled))
+    for leaf in jax.tree_util.tree_leaves(out._replace(metrics=out.metrics._replace(rms_z_settled=0.0))):
         a = np.asarray(leaf)
         if np.issubdtype(a.dtype, np.floating):
             assert np.all(np.isfinite(a))

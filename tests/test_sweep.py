@@ -58,7 +58,11 @@ def test_diverging_sample_does_not_disturb_the_others():
     for k in res.metrics:
         np.testing.assert_array_equal(res.metrics[k][0], good.metrics[k][0], err_msg=k)  # bitwise
         np.testing.assert_allclose(res.metrics[k][0].astype(float), alone.metrics[k][0].astype(float), rtol=1e-12)
-        assert np.all(np.isfinite(res.metrics[k].astype(float)))
+        if k == "rms_z_settled":  # undefined (NaN) when diverged or the window after settle_time is empty
+            undefined = res.diverged | (SIM.horizon <= SIM.settle_time)
+            np.testing.assert_array_equal(np.isnan(res.metrics[k]), undefined)
+        else:
+            assert np.all(np.isfinite(res.metrics[k].astype(float))), k
 
 
 def test_trajectories_decimated():
@@ -121,12 +125,14 @@ def test_sharded_equals_unsharded_in_subprocess(tmp_path):
 def test_robustness_cli(tmp_path):
     from experiments.robustness import main
     out = tmp_path / "r"
-    argv = ["--out", str(out), "--samples", "6", "--horizon", "2.5", "--chunk", "4", "--grid", "-0.2", "0.2", "3",
-            "0", "0.1", "2"]
+    argv = ["--scenario", "paper", "--out", str(out), "--samples", "6", "--horizon", "2.5", "--chunk", "4", "--grid",
+            "-0.2", "0.2", "3", "0", "0.1", "2"]
     assert main(argv) == 0
     s = json.loads((out / "sweep.json").read_text())
     assert set(s) >= {"samples", "devices", "success_rate", "diverged", "tracked_poorly", "percentiles", "worst",
-                      "wall_s", "grid", "stable_cx0_rel_range"}
+                      "wall_s", "grid", "stable_cx0_rel_range", "max_abs_u", "max_abs_rate", "validity_rate",
+                      "planing_fraction", "stable_rate", "scenario", "horizon_s", "rms_window_start_s"}
+    assert set(s["planing_fraction"]) == {"median", "p95"} and len(s["max_abs_u"]["max"]) == 2
     assert s["samples"] == 6 and s["devices"] >= 1 and 0 <= s["success_rate"] <= 1
     assert s["diverged"] + s["tracked_poorly"] <= 6
     assert set(s["percentiles"]["ise_z"]) == {"p1", "p5", "p25", "p50", "p75", "p95", "p99"}
@@ -138,6 +144,36 @@ def test_robustness_cli(tmp_path):
     assert s2["chunks_loaded"] == 2 and s2["percentiles"] == s["percentiles"]
     with pytest.raises(SystemExit):
         main(["--out", str(out), "--samples", "0"])
+    # --no-grid removes the old heat map; the manifest lists what this run wrote
+    assert main(argv + ["--no-grid"]) == 0
+    assert not (out / "heatmap.png").exists()
+    assert "heatmap.png" not in json.loads((out / "manifest.json").read_text())["files"]
+
+
+def test_robustness_cli_admissible_scenario_file(tmp_path):
+    """A scenario from a JSON file flows through the CLI: actuators, trim start, dive reference."""
+    import dataclasses
+    from experiments.robustness import main
+    from scvjax.scenario import ADMISSIBLE
+    sc = dataclasses.replace(ADMISSIBLE, name="short", duration=0.2, horizon=0.4)
+    f = tmp_path / "short.json"
+    sc.save(f)
+    out = tmp_path / "r"
+    assert main(["--scenario", str(f), "--preset", "recommended", "--out", str(out), "--samples", "4", "--chunk",
+                 "4", "--no-grid"]) == 0
+    s = json.loads((out / "sweep.json").read_text())
+    assert s["scenario"]["name"] == "short" and s["rms_window_start_s"] == 0.2 and s["tolerance_m"] == 0.01
+    assert s["max_abs_u"] is None or max(s["max_abs_u"]["max"]) <= 0.35 + 1e-12
+    assert s["max_abs_rate"] is None or max(s["max_abs_rate"]["max"]) <= 10.0 + 1e-9
+
+
+def test_cli_out_that_is_a_file_is_refused_before_any_work(tmp_path, capsys):
+    from experiments.robustness import main
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(SystemExit):
+        main(["--out", str(f), "--samples", "2"])
+    assert "exists and is not a folder" in capsys.readouterr().err
 
 
 def test_numpy_baseline_matches_jax_rollout():

@@ -15,7 +15,7 @@ from scvjax.controller import validate_controller_params
 from scvjax.uncertainty import UncertaintySpec, sample_scenarios
 from tuning.objective import ObjectiveConfig, batch_rollout, robust_loss
 from tuning.parameterization import FULL_MASK, KAPPA_MAX, TUNABLE, from_raw, to_raw
-from tuning.train import TuneConfig, tune
+from tuning.train import DEFAULT_TUNE_SPEC, TuneConfig, tune
 
 BASE = scvjax.get_preset("recommended")
 
@@ -120,8 +120,10 @@ def test_parameter_recovery():
 
 # remat off: it halves the compile time of these runs; the checkpointed gradient is checked against
 # the plain one in test_gradient_through_checkpointed_scan_equals_plain.
-TINY = dict(steps=4, batch=2, horizon=0.2, checkpoint_every=2, holdout=4, resample_every=2, learning_rate=0.02,
-            warmup=1, remat=False)
+# the paper scenario with the former default uncertainty set, and keep-best off: these tests are about the
+# optimiser itself (keep-best, continuation and the admissible scenario have tests of their own below)
+TINY = dict(scenario="paper", spec=dict(DEFAULT_TUNE_SPEC), keep_best=False, steps=4, batch=2, horizon=0.2,
+            checkpoint_every=2, holdout=4, resample_every=2, learning_rate=0.02, warmup=1, remat=False)
 
 
 def test_short_tuning_run_lowers_the_loss(tmp_path):
@@ -134,8 +136,7 @@ def test_short_tuning_run_lowers_the_loss(tmp_path):
     assert losses[1] < losses[0] and losses[-1] < losses[0]
     # and the tuned gains do better than the start on that batch under the exact law
     from tuning.train import make_problem, training_sim
-    _, _, _, _, sampler = make_problem(cfg)
-    sc = sampler(0)
+    sc = make_problem(cfg).sampler(0)
     before = robust_loss(res.start, sc, config=res.config, sim=training_sim(cfg), obj=cfg.objective_config)[0]
     after = robust_loss(res.params, sc, config=res.config, sim=training_sim(cfg), obj=cfg.objective_config)[0]
     assert float(after) < float(before)
@@ -255,12 +256,12 @@ def test_non_finite_gradients_are_skipped_counted_and_stop_the_run(tmp_path, mon
     real = tr.make_problem
 
     def poisoned(cfg):
-        base, raw0, loss_fn, opt, sampler = real(cfg)
+        prob = real(cfg)
 
-        def bad_loss(raw, scen, scale):
-            val, terms = loss_fn(raw, scen, scale)
+        def bad_loss(raw, scen, *args):
+            val, terms = prob.loss_fn(raw, scen, *args)
             return val * jnp.nan, terms  # every gradient is NaN
-        return base, raw0, bad_loss, opt, sampler
+        return prob._replace(loss_fn=bad_loss)
     monkeypatch.setattr(tr, "make_problem", poisoned)
     cfg = TuneConfig(**dict(TINY, steps=10, max_nonfinite=3))
     res = tr.tune(cfg, tmp_path, progress=False)
@@ -289,3 +290,81 @@ def test_gradients_of_the_others_unaffected_by_a_diverging_sample():
     assert bool(batch_rollout(BASE.params, bad, config=SMOOTH, sim=sim).diverged[1])
     assert np.all(np.isfinite(np.asarray(J)))
     np.testing.assert_allclose(np.asarray(J[0]), np.asarray(J_alone[0]), rtol=1e-10, atol=1e-12)
+
+
+def test_continuation_and_surrogate_width_follow_their_schedules():
+    from tuning.train import limit_factor, smooth_width
+    cfg = TuneConfig(**dict(TINY, steps=9, limit_schedule=(4.0, 2.0, 1.0), smooth_width=(0.1, 0.001)))
+    assert [limit_factor(cfg, k) for k in range(9)] == [4.0] * 3 + [2.0] * 3 + [1.0] * 3
+    w = [smooth_width(cfg, k) for k in range(9)]
+    assert w[0] == pytest.approx(0.1) and w[-1] == pytest.approx(0.001)
+    assert all(b < a for a, b in zip(w, w[1:]))  # geometric, decreasing
+    for bad in ((2.0,), (0.5, 1.0), ()):
+        with pytest.raises(ValueError, match="TuneConfig.limit_schedule"):
+            TuneConfig(**dict(TINY, limit_schedule=bad))
+
+
+# a 0.2 s dive through the admissible servos, so that the admissible path is exercised in seconds
+SHORT_ADMISSIBLE = dict(name="short_admissible", duration=0.2, horizon=0.3)
+
+
+def _short_admissible_cfg(**kw):
+    from scvjax.scenario import ADMISSIBLE
+    sc = dict(ADMISSIBLE.to_dict(), **SHORT_ADMISSIBLE)
+    base = dict(scenario=sc, steps=4, batch=2, holdout=4, resample_every=100, learning_rate=0.05, warmup=1,
+                remat=False, val_batch=2, val_every=1, checkpoint_every=100, limit_schedule=(3.0, 1.0))
+    base.update(kw)
+    return TuneConfig(**base)
+
+
+def test_keep_best_returns_the_best_validation_gains_despite_a_poisoned_step(tmp_path, monkeypatch):
+    """A step that wrecks the gains (G scaled far off) must not be what the run returns."""
+    import tuning.train as tr
+    cfg = _short_admissible_cfg(backtrack=False)
+    real_update = {}
+    orig_jit = jax.jit
+
+    res_clean = tr.tune(cfg, tmp_path / "clean", progress=False)
+    assert res_clean.best_step is not None and len(res_clean.validation) == cfg.steps + 1
+
+    calls = {"n": 0}
+
+    def poisoning_jit(fn, *a, **k):
+        f = orig_jit(fn, *a, **k)
+        if getattr(fn, "__name__", "") != "update":
+            return f
+
+        def g(grad, opt_state, raw, lr_scale):
+            new_raw, st = f(grad, opt_state, raw, lr_scale)
+            calls["n"] += 1
+            if calls["n"] == cfg.steps:  # the last step: wreck the gains
+                new_raw = dict(new_raw, G=dict(new_raw["G"], left=new_raw["G"]["left"] * 1e3))
+            return new_raw, st
+        return g
+    monkeypatch.setattr(tr.jax, "jit", poisoning_jit)
+    res = tr.tune(cfg, tmp_path / "poisoned", progress=False)
+    monkeypatch.setattr(tr.jax, "jit", orig_jit)
+    costs = [v["cost"] for v in res.validation]
+    assert costs[-1] > min(costs)                  # the poisoned step is worse on validation
+    best = int(np.argmin(costs))
+    assert res.best_step == res.validation[best]["step"] != cfg.steps
+    assert res.history[-1]["val_cost"] == costs[-1]
+    # the returned gains are those validated at best_step (the clean run's, up to that step)
+    if res.best_step == res_clean.best_step:
+        for a, b in zip(jax.tree_util.tree_leaves(res.params), jax.tree_util.tree_leaves(res_clean.params)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.max(np.abs(np.asarray(res.params.G[:, :2]))) < 1e3  # not the wrecked G (|G_left| ~ 5e3-7.5e4)
+
+
+def test_admissible_tuning_reports_its_scenario(tmp_path):
+    from tuning.report import compare
+    cfg = _short_admissible_cfg(steps=2)
+    res = tune(cfg, tmp_path, progress=False)
+    assert [h["limit_factor"] for h in res.history] == [3.0, 1.0]
+    rep = compare(res.start, res.params, res.config, cfg, cfg.objective_config)
+    assert rep["scenario"]["name"] == "short_admissible" and rep["horizon_s"] == 0.3
+    assert rep["rms_window_start_s"] == 0.2 and rep["saturation"] == "exact"
+    for k in ("validity_rate", "success_rate", "stable_rate", "u_max_abs_per_input", "rate_max_abs_per_input"):
+        assert k in rep["after"]
+    if rep["after"]["u_max_abs_per_input"][0] is not None:
+        assert max(rep["after"]["u_max_abs_per_input"]) <= 0.35 + 1e-12  # the exact clip in evaluation

@@ -1,9 +1,11 @@
-"""python -m tuning [--out DIR] [--preset NAME] [--steps N] [--batch B] [--horizon S] [--seed K]
-                 [--config FILE] [--resume]
+"""python -m tuning [--out DIR] [--scenario NAME|FILE] [--preset NAME | --gains FILE] [--steps N]
+                 [--batch B] [--horizon S] [--seed K] [--holdout N] [--config FILE] [--resume]
 
-Tunes the gains of a preset by gradient descent through the closed loop and writes, in DIR:
-gains.json (loadable by ``experiments.reproduce_paper --gains``), history.json, loss_curve.png,
-report.json and report.md (held-out comparison, exact switching law), checkpoint.npz.
+Tunes the gains of a preset (or of a gains file: warm start) by gradient descent through the
+closed loop on a scenario (default ``admissible``: a 20 m dive over 3 s through 0.35 rad,
+10 rad/s, 20 ms servos) and writes, in DIR: gains.json (loadable by ``--gains`` everywhere),
+history.json, loss_curve.png, report.json and report.md (held-out comparison on the same
+scenario, exact laws), checkpoint.npz.
 """
 from __future__ import annotations
 
@@ -15,7 +17,8 @@ from pathlib import Path
 
 import jax
 
-from experiments._common import save_figure, write_atomic, write_json
+from scvjax._io import write_atomic
+from scvjax.outputs import check_out_dir, save_figure, write_json
 
 
 def build_config(args, ap):
@@ -28,10 +31,13 @@ def build_config(args, ap):
             ap.error(f"--config: cannot read {args.config} ({e.strerror})")
         except json.JSONDecodeError as e:
             ap.error(f"--config: {args.config} is not valid JSON ({e.msg} at line {e.lineno})")
-    for k in ("preset", "steps", "batch", "horizon", "seed"):
+        if not isinstance(d, dict):
+            ap.error(f"--config: {args.config} must hold a JSON object of TuneConfig fields, got a "
+                     f"{type(d).__name__}")
+    for k in ("scenario", "preset", "gains", "steps", "batch", "horizon", "seed", "holdout"):
         val = getattr(args, k)
         if val is not None:
-            d[k] = val
+            d[k] = str(val) if k == "gains" else val
     try:
         return TuneConfig.from_dict(d, source=str(args.config) if args.config else "config")
     except ValueError as e:
@@ -57,33 +63,50 @@ def plot_history(history, path):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m tuning", description=__doc__.split("\n\n")[1])
-    ap.add_argument("--out", type=Path, default=Path("results/tuning"))
+    ap = argparse.ArgumentParser(prog="python -m tuning", description=__doc__.split("\n\n")[1],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("results/tuning"), help="output folder")
+    ap.add_argument("--scenario", default=None,
+                    help="scenario name (admissible, paper) or JSON file of Scenario fields (default admissible)")
     ap.add_argument("--preset", default=None, help="starting preset (default recommended)")
-    ap.add_argument("--steps", type=int, default=None)
-    ap.add_argument("--batch", type=int, default=None)
-    ap.add_argument("--horizon", type=float, default=None)
-    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--gains", type=Path, default=None, help="warm start from this gains file instead of a preset")
+    ap.add_argument("--steps", type=int, default=None, help="optimiser steps (default 60)")
+    ap.add_argument("--batch", type=int, default=None, help="training samples per step (default 16)")
+    ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
+    ap.add_argument("--seed", type=int, default=None, help="seed of the training samples (default 0)")
+    ap.add_argument("--holdout", type=int, default=None, help="held-out samples of the report (default 256)")
     ap.add_argument("--config", type=Path, default=None, help="JSON of TuneConfig fields (flags override it)")
-    ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
-    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz (same settings; a larger "
+                    "--steps extends a finished run)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    check_out_dir(args.out, ap)
     cfg = build_config(args, ap)
     jax.config.update("jax_enable_x64", True)
     from scvjax.gains_io import save_gains
     from tuning.report import compare, report_markdown
     from tuning.train import tune
     t0 = time.perf_counter()
+    sc = cfg.resolved_scenario
+    for w in sc.feasibility().warnings():
+        print(f"scenario {sc.name}: {w}", file=sys.stderr)
     try:
         res = tune(cfg, args.out, resume=args.resume, progress=not args.no_progress)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        ck = args.out / "checkpoint.npz"
+        saved = f"the last checkpoint is {ck}" if ck.exists() else "no checkpoint was written yet"
+        print(f"\ninterrupted: {saved}; rerun the same command with --resume to continue", file=sys.stderr)
+        return 130
     t_tune = time.perf_counter() - t0
     import scvjax
-    tuned = scvjax.Preset(f"tuned_{cfg.preset}", f"tuned from {cfg.preset} by python -m tuning", res.config, res.params)
+    start_name = cfg.preset if cfg.gains is None else Path(cfg.gains).stem
+    tuned = scvjax.Preset(f"tuned_{start_name}", f"tuned from {start_name} by python -m tuning", res.config, res.params)
     save_gains(args.out / "gains.json", tuned, base_preset=cfg.preset)
     write_json(args.out / "history.json", dict(config=cfg.to_dict(), history=res.history, stopped=res.stopped,
+                                               best_step=res.best_step, validation=res.validation,
                                                tune_wall_s=t_tune))
     plot_history(res.history, args.out / "loss_curve.png")
     print("evaluating start and tuned gains on held-out samples (exact switching law)...", flush=True)
@@ -94,8 +117,10 @@ def main(argv=None):
     write_json(args.out / "report.json", rep)
     cmd = "python -m tuning " + " ".join(sys.argv[1:] if argv is None else argv)
     write_atomic(args.out / "report.md", report_markdown(rep, cmd))
-    print(f"improvement {rep['improvement']:.3g}x, divergences {rep['before']['diverged']} -> {rep['after']['diverged']}"
-          f" of {cfg.holdout}, effort ratio {rep['effort_ratio']:.3g}; wrote {args.out} in {rep['total_wall_s']:.0f} s")
+    a = rep["after"]
+    print(f"improvement {rep['improvement']:.3g}x, divergences {rep['before']['diverged']} -> {a['diverged']}"
+          f" of {cfg.holdout}, success {a.get('success_rate') if a.get('success_rate') is None else format(a['success_rate'], '.1%')}, in validity {a['validity_rate']:.1%}, "
+          f"best step {res.best_step}; wrote {args.out} in {rep['total_wall_s']:.0f} s")
     if res.stopped:
         print(res.stopped, file=sys.stderr)
     return 0

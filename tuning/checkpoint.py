@@ -30,16 +30,27 @@ def _digest(leaves) -> str:
     return h.hexdigest()
 
 
-def save(path, tree, *, step: int, fingerprint: str, history: list) -> None:
+def save(path, tree, *, step: int, fingerprint: str, history: list, settings: dict | None = None) -> None:
+    """``settings``: the run's settings (JSON), so that a mismatch on resume can name what differs."""
     leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
     meta = dict(step=int(step), fingerprint=fingerprint, history=history, sha256=_digest(leaves),
-                n_leaves=len(leaves))
+                n_leaves=len(leaves), settings=settings)
     buf = io.BytesIO()
     np.savez(buf, meta=np.asarray(json.dumps(meta)), **{f"leaf_{i}": a for i, a in enumerate(leaves)})
     write_atomic(path, buf.getvalue())
 
 
-def load(path, like, *, fingerprint: str):
+def _differences(old, new) -> str:
+    if not isinstance(old, dict) or not isinstance(new, dict):
+        return ""
+    keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    if not keys:
+        return ""
+    return "; settings that differ: " + ", ".join(f"{k} (checkpoint {old.get(k)!r}, now {new.get(k)!r})"
+                                                  for k in keys[:6])
+
+
+def load(path, like, *, fingerprint: str, settings: dict | None = None):
     """(tree with the structure of ``like``, step, history) from ``path``; ValueError if unusable."""
     path = Path(path)
     try:
@@ -54,7 +65,8 @@ def load(path, like, *, fingerprint: str):
         raise ValueError(f"checkpoint {path}: checksum mismatch (corrupt file)")
     if meta.get("fingerprint") != fingerprint:
         raise ValueError(f"checkpoint {path}: written by a run with different settings (fingerprint "
-                         f"{meta.get('fingerprint')!r} != {fingerprint!r}); use another --out or drop --resume")
+                         f"{meta.get('fingerprint')!r} != {fingerprint!r}){_differences(meta.get('settings'), settings)}; "
+                         "rerun with the checkpoint's settings to resume it, or use another --out for a new run")
     ref_leaves, treedef = jax.tree_util.tree_flatten(like)
     if len(ref_leaves) != len(leaves) or any(np.shape(a) != np.shape(b) for a, b in zip(ref_leaves, leaves)):
         raise ValueError(f"checkpoint {path}: parameter structure does not match this run")

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from scvjax import closed_loop
 from scvjax.controller import ControllerConfig, ControllerParams
 from scvjax.reference import Reference, paper_reference
-from scvjax.uncertainty import Scenario
+from scvjax.uncertainty import Samples
 
 AGGREGATIONS = ("mean", "cvar", "smooth_max")
 
@@ -112,19 +112,17 @@ def aggregate(costs, obj: ObjectiveConfig):
     return jnp.log(val) if obj.log_loss else val
 
 
-def batch_rollout(params: ControllerParams, scenarios: Scenario, *, config: ControllerConfig,
+def batch_rollout(params: ControllerParams, scenarios: Samples, *, config: ControllerConfig,
                   sim: closed_loop.SimConfig, reference: Reference | None = None) -> closed_loop.Rollout:
-    """The closed loop over a batch of scenarios in one call (no validation: callers validate).
-
-    Uses the structure-of-arrays batched rollout (``scvjax.rollout_batch``'s jitted core), equal
-    to ``jax.vmap`` of the single rollout to rounding; leading batch axis on every output.
-    """
+    """The closed loop over a batch of samples in one call (``scvjax.rollout_batch``, unchecked:
+    callers validate once; inside the tuner's jit the values are tracers anyway)."""
     reference = paper_reference() if reference is None else reference
-    return closed_loop._rollout_batch_jit(scenarios.plant, params, scenarios.x0, reference, scenarios.disturbance,
-                                          config=config, sim=sim)
+    return closed_loop.rollout_batch(scenarios.plant, params, scenarios.x0, reference=reference,
+                                     disturbance=scenarios.disturbance, actuator=scenarios.actuator,
+                                     config=config, sim=sim, check=False)
 
 
-def robust_loss(params: ControllerParams, scenarios: Scenario, *, config: ControllerConfig,
+def robust_loss(params: ControllerParams, scenarios: Samples, *, config: ControllerConfig,
                 sim: closed_loop.SimConfig, obj: ObjectiveConfig, reference: Reference | None = None):
     """(aggregate loss, CostTerms) for ``params`` over ``scenarios``."""
     sim = sim_for(obj, sim)

@@ -1,24 +1,34 @@
-"""Held-out comparison of starting and tuned gains under the exact switching law."""
+"""Held-out comparison of starting and tuned gains on the scenario they were tuned on.
+
+Everything is evaluated under the exact laws (the preset's switching law, the exact
+actuator clip) on ``cfg.holdout`` samples drawn from a seed that training and validation
+never use, with the scenario's manoeuvre, start, actuators, horizon and RMS window.
+
+Per sample: *stable* = not diverged; *success* = stable and RMS e_z in the window <=
+scenario.tol; *in validity* = |theta| and |w|/V stayed inside the small-angle range
+(``scvjax.metrics.THETA_VALID``, ``W_OVER_V_VALID``). Undefined metrics (the RMS of a
+diverged sample) are NaN in the per-sample arrays and left out of the statistics, which
+state how many samples they cover.
+"""
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-import scvjax
-from scvjax.uncertainty import sample_scenarios, take
+from scvjax.uncertainty import take
 from tuning.objective import aggregate, batch_rollout, sample_costs, sim_for
 
 CHUNK = 64
 
 
-def evaluate(params, config, scenarios, sim, obj, *, chunk: int = CHUNK):
-    """Per-sample metrics, costs and the robust cost (exact law: ``config`` as given)."""
+def evaluate(params, config, scenarios, sim, obj, *, reference=None, chunk: int = CHUNK):
+    """Per-sample rollouts (metrics only), costs and the robust cost (exact laws: ``config`` as given)."""
     sim = sim_for(obj, sim)
     n = int(scenarios.x0.shape[0])
     # batch_rollout is a module-level jit with static (config, sim): the start and the tuned gains
     # (same shapes) share one compiled program, and so do repeated evaluations in one process
-    f = lambda sc: batch_rollout(params, sc, config=config, sim=sim)
+    f = lambda sc: batch_rollout(params, sc, config=config, sim=sim, reference=reference)
     outs = []
     for i in range(0, n, chunk):
         idx = np.arange(i, min(i + chunk, n))
@@ -30,48 +40,93 @@ def evaluate(params, config, scenarios, sim, obj, *, chunk: int = CHUNK):
     return out, terms, float(aggregate(terms.cost, obj))
 
 
-def summarize(out, terms, robust):
+def _stats(a):
+    a = np.asarray(a, float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return dict(mean=None, median=None, p95=None, max=None, n=0)
+    return dict(mean=float(np.mean(a)), median=float(np.median(a)), p95=float(np.percentile(a, 95)),
+                max=float(np.max(a)), n=int(a.size))
+
+
+def summarize(out, terms, robust, tol=None):
+    """Rates and statistics of one evaluation (metrics over the stable samples)."""
     m = out.metrics
-    d = dict(robust_cost=robust, mean_cost=float(np.mean(terms.cost)), diverged=int(np.sum(out.diverged)),
-             samples=int(out.diverged.shape[0]))
-    ok = ~np.asarray(out.diverged)
+    div = np.asarray(out.diverged, bool)
+    ok = ~div
+    n = int(div.shape[0])
+    d = dict(robust_cost=robust, mean_cost=float(np.mean(terms.cost)), diverged=int(div.sum()), samples=n,
+             stable_rate=float(ok.mean()))
+    rms = np.asarray(m.rms_z_settled, float)
+    valid = np.asarray(m.in_validity, bool) & ok
+    d["validity_rate"] = float(valid.mean())
+    if tol is not None:
+        d["tolerance_m"] = tol
+        # undefined (None) when no sample has an RMS window (the horizon ends before it)
+        d["success_rate"] = float((ok & np.isfinite(rms) & (rms <= tol)).mean()) if (ok & np.isfinite(rms)).any() \
+            or div.all() else None
     for f in m._fields:
         a = np.asarray(getattr(m, f), float)
+        if f in ("u_max_abs", "rate_max_abs") and a.ndim == 2:  # per input: peak over the samples
+            d[f + "_per_input"] = [_stats(a[ok, j])["max"] if ok.any() else None for j in range(a.shape[1])]
         a = a.sum(axis=-1) if a.ndim == 2 else a  # per-input metrics summed over the two inputs
-        v = a[ok] if ok.any() else a
-        d[f] = dict(mean=float(np.mean(v)), median=float(np.median(v)), p95=float(np.percentile(v, 95)),
-                    max=float(np.max(v)))
+        d[f] = _stats(a[ok])
     d["control_effort_mean"] = d["u_sq_int"]["mean"]
     return d
 
 
 def compare(start, tuned, config, cfg, obj):
-    """report dict: before/after on ``cfg.holdout`` held-out samples (seed ``cfg.holdout_seed``)."""
-    sim = scvjax.SimConfig(dt=cfg.dt, horizon=cfg.horizon, record=False)
-    scen = sample_scenarios(jax.random.PRNGKey(cfg.holdout_seed + cfg.seed), cfg.holdout, cfg.uncertainty)
-    before = summarize(*evaluate(start, config, scen, sim, obj))
-    after = summarize(*evaluate(tuned, config, scen, sim, obj))
+    """report dict: before/after on ``cfg.holdout`` held-out samples of the tuning scenario."""
+    sc = cfg.resolved_scenario
+    sim = sc.sim(record=False)
+    ref = sc.reference()
+    if sc.actuators and all(np.isinf(x) for x in obj.u_soft_limit):
+        import dataclasses
+        obj = dataclasses.replace(obj, u_soft_limit=tuple(sc.u_max))
+    seed = cfg.holdout_seed + cfg.seed
+    scen = sc.samples(jax.random.PRNGKey(seed), cfg.holdout, cfg.uncertainty)
+    before = summarize(*evaluate(start, config, scen, sim, obj, reference=ref), tol=sc.tol)
+    after = summarize(*evaluate(tuned, config, scen, sim, obj, reference=ref), tol=sc.tol)
     improvement = before["robust_cost"] / after["robust_cost"] if after["robust_cost"] > 0 else float("inf")
-    return dict(holdout_samples=cfg.holdout, holdout_seed=cfg.holdout_seed + cfg.seed, switching=config.switching,
+    eff_b, eff_a = before["control_effort_mean"], after["control_effort_mean"]
+    return dict(scenario=sc.to_dict(), holdout_samples=cfg.holdout, holdout_seed=seed, switching=config.switching,
+                saturation="exact", horizon_s=sc.horizon, dt_s=sc.dt, rms_window_start_s=sc.window_start,
                 aggregation=obj.aggregation, before=before, after=after, improvement=improvement,
-                effort_ratio=after["control_effort_mean"] / max(before["control_effort_mean"], 1e-300))
+                effort_ratio=(eff_a / eff_b) if (eff_a is not None and eff_b) else None)
+
+
+def _pct(x):
+    return "undefined (empty RMS window)" if x is None else f"{x:.1%}"
+
+
+def _fmt(x, spec=".4g"):
+    return "n/a" if x is None else format(x, spec)
 
 
 def report_markdown(rep, command):
     b, a = rep["before"], rep["after"]
+    sc = rep["scenario"]
+    act = (f"actuators |delta| <= {sc['u_max']} rad, |rate| <= {sc['rate_max']} rad/s, lag {sc['tau']} s"
+           if sc["actuators"] else "no actuator model")
     lines = ["# Tuning report\n", f"Command: `{command}`\n",
+             f"Scenario **{sc['name']}** ({sc['manoeuvre']}; {act}); horizon {rep['horizon_s']} s, dt {rep['dt_s']} s, "
+             f"RMS window from {rep['rms_window_start_s']} s, success = stable and RMS e_z <= {sc['tol']} m.\n",
              f"Held-out: {rep['holdout_samples']} samples (seed {rep['holdout_seed']}), exact switching law "
-             f"'{rep['switching']}', robust aggregation '{rep['aggregation']}'.\n",
+             f"'{rep['switching']}', exact actuator clip, robust aggregation '{rep['aggregation']}'.\n",
              f"**improvement** (robust cost before / after) = **{rep['improvement']:.3g}**; divergences "
-             f"{b['diverged']} -> {a['diverged']}; control effort (mean int u^2) ratio after/before = "
-             f"{rep['effort_ratio']:.3g}.\n",
-             "| metric (non-diverged samples) | before mean | before p95 | after mean | after p95 |",
+             f"{b['diverged']} -> {a['diverged']}; success {_pct(b.get('success_rate'))} -> "
+             f"{_pct(a.get('success_rate'))}; in validity {b['validity_rate']:.1%} -> {a['validity_rate']:.1%}; "
+             f"control effort (mean int u^2) ratio after/before = {_fmt(rep['effort_ratio'], '.3g')}.\n",
+             "| metric (stable samples) | before median | before p95 | after median | after p95 |",
              "|---|---|---|---|---|"]
     for k, v in b.items():
-        if isinstance(v, dict):
-            lines.append(f"| {k} | {v['mean']:.4g} | {v['p95']:.4g} | {a[k]['mean']:.4g} | {a[k]['p95']:.4g} |")
+        if isinstance(v, dict) and "median" in v:
+            lines.append(f"| {k} | {_fmt(v['median'])} | {_fmt(v['p95'])} | {_fmt(a[k]['median'])} | "
+                         f"{_fmt(a[k]['p95'])} |")
     lines += ["", "| | before | after |", "|---|---|---|",
               f"| robust cost | {b['robust_cost']:.4g} | {a['robust_cost']:.4g} |",
               f"| mean cost | {b['mean_cost']:.4g} | {a['mean_cost']:.4g} |",
-              f"| diverged | {b['diverged']} / {b['samples']} | {a['diverged']} / {a['samples']} |"]
+              f"| diverged | {b['diverged']} / {b['samples']} | {a['diverged']} / {a['samples']} |",
+              f"| peak |u| per input, rad | {b.get('u_max_abs_per_input')} | {a.get('u_max_abs_per_input')} |",
+              f"| peak rate per input, rad/s | {b.get('rate_max_abs_per_input')} | {a.get('rate_max_abs_per_input')} |"]
     return "\n".join(lines) + "\n"

@@ -1,7 +1,9 @@
 """Gradient-based tuning of the controller's gains through the whole closed loop (optax).
 
 ``tune(cfg, out_dir)`` optimises the raw parameters of ``tuning.parameterization`` on the
-robust objective of ``tuning.objective`` over batches of uncertainty samples, with
+robust objective of ``tuning.objective`` over batches of uncertainty samples of the
+scenario ``cfg.scenario`` (``scvjax.scenario``: manoeuvre, start, actuators, uncertainty,
+horizon), from a preset or a gains file (``cfg.gains``, warm start), with
 
   * the smooth switching surrogate ``cfg.surrogate`` ('tanh' or 'sat') whose width is the
     tuned boundary layer times a factor annealed linearly from ``anneal[0]`` to ``anneal[1]``;
@@ -11,11 +13,22 @@ robust objective of ``tuning.objective`` over batches of uncertainty samples, wi
     in a row stop the run with its last good gains saved), a warm-up + cosine schedule;
   * training samples redrawn every ``resample_every`` steps from fold_in(seed, step // k), so a
     resumed run sees exactly the samples an uninterrupted one would;
-  * an atomic, checksummed checkpoint every ``checkpoint_every`` steps (``tuning.checkpoint``).
+  * an atomic, checksummed checkpoint every ``checkpoint_every`` steps (``tuning.checkpoint``);
+  * under actuator limits: the smooth saturation surrogate (``scvjax.actuator.softclip``) of
+    width annealed geometrically from ``smooth_width[0]`` to ``smooth_width[1]`` rad, and a
+    continuation over the limits: u_max and rate_max multiplied by the factors of
+    ``limit_schedule`` over equal segments of the run (loose -> the scenario's; 1 last);
+  * keep-best: every ``val_every`` steps the gains are evaluated under the exact laws and
+    the scenario's limits on a fixed validation batch (seed ``val_seed``, never a training
+    or held-out seed); the run returns the best validation gains, not the last;
+  * a cliff safeguard (``backtrack``): in the last continuation segment, a validation
+    that diverges on more samples than the best one so far restores the best gains and
+    optimiser state and halves the step size.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -29,7 +42,8 @@ import numpy as np
 import optax
 
 import scvjax
-from scvjax.uncertainty import UncertaintySpec, sample_scenarios
+from scvjax.scenario import Scenario, get_scenario
+from scvjax.uncertainty import UncertaintySpec
 from tuning import checkpoint as ckpt
 from tuning.objective import ObjectiveConfig, robust_loss
 from tuning.parameterization import DEFAULT_MASK, TUNABLE, from_raw, to_raw, validate_mask
@@ -37,6 +51,14 @@ from tuning.parameterization import DEFAULT_MASK, TUNABLE, from_raw, to_raw, val
 SCHEDULES = ("cosine", "constant")
 SURROGATES = ("tanh", "sat")
 DEFAULT_TUNE_SPEC = dict(cx0_rel=(-0.1, 0.1), planing_fraction=(0.0, 0.1), x0_halfwidth=(1.0, 0.0, 0.5, 0.0))
+# Objective weights per scenario when TuneConfig.objective gives none (ObjectiveConfig fields).
+# admissible: depth errors are cm and deflections ~0.13 rad of trim, so the tracking weight is
+# raised to make 1 cm of RMS error cost about as much as the trim effort; the soft limit on the
+# command sits at the actuator limit (the excess is measured before the clip).
+SCENARIO_OBJECTIVES = {
+    "admissible": dict(w_ise_z=1.0e3, w_effort=1.0, w_tv=0.0, w_excess=1.0e2, w_state=10.0,
+                       x_soft_limit=(math.inf, 0.3, 10.0, 2.0)),
+}
 
 
 def _tuplify(d):
@@ -45,11 +67,13 @@ def _tuplify(d):
 
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
-    preset: str = "recommended"
+    scenario: object = "admissible"   # scenario name, JSON file, or dict of Scenario fields
+    preset: str = "recommended"       # starting gains (and structure), unless ``gains`` is given
+    gains: Optional[str] = None       # warm start: a gains file (python -m tuning writes one)
     steps: int = 60
     batch: int = 16
-    horizon: float = 10.0
-    dt: float = 1.0e-3
+    horizon: Optional[float] = None   # s; None: the scenario's
+    dt: Optional[float] = None        # s; None: the scenario's
     seed: int = 0
     learning_rate: float = 0.03
     schedule: str = "cosine"
@@ -59,28 +83,53 @@ class TuneConfig:
     anneal: tuple = (2.0, 1.0)
     resample_every: int = 10
     checkpoint_every: int = 5
-    tune: tuple = tuple(f for f in TUNABLE if DEFAULT_MASK[f])
-    spec: dict = dataclasses.field(default_factory=lambda: dict(DEFAULT_TUNE_SPEC))
-    objective: dict = dataclasses.field(default_factory=dict)
+    tune: tuple = ()                  # tuned fields; () = the default of the preset (default_tuned_fields)
+    spec: Optional[dict] = None   # UncertaintySpec fields; None: the scenario's uncertainty set
+    objective: Optional[dict] = None  # ObjectiveConfig fields; None: SCENARIO_OBJECTIVES or the defaults
     holdout: int = 256
     holdout_seed: int = 1_000_003
     max_nonfinite: int = 10
     remat: bool = True            # jax.checkpoint on sqrt(T)-step blocks (memory ~ sqrt(T))
+    limit_schedule: tuple = (1.0,)        # continuation factors on u_max, rate_max (>= 1, last 1)
+    smooth_width: tuple = (0.05, 0.002)   # rad, saturation surrogate width, start -> end
+    val_batch: int = 32
+    val_every: int = 5
+    val_seed: int = 2_000_003
+    keep_best: bool = True
+    backtrack: bool = True
 
     def __post_init__(self):
         def posint(f, lo=1):
             val = getattr(self, f)
             if isinstance(val, bool) or not isinstance(val, int) or val < lo:
                 raise ValueError(f"TuneConfig.{f}: must be an int >= {lo}, got {val!r}")
-        for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "max_nonfinite"):
+        for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "max_nonfinite", "val_batch",
+                  "val_every"):
             posint(f)
+        posint("val_seed", 0)
         posint("warmup", 0)
         posint("seed", 0)
         posint("holdout_seed", 0)
         for f in ("horizon", "dt", "learning_rate", "clip_norm"):
             val = getattr(self, f)
+            if val is None and f in ("horizon", "dt"):
+                continue
             if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
                 raise ValueError(f"TuneConfig.{f}: must be a finite number > 0, got {val!r}")
+        for f in ("keep_best", "backtrack"):
+            if not isinstance(getattr(self, f), bool):
+                raise ValueError(f"TuneConfig.{f}: must be a bool, got {getattr(self, f)!r}")
+        ls = self.limit_schedule
+        if not (isinstance(ls, tuple) and ls and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                       and math.isfinite(x) and x >= 1 for x in ls) and ls[-1] == 1):
+            raise ValueError(f"TuneConfig.limit_schedule: must be a non-empty tuple of factors >= 1 ending in 1 "
+                             f"(loose -> the scenario's limits), got {ls!r}")
+        sw = self.smooth_width
+        if not (isinstance(sw, tuple) and len(sw) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                                 and math.isfinite(x) and x > 0 for x in sw)):
+            raise ValueError(f"TuneConfig.smooth_width: must be a (start, end) tuple of widths > 0 rad, got {sw!r}")
+        if self.gains is not None and not isinstance(self.gains, str):
+            raise ValueError(f"TuneConfig.gains: must be a path (string) or None, got {self.gains!r}")
         if self.preset not in scvjax.PRESETS:
             raise ValueError(f"TuneConfig.preset: unknown preset {self.preset!r}; expected one of {tuple(scvjax.PRESETS)}")
         if self.schedule not in SCHEDULES:
@@ -93,36 +142,61 @@ class TuneConfig:
         if not (isinstance(a, tuple) and len(a) == 2 and all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0
                                                             for x in a)):
             raise ValueError(f"TuneConfig.anneal: must be a (start, end) tuple of numbers > 0, got {a!r}")
-        if not isinstance(self.tune, tuple) or not self.tune:
-            raise ValueError(f"TuneConfig.tune: must be a non-empty tuple of field names, got {self.tune!r}")
-        validate_mask({f: True for f in self.tune})
-        if not isinstance(self.spec, dict):
+        if not isinstance(self.tune, tuple):
+            raise ValueError(f"TuneConfig.tune: must be a tuple of field names (empty: the preset's default), "
+                             f"got {self.tune!r}")
+        if self.tune:
+            validate_mask({f: True for f in self.tune})
+        if self.spec is not None and not isinstance(self.spec, dict):
             raise ValueError("TuneConfig.spec: must be a mapping of UncertaintySpec fields")
-        try:
-            UncertaintySpec(**_tuplify(self.spec))
-        except TypeError as e:
-            raise ValueError(f"TuneConfig.spec: {e}") from None
-        if not isinstance(self.objective, dict):
+        if self.objective is not None and not isinstance(self.objective, dict):
             raise ValueError("TuneConfig.objective: must be a mapping of ObjectiveConfig fields")
         try:
-            ObjectiveConfig(**_tuplify(self.objective))
+            self.uncertainty
+        except TypeError as e:
+            raise ValueError(f"TuneConfig.spec: {e}") from None
+        try:
+            self.objective_config
         except TypeError as e:
             raise ValueError(f"TuneConfig.objective: {e}") from None
-        scvjax.SimConfig(dt=self.dt, horizon=self.horizon)  # validates dt/horizon
+        self.resolved_scenario  # validates the scenario and the horizon / dt overrides
+
+    @functools.cached_property
+    def resolved_scenario(self) -> Scenario:
+        """The scenario with the horizon / dt overrides applied (validated)."""
+        sc = self.scenario
+        try:
+            if isinstance(sc, dict):
+                base = Scenario.from_dict(sc, source="TuneConfig.scenario")
+            elif isinstance(sc, (str, Scenario)):
+                base = get_scenario(sc)
+            else:
+                raise ValueError(f"TuneConfig.scenario: expected a name, a JSON file or a dict, got {sc!r}")
+            kw = {k: getattr(self, k) for k in ("horizon", "dt") if getattr(self, k) is not None}
+            return dataclasses.replace(base, **kw) if kw else base
+        except ValueError as e:
+            msg = str(e)
+            raise ValueError(msg if msg.startswith("TuneConfig") else f"TuneConfig.scenario: {msg}") from None
 
     @property
     def uncertainty(self) -> UncertaintySpec:
+        if self.spec is None:
+            return self.resolved_scenario.uncertainty
         return UncertaintySpec(**_tuplify(self.spec))
 
     @property
     def objective_config(self) -> ObjectiveConfig:
-        return ObjectiveConfig(**_tuplify(self.objective))
+        if self.objective is not None:
+            return ObjectiveConfig(**_tuplify(self.objective))
+        name = self.resolved_scenario.name
+        return ObjectiveConfig(**_tuplify(SCENARIO_OBJECTIVES.get(name, {})))
 
     def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["tune"] = list(self.tune)
-        d["anneal"] = list(self.anneal)
-        return d
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["scenario"] = self.resolved_scenario.to_dict()
+        for k in ("tune", "anneal", "limit_schedule", "smooth_width"):
+            d[k] = list(getattr(self, k))
+        return json.loads(json.dumps(d, default=str))
 
     @classmethod
     def from_dict(cls, d: dict, *, source: str = "config") -> "TuneConfig":
@@ -133,16 +207,30 @@ class TuneConfig:
             if k not in names:
                 raise ValueError(f"{source}.{k}: unknown key (expected some of {sorted(names)})")
         d = dict(d)
-        for k in ("tune", "anneal"):
+        for k in ("tune", "anneal", "limit_schedule", "smooth_width"):
             if k in d and isinstance(d[k], list):
                 d[k] = tuple(d[k])
         return cls(**d)
 
-    def fingerprint(self) -> str:
+    def fields(self) -> dict:
+        """The settings that change the result of the run (the checkpoint's fingerprint)."""
         d = self.to_dict()
-        d.pop("holdout")
-        d.pop("holdout_seed")
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+        # steps is left out so that --resume with a larger --steps extends a finished run (the
+        # learning-rate schedule and the continuation then follow the new total from there on)
+        for k in ("holdout", "holdout_seed", "checkpoint_every", "steps"):
+            d.pop(k)
+        if self.gains is not None:  # the file's content, not its name
+            try:
+                d["gains"] = hashlib.sha256(Path(self.gains).read_bytes()).hexdigest()[:16]
+            except OSError:
+                pass
+        return d
+
+    def fingerprint(self) -> str:
+        return hashlib.sha256(json.dumps(self.fields(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+_DEFAULT_TUNE = ()
 
 
 def block_size(n_steps: int) -> int:
@@ -154,32 +242,76 @@ def block_size(n_steps: int) -> int:
 
 
 class TuneResult(NamedTuple):
-    params: scvjax.ControllerParams  # tuned gains
+    params: scvjax.ControllerParams  # tuned gains (the best validation gains with keep_best)
     start: scvjax.ControllerParams   # starting gains
-    config: scvjax.ControllerConfig  # the preset's exact structure
+    config: scvjax.ControllerConfig  # the starting preset's exact structure
     history: list
     stopped: Optional[str]           # reason if the run stopped early, else None
+    best_step: Optional[int] = None  # step whose gains are returned (keep_best), None: the last
+    validation: Optional[list] = None  # [{step, cost, diverged, accepted}] of every validation
+
+
+class Problem(NamedTuple):
+    """Everything a tuning run needs, built once from a TuneConfig (``make_problem``)."""
+
+    base: scvjax.Preset          # starting preset (or the warm-start gains)
+    raw0: dict                   # raw parameters of the start
+    loss_fn: Callable            # (raw, samples, scale, limit_factor, width) -> (loss, CostTerms)
+    opt: optax.GradientTransformation
+    sampler: Callable            # step -> training Samples
+    scenario: Scenario
+    reference: scvjax.Reference
+    val_samples: object          # fixed validation Samples (exact laws, target limits)
+    val_fn: Callable             # raw -> (robust cost, number diverged) under the exact laws
 
 
 def training_sim(cfg: TuneConfig) -> scvjax.SimConfig:
-    n = scvjax.SimConfig(dt=cfg.dt, horizon=cfg.horizon).n_steps
-    return scvjax.SimConfig(dt=cfg.dt, horizon=cfg.horizon, record=False, checkpoint=cfg.remat,
-                            record_every=block_size(n))
+    sc = cfg.resolved_scenario
+    n = sc.sim().n_steps
+    return sc.sim(record=False, checkpoint=cfg.remat, record_every=block_size(n),
+                  saturation="smooth" if sc.actuators else "exact")
 
 
-def make_problem(cfg: TuneConfig):
-    """(base preset, raw0, loss_fn(raw, scenarios, scale), optimiser, sampler)."""
-    base = scvjax.get_preset(cfg.preset)
-    mask = {f: f in cfg.tune for f in TUNABLE}
+def starting_preset(cfg: TuneConfig) -> scvjax.Preset:
+    if cfg.gains is None:
+        return scvjax.get_preset(cfg.preset)
+    from scvjax.gains_io import load_gains
+    return load_gains(cfg.gains)
+
+
+def default_tuned_fields(preset: scvjax.Preset) -> tuple:
+    """The fields tuned by default: the RBF controller's, or the fixed-gain baseline's."""
+    if preset.config.use_rbf:
+        return tuple(f for f in TUNABLE if DEFAULT_MASK[f])
+    return ("G", "Gamma", "boundary_layer", "fixed_gamma")
+
+
+def _with_limits(samples, limit_factor, width):
+    a = samples.actuator
+    if a is None:
+        return samples
+    return samples._replace(actuator=a._replace(u_max=a.u_max * limit_factor, rate_max=a.rate_max * limit_factor,
+                                                smooth=jnp.broadcast_to(width, a.smooth.shape)))
+
+
+def make_problem(cfg: TuneConfig) -> Problem:
+    base = starting_preset(cfg)
+    tuned = cfg.tune if cfg.tune != _DEFAULT_TUNE else default_tuned_fields(base)
+    mask = {f: f in tuned for f in TUNABLE}
     raw0 = to_raw(base.params, mask)
     train_cfg = dataclasses.replace(base.config, switching=cfg.surrogate)
+    sc = cfg.resolved_scenario
+    ref = sc.reference()
     sim = training_sim(cfg)
     obj = cfg.objective_config
+    if sc.actuators and all(math.isinf(x) for x in obj.u_soft_limit):
+        obj = dataclasses.replace(obj, u_soft_limit=tuple(sc.u_max))  # excess of the command over the limit
 
-    def loss_fn(raw, scenarios, scale):
+    def loss_fn(raw, samples, scale, limit_factor=1.0, width=0.01):
         p = from_raw(raw, base.params)
         p = p._replace(boundary_layer=p.boundary_layer * scale)
-        return robust_loss(p, scenarios, config=train_cfg, sim=sim, obj=obj)
+        return robust_loss(p, _with_limits(samples, limit_factor, width), config=train_cfg, sim=sim, obj=obj,
+                           reference=ref)
 
     if cfg.schedule == "cosine":
         lr = optax.warmup_cosine_decay_schedule(0.0, cfg.learning_rate, cfg.warmup, max(cfg.steps, cfg.warmup + 1),
@@ -192,8 +324,19 @@ def make_problem(cfg: TuneConfig):
     spec = cfg.uncertainty
 
     def sampler(step):
-        return sample_scenarios(jax.random.fold_in(key, step // cfg.resample_every), cfg.batch, spec)
-    return base, raw0, loss_fn, opt, sampler
+        return sc.samples(jax.random.fold_in(key, step // cfg.resample_every), cfg.batch, spec)
+
+    val_samples = sc.samples(jax.random.PRNGKey(cfg.val_seed + cfg.seed), cfg.val_batch, spec)
+    eval_sim = sc.sim(record=False)
+
+    @jax.jit
+    def val_fn(raw):
+        p = from_raw(raw, base.params)
+        robust, terms = robust_loss(p, val_samples, config=base.config, sim=eval_sim, obj=obj, reference=ref)
+        return robust, jnp.sum(terms.diverged)
+
+    return Problem(base=base, raw0=raw0, loss_fn=loss_fn, opt=opt, sampler=sampler, scenario=sc, reference=ref,
+                   val_samples=val_samples, val_fn=val_fn)
 
 
 def anneal_scale(cfg: TuneConfig, step: int) -> float:
@@ -202,67 +345,137 @@ def anneal_scale(cfg: TuneConfig, step: int) -> float:
     return a0 + (a1 - a0) * frac
 
 
+def limit_factor(cfg: TuneConfig, step: int) -> float:
+    """Continuation: the factor on the actuator limits at ``step`` (equal segments of the run)."""
+    n = len(cfg.limit_schedule)
+    return float(cfg.limit_schedule[min(n - 1, step * n // max(cfg.steps, 1))])
+
+
+def smooth_width(cfg: TuneConfig, step: int) -> float:
+    """Width of the saturation surrogate at ``step``: geometric from smooth_width[0] to [1]."""
+    w0, w1 = cfg.smooth_width
+    frac = step / max(cfg.steps - 1, 1)
+    return float(w0 * (w1 / w0) ** frac)
+
+
 def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool = True,
-         on_step: Callable[[int], None] | None = None) -> TuneResult:
-    """Run (or resume) a tuning run; checkpoints go to ``out_dir / 'checkpoint.npz'``."""
+         on_step: Callable[[int], None] | None = None, on_progress: Callable[[dict], None] | None = None
+         ) -> TuneResult:
+    """Run (or resume) a tuning run; checkpoints go to ``out_dir / 'checkpoint.npz'``.
+
+    ``progress``: a tqdm bar on stderr; ``on_progress``: called with each history entry.
+    """
     out_dir = Path(out_dir)
     ck_path = out_dir / "checkpoint.npz"
-    base, raw0, loss_fn, opt, sampler = make_problem(cfg)
+    prob = make_problem(cfg)
+    base, raw0, loss_fn, opt, sampler = prob.base, prob.raw0, prob.loss_fn, prob.opt, prob.sampler
     raw = raw0
     opt_state = opt.init(raw0)
     history: list = []
+    validation: list = []
     start = 0
     fp = cfg.fingerprint()
+    settings = cfg.fields()
+    best = dict(raw=raw0, opt=opt_state, cost=np.asarray(np.inf), div=np.asarray(np.iinfo(np.int32).max),
+                step=np.asarray(-1), lr_scale=np.asarray(1.0))
     if resume:
         if not ck_path.exists():
             raise ValueError(f"--resume: no checkpoint at {ck_path}")
-        tree, start, history = ckpt.load(ck_path, {"raw": raw, "opt": opt_state}, fingerprint=fp)
+        tree, start, meta_hist = ckpt.load(ck_path, {"raw": raw, "opt": opt_state, "best": best}, fingerprint=fp,
+                                           settings=settings)
         raw = jax.tree_util.tree_map(jnp.asarray, tree["raw"])
         opt_state = jax.tree_util.tree_map(jnp.asarray, tree["opt"])
+        best = dict(tree["best"])
+        best["raw"] = jax.tree_util.tree_map(jnp.asarray, best["raw"])
+        best["opt"] = jax.tree_util.tree_map(jnp.asarray, best["opt"])
+        if start > cfg.steps:
+            raise ValueError(f"--resume: the checkpoint is at step {start}, beyond --steps {cfg.steps}; "
+                             f"pass --steps {start} or more")
+        history = [h for h in meta_hist if "validation" not in h]
+        validation = [h["validation"] for h in meta_hist if "validation" in h]
     elif ck_path.exists():
         raise ValueError(f"{ck_path} exists: pass --resume to continue that run, or choose another --out")
 
     vg = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
 
     @jax.jit
-    def update(g, opt_state, raw):
+    def update(g, opt_state, raw, lr_scale):
         updates, opt_state = opt.update(g, opt_state, raw)
+        updates = jax.tree_util.tree_map(lambda u: u * lr_scale, updates)
         return optax.apply_updates(raw, updates), opt_state
 
     bar = None
     if progress:
         from tqdm.auto import tqdm
-        bar = tqdm(total=cfg.steps, initial=start, desc="tuning", unit="step", dynamic_ncols=True)
+        bar = tqdm(total=cfg.steps, initial=start, desc="tuning (first step compiles)", unit="step",
+                   dynamic_ncols=True)
+
+    def validate(step_done):
+        """Exact laws, target limits, the fixed validation batch: keep the best; back off a cliff."""
+        nonlocal raw, opt_state
+        cost, ndiv = (float(x) for x in prob.val_fn(raw))
+        cost = cost if math.isfinite(cost) else math.inf
+        entry = dict(step=step_done, cost=cost, diverged=int(ndiv), accepted=True)
+        final_segment = step_done == 0 or limit_factor(cfg, step_done - 1) == 1.0
+        if cfg.backtrack and final_segment and int(best["step"]) >= 0 and int(ndiv) > int(best["div"]):
+            entry["accepted"] = False  # the cliff: back to the best gains, half the step size
+            raw, opt_state = best["raw"], best["opt"]
+            best["lr_scale"] = np.asarray(float(best["lr_scale"]) * 0.5)
+        elif cost < float(best["cost"]) or int(best["step"]) < 0:
+            best.update(raw=raw, opt=opt_state, cost=np.asarray(cost), div=np.asarray(int(ndiv)),
+                        step=np.asarray(step_done))
+        validation.append(entry)
+        return entry
+
+    if cfg.keep_best and start == 0:
+        validate(0)  # the starting gains are a candidate too
+
     stopped = None
     for step in range(start, cfg.steps):
         t0 = time.perf_counter()
         scen = sampler(step)
-        (loss, terms), g = vg(raw, scen, jnp.asarray(anneal_scale(cfg, step)))
+        lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
+        (loss, terms), g = vg(raw, scen, jnp.asarray(anneal_scale(cfg, step)), jnp.asarray(lf), jnp.asarray(width))
         gnorm = optax.tree.norm(g) if hasattr(optax, "tree") and hasattr(optax.tree, "norm") else optax.global_norm(g)
-        raw, opt_state = update(g, opt_state, raw)
+        raw, opt_state = update(g, opt_state, raw, jnp.asarray(float(best["lr_scale"])))
         jax.block_until_ready(raw)
         skipped = not bool(jnp.isfinite(gnorm)) or not bool(jnp.isfinite(loss))
-        history.append(dict(step=step, loss=float(loss) if np.isfinite(float(loss)) else None,
-                            tracking=float(jnp.mean(terms.tracking)), effort=float(jnp.mean(terms.effort)),
-                            chattering=float(jnp.mean(terms.chattering)), excess=float(jnp.mean(terms.excess)),
-                            state=float(jnp.mean(terms.state)), diverged=int(jnp.sum(terms.diverged)),
-                            grad_norm=float(gnorm) if np.isfinite(float(gnorm)) else None,
-                            skipped=skipped, total_skipped=int(opt_state.total_notfinite),
-                            step_time_s=time.perf_counter() - t0))
-        if bar is not None:
-            bar.set_postfix(loss=f"{float(loss):.4g}", gnorm=f"{float(gnorm):.3g}", div=int(jnp.sum(terms.diverged)))
-            bar.update(1)
+        entry = dict(step=step, loss=float(loss) if np.isfinite(float(loss)) else None,
+                     tracking=float(jnp.mean(terms.tracking)), effort=float(jnp.mean(terms.effort)),
+                     chattering=float(jnp.mean(terms.chattering)), excess=float(jnp.mean(terms.excess)),
+                     state=float(jnp.mean(terms.state)), diverged=int(jnp.sum(terms.diverged)),
+                     grad_norm=float(gnorm) if np.isfinite(float(gnorm)) else None,
+                     skipped=skipped, total_skipped=int(opt_state.total_notfinite),
+                     limit_factor=lf, smooth_width=width, step_time_s=time.perf_counter() - t0)
         done = step + 1
+        if cfg.keep_best and (done % cfg.val_every == 0 or done == cfg.steps):
+            v = validate(done)
+            entry.update(val_cost=v["cost"], val_diverged=v["diverged"], val_accepted=v["accepted"])
+        history.append(entry)
+        if bar is not None:
+            if step == start:
+                bar.set_description("tuning")
+            post = dict(loss=f"{float(loss):.4g}", gnorm=f"{float(gnorm):.3g}", div=int(jnp.sum(terms.diverged)))
+            if "val_cost" in entry:
+                post["val_div"] = entry["val_diverged"]
+            bar.set_postfix(**post)
+            bar.update(1)
+        if on_progress is not None:
+            on_progress(entry)
         if int(opt_state.notfinite_count) >= cfg.max_nonfinite:
             stopped = (f"stopped at step {done}: {cfg.max_nonfinite} consecutive non-finite gradients; "
                        f"the last good gains are kept")
         if done % cfg.checkpoint_every == 0 or done == cfg.steps or stopped:
-            ckpt.save(ck_path, {"raw": raw, "opt": opt_state}, step=done, fingerprint=fp, history=history)
+            ckpt.save(ck_path, {"raw": raw, "opt": opt_state, "best": best}, step=done, fingerprint=fp,
+                      history=history + [dict(validation=v) for v in validation], settings=settings)
         if on_step is not None:
             on_step(done)
         if stopped:
             break
     if bar is not None:
         bar.close()
-    return TuneResult(params=from_raw(raw, base.params), start=base.params, config=base.config,
-                      history=history, stopped=stopped)
+    use_best = cfg.keep_best and int(best["step"]) >= 0 and stopped is None
+    final = best["raw"] if use_best else raw
+    return TuneResult(params=from_raw(final, base.params), start=base.params, config=base.config,
+                      history=history, stopped=stopped, best_step=int(best["step"]) if use_best else None,
+                      validation=validation)

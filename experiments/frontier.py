@@ -1,0 +1,288 @@
+"""Admissible-flight frontier: which actuator limits and manoeuvres can a tuned controller fly?
+
+    python -m experiments.frontier [--out results/frontier] [--quick] [--u-max ...] [--rate-max ...]
+        [--durations ...] [--steps 12] [--batch 8] [--holdout 64] [--seed 0] [--no-baseline] [--resume]
+
+A grid over the amplitude limit U (rad, both inputs), the rate limit R (rad/s) and the
+manoeuvre (a 20 m quintic dive over T s, flown at zero angle of attack from level trim, 20 ms
+servo lag; the ``admissible`` scenario with U, R, T replaced). For each cell the RBF
+controller is tuned (``tuning.train.tune``: smooth saturation annealed to the clip,
+keep-best on a validation batch, cliff back-off), warm-started from the tuned gains of its
+nearest finished neighbour (the previous cell along U, which runs from loose to tight; the
+first cell of each (R, T) from ``recommended``). Then it is evaluated on ``--holdout``
+samples from a seed the tuning never saw, under the exact laws; the same is done for its
+fixed-gain baseline (``use_rbf=False``, tuned the same way from the same start) unless
+``--no-baseline``.
+
+A cell *flies* when at least 95 % of the held-out samples succeed (stable, RMS e_z after the
+dive <= the scenario's 1 cm, inside the small-angle validity range). The frontier is, per
+T, the smallest U (at any R) and the smallest R (at any U) at which a cell flies.
+
+Writes, in OUT: cells/<key>.json (one per finished cell: the resume unit; a rerun skips
+finished cells), cells/<key>.gains.json, frontier.json (every cell, the frontier per T, the
+settings), heat maps success.png, tracking.png, validity.png, planing.png (one panel per T,
+U x R), frontier.png (the smallest flying U and R per T, RBF vs baseline) and rbf_vs_fixed.png
+(success of the RBF controller minus its baseline's, per cell).
+
+Run as a command it gives XLA one host device per core; training and held-out batches are
+sharded over every device present (``jax.sharding``), so extra devices split each batch.
+"""
+from __future__ import annotations
+
+import os
+
+if __name__ == "__main__" and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from experiments._common import check_out_dir, save_figure, write_json  # noqa: E402
+
+DEFAULT_U = (3.0, 1.0, 0.5, 0.35, 0.25, 0.15)   # rad, loose -> tight (the warm-start order)
+DEFAULT_R = (100.0, 30.0, 10.0, 3.0)            # rad/s
+DEFAULT_T = (1.0, 2.0, 4.0, 8.0)                # s
+QUICK = dict(u_max=(1.0, 0.35), rate_max=(10.0,), durations=(3.0,), steps=2, batch=2, holdout=4, horizon_pad=0.5)
+FLY_RATE = 0.95
+
+
+def cell_key(U, R, T, family):
+    return f"U{U:g}_R{R:g}_T{T:g}_{family}"
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(prog="python -m experiments.frontier", description=__doc__.split("\n\n")[1])
+    ap.add_argument("--out", type=Path, default=Path("results/frontier"), help="output folder")
+    ap.add_argument("--quick", action="store_true", help="a 2-cell smoke run with tiny batches (for the tests)")
+    ap.add_argument("--u-max", type=float, nargs="+", default=list(DEFAULT_U),
+                    help=f"amplitude limits U, rad, loose to tight (default {' '.join(map(str, DEFAULT_U))})")
+    ap.add_argument("--rate-max", type=float, nargs="+", default=list(DEFAULT_R),
+                    help=f"rate limits, rad/s (default {' '.join(map(str, DEFAULT_R))})")
+    ap.add_argument("--durations", type=float, nargs="+", default=list(DEFAULT_T),
+                    help=f"dive durations T, s (default {' '.join(map(str, DEFAULT_T))})")
+    ap.add_argument("--steps", type=int, default=12, help="tuning steps per cell (default 12)")
+    ap.add_argument("--batch", type=int, default=8, help="training samples per step (default 8)")
+    ap.add_argument("--holdout", type=int, default=64, help="held-out samples per cell (default 64)")
+    ap.add_argument("--horizon-pad", type=float, default=3.0,
+                    help="simulated time after the end of the dive, s (default 3)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the training samples (default 0)")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the fixed-gain baseline")
+    ap.add_argument("--resume", action="store_true", help="keep finished cells in OUT/cells (default: start afresh)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def _cell_scenario(base, U, R, T, pad):
+    return dataclasses.replace(base, name=f"admissible_U{U:g}_R{R:g}_T{T:g}", u_max=(U, U), rate_max=(R, R),
+                               duration=T, horizon=T + base.t_start + pad)
+
+
+def run_cell(sc, start_gains: Path | None, start_preset: str, args, work: Path):
+    """Tune one cell from ``start_gains`` (or the preset) and evaluate it on held-out samples."""
+    import scvjax
+    from scvjax.gains_io import save_gains
+    from tuning.report import evaluate, summarize
+    from tuning.train import TuneConfig, tune
+    cfg = TuneConfig(scenario=sc.to_dict(), preset=start_preset, gains=None if start_gains is None else str(start_gains),
+                     steps=args.steps, batch=args.batch, holdout=args.holdout, seed=args.seed,
+                     val_batch=max(4, min(16, args.holdout)), val_every=max(1, args.steps // 3),
+                     checkpoint_every=max(args.steps, 1), warmup=min(2, args.steps - 1), resample_every=4)
+    t0 = time.perf_counter()
+    if work.exists():
+        for f in work.glob("*"):
+            f.unlink()
+    res = tune(cfg, work, progress=False)
+    t_tune = time.perf_counter() - t0
+    tuned = scvjax.Preset(f"tuned_{sc.name}", "experiments.frontier", res.config, res.params)
+    save_gains(work / "gains.json", tuned, base_preset=start_preset)
+    hold = sc.samples(jax.random.PRNGKey(cfg.holdout_seed + cfg.seed), args.holdout)
+    out, terms, robust = evaluate(res.params, res.config, hold, sc.sim(record=False), cfg.objective_config,
+                                  reference=sc.reference())
+    s = summarize(out, terms, robust, tol=sc.tol)
+    m = out.metrics
+    div = np.asarray(out.diverged, bool)
+    rms = np.asarray(m.rms_z_settled, float)
+    flies = (~div) & np.isfinite(rms) & (rms <= sc.tol) & np.asarray(m.in_validity, bool)
+    stable = ~div
+    return dict(
+        success_rate=float(flies.mean()), stable_rate=float(stable.mean()), validity_rate=s["validity_rate"],
+        tracking_success_rate=s["success_rate"],
+        rms_z_settled_median=s["rms_z_settled"]["median"], rms_z_settled_p95=s["rms_z_settled"]["p95"],
+        planing_time_median=float(np.median(np.asarray(m.planing_time)[stable])) if stable.any() else None,
+        max_abs_u=s.get("u_max_abs_per_input"), max_abs_rate=s.get("rate_max_abs_per_input"),
+        tune_wall_s=t_tune, best_step=res.best_step, stopped=res.stopped,
+        feasibility=sc.feasibility()._asdict(), holdout=args.holdout)
+
+
+def main(argv=None):
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.quick:
+        for k, v in QUICK.items():
+            setattr(args, k, v)
+    for name in ("u_max", "rate_max", "durations"):
+        vals = getattr(args, name)
+        if not vals or not all(math.isfinite(x) and x > 0 for x in vals):
+            ap.error(f"--{name.replace('_', '-')}: must be numbers > 0, got {vals}")
+    for name in ("steps", "batch", "holdout"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name}: must be >= 1, got {getattr(args, name)}")
+    if not (math.isfinite(args.horizon_pad) and args.horizon_pad > 0):
+        ap.error(f"--horizon-pad: must be > 0, got {args.horizon_pad}")
+    check_out_dir(args.out, ap)
+    jax.config.update("jax_enable_x64", True)
+    from scvjax.scenario import get_scenario
+    base = get_scenario("admissible")
+    cells_dir = args.out / "cells"
+    cells_dir.mkdir(parents=True, exist_ok=True)
+    if not args.resume:
+        for f in cells_dir.glob("*.json"):
+            f.unlink()
+    families = ("rbf",) if args.no_baseline else ("rbf", "fixed")
+    presets = dict(rbf="recommended", fixed="recommended_no_rbf")
+    Us = sorted(args.u_max, reverse=True)
+    cells = [(U, R, T, fam) for fam in families for T in args.durations for R in args.rate_max for U in Us]
+    bar = None
+    if not args.no_progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=len(cells), desc="frontier cells (each new horizon compiles)", unit="cell")
+    t0 = time.perf_counter()
+    results = {}
+    for (U, R, T, fam) in cells:
+        key = cell_key(U, R, T, fam)
+        path = cells_dir / f"{key}.json"
+        if path.exists():
+            results[key] = json.loads(path.read_text())
+        else:
+            i = Us.index(U)
+            prev = cells_dir / f"{cell_key(Us[i - 1], R, T, fam)}.gains.json" if i > 0 else None
+            start = prev if (prev is not None and prev.exists()) else None
+            sc = _cell_scenario(base, U, R, T, args.horizon_pad)
+            work = args.out / "work" / key
+            r = run_cell(sc, start, presets[fam], args, work)
+            r.update(U=U, rate_max=R, duration=T, family=fam, warm_start=None if start is None else start.name)
+            (cells_dir / f"{key}.gains.json").write_bytes((work / "gains.json").read_bytes())
+            write_json(path, r)
+            results[key] = json.loads(path.read_text())
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(cell=key, success=f"{results[key]['success_rate']:.0%}")
+    if bar is not None:
+        bar.close()
+    summary = _summarise(results, Us, args, families)
+    summary["wall_s"] = time.perf_counter() - t0
+    summary["devices"] = jax.device_count()
+    write_json(args.out / "frontier.json", summary)
+    _plots(summary, args.out, Us, args, families)
+    print(f"wrote {args.out}/frontier.json and figures ({len(cells)} cells in {summary['wall_s']:.0f} s)")
+    for T, fr in summary["frontier"].items():
+        print(f"T = {T} s: " + "; ".join(f"{fam}: smallest U {fr[fam]['smallest_u_max']}, smallest rate "
+                                        f"{fr[fam]['smallest_rate_max']}" for fam in families))
+    return 0
+
+
+def _summarise(results, Us, args, families):
+    frontier = {}
+    for T in args.durations:
+        frontier[f"{T:g}"] = {}
+        for fam in families:
+            fly = [(c["U"], c["rate_max"]) for c in results.values()
+                   if c["duration"] == T and c["family"] == fam and c["success_rate"] >= FLY_RATE]
+            frontier[f"{T:g}"][fam] = dict(smallest_u_max=min((u for u, _ in fly), default=None),
+                                           smallest_rate_max=min((r for _, r in fly), default=None),
+                                           flying_cells=len(fly))
+    return dict(cells=list(results.values()), frontier=frontier, fly_threshold=FLY_RATE,
+                settings=dict(u_max=Us, rate_max=list(args.rate_max), durations=list(args.durations),
+                              steps=args.steps, batch=args.batch, holdout=args.holdout, seed=args.seed,
+                              horizon_pad_s=args.horizon_pad, height_m=20.0, tau_s=0.02,
+                              families=list(families)))
+
+
+def _grid(summary, key, fam, T, Us, Rs):
+    g = np.full((len(Us), len(Rs)), np.nan)
+    for c in summary["cells"]:
+        if c["family"] == fam and c["duration"] == T:
+            v = c.get(key)
+            g[Us.index(c["U"]), Rs.index(c["rate_max"])] = np.nan if v is None else v
+    return g
+
+
+def _plots(summary, out, Us, args, families):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    Rs = list(args.rate_max)
+    Ts = list(args.durations)
+    specs = [("success.png", "success_rate", "success rate (stable, RMS <= 1 cm, in validity)", "viridis", (0, 1)),
+             ("tracking.png", "rms_z_settled_median", "median RMS e_z after the dive (m)", "magma_r", None),
+             ("validity.png", "validity_rate", "fraction inside the small-angle range", "viridis", (0, 1)),
+             ("planing.png", "planing_time_median", "median fraction of time planing", "magma", (0, None))]
+    for fname, key, label, cmap, lim in specs:
+        fig, axs = plt.subplots(len(families), len(Ts), figsize=(3.2 * len(Ts) + 1, 2.8 * len(families) + 0.6),
+                                squeeze=False, layout="constrained")
+        im = None
+        for i, fam in enumerate(families):
+            for j, T in enumerate(Ts):
+                a = axs[i, j]
+                g = _grid(summary, key, fam, T, Us, Rs)
+                kw = {}
+                if lim is not None:
+                    kw = dict(vmin=lim[0], vmax=lim[1] if lim[1] is not None else max(np.nanmax(g), 1e-3)
+                              if np.isfinite(g).any() else 1)
+                im = a.imshow(g, cmap=cmap, aspect="auto", origin="upper", **kw)
+                a.set_xticks(range(len(Rs)), [f"{r:g}" for r in Rs])
+                a.set_yticks(range(len(Us)), [f"{u:g}" for u in Us])
+                a.set(xlabel="rate limit (rad/s)", ylabel="amplitude limit U (rad)",
+                      title=f"{'RBF' if fam == 'rbf' else 'fixed gain'}, T = {T:g} s", )
+                for (ii, jj), v in np.ndenumerate(g):
+                    a.text(jj, ii, "-" if not np.isfinite(v) else f"{v:.2g}", ha="center", va="center", fontsize=7,
+                           color="w")
+        fig.colorbar(im, ax=axs, label=label, shrink=0.8)
+        fig.suptitle(f"{label}: 20 m dive over T s, tuned per cell, {args.holdout} held-out samples", fontsize=10)
+        save_figure(fig, out / fname)
+        plt.close(fig)
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3.8), layout="constrained")
+    for fam, mk in zip(families, ("o-", "s--")):
+        u = [summary["frontier"][f"{T:g}"][fam]["smallest_u_max"] for T in Ts]
+        r = [summary["frontier"][f"{T:g}"][fam]["smallest_rate_max"] for T in Ts]
+        lab = "RBF adaptive SMC" if fam == "rbf" else "fixed-gain SMC"
+        axs[0].plot(Ts, [np.nan if x is None else x for x in u], mk, label=lab)
+        axs[1].plot(Ts, [np.nan if x is None else x for x in r], mk, label=lab)
+    axs[0].set(xlabel="dive duration T (s)", ylabel="smallest U that flies (rad)", yscale="log",
+               title=f"amplitude frontier (>= {FLY_RATE:.0%} success)")
+    axs[1].set(xlabel="dive duration T (s)", ylabel="smallest rate limit that flies (rad/s)", yscale="log",
+               title="rate frontier (any U)")
+    for a in axs:
+        a.axhline(0.35 if a is axs[0] else 10.0, color="k", lw=0.8, ls=":", label="admissible limit")
+        a.grid(alpha=0.3, which="both")
+        a.legend(fontsize=8)
+    save_figure(fig, out / "frontier.png")
+    plt.close(fig)
+    if len(families) == 2:
+        fig, axs = plt.subplots(1, len(Ts), figsize=(3.2 * len(Ts) + 1, 3.0), squeeze=False, layout="constrained")
+        im = None
+        for j, T in enumerate(Ts):
+            d = _grid(summary, "success_rate", "rbf", T, Us, Rs) - _grid(summary, "success_rate", "fixed", T, Us, Rs)
+            a = axs[0, j]
+            im = a.imshow(d, cmap="RdBu", vmin=-1, vmax=1, aspect="auto")
+            a.set_xticks(range(len(Rs)), [f"{r:g}" for r in Rs])
+            a.set_yticks(range(len(Us)), [f"{u:g}" for u in Us])
+            a.set(xlabel="rate limit (rad/s)", ylabel="U (rad)", title=f"T = {T:g} s")
+            for (ii, jj), v in np.ndenumerate(d):
+                a.text(jj, ii, "-" if not np.isfinite(v) else f"{v:+.2f}", ha="center", va="center", fontsize=7)
+        fig.colorbar(im, ax=axs, label="success rate: RBF minus fixed gain", shrink=0.8)
+        save_figure(fig, out / "rbf_vs_fixed.png")
+        plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,337 @@
+"""Scenarios: the whole setting of a study in one object (manoeuvre, start, actuators, uncertainty, time).
+
+A ``Scenario`` is a frozen, validated dataclass of plain numbers that flows unchanged through
+``rollout`` (``scenario.reference()``, ``.sim()``, ``.actuator(u0)``), the tuner
+(``python -m tuning --scenario``), its report, the sweeps (``python -m experiments.robustness
+--scenario``), the frontier and the main job. It is saved and loaded as JSON
+(``to_dict``/``from_dict``/``load``) with errors naming the field.
+
+Named scenarios (``SCENARIOS``):
+
+  paper       Section IV, unchanged (the reproduction): z_d = 2 sin t + 20 flown with
+              theta_d = 0 (on angle of attack), x0 = [0, 0, 2, 0], no actuator model,
+              c_x0 +-10 %, planing disturbance 0-10 %, 10 s, settling window from 2 s.
+  admissible  a 20 m quintic dive over 3 s flown by pitching at zero angle of attack
+              (``scvjax.reference.dive``), starting in level trim at the true plant's trim
+              inputs, through the ``admissible`` servos (|delta| <= 0.35 rad, 10 rad/s,
+              20 ms lag; ``scvjax.actuator``), same uncertainty set, 6 s, RMS window from
+              the end of the dive.
+
+The values that change per run (reference numbers, limits, initial positions) reach the
+compiled rollout as traced leaves: changing them does not recompile.
+
+``feasibility()`` checks the manoeuvre on the nominal model before anything is tuned: the
+feedforward input along the path (``scvjax.reference.feedforward``) against the amplitude
+limit, its rate against the rate limit, and whether the path itself needs planing
+(|w_d| above the immersion threshold), angle of attack (w_d != 0) or leaves the model's
+small-angle range.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from scvjax import actuator as act
+from scvjax.closed_loop import SimConfig
+from scvjax.metrics import THETA_VALID, W_OVER_V_VALID
+from scvjax.plant import PlantParams, cavity_geometry
+from scvjax.reference import (PAPER_X0, Reference, depth_sine, dive, feedforward, paper_reference, reference_at)
+from scvjax.trim import trim
+from scvjax.uncertainty import Samples, UncertaintySpec, grid_scenarios, sample_scenarios
+
+MANOEUVRES = ("paper", "dive", "depth_sine")
+
+
+def _num(name, val, *, lo=None, lo_open=False, allow_inf=False):
+    if isinstance(val, bool) or not isinstance(val, (int, float)):
+        raise ValueError(f"Scenario.{name}: must be a number, got {val!r}")
+    if math.isnan(val) or (not allow_inf and not math.isfinite(val)):
+        raise ValueError(f"Scenario.{name}: must be finite, got {val!r}")
+    if lo is not None and (val <= lo if lo_open else val < lo):
+        raise ValueError(f"Scenario.{name}: must be {'>' if lo_open else '>='} {lo}, got {val!r}")
+
+
+def _pair(name, val, **kw):
+    if not (isinstance(val, (tuple, list)) and len(val) == 2):
+        raise ValueError(f"Scenario.{name}: must be a pair (fin, cavitator), got {val!r}")
+    for i, x in enumerate(val):
+        _num(f"{name}[{i}]", x, **kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """One study setting (every field a plain number, string or tuple; JSON round-trips)."""
+
+    name: str = "custom"
+    manoeuvre: str = "dive"          # 'paper' (z_d = 2 sin t + 20, theta_d = 0), 'dive', 'depth_sine'
+    height: float = 20.0             # dive: depth change, m
+    duration: float = 3.0            # dive: duration T, s
+    t_start: float = 0.0             # dive: start, s
+    offset: float = 20.0             # depth_sine: mean depth, m
+    amplitude: float = 2.0           # depth_sine: amplitude, m
+    omega: float = 1.0               # depth_sine: angular frequency, rad/s
+    x0: object = "trim"              # 'trim' (level trim of the true plant at z_d(0)) or 4 numbers
+    actuators: bool = True           # False: the command acts directly (the paper)
+    u_max: tuple = (act.ADMISSIBLE_U_MAX, act.ADMISSIBLE_U_MAX)           # rad (inf: none)
+    rate_max: tuple = (act.ADMISSIBLE_RATE_MAX, act.ADMISSIBLE_RATE_MAX)  # rad/s (inf: none)
+    tau: tuple = (act.ADMISSIBLE_TAU, act.ADMISSIBLE_TAU)                 # s, servo lag (0: none)
+    uncertainty: UncertaintySpec = UncertaintySpec()
+    horizon: float = 6.0             # s
+    dt: float = 1.0e-3               # s
+    settle_time: Optional[float] = None  # s, start of the RMS window; None: end of the dive (2 s for paper)
+    tol: float = 0.01                # m, success: RMS e_z in the window <= tol
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"Scenario.name: must be a non-empty string, got {self.name!r}")
+        if self.manoeuvre not in MANOEUVRES:
+            raise ValueError(f"Scenario.manoeuvre: unknown option {self.manoeuvre!r}; expected one of {MANOEUVRES}")
+        for f in ("height", "t_start", "offset", "amplitude", "omega"):
+            _num(f, getattr(self, f))
+        _num("t_start", self.t_start, lo=0.0)
+        _num("duration", self.duration, lo=0.0, lo_open=True)
+        if isinstance(self.x0, list):
+            object.__setattr__(self, "x0", tuple(self.x0))
+        if self.x0 != "trim":
+            if not (isinstance(self.x0, tuple) and len(self.x0) == 4):
+                raise ValueError(f"Scenario.x0: must be 'trim' or 4 numbers [z, theta, w, q], got {self.x0!r}")
+            for i, x in enumerate(self.x0):
+                _num(f"x0[{i}]", x)
+        if not isinstance(self.actuators, bool):
+            raise ValueError(f"Scenario.actuators: must be a bool, got {self.actuators!r}")
+        for f in ("u_max", "rate_max", "tau"):
+            if isinstance(getattr(self, f), list):
+                object.__setattr__(self, f, tuple(getattr(self, f)))
+        _pair("u_max", self.u_max, lo=0.0, lo_open=True, allow_inf=True)
+        _pair("rate_max", self.rate_max, lo=0.0, lo_open=True, allow_inf=True)
+        _pair("tau", self.tau, lo=0.0)
+        if isinstance(self.uncertainty, dict):
+            try:
+                object.__setattr__(self, "uncertainty", UncertaintySpec(
+                    **{k: tuple(v) if isinstance(v, list) else v for k, v in self.uncertainty.items()}))
+            except TypeError as e:
+                raise ValueError(f"Scenario.uncertainty: {e}") from None
+        if not isinstance(self.uncertainty, UncertaintySpec):
+            raise ValueError(f"Scenario.uncertainty: expected UncertaintySpec fields, got {self.uncertainty!r}")
+        _num("horizon", self.horizon, lo=0.0, lo_open=True)
+        _num("dt", self.dt, lo=0.0, lo_open=True)
+        if self.settle_time is not None:
+            _num("settle_time", self.settle_time, lo=0.0)
+        _num("tol", self.tol, lo=0.0, lo_open=True)
+        try:
+            self.sim()
+        except ValueError as e:
+            raise ValueError(f"Scenario: {e}") from None
+
+    # ---- derived settings -------------------------------------------------------------------
+    @property
+    def window_start(self) -> float:
+        """Start of the RMS window (s): ``settle_time``, else the end of the dive (2 s otherwise)."""
+        if self.settle_time is not None:
+            return float(self.settle_time)
+        return float(self.t_start + self.duration) if self.manoeuvre == "dive" else 2.0
+
+    @property
+    def window_empty(self) -> bool:
+        """True when the horizon ends before the RMS window starts: RMS and success are undefined (NaN)."""
+        return self.window_start >= self.horizon
+
+    def reference(self, model: PlantParams = PlantParams()) -> Reference:
+        if self.manoeuvre == "paper":
+            return paper_reference()
+        if self.manoeuvre == "dive":
+            return dive(self.height, self.duration, self.t_start, self.z0, model=model)
+        return depth_sine(self.offset, self.amplitude, self.omega, model=model)
+
+    @property
+    def z0(self) -> float:
+        return 0.0 if self.manoeuvre == "dive" else (20.0 if self.manoeuvre == "paper" else self.offset)
+
+    def sim(self, **overrides) -> SimConfig:
+        kw = dict(dt=self.dt, horizon=self.horizon, settle_time=self.window_start)
+        kw.update(overrides)
+        return SimConfig(**kw)
+
+    def initial_state(self, plant: PlantParams = PlantParams()):
+        """(x0, u0) for a (possibly batched) true plant: the trim of that plant, or the given x0."""
+        if self.x0 == "trim":
+            z_start = float(reference_at(jnp.asarray(0.0), self.reference()).x_d[0])
+            tr = trim(plant, z=z_start)
+            return tr.x, tr.u
+        x0 = jnp.asarray(self.x0, dtype=jnp.result_type(float))
+        tr = trim(plant)
+        return x0, tr.u
+
+    def actuator(self, u0=(0.0, 0.0)) -> Optional[act.Actuator]:
+        if not self.actuators:
+            return None
+        return act.actuator(self.u_max, self.rate_max, self.tau, u0)
+
+    def samples(self, key, n: int, spec: Optional[UncertaintySpec] = None) -> Samples:
+        """``n`` samples of the uncertainty set; each starts at its own plant's trim (x0 = 'trim')."""
+        spec = self.uncertainty if spec is None else spec
+        nominal_x0 = PAPER_X0 if self.x0 == "trim" else self.x0
+        s = sample_scenarios(key, n, spec, x0=nominal_x0)
+        x0, u0 = self.initial_state(s.plant)
+        if self.x0 == "trim":  # trim of each true plant (batch axis last -> first), plus the x0 spread
+            hw = jnp.asarray(spec.x0_halfwidth, float)
+            spread = s.x0 - jnp.asarray(nominal_x0, float)
+            x0 = jnp.moveaxis(x0, -1, 0) + jnp.where(hw > 0, spread, 0.0)
+        else:
+            x0 = s.x0  # the given x0 with the spread of the uncertainty set
+        u0 = jnp.moveaxis(jnp.broadcast_to(u0, (2, n)), -1, 0)
+        a = self.actuator()
+        if a is not None:
+            a = jax.tree_util.tree_map(lambda l: jnp.broadcast_to(l, (n,) + l.shape), a)._replace(u0=u0)
+        return s._replace(x0=x0, actuator=a)
+
+    def grid(self, cx0_rel, planing_fraction=(0.1,)) -> Samples:
+        """The grid c_x0 change x planing fraction (``uncertainty.grid_scenarios``), started as ``samples``."""
+        g = grid_scenarios(cx0_rel, planing_fraction, x0=PAPER_X0 if self.x0 == "trim" else self.x0)
+        n = int(g.x0.shape[0])
+        x0, u0 = self.initial_state(g.plant)
+        if self.x0 == "trim":
+            g = g._replace(x0=jnp.moveaxis(x0, -1, 0))
+        u0 = jnp.moveaxis(jnp.broadcast_to(u0, (2, n)), -1, 0)
+        a = self.actuator()
+        if a is not None:
+            a = jax.tree_util.tree_map(lambda l: jnp.broadcast_to(l, (n,) + l.shape), a)._replace(u0=u0)
+        return g._replace(actuator=a)
+
+    def nominal(self) -> Samples:
+        """The nominal plant, no disturbance, one sample (batched with n = 1)."""
+        nom = dataclasses.replace(self.uncertainty, cx0_rel=(0.0, 0.0), planing_fraction=(0.0, 0.0),
+                                  V_rel=(0.0, 0.0), sigma_rel=(0.0, 0.0), n_rel=(0.0, 0.0),
+                                  x0_halfwidth=(0.0, 0.0, 0.0, 0.0), noise_rms=(0.0, 0.0, 0.0, 0.0))
+        return self.samples(jax.random.PRNGKey(0), 1, nom)
+
+    # ---- feasibility --------------------------------------------------------------------------
+    def feasibility(self, model: PlantParams = PlantParams(), n: int = 2001) -> "Feasibility":
+        """The nominal feedforward along the path against the limits, and what the path needs."""
+        ref = self.reference(model)
+        t_end = self.horizon
+        ts = jnp.linspace(0.0, t_end, n)
+        with jax.ensure_compile_time_eval():
+            uff = np.asarray(jax.vmap(lambda t: feedforward(t, ref, model))(ts))            # (n, 2)
+            xd = np.asarray(jax.vmap(lambda t: reference_at(t, ref).x_d)(ts))              # (n, 4)
+            thr = float(cavity_geometry(model).w_threshold)
+        rate = np.abs(np.diff(uff, axis=0)) / float(ts[1] - ts[0])
+        peak = np.abs(uff).max(axis=0)
+        U = np.asarray(self.u_max, float) if self.actuators else np.full(2, np.inf)
+        R = np.asarray(self.rate_max, float) if self.actuators else np.full(2, np.inf)
+        w_peak = float(np.abs(xd[:, 2]).max())
+        theta_peak = float(np.abs(xd[:, 1]).max())
+        return Feasibility(
+            u_ff_peak=tuple(float(x) for x in peak), u_ff_rate_peak=tuple(float(x) for x in rate.max(axis=0)),
+            within_amplitude=bool(np.all(peak <= U)), within_rate=bool(np.all(rate.max(axis=0) <= R)),
+            w_d_peak=w_peak, needs_angle_of_attack=w_peak > 1e-9, needs_planing=w_peak > thr,
+            theta_d_peak=theta_peak, in_validity=bool(theta_peak <= THETA_VALID and w_peak / model.V <= W_OVER_V_VALID),
+            window_empty=self.window_empty)
+
+    # ---- JSON ---------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["uncertainty"] = dataclasses.asdict(self.uncertainty)
+        for k in ("u_max", "rate_max"):
+            d[k] = ["inf" if math.isinf(x) else x for x in d[k]]
+        return json.loads(json.dumps(d))  # tuples -> lists
+
+    @classmethod
+    def from_dict(cls, d, *, source: str = "scenario") -> "Scenario":
+        if not isinstance(d, dict):
+            raise ValueError(f"{source}: expected a JSON object of Scenario fields, got {type(d).__name__}")
+        names = [f.name for f in dataclasses.fields(cls)]
+        for k in d:
+            if k not in names:
+                raise ValueError(f"{source}.{k}: unknown field (expected some of {names})")
+        d = dict(d)
+        for k in ("u_max", "rate_max"):
+            if isinstance(d.get(k), list):
+                d[k] = [math.inf if x == "inf" else x for x in d[k]]
+        try:
+            return cls(**d)
+        except ValueError as e:
+            raise ValueError(f"{source}: {e}") from None
+
+    def save(self, path) -> None:
+        from scvjax._io import write_atomic
+        write_atomic(path, json.dumps(self.to_dict(), indent=2) + "\n")
+
+
+class Feasibility(NamedTuple):
+    u_ff_peak: tuple            # (2,) peak |nominal feedforward|, rad
+    u_ff_rate_peak: tuple       # (2,) its peak rate, rad/s
+    within_amplitude: bool      # u_ff_peak <= u_max
+    within_rate: bool           # u_ff_rate_peak <= rate_max
+    w_d_peak: float             # m/s, peak |w_d| of the path
+    needs_angle_of_attack: bool  # w_d != 0 somewhere
+    needs_planing: bool         # |w_d| above the immersion threshold somewhere
+    theta_d_peak: float         # rad
+    in_validity: bool           # the path stays in the small-angle range of eq. (13)
+    window_empty: bool          # horizon <= start of the RMS window
+
+    def warnings(self) -> list:
+        out = []
+        if not self.within_amplitude:
+            out.append(f"the nominal feedforward needs {max(self.u_ff_peak):.3g} rad, beyond the amplitude limit: "
+                       "only planing or angle of attack can supply the rest")
+        if not self.within_rate:
+            out.append(f"the nominal feedforward moves at up to {max(self.u_ff_rate_peak):.3g} rad/s, beyond the "
+                       "rate limit")
+        if self.needs_planing:
+            out.append(f"the path itself planes (|w_d| up to {self.w_d_peak:.3g} m/s, above the immersion threshold)")
+        elif self.needs_angle_of_attack:
+            out.append(f"the path is flown on angle of attack (|w_d| up to {self.w_d_peak:.3g} m/s)")
+        if not self.in_validity:
+            out.append("the path leaves the small-angle range of eq. (13)")
+        if self.window_empty:
+            out.append("the horizon ends before the RMS window starts: RMS e_z and success are undefined (NaN)")
+        return out
+
+
+PAPER = Scenario(name="paper", manoeuvre="paper", x0=tuple(PAPER_X0), actuators=False,
+                 u_max=(math.inf, math.inf), rate_max=(math.inf, math.inf), tau=(0.0, 0.0),
+                 uncertainty=UncertaintySpec(), horizon=10.0, dt=1.0e-3, settle_time=2.0, tol=0.1)
+ADMISSIBLE = Scenario(name="admissible")
+SCENARIOS = {"paper": PAPER, "admissible": ADMISSIBLE}
+
+
+def get_scenario(name_or_path) -> Scenario:
+    """A named scenario (``SCENARIOS``) or one loaded from a JSON file of Scenario fields."""
+    if isinstance(name_or_path, Scenario):
+        return name_or_path
+    key = str(name_or_path)
+    if key in SCENARIOS:
+        return SCENARIOS[key]
+    path = Path(key)
+    if path.suffix == ".json" or path.exists():
+        try:
+            d = json.loads(path.read_text())
+        except OSError as e:
+            raise ValueError(f"scenario file {path}: cannot be read ({e.strerror})") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"scenario file {path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+        return Scenario.from_dict(d, source=str(path))
+    raise ValueError(f"scenario: unknown scenario {key!r}; expected one of {tuple(SCENARIOS)} or a JSON file")
+
+
+def with_limits(s: Scenario, *, u_max=None, rate_max=None, duration=None, name=None) -> Scenario:
+    """A copy with other limits or dive duration (scalars apply to both inputs); for the frontier."""
+    kw = {}
+    if u_max is not None:
+        kw["u_max"] = (float(u_max), float(u_max)) if np.ndim(u_max) == 0 else tuple(u_max)
+    if rate_max is not None:
+        kw["rate_max"] = (float(rate_max), float(rate_max)) if np.ndim(rate_max) == 0 else tuple(rate_max)
+    if duration is not None:
+        kw["duration"] = float(duration)
+        kw["horizon"] = max(s.horizon, float(duration) + s.t_start + 3.0)
+    if name is not None:
+        kw["name"] = name
+    return dataclasses.replace(s, **kw)
