@@ -24,16 +24,13 @@ settings), heat maps success.png, tracking.png, validity.png, planing.png (one p
 U x R), frontier.png (the smallest flying U and R per T, RBF vs baseline) and rbf_vs_fixed.png
 (success of the RBF controller minus its baseline's, per cell).
 
-Run as a command it gives XLA one host device per core; training and held-out batches are
-sharded over every device present (``jax.sharding``), so extra devices split each batch.
+It uses every core: ``--workers`` processes (one per core by default) each take whole
+warm-start chains (family, T, rate) and write their own cells; the parent merges them. A
+killed run loses at most the cells in progress (``--resume``).
 """
 from __future__ import annotations
 
 import os
-
-if __name__ == "__main__" and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
@@ -48,10 +45,10 @@ import numpy as np  # noqa: E402
 
 from experiments._common import check_out_dir, save_figure, write_json  # noqa: E402
 
-DEFAULT_U = (3.0, 1.0, 0.5, 0.35, 0.25, 0.15)   # rad, loose -> tight (the warm-start order)
+DEFAULT_U = (3.0, 1.0, 0.5, 0.35, 0.15)   # rad, loose -> tight (the warm-start order)
 DEFAULT_R = (100.0, 30.0, 10.0, 3.0)            # rad/s
 DEFAULT_T = (1.0, 2.0, 4.0, 8.0)                # s
-QUICK = dict(u_max=(1.0, 0.35), rate_max=(10.0,), durations=(3.0,), steps=2, batch=2, holdout=4, horizon_pad=0.5)
+QUICK = dict(u_max=[1.0, 0.35], rate_max=[10.0], durations=[0.3], steps=2, batch=2, holdout=4, horizon_pad=0.2)
 FLY_RATE = 0.95
 
 
@@ -78,6 +75,10 @@ def build_parser():
     ap.add_argument("--no-baseline", action="store_true", help="skip the fixed-gain baseline")
     ap.add_argument("--resume", action="store_true", help="keep finished cells in OUT/cells (default: start afresh)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="worker processes, one per CPU core by default: each takes whole warm-start chains "
+                         "(family, T, rate) and runs on one XLA device")
+    ap.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
     return ap
 
 
@@ -144,18 +145,29 @@ def main(argv=None):
     base = get_scenario("admissible")
     cells_dir = args.out / "cells"
     cells_dir.mkdir(parents=True, exist_ok=True)
-    if not args.resume:
+    if not args.resume and args.worker_index is None:
         for f in cells_dir.glob("*.json"):
             f.unlink()
     families = ("rbf",) if args.no_baseline else ("rbf", "fixed")
     presets = dict(rbf="recommended", fixed="recommended_no_rbf")
     Us = sorted(args.u_max, reverse=True)
-    cells = [(U, R, T, fam) for fam in families for T in args.durations for R in args.rate_max for U in Us]
+    chains = [(fam, T, R) for fam in families for T in args.durations for R in args.rate_max]
+    workers = args.workers if args.workers is not None else (1 if args.quick else (os.cpu_count() or 1))
+    workers = max(1, min(workers, len(chains)))
+    t0 = time.perf_counter()
+    if args.worker_index is None and workers > 1:
+        _run_workers(argv, args, workers, len(chains) * len(Us))
+        cells = [(U, R, T, fam) for (fam, T, R) in chains for U in Us]
+        results = {cell_key(U, R, T, fam): json.loads((cells_dir / f"{cell_key(U, R, T, fam)}.json").read_text())
+                   for (U, R, T, fam) in cells}
+        return _finish(results, Us, args, families, t0, len(cells))
+    if args.worker_index is not None:
+        chains = [c for i, c in enumerate(chains) if i % workers == args.worker_index]
+    cells = [(U, R, T, fam) for (fam, T, R) in chains for U in Us]
     bar = None
     if not args.no_progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=len(cells), desc="frontier cells (each new horizon compiles)", unit="cell")
-    t0 = time.perf_counter()
     results = {}
     for (U, R, T, fam) in cells:
         key = cell_key(U, R, T, fam)
@@ -178,12 +190,51 @@ def main(argv=None):
             bar.set_postfix(cell=key, success=f"{results[key]['success_rate']:.0%}")
     if bar is not None:
         bar.close()
+    if args.worker_index is not None:
+        return 0
+    return _finish(results, Us, args, families, t0, len(cells))
+
+
+def _run_workers(argv, args, workers, n_cells):
+    """Start ``workers`` processes on the same OUT (each resumes its own cells), show their progress."""
+    import subprocess
+    cells_dir = args.out / "cells"
+    base = list(sys.argv[1:] if argv is None else argv)
+    base = [a for a in base if a not in ("--resume",)] + ["--resume", "--no-progress", "--workers", str(workers)]
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
+                                if "xla_force_host_platform_device_count" not in f)
+    procs = [subprocess.Popen([sys.executable, "-m", "experiments.frontier", *base, "--worker-index", str(i)], env=env)
+             for i in range(workers)]
+    bar = None
+    if not args.no_progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=n_cells, desc=f"frontier cells ({workers} workers; each new horizon compiles)", unit="cell")
+    try:
+        while any(p.poll() is None for p in procs):
+            time.sleep(2.0)
+            if bar is not None:
+                bar.n = len([f for f in cells_dir.glob("*.json") if not f.name.endswith(".gains.json")])
+                bar.refresh()
+    except KeyboardInterrupt:
+        for p in procs:
+            p.terminate()
+        print(f"\ninterrupted: finished cells are in {cells_dir}; rerun with --resume to continue", file=sys.stderr)
+        raise SystemExit(130)
+    if bar is not None:
+        bar.close()
+    bad = [i for i, p in enumerate(procs) if p.returncode != 0]
+    if bad:
+        raise SystemExit(f"frontier: worker(s) {bad} failed; finished cells are kept, rerun with --resume")
+
+
+def _finish(results, Us, args, families, t0, n_cells):
     summary = _summarise(results, Us, args, families)
     summary["wall_s"] = time.perf_counter() - t0
     summary["devices"] = jax.device_count()
     write_json(args.out / "frontier.json", summary)
     _plots(summary, args.out, Us, args, families)
-    print(f"wrote {args.out}/frontier.json and figures ({len(cells)} cells in {summary['wall_s']:.0f} s)")
+    print(f"wrote {args.out}/frontier.json and figures ({n_cells} cells in {summary['wall_s']:.0f} s)")
     for T, fr in summary["frontier"].items():
         print(f"T = {T} s: " + "; ".join(f"{fam}: smallest U {fr[fam]['smallest_u_max']}, smallest rate "
                                         f"{fr[fam]['smallest_rate_max']}" for fam in families))

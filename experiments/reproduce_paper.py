@@ -27,9 +27,10 @@ import numpy as np
 import scvjax
 from scvjax import closed_loop
 from scvjax.presets import PRESETS, without_rbf
-from experiments._common import save_figure, write_atomic, write_json
+from experiments._common import check_out_dir, save_figure, write_atomic, write_json
 
 CASES = (("nominal", 1.0), ("+10%", 1.1), ("-10%", 0.9))  # c_x0 multipliers
+ADMISSIBLE_GAINS = Path(__file__).resolve().parents[1] / "docs" / "figures" / "admissible" / "gains.json"
 DISTURBANCE_FRACTION = 0.1
 TRACK_TOL = 0.2  # m: "tracks the reference" = |e_z| < 10 % of the sine amplitude
 CRITERIA = {
@@ -360,7 +361,15 @@ def main(argv=None):
                                                               f"choices: {', '.join(PRESETS)}")
     ap.add_argument("--docs-dir", type=Path, default=None, help="also write small key figures and the claims "
                                                                  "table here (used for the README)")
+    ap.add_argument("--admissible-gains", type=Path, default=ADMISSIBLE_GAINS,
+                    help=f"tuned gains for the part 'under admissible actuators' (default {ADMISSIBLE_GAINS}; "
+                         "produced by python -m tuning --out docs/figures/admissible)")
+    ap.add_argument("--no-admissible", action="store_true", help="skip the part under admissible actuators")
     args = ap.parse_args(argv)
+    check_out_dir(args.out, ap)
+    if not args.no_admissible and not args.admissible_gains.exists():
+        ap.error(f"--admissible-gains: {args.admissible_gains} does not exist (run python -m tuning, or pass "
+                 "--no-admissible)")
     if not (math.isfinite(args.horizon) and args.horizon >= 2.5):
         ap.error(f"--horizon: must be a finite number >= 2.5 s (the claims use the last 2 s), got {args.horizon}")
     if not (math.isfinite(args.dt) and 0 < args.dt <= 0.01):
@@ -410,13 +419,25 @@ def main(argv=None):
                 if src.exists():
                     _small_copy(src, args.docs_dir / f"{pre.name}_{f}")
 
+    adm_claims, adm_runs = [], []
+    if not args.no_admissible:
+        from experiments import admissible_claims as adm
+        t0 = time.perf_counter()
+        adm_claims, adm_runs, adm_sc = adm.run(args.admissible_gains, args.out / "admissible", dt=args.dt)
+        print(f"      under admissible actuators ({args.admissible_gains}): 2 x 3 cases in "
+              f"{time.perf_counter() - t0:.1f} s -> {args.out / 'admissible'}", flush=True)
+        if args.docs_dir is not None:
+            _small_copy(args.out / "admissible" / "admissible_fig.png", args.docs_dir / "admissible_fig.png")
+
     wall = time.perf_counter() - t_start
     settings = dict(horizon_s=args.horizon, dt_s=args.dt, x0=list(scvjax.PAPER_X0), reference="z_d = 2 sin t + 20",
                     disturbance=f"{DISTURBANCE_FRACTION:g} F_p through D_p",
                     cases={c: m for c, m in CASES}, track_tol_m=TRACK_TOL, presets=[p.name for p in presets],
                     criteria=CRITERIA)
     write_json(args.out / "summary.json", dict(settings=settings, runs=runs, claims=claims, wall_s=wall,
-                                              figures=figures))
+                                              figures=figures, admissible=dict(claims=adm_claims, runs=adm_runs,
+                                                                               gains=str(args.admissible_gains))
+                                              if adm_claims else None))
     md = ["# Reproduction of the paper's simulation study\n",
           f"Command: `python -m experiments.reproduce_paper {' '.join(sys.argv[1:]) if argv is None else ' '.join(argv)}`"
           f" (wall time {wall:.0f} s). Horizon {args.horizon:g} s, dt {args.dt * 1e3:g} ms, x(0) = [0, 0, 2, 0], "
@@ -424,6 +445,14 @@ def main(argv=None):
           "## Claims\n", claims_table(claims), "", "Criteria:", ""]
     md += [f"- {CLAIM_TEXT[k]}: {v}" for k, v in CRITERIA.items()]
     md += ["", "## Runs\n", runs_table(runs), ""]
+    if adm_claims:
+        md += ["## Under admissible actuators\n",
+               f"The `admissible` scenario (20 m dive over 3 s at zero angle of attack from level trim, servos "
+               f"0.35 rad / 10 rad/s / 20 ms lag, c_x0 nominal / +10 % / -10 %, extra 10 % of F_p) with the tuned "
+               f"gains `{args.admissible_gains}` and their fixed-gain baseline (experiments/admissible_claims.py).\n",
+               claims_table(adm_claims), "", "Criteria:", ""]
+        md += [f"- {c['claim']}: {c['criterion']}" for c in adm_claims]
+        md += ["", f"Figure: `{args.out / 'admissible' / 'admissible_fig.png'}`", ""]
     for pre in presets:
         md += [f"## {pre.name}\n", paragraphs[pre.name], ""]
         if pre.name in MECHANISM:
@@ -432,8 +461,12 @@ def main(argv=None):
     write_atomic(args.out / "summary.md", "\n".join(md) + "\n")
     if args.docs_dir is not None:
         write_atomic(args.docs_dir / "claims.md", claims_table(claims) + "\n")
+        if adm_claims:
+            write_atomic(args.docs_dir / "claims_admissible.md", claims_table(adm_claims) + "\n")
     print(f"wrote {args.out / 'summary.json'}, {args.out / 'summary.md'} and the figures in {wall:.1f} s")
     print(claims_table(claims))
+    if adm_claims:
+        print(claims_table(adm_claims))
     return 0
 
 

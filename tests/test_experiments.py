@@ -78,3 +78,35 @@ def test_gains_file_runs_as_extra_preset(tmp_path):
     assert len(mine) == 6
     for a, b in zip(mine, ref):
         assert a["metrics"]["iae_z"] == b["metrics"]["iae_z"]  # same gains, same result
+
+
+def test_main_job_has_the_admissible_part(paper_run):
+    s = json.loads((paper_run / "summary.json").read_text())
+    adm = s["admissible"]
+    assert adm is not None and {c["key"] for c in adm["claims"]} == {"dive", "track", "converge", "coincide",
+                                                                       "smaller_input", "admissible"}
+    assert len(adm["runs"]) == 6
+    assert (paper_run / "admissible" / "admissible_fig.png").stat().st_size > 5000
+    assert "## Under admissible actuators" in (paper_run / "summary.md").read_text()
+
+
+def test_quick_frontier_writes_its_schema(tmp_path):
+    from experiments import frontier
+    out = tmp_path / "f"
+    assert frontier.main(["--quick", "--out", str(out), "--no-progress"]) == 0
+    s = json.loads((out / "frontier.json").read_text())
+    assert set(s) >= {"cells", "frontier", "settings", "wall_s", "devices", "fly_threshold"}
+    assert len(s["cells"]) == 4  # 2 amplitude limits x 1 rate x 1 duration x {rbf, fixed}
+    for c in s["cells"]:
+        assert set(c) >= {"U", "rate_max", "duration", "family", "success_rate", "stable_rate", "validity_rate",
+                          "rms_z_settled_median", "planing_time_median", "tune_wall_s", "warm_start"}
+        assert 0 <= c["success_rate"] <= 1
+    assert [c["warm_start"] is not None for c in s["cells"] if c["family"] == "rbf"] == [False, True]
+    assert set(s["frontier"]["0.3"]) == {"rbf", "fixed"}
+    for f in ("success.png", "tracking.png", "validity.png", "planing.png", "frontier.png", "rbf_vs_fixed.png"):
+        assert (out / f).stat().st_size > 3000, f
+    # resume: finished cells are read back, not recomputed
+    before = {c["U"]: c["tune_wall_s"] for c in s["cells"]}
+    assert frontier.main(["--quick", "--out", str(out), "--no-progress", "--resume"]) == 0
+    s2 = json.loads((out / "frontier.json").read_text())
+    assert {c["U"]: c["tune_wall_s"] for c in s2["cells"]} == before
