@@ -212,6 +212,8 @@ def _simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, conf
     x_soft = jnp.asarray(sim.x_soft_limit, dtype).reshape((4,) + ones)
     servo = actuator is not None
     smooth = sim.saturation == "smooth"
+    if servo:  # the excess of the command over the physical limit is always measured (a traced value)
+        u_soft = jnp.minimum(u_soft, actuator.u_max)
 
     def one_step(carry, k):
         x, cs, delta, diverged, div_step, acc, last_out = carry

@@ -43,6 +43,7 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -280,7 +281,8 @@ def validate_controller_params(p: ControllerParams, config: ControllerConfig, na
     v.check_positive(f"{name}.rate_max", p.rate_max, allow_inf=True)
     validate_plant_params(p.model, f"{name}.model", batched=b)
     if v.is_concrete(p.G) and all(v.is_concrete(getattr(p.model, f)) for f in PlantParams._fields):
-        Bm = np.asarray(plant_matrices(p.model).B)             # (4, 2) or (4, 2, B): batch last
+        with jax.ensure_compile_time_eval():  # concrete values: evaluate now, even under a user's jit
+            Bm = np.asarray(plant_matrices(p.model).B)         # (4, 2) or (4, 2, B): batch last
         Bm = np.moveaxis(Bm, -1, 0) if Bm.ndim == 3 else Bm
         GB = np.matmul(np.asarray(p.G), Bm)                     # (2, 2) or (B, 2, 2)
         cond = np.linalg.cond(GB)

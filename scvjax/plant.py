@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -264,7 +265,8 @@ def validate_plant_params(p: PlantParams, name: str = "plant", *, batched: bool 
                 f"{name}: cavity model (eqs. 11-12) undefined for L/Rn={q.L[i] / q.Rn[i]:.4g}, sigma={q.sigma[i]}: "
                 f"need kappa_1 > 0 and kappa_2^2 > 0{at}"
             )
-        Rc = np.asarray(cavity_geometry(q).Rc, float)
+        with jax.ensure_compile_time_eval():  # concrete values: evaluate now, even under a user's jit
+            Rc = np.asarray(cavity_geometry(q).Rc, float)
         if np.any(Rc <= q.R):
             i = int(np.argmax(Rc <= q.R))
             at = f" (sample {i})" if batched and n > 1 else ""

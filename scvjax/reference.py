@@ -103,9 +103,10 @@ def _consistent(model: PlantParams):
     nominal input along the path less gravity and planing (which the controller's
     feedforward option adds), and the nominal M_1 = (GB)^-1 G (A_d - A) of eq. (21) is zero.
     """
-    m = plant_matrices(model)
-    A_d = np.asarray(m.A, float).copy()
-    B_d = np.asarray(m.B, float).copy()
+    with jax.ensure_compile_time_eval():  # numbers of the nominal model, also under a user's jit
+        m = plant_matrices(model)
+        A_d = np.asarray(m.A, float).copy()
+        B_d = np.asarray(m.B, float).copy()
     U_d = np.zeros((2, 4))
     U_d[:, 2:4] = np.linalg.inv(B_d[2:4])
     return jnp.asarray(A_d), jnp.asarray(B_d), jnp.asarray(U_d)

@@ -335,11 +335,11 @@ def test_keep_best_returns_the_best_validation_gains_despite_a_poisoned_step(tmp
             return f
 
         def g(grad, opt_state, raw, lr_scale):
-            new_raw, st = f(grad, opt_state, raw, lr_scale)
+            new_raw, st, gn = f(grad, opt_state, raw, lr_scale)
             calls["n"] += 1
             if calls["n"] == cfg.steps:  # the last step: wreck the gains
                 new_raw = dict(new_raw, G=dict(new_raw["G"], left=new_raw["G"]["left"] * 1e3))
-            return new_raw, st
+            return new_raw, st, gn
         return g
     monkeypatch.setattr(tr.jax, "jit", poisoning_jit)
     res = tr.tune(cfg, tmp_path / "poisoned", progress=False)

@@ -5,7 +5,10 @@ Per sample i (metrics from ``scvjax.metrics``, accumulated over the horizon H):
   c_i = w_ise_z ISE_z + w_ise_theta ISE_theta + w_iae_z IAE_z          (tracking)
       + w_effort sum_j int u_j^2 dt                                     (control effort)
       + w_tv sum_j TV(u_j)                                              (chattering)
-      + w_excess sum_j int relu(|u_j| - u_soft_limit_j)^2 dt            (actuator limits)
+      + w_excess sum_j int relu(|u_j| - u_soft_limit_j)^2 dt            (actuator limits; u_j the
+                                                                        command before the clip, and
+                                                                        with servos the soft limit is
+                                                                        at most their amplitude limit)
       + w_state x_excess_sq                                             (smooth state barrier)
 
 A sample that diverges at step k gets the bounded cost P (1 + (T - k)/T) + w_state

@@ -80,9 +80,6 @@ def compare(start, tuned, config, cfg, obj):
     sc = cfg.resolved_scenario
     sim = sc.sim(record=False)
     ref = sc.reference()
-    if sc.actuators and all(np.isinf(x) for x in obj.u_soft_limit):
-        import dataclasses
-        obj = dataclasses.replace(obj, u_soft_limit=tuple(sc.u_max))
     seed = cfg.holdout_seed + cfg.seed
     scen = sc.samples(jax.random.PRNGKey(seed), cfg.holdout, cfg.uncertainty)
     before = summarize(*evaluate(start, config, scen, sim, obj, reference=ref), tol=sc.tol)

@@ -273,10 +273,17 @@ def training_sim(cfg: TuneConfig) -> scvjax.SimConfig:
 
 
 def starting_preset(cfg: TuneConfig) -> scvjax.Preset:
+    """The start: a preset or a gains file, its leaves as strongly typed float arrays (so that a
+    preset and a file with the same shapes share one compiled program)."""
     if cfg.gains is None:
-        return scvjax.get_preset(cfg.preset)
-    from scvjax.gains_io import load_gains
-    return load_gains(cfg.gains)
+        pre = scvjax.get_preset(cfg.preset)
+    else:
+        from scvjax.gains_io import load_gains
+        pre = load_gains(cfg.gains)
+    f = jnp.result_type(float)
+    params = pre.params._replace(**{k: jnp.asarray(np.asarray(getattr(pre.params, k)), dtype=f)
+                                    for k in pre.params._fields if k != "model"})
+    return pre._replace(params=params)
 
 
 def default_tuned_fields(preset: scvjax.Preset) -> tuple:
@@ -294,6 +301,25 @@ def _with_limits(samples, limit_factor, width):
                                                 smooth=jnp.broadcast_to(width, a.smooth.shape)))
 
 
+def _loss(raw, base_params, samples, reference, scale, limit_factor, width, *, config, sim, obj):
+    """Training loss: surrogate switching width x ``scale``, limits x ``limit_factor``, surrogate clip ``width``."""
+    p = from_raw(raw, base_params)
+    p = p._replace(boundary_layer=p.boundary_layer * scale)
+    return robust_loss(p, _with_limits(samples, limit_factor, width), config=config, sim=sim, obj=obj,
+                       reference=reference)
+
+
+_loss_vg = jax.jit(jax.value_and_grad(_loss, has_aux=True), static_argnames=("config", "sim", "obj"))
+
+
+@functools.partial(jax.jit, static_argnames=("config", "sim", "obj"))
+def _val_cost(raw, base_params, samples, reference, *, config, sim, obj):
+    """(robust cost, number diverged) under the exact laws (``config`` and ``sim`` as given)."""
+    robust, terms = robust_loss(from_raw(raw, base_params), samples, config=config, sim=sim, obj=obj,
+                                reference=reference)
+    return robust, jnp.sum(terms.diverged)
+
+
 def make_problem(cfg: TuneConfig) -> Problem:
     base = starting_preset(cfg)
     tuned = cfg.tune if cfg.tune != _DEFAULT_TUNE else default_tuned_fields(base)
@@ -304,14 +330,16 @@ def make_problem(cfg: TuneConfig) -> Problem:
     ref = sc.reference()
     sim = training_sim(cfg)
     obj = cfg.objective_config
-    if sc.actuators and all(math.isinf(x) for x in obj.u_soft_limit):
-        obj = dataclasses.replace(obj, u_soft_limit=tuple(sc.u_max))  # excess of the command over the limit
+
+    statics = dict(config=train_cfg, sim=sim, obj=obj)
 
     def loss_fn(raw, samples, scale, limit_factor=1.0, width=0.01):
-        p = from_raw(raw, base.params)
-        p = p._replace(boundary_layer=p.boundary_layer * scale)
-        return robust_loss(p, _with_limits(samples, limit_factor, width), config=train_cfg, sim=sim, obj=obj,
-                           reference=ref)
+        return _loss(raw, base.params, samples, ref, scale, limit_factor, width, **statics)
+
+    # the compiled value-and-grad is shared by every run with the same static settings (one
+    # compilation per process, not per run: the frontier tunes dozens of cells)
+    loss_fn.value_and_grad = lambda raw, samples, scale, limit_factor, width: _loss_vg(
+        raw, base.params, samples, ref, scale, limit_factor, width, **statics)
 
     if cfg.schedule == "cosine":
         lr = optax.warmup_cosine_decay_schedule(0.0, cfg.learning_rate, cfg.warmup, max(cfg.steps, cfg.warmup + 1),
@@ -329,11 +357,8 @@ def make_problem(cfg: TuneConfig) -> Problem:
     val_samples = sc.samples(jax.random.PRNGKey(cfg.val_seed + cfg.seed), cfg.val_batch, spec)
     eval_sim = sc.sim(record=False)
 
-    @jax.jit
     def val_fn(raw):
-        p = from_raw(raw, base.params)
-        robust, terms = robust_loss(p, val_samples, config=base.config, sim=eval_sim, obj=obj, reference=ref)
-        return robust, jnp.sum(terms.diverged)
+        return _val_cost(raw, base.params, val_samples, ref, config=base.config, sim=eval_sim, obj=obj)
 
     return Problem(base=base, raw0=raw0, loss_fn=loss_fn, opt=opt, sampler=sampler, scenario=sc, reference=ref,
                    val_samples=val_samples, val_fn=val_fn)
@@ -396,13 +421,14 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
     elif ck_path.exists():
         raise ValueError(f"{ck_path} exists: pass --resume to continue that run, or choose another --out")
 
-    vg = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+    vg = getattr(loss_fn, "value_and_grad", None) or jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
 
     @jax.jit
     def update(g, opt_state, raw, lr_scale):
         updates, opt_state = opt.update(g, opt_state, raw)
         updates = jax.tree_util.tree_map(lambda u: u * lr_scale, updates)
-        return optax.apply_updates(raw, updates), opt_state
+        gnorm = optax.tree.norm(g) if hasattr(optax, "tree") and hasattr(optax.tree, "norm") else optax.global_norm(g)
+        return optax.apply_updates(raw, updates), opt_state, gnorm
 
     bar = None
     if progress:
@@ -436,8 +462,7 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
         scen = sampler(step)
         lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
         (loss, terms), g = vg(raw, scen, jnp.asarray(anneal_scale(cfg, step)), jnp.asarray(lf), jnp.asarray(width))
-        gnorm = optax.tree.norm(g) if hasattr(optax, "tree") and hasattr(optax.tree, "norm") else optax.global_norm(g)
-        raw, opt_state = update(g, opt_state, raw, jnp.asarray(float(best["lr_scale"])))
+        raw, opt_state, gnorm = update(g, opt_state, raw, jnp.asarray(float(best["lr_scale"])))
         jax.block_until_ready(raw)
         skipped = not bool(jnp.isfinite(gnorm)) or not bool(jnp.isfinite(loss))
         entry = dict(step=step, loss=float(loss) if np.isfinite(float(loss)) else None,
