@@ -19,14 +19,25 @@ def test_rollout_docstring_examples():
     assert runner.failures == 0
 
 
-def test_readme_example_runs():
+def test_readme_example_runs_and_prints_what_it_says(capsys, monkeypatch):
+    """The README's example, as written, prints the values written in its comments."""
     text = (ROOT / "README.md").read_text()
     block = re.search(r"```python\n(.*?)```", text, re.S).group(1)
-    block = block.replace("horizon=10.0", "horizon=0.2")  # same code, shorter horizon
+    monkeypatch.chdir(ROOT)
     ns = {}
     exec(compile(block, "README.md", "exec"), ns)
-    assert ns["batch"].x.shape[0] == 16
-    assert ns["dG"].shape == (2, 4)
+    printed = capsys.readouterr().out.strip().splitlines()
+    promised = [re.search(r"#\s*(.*)$", ln).group(1).strip() for ln in block.splitlines()
+                if re.search(r"\)\s*#\s*\(?[-0-9(]", ln)]
+    assert len(printed) == len(promised) == 3
+    num = re.compile(r"-?\d+\.?\d*")
+    for got, want in zip(printed, promised):
+        g, w = [float(x) for x in num.findall(got)], [float(x) for x in num.findall(want)]
+        assert len(g) == len(w), (got, want)
+        for a, b in zip(g, w):
+            assert abs(a - b) <= 0.015 * max(abs(b), 1.0), (got, want)  # the 2-3 digits printed
+        assert [t for t in re.split(r"[-0-9.]+", got) if t.strip()] == [t for t in re.split(r"[-0-9.]+", want) if t.strip()]
+    assert ns["batch"].x is None and ns["dG"].shape == (2, 4)
 
 
 def test_readme_starts_with_the_two_commands():

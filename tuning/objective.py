@@ -69,6 +69,14 @@ class ObjectiveConfig:
             raise ValueError(f"ObjectiveConfig.cvar_alpha: must lie in (0, 1], got {self.cvar_alpha!r}")
         if not (isinstance(self.smooth_max_tau, (int, float)) and math.isfinite(self.smooth_max_tau) and self.smooth_max_tau > 0):
             raise ValueError(f"ObjectiveConfig.smooth_max_tau: must be a finite number > 0, got {self.smooth_max_tau!r}")
+        for f, n in (("u_soft_limit", 2), ("x_soft_limit", 4)):
+            val = getattr(self, f)
+            if isinstance(val, list):
+                object.__setattr__(self, f, tuple(val))
+                val = getattr(self, f)
+            if not (isinstance(val, tuple) and len(val) == n and all(
+                    isinstance(b, (int, float)) and not isinstance(b, bool) and not math.isnan(b) and b > 0 for b in val)):
+                raise ValueError(f"ObjectiveConfig.{f}: must be {n} numbers > 0 (inf allowed), got {val!r}")
         if not isinstance(self.log_loss, bool):
             raise ValueError(f"ObjectiveConfig.log_loss: must be a bool, got {self.log_loss!r}")
 
