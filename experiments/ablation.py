@@ -22,7 +22,7 @@ import numpy as np
 
 import scvjax
 from experiments._common import save_figure, write_atomic, write_json
-from experiments.reproduce_paper import CASES, DISTURBANCE_FRACTION, TRACK_TOL, run_preset
+from experiments.paper_study import CASES, DISTURBANCE_FRACTION, TRACK_TOL, run_preset
 
 
 def variants():

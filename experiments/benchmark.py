@@ -62,8 +62,7 @@ import scvjax
 from scvjax.uncertainty import sample_scenarios
 from tuning.objective import batch_rollout
 pre = scvjax.get_preset("recommended")
-cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a).astype(jnp.float32)
-                                        if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, t)
+cast = lambda t: scvjax.cast_floats(t, jnp.float32)
 mesh = Mesh(np.asarray(jax.devices()), ("samples",))
 sim = scvjax.SimConfig(horizon=%(steps)d * 1e-3, record=False)
 params = cast(pre.params)
@@ -94,8 +93,8 @@ def two_device_forward(steps, batches, repeats):
 
 
 def _cast(tree, dtype):
-    return jax.tree_util.tree_map(lambda a: jnp.asarray(a).astype(dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating)
-                                  else a, tree)
+    import scvjax
+    return scvjax.cast_floats(tree, dtype)
 
 
 def _median_time(f, *args, repeats):
@@ -153,13 +152,13 @@ def main(argv=None):
                            "batch as the minor axis), one CPU device")
 
     # 1b. the same forward as jax.vmap of the one-sample rollout (the layout before the rewrite)
-    from scvjax import closed_loop
     Bv = 16 if q else 4096
     scv = _cast(sample_scenarios(jax.random.PRNGKey(0), Bv), "float32")
     pv = _cast(pre.params, "float32")
     refv = _cast(scvjax.paper_reference(), "float32")
-    fv = jax.jit(lambda s: jax.vmap(lambda pl, d, x: closed_loop._rollout_jit(
-        pl, pv, x, refv, d, config=pre.config, sim=sim).metrics.ise_z)(s.plant, s.disturbance, s.x0))
+    fv = jax.jit(lambda s: jax.vmap(lambda pl, d, x: scvjax.rollout(
+        pl, pv, x, reference=refv, disturbance=d, config=pre.config, sim=sim, check=False).metrics.ise_z)(
+        s.plant, s.disturbance, s.x0))
     vm = Bv * sim.n_steps / _median_time(fv, scv, repeats=repeats)
     res["vmap_forward_float32"] = {str(Bv): vm}
     res["batched_over_vmap_float32"] = fwd["float32"][str(Bv)] / vm

@@ -25,11 +25,11 @@ from pathlib import Path
 
 import jax
 
-from experiments.benchmark import _cast as cast
+import scvjax as _scvjax
 
 
 def _cast(tree):
-    return cast(tree, "float32")
+    return _scvjax.cast_floats(tree, "float32")
 
 
 def _analyse(f, args, samples, steps, top):

@@ -25,14 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import scvjax
-from scvjax import closed_loop
 from scvjax.presets import PRESETS, without_rbf
 from experiments._common import check_out_dir, save_figure, write_atomic, write_json
+from experiments.paper_study import CASES, DISTURBANCE_FRACTION, TRACK_TOL, run_preset
 
-CASES = (("nominal", 1.0), ("+10%", 1.1), ("-10%", 0.9))  # c_x0 multipliers
 ADMISSIBLE_GAINS = Path(__file__).resolve().parents[1] / "docs" / "figures" / "admissible" / "gains.json"
-DISTURBANCE_FRACTION = 0.1
-TRACK_TOL = 0.2  # m: "tracks the reference" = |e_z| < 10 % of the sine amplitude
 CRITERIA = {
     "dive": "first time z >= 19 m (95 % of the 20 m depth) is <= 0.75 s in every case",
     "track": f"|e_z| stays below {TRACK_TOL} m from some time <= 1.5 s on, in every case",
@@ -50,19 +47,6 @@ CLAIM_TEXT = {
     "smaller_input": "the control input with the RBF network is smaller than without it, in amplitude and at "
                      "the same instants (Figs. 10-11)",
 }
-
-
-def run_preset(preset, sim, x0, dist):
-    """Run a preset on the three cases in one vmapped call; returns numpy trajectories."""
-    nominal = scvjax.PlantParams()
-    cx0s = jnp.asarray([nominal.cx0 * m for _, m in CASES])
-    scvjax.closed_loop.validate_inputs(nominal, preset.params, x0, scvjax.paper_reference(), dist, preset.config, sim)
-
-    def one(cx0):
-        return closed_loop._rollout_jit(nominal._replace(cx0=cx0), preset.params, x0, scvjax.paper_reference(),
-                                        dist, config=preset.config, sim=sim)
-    out = jax.jit(jax.vmap(one))(cx0s)
-    return jax.tree_util.tree_map(np.asarray, out), np.asarray(cx0s)
 
 
 def _valid_len(out, i):

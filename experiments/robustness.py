@@ -166,7 +166,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     scen = sc.samples(jax.random.PRNGKey(args.seed), args.samples, spec)
     if args.float32:
-        scen = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a, scen)
+        scen = scvjax.cast_floats(scen, jnp.float32)
     try:
         res, decimate, mc_wall = _monte_carlo(args, sc, pre, scen)
     except ValueError as e:
@@ -325,6 +325,7 @@ def _figures(args, sc, pre, res, div, decimate):
 
 
 def _grid(args, sc, pre, summary, tol):
+    import scvjax
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -334,7 +335,7 @@ def _grid(args, sc, pre, summary, tol):
     fr = np.linspace(g[3], g[4], int(g[5]))
     gs = sc.grid(cx, fr)
     if args.float32:
-        gs = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a, gs)
+        gs = scvjax.cast_floats(gs, jnp.float32)
     t1 = time.perf_counter()
     gr = sweep(pre.params, gs, config=pre.config, sim=sc.sim(record=False), reference=sc.reference(),
                chunk_size=args.chunk)

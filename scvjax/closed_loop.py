@@ -174,11 +174,15 @@ def _tree_where(c, a, b):
     return jax.tree_util.tree_map(lambda p, q: jnp.where(c, p, q), a, b)
 
 
-def _cast(tree, dtype):
+def cast_floats(tree, dtype):
+    """Every floating-point leaf of ``tree`` as ``dtype`` (float32 / float64); other leaves unchanged."""
     def f(l):
         a = jnp.asarray(l)
         return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
     return jax.tree_util.tree_map(f, tree)
+
+
+_cast = cast_floats
 
 
 def _simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, config: ctl.ControllerConfig,

@@ -10,7 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from scvjax._io import write_atomic
+from scvjax._io import write_atomic  # public here: temporary file + rename
+
+__all__ = ["check_out_dir", "to_jsonable", "write_json", "save_figure", "write_atomic"]
 
 
 def check_out_dir(path, parser=None) -> Path:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import jax
 
-from scvjax._io import write_atomic
+from scvjax.outputs import write_atomic
 from scvjax.outputs import check_out_dir, save_figure, write_json
 
 

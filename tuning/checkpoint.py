@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from scvjax._io import write_atomic
+from scvjax.outputs import write_atomic
 
 
 def _digest(leaves) -> str:
