@@ -59,7 +59,10 @@ def cell_key(U, R, T, family):
 def build_parser():
     ap = argparse.ArgumentParser(prog="python -m experiments.frontier", description=__doc__.split("\n\n")[1])
     ap.add_argument("--out", type=Path, default=Path("results/frontier"), help="output folder")
-    ap.add_argument("--quick", action="store_true", help="a 2-cell smoke run with tiny batches (for the tests)")
+    ap.add_argument("--scenario", default="admissible",
+                    help="base scenario (name or JSON file) whose U, rate limit and dive duration the grid replaces "
+                         "(default admissible)")
+    ap.add_argument("--quick", action="store_true", help="a smoke run (2 amplitude limits x 1 rate x a 0.3 s dive, both families, tiny batches; for the tests)")
     ap.add_argument("--u-max", type=float, nargs="+", default=list(DEFAULT_U),
                     help=f"amplitude limits U, rad, loose to tight (default {' '.join(map(str, DEFAULT_U))})")
     ap.add_argument("--rate-max", type=float, nargs="+", default=list(DEFAULT_R),
@@ -142,7 +145,13 @@ def main(argv=None):
     check_out_dir(args.out, ap)
     jax.config.update("jax_enable_x64", True)
     from scvjax.scenario import get_scenario
-    base = get_scenario("admissible")
+    try:
+        base = get_scenario(args.scenario)
+    except ValueError as e:
+        ap.error(str(e))
+    if base.manoeuvre != "dive" or not base.actuators:
+        ap.error(f"--scenario: the frontier varies the servo limits and the dive duration; {base.name} has "
+                 f"manoeuvre {base.manoeuvre!r} and actuators={base.actuators}")
     cells_dir = args.out / "cells"
     cells_dir.mkdir(parents=True, exist_ok=True)
     if not args.resume and args.worker_index is None:
