@@ -321,7 +321,6 @@ def test_keep_best_returns_the_best_validation_gains_despite_a_poisoned_step(tmp
     """A step that wrecks the gains (G scaled far off) must not be what the run returns."""
     import tuning.train as tr
     cfg = _short_admissible_cfg(backtrack=False)
-    real_update = {}
     orig_jit = jax.jit
 
     res_clean = tr.tune(cfg, tmp_path / "clean", progress=False)
