@@ -1,18 +1,25 @@
 """scvjax: differentiable closed-loop simulator of a supercavitating vehicle under an RBF
 adaptive sliding-mode controller (JAX).
 
-Architecture (one concept per module):
+Architecture (one concept per module; the public entry points are ``rollout`` and ``rollout_batch``):
   plant        eqs. 1-13: PlantParams, plant_matrices, planing_force, dynamics
-  reference    eq. 15 / Section IV: reference manoeuvres with their (A_d, B_d, u_d)
+  trim         constant flight-path trim and the inverse of eq. 13's input rows (feedforward)
+  reference    eq. 15 / Section IV, and consistent manoeuvres flown at zero angle of attack (dive, depth_sine)
   disturbance  f(t, x) of eq. 14: planing fraction, sinusoid, band-limited noise
+  actuator     servos: amplitude saturation, rate limit, first-order lag (exact per interval), softclip
   rbf          eqs. 28-30, 37: the Gaussian RBF network and its updates
   controller   eqs. 17-37: the adaptive sliding-mode controller (pure init/step)
   integrators  RK4 / Euler over a zero-order-hold interval
-  metrics      IAE/ISE/ITAE, reach time, control effort, chattering (accumulated in the scan)
-  closed_loop  the closed loop in one lax.scan: ``rollout`` (one sample) and ``rollout_batch``
-               (many, batch as the minor axis) are the entry points
-  _linalg      small products on arrays with trailing batch axes (structure of arrays)
-  presets      named (config, params) pairs: 'paper', 'paper_no_rbf'
+  metrics      IAE/ISE/ITAE, reach time, effort, chattering, peak rate, validity, planing time
+  closed_loop  the closed loop in one lax.scan: ``rollout`` (one sample), ``rollout_batch`` (many,
+               batch as the minor axis)
+  scenario     the study setting (manoeuvre, start, actuators, uncertainty, horizon): 'paper', 'admissible'
+  uncertainty  seeded samplers of uncertainty sets (Samples)
+  sweep        chunked, sharded, resumable robustness sweeps
+  presets      named (config, params) pairs: 'paper', 'paper_no_rbf', 'recommended', 'recommended_no_rbf'
+  gains_io     checked JSON gains files
+  outputs      checked output folders, JSON and figure writes (for the CLIs)
+  _linalg, _validation, _io   private helpers
 """
 from scvjax.controller import ControllerConfig, ControllerParams, ControllerState, ControlOutput
 from scvjax.disturbance import (Disturbance, band_limited_noise, no_disturbance, planing_disturbance,
