@@ -16,7 +16,6 @@ import dataclasses
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import scvjax
@@ -49,19 +48,11 @@ __doc__ += "\n".join(f"  {k}: {v}" for k, v in CRITERIA.items()) + "\n"
 
 def run_cases(preset, sc):
     """The three cases in one batched rollout (recorded), on the scenario ``sc``."""
-    nominal = scvjax.PlantParams()
-    cx0s = jnp.asarray([nominal.cx0 * m for _, m in CASES])
-    plant = nominal._replace(cx0=cx0s)
-    x0, u0 = sc.initial_state(plant)
-    x0 = jnp.moveaxis(x0, -1, 0)
-    u0 = jnp.moveaxis(u0, -1, 0)
-    act = sc.actuator()
-    act = jax.tree_util.tree_map(lambda l: jnp.broadcast_to(l, (3,) + l.shape), act)._replace(u0=u0)
-    dist = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(jnp.asarray(a), (3,) + jnp.shape(a)),
-                                  scvjax.planing_disturbance(DISTURBANCE_FRACTION))
-    out = scvjax.rollout_batch(plant, preset.params, x0, reference=sc.reference(), disturbance=dist, actuator=act,
-                               config=preset.config, sim=sc.sim(reach_tol=0.1))
-    return jax.tree_util.tree_map(np.asarray, out), np.asarray(u0)
+    cx0_rel = [m - 1.0 for _, m in CASES]
+    s = sc.grid(cx0_rel, [DISTURBANCE_FRACTION])  # the three plants, each started at its own trim
+    out = scvjax.rollout_batch(s.plant, preset.params, s.x0, reference=sc.reference(), disturbance=s.disturbance,
+                               actuator=s.actuator, config=preset.config, sim=sc.sim(reach_tol=0.1))
+    return jax.tree_util.tree_map(np.asarray, out), np.asarray(s.actuator.u0)
 
 
 def claims(rbf, fixed, u0, sc):

@@ -174,16 +174,14 @@ class Scenario:
             return None
         return act.actuator(self.u_max, self.rate_max, self.tau, u0)
 
-    def samples(self, key, n: int, spec: Optional[UncertaintySpec] = None) -> Samples:
-        """``n`` samples of the uncertainty set; each starts at its own plant's trim (x0 = 'trim')."""
-        spec = self.uncertainty if spec is None else spec
-        nominal_x0 = PAPER_X0 if self.x0 == "trim" else self.x0
-        s = sample_scenarios(key, n, spec, x0=nominal_x0)
+    def start(self, s: Samples) -> Samples:
+        """A batch of samples (plant leaves (n,)) started as this scenario starts: with x0 = 'trim'
+        each at its own plant's trim (plus the spread of ``s.x0`` around the nominal x0), and the
+        servos, if any, at that plant's trim inputs."""
+        n = int(s.x0.shape[0])
         x0, u0 = self.initial_state(s.plant)
         if self.x0 == "trim":  # trim of each true plant (batch axis last -> first), plus the x0 spread
-            hw = jnp.asarray(spec.x0_halfwidth, float)
-            spread = s.x0 - jnp.asarray(nominal_x0, float)
-            x0 = jnp.moveaxis(x0, -1, 0) + jnp.where(hw > 0, spread, 0.0)
+            x0 = jnp.moveaxis(x0, -1, 0) + (s.x0 - jnp.asarray(PAPER_X0, float))
         else:
             x0 = s.x0  # the given x0 with the spread of the uncertainty set
         u0 = jnp.moveaxis(jnp.broadcast_to(u0, (2, n)), -1, 0)
@@ -192,18 +190,14 @@ class Scenario:
             a = jax.tree_util.tree_map(lambda l: jnp.broadcast_to(l, (n,) + l.shape), a)._replace(u0=u0)
         return s._replace(x0=x0, actuator=a)
 
+    def samples(self, key, n: int, spec: Optional[UncertaintySpec] = None) -> Samples:
+        """``n`` samples of the uncertainty set; each starts at its own plant's trim (x0 = 'trim')."""
+        spec = self.uncertainty if spec is None else spec
+        return self.start(sample_scenarios(key, n, spec, x0=PAPER_X0 if self.x0 == "trim" else self.x0))
+
     def grid(self, cx0_rel, planing_fraction=(0.1,)) -> Samples:
         """The grid c_x0 change x planing fraction (``uncertainty.grid_scenarios``), started as ``samples``."""
-        g = grid_scenarios(cx0_rel, planing_fraction, x0=PAPER_X0 if self.x0 == "trim" else self.x0)
-        n = int(g.x0.shape[0])
-        x0, u0 = self.initial_state(g.plant)
-        if self.x0 == "trim":
-            g = g._replace(x0=jnp.moveaxis(x0, -1, 0))
-        u0 = jnp.moveaxis(jnp.broadcast_to(u0, (2, n)), -1, 0)
-        a = self.actuator()
-        if a is not None:
-            a = jax.tree_util.tree_map(lambda l: jnp.broadcast_to(l, (n,) + l.shape), a)._replace(u0=u0)
-        return g._replace(actuator=a)
+        return self.start(grid_scenarios(cx0_rel, planing_fraction, x0=PAPER_X0 if self.x0 == "trim" else self.x0))
 
     def nominal(self) -> Samples:
         """The nominal plant, no disturbance, one sample (batched with n = 1)."""

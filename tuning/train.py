@@ -230,9 +230,6 @@ class TuneConfig:
         return hashlib.sha256(json.dumps(self.fields(), sort_keys=True).encode()).hexdigest()[:16]
 
 
-_DEFAULT_TUNE = ()
-
-
 def block_size(n_steps: int) -> int:
     """The divisor of n_steps closest to sqrt(n_steps): memory ~ T/b + b is smallest there."""
     r = math.sqrt(n_steps)
@@ -322,7 +319,7 @@ def _val_cost(raw, base_params, samples, reference, *, config, sim, obj):
 
 def make_problem(cfg: TuneConfig) -> Problem:
     base = starting_preset(cfg)
-    tuned = cfg.tune if cfg.tune != _DEFAULT_TUNE else default_tuned_fields(base)
+    tuned = cfg.tune or default_tuned_fields(base)
     mask = {f: f in tuned for f in TUNABLE}
     raw0 = to_raw(base.params, mask)
     train_cfg = dataclasses.replace(base.config, switching=cfg.surrogate)
