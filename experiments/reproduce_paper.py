@@ -192,7 +192,7 @@ def make_figures(folder: Path, name, rbf, fixed):
     fig, ax = plt.subplots(2, 1, layout="constrained", figsize=(7, 4.8), sharex=True)
     for j in range(2):
         for i, (c, _) in enumerate(CASES):
-            _series(ax[j], rbf, i, rbf.s[i, :, j], rbf.s.shape[1], c)
+            _series(ax[j], rbf, i, rbf.trajectory.controller.s[i, :, j], rbf.trajectory.controller.s.shape[1], c)
         ax[j].set(ylabel=f"s{j + 1}")
     ax[-1].set(xlabel="t (s)")
     _finish(fig, ax, f"Fig. 8 ({name}): switching functions", rbf)
@@ -200,8 +200,8 @@ def make_figures(folder: Path, name, rbf, fixed):
 
     fig, ax = plt.subplots(layout="constrained", figsize=(7, 3.2))
     for i, (c, _) in enumerate(CASES):
-        _series(ax, rbf, i, rbf.gamma_hat[i], rbf.gamma_hat.shape[1], c)
-    ax.axhline(float(fixed.gamma_hat[0, 0]), color="tab:gray", lw=1, ls="--", label="fixed gamma (no RBF)")
+        _series(ax, rbf, i, rbf.trajectory.controller.gamma_hat[i], rbf.trajectory.controller.gamma_hat.shape[1], c)
+    ax.axhline(float(fixed.trajectory.controller.gamma_hat[0, 0]), color="tab:gray", lw=1, ls="--", label="fixed gamma (no RBF)")
     ax.set(xlabel="t (s)", ylabel="gamma_hat")
     _finish(fig, ax, f"Fig. 9 ({name}): RBF compensation gamma_hat", rbf)
     save(fig, "fig09_gamma.png")
@@ -223,14 +223,14 @@ def make_figures(folder: Path, name, rbf, fixed):
     fig, ax = plt.subplots(1, 2, layout="constrained", figsize=(11, 4))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, (c, _) in enumerate(CASES):
-        n = min(_valid_len(rbf, i), rbf.M1_hat.shape[1])
+        n = min(_valid_len(rbf, i), rbf.trajectory.controller.M1_hat.shape[1])
         for r in range(4):
             for q in range(2):
-                ax[0].plot(rbf.t[i, :n], rbf.M1_hat[i, :n, r, q], color=colours[(2 * r + q) % len(colours)],
+                ax[0].plot(rbf.t[i, :n], rbf.trajectory.controller.M1_hat[i, :n, r, q], color=colours[(2 * r + q) % len(colours)],
                            ls=STYLE[c].get("ls", "-"), lw=0.9, label=f"M1[{r},{q}]" if i == 0 else None)
         for r in range(2):
             for q in range(2):
-                ax[1].plot(rbf.t[i, :n], rbf.M2_hat[i, :n, r, q], color=colours[(2 * r + q) % len(colours)],
+                ax[1].plot(rbf.t[i, :n], rbf.trajectory.controller.M2_hat[i, :n, r, q], color=colours[(2 * r + q) % len(colours)],
                            ls=STYLE[c].get("ls", "-"), lw=0.9, label=f"M2[{r},{q}]" if i == 0 else None)
     ax[0].set(xlabel="t (s)", ylabel="M1_hat entries", title="M1_hat (solid nominal, -- +10 %, -. -10 %)")
     ax[1].set(xlabel="t (s)", ylabel="M2_hat entries", title="M2_hat")

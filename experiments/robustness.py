@@ -49,6 +49,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments._common import check_out_dir, save_figure, write_json  # noqa: E402
+from scvjax.sweep import stable_range  # noqa: E402
 
 SPECS = {
     "paper": dict(cx0_rel=(-0.1, 0.1), planing_fraction=(0.0, 0.1)),
@@ -62,20 +63,6 @@ def classify(res, tol):
     rms = res.metrics["rms_z_settled"]
     poor = (~div) & ~(rms <= tol)
     return div, poor, (~div) & (~poor)
-
-
-def stable_range(cx0_rel, fractions, diverged_grid):
-    """Largest interval of c_x0 around 0 on which no disturbance level diverges."""
-    ok = ~diverged_grid.any(axis=1)
-    i0 = int(np.argmin(np.abs(cx0_rel)))
-    if not ok[i0]:
-        return None
-    lo = hi = i0
-    while lo - 1 >= 0 and ok[lo - 1]:
-        lo -= 1
-    while hi + 1 < len(ok) and ok[hi + 1]:
-        hi += 1
-    return [round(float(cx0_rel[lo]), 6), round(float(cx0_rel[hi]), 6)]
 
 
 def _pcts(a):

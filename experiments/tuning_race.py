@@ -55,7 +55,7 @@ def main(argv=None):
         spec = DEFAULT_TUNE_SPEC if args.scenario == "paper" else None
         cfg = TuneConfig(scenario=args.scenario, spec=spec, keep_best=False,
                          preset=args.preset, horizon=args.horizon, batch=args.batch, seed=args.seed,
-                         tune=TUNABLE, steps=10_000, resample_every=10**9, learning_rate=args.learning_rate,
+                         fields=TUNABLE, steps=10_000, resample_every=10**9, learning_rate=args.learning_rate,
                          schedule="constant", anneal=(1.0, 1.0), remat=False)
     except ValueError as e:
         ap.error(str(e))

@@ -29,7 +29,10 @@ from scvjax.plant import (CavityGeometry, PlantMatrices, PlantParams, cavity_geo
                           planing_force)
 from scvjax.presets import PRESETS, Preset, get_preset, without_rbf
 from scvjax.reference import Reference, paper_reference, reference_at, sine_reference, smooth_step_reference
-from scvjax.closed_loop import PAPER_X0, Rollout, SimConfig, cast_floats, rollout, rollout_batch
+from scvjax.closed_loop import PAPER_X0, Rollout, SimConfig, Trajectory, cast_floats, rollout, rollout_batch
+from scvjax.control_law import FAMILIES
+from scvjax.lqr import LQRConfig, LQRParams
+from scvjax.pid import PIDConfig, PIDParams
 
 __all__ = [
     "PlantParams", "PlantMatrices", "CavityGeometry", "plant_matrices", "planing_force", "cavity_geometry",
@@ -37,5 +40,6 @@ __all__ = [
     "Disturbance", "no_disturbance", "planing_disturbance", "sinusoidal_disturbance", "band_limited_noise",
     "ControllerConfig", "ControllerParams", "ControllerState", "ControlOutput", "Metrics",
     "Preset", "PRESETS", "get_preset", "without_rbf", "SimConfig", "Rollout", "rollout", "rollout_batch", "PAPER_X0", "cast_floats",
+    "Trajectory", "FAMILIES", "LQRConfig", "LQRParams", "PIDConfig", "PIDParams",
 ]
 __version__ = "0.1.0"

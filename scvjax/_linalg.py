@@ -34,7 +34,7 @@ def outer(a, b):
     return a[:, None] * b[None]
 
 
-def tr(A):
+def transpose(A):
     """A^T: swap the two leading (matrix) axes of (m, n, ...)."""
     return jnp.swapaxes(A, 0, 1)
 

@@ -81,6 +81,43 @@ class ControllerConfig:
         v.check_choice("ControllerConfig.gain_norm", self.gain_norm, GAIN_NORMS)
         v.check_choice("ControllerConfig.adaptation", self.adaptation, ADAPTATION)
 
+    # -- the control-law interface (scvjax.control_law): the sliding-mode family --
+    family = "smc"
+
+    def shapes(self, params: "ControllerParams") -> dict:
+        """Shapes of one sample's tunable quantities (``SHAPES`` with N = the number of centres)."""
+        N = int(np.shape(params.centres)[-1]) if np.ndim(params.centres) >= 2 else 0
+        return {f: tuple(N if d == "N" else d for d in shp) for f, shp in SHAPES.items()}
+
+    def validate(self, params: "ControllerParams", name: str = "controller", *, batched: bool = False) -> None:
+        validate_controller_params(params, self, name, batched=batched)
+
+    def prepare(self, params: "ControllerParams", reference, dt) -> "ControllerConstants":
+        del dt
+        return constants(params, self, reference.A_d, reference.B_d)
+
+    def init(self, params: "ControllerParams", consts: "ControllerConstants", reference, u0=None) -> "ControllerState":
+        del consts
+        return init(params, self, reference.A_d, reference.B_d, u0=u0)
+
+    def step(self, state, x, x_d, u_d, params, consts, dt):
+        return step(state, None, x, x_d, u_d, params, self, consts, dt)
+
+    def record(self, state: "ControllerState", out: "ControlOutput") -> "SMCRecord":
+        return SMCRecord(s=out.s, gamma_hat=out.gamma_hat, M1_hat=la.transpose(state.M1T), M2_hat=state.M2,
+                         weights=state.rbf.weights, centres=state.rbf.centres, widths=state.rbf.widths)
+
+    def for_training(self, surrogate: str) -> "ControllerConfig":
+        """The structure trained with the smooth switching surrogate ``surrogate`` ('tanh' / 'sat')."""
+        return dataclasses.replace(self, switching=surrogate)
+
+
+# The one shape table of the tunable quantities (one sample; N = number of RBF centres). Read by
+# validation, the batch layout (``scvjax.layout``) and the gains files (``scvjax.gains_io``).
+SHAPES = dict(G=(2, 4), Gamma=(2, 2), xi=(), centres=(4, "N"), widths=("N",), eta=(), alpha=(), w0=("N",),
+              boundary_layer=(), fixed_gamma=(), input_scale=(4,), u_max=(2,), rate_max=(2,))
+GB_COND_MAX = 1.0e6  # bound on cond(G B): validation here, and the range of tuning.parameterization
+
 
 class ControllerParams(NamedTuple):
     """Tunable quantities (traced leaves: differentiable, never static)."""
@@ -117,6 +154,18 @@ class ControlOutput(NamedTuple):
     e: jnp.ndarray          # (4,) tracking error x - x_d
 
 
+class SMCRecord(NamedTuple):
+    """The sliding-mode controller's recorded internals (time-major, T samples at t[:-1])."""
+
+    s: jnp.ndarray          # (T, 2) sliding variable
+    gamma_hat: jnp.ndarray  # (T,) switching gain
+    M1_hat: jnp.ndarray     # (T, 4, 2)
+    M2_hat: jnp.ndarray     # (T, 2, 2)
+    weights: jnp.ndarray    # (T, N)
+    centres: jnp.ndarray    # (T, 4, N)
+    widths: jnp.ndarray     # (T, N)
+
+
 class ControllerConstants(NamedTuple):
     """Quantities that depend only on the (traced) parameters: computed once per rollout."""
 
@@ -134,14 +183,15 @@ def gain_norm(G, kind: str = "spectral"):
     """||G||: spectral norm (largest singular value, closed form for 2 rows) or Frobenius."""
     if kind == "frobenius":
         return jnp.sqrt(la.lsum(la.sumsq(G)))
-    P = la.mm(G, la.tr(G))
-    tr = P[0, 0] + P[1, 1]
+    P = la.mm(G, la.transpose(G))
+    trace = P[0, 0] + P[1, 1]
     det = P[0, 0] * P[1, 1] - P[0, 1] * P[1, 0]
-    disc = jnp.maximum((0.5 * tr) ** 2 - det, 0.0)
-    return jnp.sqrt(0.5 * tr + jnp.sqrt(disc))
+    disc = jnp.maximum((0.5 * trace) ** 2 - det, 0.0)
+    return jnp.sqrt(0.5 * trace + jnp.sqrt(disc))
 
 
-def prepare(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> ControllerConstants:
+def constants(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> ControllerConstants:
+    """The quantities of ``ControllerConstants`` (once per rollout)."""
     m = plant_matrices(params.model)
     GB = la.mm(params.G, m.B)
     GB_inv = la.inv2(GB)
@@ -149,7 +199,7 @@ def prepare(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> Con
         GB_inv=GB_inv,
         G_norm=gain_norm(params.G, config.gain_norm),
         GAd=la.mm(params.G, A_d),
-        adapt_T=la.tr(la.mm(params.G, B_d)) if config.adaptation == "paper" else la.tr(GB),
+        adapt_T=la.transpose(la.mm(params.G, B_d)) if config.adaptation == "paper" else la.transpose(GB),
         ff_gain=-la.mm(GB_inv, params.G),
         Cg=m.Cg,
         Dp=m.Dp,
@@ -193,7 +243,7 @@ def switching_direction(s, config: ControllerConfig, boundary_layer):
 
 
 def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, config: ControllerConfig,
-         k: ControllerConstants, dt):
+         consts: ControllerConstants, dt):
     """One control sample: returns (next state, output). Pure; dt in s.
 
     Shapes as in the class definitions, each optionally followed by the same trailing batch
@@ -203,7 +253,7 @@ def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, confi
     e = x - x_d
     s = la.mv(params.G, e)
     if config.integral:
-        s = s - la.mv(k.GAd, state.e_int)
+        s = s - la.mv(consts.GAd, state.e_int)
 
     if config.use_rbf:
         rin = (x if config.rbf_input == "state" else e) * params.input_scale
@@ -212,10 +262,10 @@ def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, confi
         gamma_hat = jnp.asarray(params.fixed_gamma, x.dtype)
 
     direction = switching_direction(s, config, params.boundary_layer)
-    u = la.mv(state.M1T, x) + la.mv(state.M2, u_d) - la.mv(k.GB_inv, k.G_norm * gamma_hat * direction)
+    u = la.mv(state.M1T, x) + la.mv(state.M2, u_d) - la.mv(consts.GB_inv, consts.G_norm * gamma_hat * direction)
     if config.feedforward:
-        F_nom = planing_force_from(x[2], k.planing)
-        u = u + la.mv(k.ff_gain, k.Cg + k.Dp * F_nom)
+        F_nom = planing_force_from(x[2], consts.planing)
+        u = u + la.mv(consts.ff_gain, consts.Cg + consts.Dp * F_nom)
     u_raw = u
     u = jnp.clip(u, -params.u_max, params.u_max)
     u = jnp.clip(u, state.u_prev - params.rate_max * dt, state.u_prev + params.rate_max * dt)
@@ -223,7 +273,7 @@ def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, confi
     # Adaptive laws, explicit Euler at the control period.
     e_int = state.e_int + dt * e
     if config.adapt_M:
-        g = la.mv(params.Gamma, la.mv(k.adapt_T, s))       # (2,)
+        g = la.mv(params.Gamma, la.mv(consts.adapt_T, s))       # (2,)
         M1T = state.M1T - dt * la.outer(g, x)              # eq. (35)
         M2 = state.M2 - dt * la.outer(g, u_d)
     else:
@@ -251,21 +301,13 @@ def validate_controller_params(p: ControllerParams, config: ControllerConfig, na
     if not isinstance(config, ControllerConfig):
         raise ValueError(f"config: expected ControllerConfig, got {type(config).__name__}")
     b = batched
-    v.check_shape(f"{name}.G", p.G, (2, 4), batched=b)
-    v.check_shape(f"{name}.Gamma", p.Gamma, (2, 2), batched=b)
     c_shape = np.shape(p.centres)
     nat = c_shape[1:] if (b and len(c_shape) == 3) else c_shape
     if len(nat) != 2 or nat[0] != 4 or nat[1] < 1:
         raise ValueError(f"{name}.centres: expected shape (4, N) with N >= 1{' or (B, 4, N)' if b else ''}, "
                          f"got {c_shape}")
-    N = nat[1]
-    v.check_shape(f"{name}.widths", p.widths, (N,), batched=b)
-    v.check_shape(f"{name}.w0", p.w0, (N,), batched=b)
-    for f in ("xi", "eta", "alpha", "boundary_layer", "fixed_gamma"):
-        v.check_shape(f"{name}.{f}", getattr(p, f), (), batched=b)
-    v.check_shape(f"{name}.input_scale", p.input_scale, (4,), batched=b)
-    v.check_shape(f"{name}.u_max", p.u_max, (2,), batched=b)
-    v.check_shape(f"{name}.rate_max", p.rate_max, (2,), batched=b)
+    for f, shp in config.shapes(p).items():
+        v.check_shape(f"{name}.{f}", getattr(p, f), shp, batched=b)
     for f in ("G", "Gamma", "xi", "centres", "widths", "eta", "alpha", "w0", "boundary_layer",
               "fixed_gamma", "input_scale"):
         v.check_finite(f"{name}.{f}", getattr(p, f))
@@ -286,12 +328,14 @@ def validate_controller_params(p: ControllerParams, config: ControllerConfig, na
         Bm = np.moveaxis(Bm, -1, 0) if Bm.ndim == 3 else Bm
         GB = np.matmul(np.asarray(p.G), Bm)                     # (2, 2) or (B, 2, 2)
         cond = np.linalg.cond(GB)
-        bad = ~np.isfinite(cond) | (cond > 1e12)
+        bad = ~np.isfinite(cond) | (cond > GB_COND_MAX * (1 + 1e-6))
         if np.any(bad):
             i = int(np.argmax(np.atleast_1d(bad)))
             GBi, ci = (GB[i], np.atleast_1d(cond)[i]) if GB.ndim == 3 else (GB, cond)
             at = f" (sample {i})" if GB.ndim == 3 else ""
             raise ValueError(
                 f"{name}.G: G B must be invertible (eq. 21 uses (GB)^-1); G B = {GBi.tolist()} "
-                f"has condition number {ci:.3g} (> 1e12){at}"
+                f"has condition number {ci:.3g} (> {GB_COND_MAX:.0e}){at}"
             )
+
+ControllerConfig.params_type = ControllerParams  # the control-law interface (scvjax.control_law)

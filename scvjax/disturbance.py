@@ -80,7 +80,7 @@ def band_limited_noise(key, amplitude, f_max: float = 5.0, n_components: int = 1
 
 
 class TimeSignal(NamedTuple):
-    """The state-independent part of f(t, x), precomputed once per rollout (``prepare``)."""
+    """The state-independent part of f(t, x), precomputed once per rollout (``time_constants``)."""
 
     sine_amplitude: jnp.ndarray  # (4, ...) units of dx/dt
     sine_omega: jnp.ndarray      # (...) rad/s, 2 pi sine_freq
@@ -92,7 +92,7 @@ class TimeSignal(NamedTuple):
     active: jnp.ndarray          # () bool: any non-zero amplitude (else the signal is 0)
 
 
-def prepare(dist: Disturbance) -> TimeSignal:
+def time_constants(dist: Disturbance) -> TimeSignal:
     """Constants of the time signal; leaves may carry trailing batch axes."""
     K = dist.noise_freqs.shape[0]
     two_pi = 2.0 * jnp.pi
@@ -130,7 +130,7 @@ def time_signal(t, c: TimeSignal):
 
 def disturbance_at(t, F_p, dist: Disturbance, Dp):
     """f(t, x) (4,) given the planing force F_p (N) at x and the coupling D_p (4,)."""
-    return dist.planing_fraction * Dp * F_p + time_signal(t, prepare(dist))
+    return dist.planing_fraction * Dp * F_p + time_signal(t, time_constants(dist))
 
 
 def validate_disturbance(d: Disturbance, name: str = "disturbance", *, batched: bool = False) -> None:

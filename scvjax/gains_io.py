@@ -1,10 +1,14 @@
-"""Gains files: a preset's ControllerConfig + ControllerParams as checked JSON.
+"""Gains files: a preset's configuration + parameters (any family) as checked JSON.
 
-Format (``format`` = "scvjax-gains", ``version`` = 1)::
+Format (``format`` = "scvjax-gains", ``version`` = 2)::
 
-    {"format": "scvjax-gains", "version": 1, "name": "...", "base_preset": "recommended",
-     "config": {ControllerConfig fields}, "params": {ControllerParams fields; "model": {PlantParams}},
+    {"format": "scvjax-gains", "version": 2, "family": "smc" | "lqr" | "pid", "name": "...",
+     "base_preset": "recommended", "config": {the family's config fields},
+     "params": {the family's parameter fields; "model": {PlantParams}},
      "sha256": hex digest of the canonical JSON of everything else}
+
+Version 1 files (no "family": the sliding-mode controller) are read as before. The
+shapes are the family's shape table (``config.shapes``, ``scvjax.control_law``).
 
 Loading validates the schema (unknown keys, missing keys, shapes, non-finite numbers,
 checksum) and raises ``ValueError`` naming the path of the offending entry. Infinite
@@ -22,13 +26,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from scvjax._io import write_atomic
-from scvjax.controller import ControllerConfig, ControllerParams, validate_controller_params
+from scvjax.control_law import FAMILIES, check_pair
 from scvjax.plant import PlantParams
 from scvjax.presets import Preset
 
 FORMAT = "scvjax-gains"
-VERSION = 1
-_TOP = ("format", "version", "name", "base_preset", "config", "params", "sha256")
+VERSION = 2
+_TOP = ("format", "version", "family", "name", "base_preset", "config", "params", "sha256")
+_TOP_V1 = tuple(k for k in _TOP if k != "family")
 _INF_OK = ("u_max", "rate_max")
 
 
@@ -45,10 +50,11 @@ def _canonical(d) -> str:
 
 
 def gains_to_dict(preset: Preset, base_preset: str | None = None) -> dict:
-    params = {f: _enc(getattr(preset.params, f)) for f in ControllerParams._fields if f != "model"}
+    check_pair(preset.config, preset.params, "preset.params")
+    params = {f: _enc(getattr(preset.params, f)) for f in preset.params._fields if f != "model"}
     params["model"] = {f: float(getattr(preset.params.model, f)) for f in PlantParams._fields}
-    body = {"format": FORMAT, "version": VERSION, "name": preset.name, "base_preset": base_preset or preset.name,
-            "config": dataclasses.asdict(preset.config), "params": params}
+    body = {"format": FORMAT, "version": VERSION, "family": preset.config.family, "name": preset.name,
+            "base_preset": base_preset or preset.name, "config": dataclasses.asdict(preset.config), "params": params}
     body["sha256"] = hashlib.sha256(_canonical(body).encode()).hexdigest()
     return body
 
@@ -93,32 +99,39 @@ def _check_keys(obj, allowed, path: str) -> None:
 
 
 def gains_from_dict(d: dict, *, source: str = "gains") -> Preset:
-    _check_keys(d, _TOP, source)
+    if not isinstance(d, dict):
+        raise ValueError(f"{source}: expected a JSON object, got {type(d).__name__}")
+    version = d.get("version")
+    if version not in (1, VERSION):
+        raise ValueError(f"{source}.version: expected 1 or {VERSION}, got {version!r}")
+    _check_keys(d, _TOP if version == VERSION else _TOP_V1, source)
     if d["format"] != FORMAT:
         raise ValueError(f"{source}.format: expected {FORMAT!r}, got {d['format']!r}")
-    if d["version"] != VERSION:
-        raise ValueError(f"{source}.version: expected {VERSION}, got {d['version']!r}")
     body = {k: v for k, v in d.items() if k != "sha256"}
     digest = hashlib.sha256(_canonical(body).encode()).hexdigest()
     if d["sha256"] != digest:
         raise ValueError(f"{source}.sha256: checksum mismatch (file corrupt or edited by hand)")
+    family = d.get("family", "smc")
+    if family not in FAMILIES:
+        raise ValueError(f"{source}.family: expected one of {tuple(FAMILIES)}, got {family!r}")
+    config_type, params_type = FAMILIES[family]
     cfg = d["config"]
-    _check_keys(cfg, [f.name for f in dataclasses.fields(ControllerConfig)], f"{source}.config")
-    config = ControllerConfig(**cfg)
+    _check_keys(cfg, [f.name for f in dataclasses.fields(config_type)], f"{source}.config")
+    config = config_type(**cfg)
     p = d["params"]
-    _check_keys(p, ControllerParams._fields, f"{source}.params")
-    c = np.asarray(p["centres"], dtype=object)
-    if c.ndim != 2 or c.shape[0] != 4:
-        raise ValueError(f"{source}.params.centres: expected shape (4, N), got {c.shape}")
-    N = c.shape[1]
-    shapes = dict(G=(2, 4), Gamma=(2, 2), xi=(), centres=(4, N), widths=(N,), eta=(), alpha=(), w0=(N,),
-                  boundary_layer=(), fixed_gamma=(), input_scale=(4,), u_max=(2,), rate_max=(2,))
+    _check_keys(p, params_type._fields, f"{source}.params")
+    if "centres" in p:  # the number of RBF centres fixes the other shapes of the table
+        c = np.asarray(p["centres"], dtype=object)
+        if c.ndim != 2 or c.shape[0] != 4:
+            raise ValueError(f"{source}.params.centres: expected shape (4, N), got {c.shape}")
+    probe = params_type(**{k: (np.asarray(p[k], dtype=object) if k == "centres" else None) for k in params_type._fields})
+    shapes = config.shapes(probe)
     vals = {k: jnp.asarray(_dec(f"{source}.params.{k}", p[k], shp, k in _INF_OK)) for k, shp in shapes.items()}
     m = p["model"]
     _check_keys(m, PlantParams._fields, f"{source}.params.model")
     model = PlantParams(**{k: float(_dec(f"{source}.params.model.{k}", m[k], (), False)) for k in PlantParams._fields})
-    params = ControllerParams(model=model, **vals)
-    validate_controller_params(params, config, f"{source}.params")
+    params = params_type(model=model, **vals)
+    config.validate(params, f"{source}.params")
     return Preset(str(d["name"]), f"loaded from {source}", config, params)
 
 

@@ -1,4 +1,5 @@
-"""Named controller presets: a ``ControllerConfig`` (structure) plus ``ControllerParams``.
+"""Named controller presets: a configuration (structure and family, ``scvjax.control_law``)
+plus its parameters.
 
 ``paper``: eqs. 17-37 as printed wherever they are well defined, with the readings of
 ``shared/paper_notes.md`` where they are not (see ``scvjax.controller``). Section IV gives
@@ -12,6 +13,11 @@ they are not tuned to make any figure resemble the paper.
 controller track the paper's scenario for c_x0 +-10 % with the 10 % planing disturbance
 (``RECOMMENDED_DEVIATIONS``; each is justified by a run of ``python -m experiments.ablation``,
 see docs/model.md). ``recommended_no_rbf`` is its fixed-gain baseline.
+
+``lqr`` and ``pid``: the linear baselines of the controller comparison, at their documented
+starts (``scvjax.lqr.default_params``: Bryson's rule; ``scvjax.pid.default_params``: loop
+separation). Both are designed on the nominal model about trim, for the consistent manoeuvres
+of ``scvjax.reference`` (their feedforward is the reference's u_d).
 """
 from __future__ import annotations
 
@@ -21,6 +27,7 @@ from typing import Callable, Dict, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from scvjax import lqr, pid
 from scvjax.controller import ControllerConfig, ControllerParams
 from scvjax.plant import PlantParams
 
@@ -61,8 +68,8 @@ RECOMMENDED_INPUT_SCALE = (0.2, 1.0, 0.2, 1.0)
 class Preset(NamedTuple):
     name: str
     description: str
-    config: ControllerConfig
-    params: ControllerParams
+    config: object   # ControllerConfig, LQRConfig or PIDConfig (scvjax.control_law)
+    params: object   # the matching ControllerParams, LQRParams or PIDParams
 
 
 def paper_params(dtype=None) -> ControllerParams:
@@ -113,11 +120,23 @@ def _recommended_no_rbf() -> Preset:
     return without_rbf(_recommended())
 
 
+def _lqr() -> Preset:
+    return Preset("lqr", "LQR with integral action on depth, Bryson's-rule weights (scvjax.lqr)", lqr.LQRConfig(),
+                  lqr.default_params())
+
+
+def _pid() -> Preset:
+    return Preset("pid", "cascade PID depth -> pitch -> fins with anti-windup (scvjax.pid)", pid.PIDConfig(),
+                  pid.default_params())
+
+
 PRESETS: Dict[str, Callable[[], Preset]] = {
     "paper": _paper,
     "paper_no_rbf": _paper_no_rbf,
     "recommended": _recommended,
     "recommended_no_rbf": _recommended_no_rbf,
+    "lqr": _lqr,
+    "pid": _pid,
 }
 
 
@@ -129,5 +148,7 @@ def get_preset(name: str) -> Preset:
 
 
 def without_rbf(preset: Preset) -> Preset:
-    """The fixed-gain baseline of a preset (same gains, gamma = params.fixed_gamma)."""
+    """The fixed-gain baseline of a sliding-mode preset (same gains, gamma = params.fixed_gamma)."""
+    if not isinstance(preset.config, ControllerConfig):
+        raise ValueError(f"preset: {preset.name!r} is not a sliding-mode preset (no RBF network to remove)")
     return preset._replace(name=preset.name + "_no_rbf", config=dataclasses.replace(preset.config, use_rbf=False))

@@ -154,3 +154,18 @@ def sweep(params: ControllerParams, scenarios: Samples, *, config: ControllerCon
     return SweepResult(metrics=metrics, diverged=cat["diverged"], diverged_step=cat["diverged_step"],
                        depth=cat["depth"] if trajectories else None, t=t, devices=nd, chunks=n_chunks,
                        chunks_loaded=loaded, wall_s=time.perf_counter() - t0)
+
+
+def stable_range(cx0_rel, fractions, diverged_grid):
+    """Largest interval of c_x0 (relative change) around 0 on which no disturbance level of the
+    (len(cx0_rel), len(fractions)) grid diverges; None if the nominal column diverges."""
+    ok = ~np.asarray(diverged_grid, bool).any(axis=1)
+    i0 = int(np.argmin(np.abs(cx0_rel)))
+    if not ok[i0]:
+        return None
+    lo = hi = i0
+    while lo - 1 >= 0 and ok[lo - 1]:
+        lo -= 1
+    while hi + 1 < len(ok) and ok[hi + 1]:
+        hi += 1
+    return [round(float(cx0_rel[lo]), 6), round(float(cx0_rel[hi]), 6)]

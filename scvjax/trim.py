@@ -21,7 +21,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from scvjax import _linalg as la
-from scvjax.plant import PlantParams, plant_matrices, planing_force
+from scvjax.plant import PlantParams, plant_matrices, planing_constants, planing_force, planing_force_from
 
 
 class Trim(NamedTuple):
@@ -66,3 +66,25 @@ def residual(p: PlantParams, x, u):
     F = planing_force(x[2], p)
     dx = la.mv(m.A, x) + la.mv(m.B, u) + m.Cg + m.Dp * F
     return jnp.stack([jnp.zeros_like(dx[0]), dx[1], dx[2], dx[3]])
+
+
+class Feedforward(NamedTuple):
+    """Constants of ``model_terms_input`` (once per rollout; optional trailing batch axes)."""
+
+    B2_inv: jnp.ndarray  # (2, 2) inverse of rows w, q of the nominal B
+    Cg2: jnp.ndarray     # (2,) rows w, q of C_g, m/s^2 and rad/s^2
+    Dp2: jnp.ndarray     # (2,) rows w, q of D_p
+    planing: object      # PlaningConstants of the nominal model
+
+
+def feedforward_constants(model: PlantParams) -> Feedforward:
+    m = plant_matrices(model)
+    return Feedforward(B2_inv=la.inv2(m.B[2:4]), Cg2=m.Cg[2:4], Dp2=m.Dp[2:4], planing=planing_constants(model))
+
+
+def model_terms_input(x_d, ff: Feedforward):
+    """-B_2^-1 (C_g2 + D_p2 F_p(w_d)) (2,): the input for the gravity and planing terms of eq. (13),
+    which a reference model dx_d/dt = A x_d + B u_d (``dive``, ``depth_sine``) leaves out. With it,
+    u_d + model_terms_input(x_d) is the nominal feedforward (``scvjax.reference.feedforward``)."""
+    g = ff.Cg2 + ff.Dp2 * planing_force_from(x_d[2], ff.planing)
+    return -la.mv(ff.B2_inv, g)

@@ -10,7 +10,7 @@ import pytest
 import scvjax
 from scvjax import _linalg as la
 from scvjax import closed_loop
-from scvjax.disturbance import _signal, band_limited_noise, prepare, sinusoidal_disturbance, time_signal
+from scvjax.disturbance import _signal, band_limited_noise, sinusoidal_disturbance, time_constants, time_signal
 from scvjax.plant import plant_matrices, rhs
 from scvjax.uncertainty import UncertaintySpec, sample_scenarios
 
@@ -138,14 +138,14 @@ def test_time_signal_identity_and_skip():
     d = band_limited_noise(jax.random.PRNGKey(4), jnp.array([0.2, 0.1, 1.0, 0.3]), 5.0, 8)
     d = sinusoidal_disturbance(jnp.array([0.0, 0.0, 0.7, 0.0]), 2.0, 0.3, base=d)
     t = jnp.linspace(0.0, 3.0, 41)
-    got = jax.vmap(lambda tt: time_signal(tt, prepare(d)))(t)
+    got = jax.vmap(lambda tt: time_signal(tt, time_constants(d)))(t)
     K = d.noise_freqs.shape[0]
     direct = (d.sine_amplitude * jnp.sin(2 * jnp.pi * d.sine_freq * t[:, None] + d.sine_phase)
               + d.noise_amplitude * jnp.sqrt(2.0 / K)
               * jnp.sum(jnp.sin(2 * jnp.pi * d.noise_freqs[None, :, None] * t[:, None, None] + d.noise_phases), axis=1))
     np.testing.assert_allclose(got, direct, rtol=1e-10, atol=1e-12)
     zero = scvjax.no_disturbance(8)
-    c = prepare(zero)
+    c = time_constants(zero)
     assert not bool(c.active)
     np.testing.assert_array_equal(time_signal(jnp.asarray(1.3), c), 0.0)
     np.testing.assert_array_equal(_signal(jnp.asarray(1.3), c), 0.0)

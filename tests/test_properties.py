@@ -36,7 +36,7 @@ REF = scvjax.paper_reference()
 @jax.jit
 def _ctl_step(x, t, G_scale, xi, width):
     p = PRE.params._replace(G=PRE.params.G * G_scale, xi=xi, widths=PRE.params.widths * width)
-    k = ctl.prepare(p, PRE.config, REF.A_d, REF.B_d)
+    k = ctl.constants(p, PRE.config, REF.A_d, REF.B_d)
     s0 = ctl.init(p, PRE.config, REF.A_d, REF.B_d)
     rp = scvjax.reference_at(t, REF)
     return ctl.step(s0, t, x, rp.x_d, rp.u_d, p, PRE.config, k, 1e-3)

@@ -15,9 +15,9 @@ def test_shapes_and_named_fields():
     out = scvjax.rollout(scvjax.PlantParams(), pre.params, config=pre.config, sim=short_sim(0.05))
     T = 50
     assert out.t.shape == (T + 1,) and out.x.shape == (T + 1, 4) and out.x_d.shape == (T + 1, 4)
-    assert out.F_p.shape == (T + 1,) and out.u.shape == (T, 2) and out.s.shape == (T, 2)
-    assert out.gamma_hat.shape == (T,) and out.M1_hat.shape == (T, 4, 2) and out.M2_hat.shape == (T, 2, 2)
-    assert out.weights.shape == (T, 9) and out.centres.shape == (T, 4, 9) and out.widths.shape == (T, 9)
+    assert out.F_p.shape == (T + 1,) and out.u.shape == (T, 2) and out.trajectory.controller.s.shape == (T, 2)
+    assert out.trajectory.controller.gamma_hat.shape == (T,) and out.trajectory.controller.M1_hat.shape == (T, 4, 2) and out.trajectory.controller.M2_hat.shape == (T, 2, 2)
+    assert out.trajectory.controller.weights.shape == (T, 9) and out.trajectory.controller.centres.shape == (T, 4, 9) and out.trajectory.controller.widths.shape == (T, 9)
     np.testing.assert_allclose(np.asarray(out.x[0]), scvjax.PAPER_X0)
     np.testing.assert_allclose(np.asarray(out.x_d[0]), [20, 0, 2, 0])
     assert float(out.t[-1]) == pytest.approx(0.05)
@@ -26,8 +26,8 @@ def test_shapes_and_named_fields():
     G = np.asarray(pre.params.G)
     ref = scvjax.paper_reference()
     GBi = np.linalg.inv(G @ np.asarray(m.B))
-    np.testing.assert_allclose(np.asarray(out.M1_hat[0]).T, GBi @ G @ (np.asarray(ref.A_d) - np.asarray(m.A)), rtol=1e-10, atol=1e-14)
-    np.testing.assert_allclose(np.asarray(out.M2_hat[0]), GBi @ G @ np.asarray(ref.B_d), rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(out.trajectory.controller.M1_hat[0]).T, GBi @ G @ (np.asarray(ref.A_d) - np.asarray(m.A)), rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(out.trajectory.controller.M2_hat[0]), GBi @ G @ np.asarray(ref.B_d), rtol=1e-10, atol=1e-14)
 
 
 def test_first_step_matches_hand_computation():
@@ -48,8 +48,8 @@ def test_first_step_matches_hand_computation():
     gamma = 0.7 * phi.sum()
     normG = np.linalg.norm(G, 2)
     u = GBi @ G @ (Ad - A) @ x0 + GBi @ G @ Bd @ np.array([20.0, 0]) - GBi @ (normG * gamma * np.sign(s) / np.linalg.norm(np.sign(s)))
-    np.testing.assert_allclose(np.asarray(out.s[0]), s, rtol=1e-12)
-    np.testing.assert_allclose(float(out.gamma_hat[0]), gamma, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(out.trajectory.controller.s[0]), s, rtol=1e-12)
+    np.testing.assert_allclose(float(out.trajectory.controller.gamma_hat[0]), gamma, rtol=1e-12)
     np.testing.assert_allclose(np.asarray(out.u[0]), u, rtol=1e-10)
     # one RK4 step of the true plant with 10 % extra planing force (no disturbance here)
     f = lambda x: A @ x + B @ u + np.asarray(m.Cg) + np.asarray(m.Dp) * float(scvjax.planing_force(x[2]))
@@ -189,8 +189,8 @@ def test_fixed_gain_baseline_uses_constant_gamma():
     p = smooth_params()._replace(fixed_gamma=jnp.asarray(0.8))
     cfg = dataclasses.replace(SMOOTH_CONFIG, use_rbf=False)
     out = scvjax.rollout(scvjax.PlantParams(), p, config=cfg, sim=short_sim(0.05))
-    np.testing.assert_array_equal(np.asarray(out.gamma_hat), 0.8)
-    np.testing.assert_array_equal(np.asarray(out.weights), np.asarray(out.weights[0])[None].repeat(50, 0))
+    np.testing.assert_array_equal(np.asarray(out.trajectory.controller.gamma_hat), 0.8)
+    np.testing.assert_array_equal(np.asarray(out.trajectory.controller.weights), np.asarray(out.trajectory.controller.weights[0])[None].repeat(50, 0))
 
 
 def test_disturbance_models_enter_the_plant():

@@ -195,7 +195,7 @@ def test_bad_checkpoints_are_refused_and_kept(tmp_path):
 @pytest.mark.parametrize("kw,match", [
     (dict(steps=0), r"TuneConfig.steps: must be an int >= 1"),
     (dict(preset="nope"), r"TuneConfig.preset: unknown preset"),
-    (dict(tune=("G", "bogus")), r"mask.bogus: unknown field"),
+    (dict(fields=("G", "bogus")), r"mask.bogus: unknown field"),
     (dict(spec=dict(cx0_rel=(0.1, -0.1))), r"UncertaintySpec.cx0_rel"),
     (dict(objective=dict(aggregation="max")), r"ObjectiveConfig.aggregation"),
     (dict(objective=dict(colour=1)), r"TuneConfig.objective"),

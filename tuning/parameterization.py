@@ -16,6 +16,10 @@ raw (a dict of arrays, unconstrained)  ->  ControllerParams (valid by constructi
 Every raw argument of exp/sigmoid is clipped to +-RAW_CLIP (30) first, so that extreme raw
 values saturate instead of overflowing to inf or rounding alpha to exactly 1.
 
+The other controller families (``scvjax.control_law``) have positive tunables only, tuned
+in log space with the same clip: the LQR's q (5,) and r (2,); the PID's six gains and
+theta_max (``FAMILY_TUNABLE``).
+
 ``to_raw`` is the inverse on valid gains (used for initialisation); ``from_raw(to_raw(p))``
 reproduces ``p`` to rounding. A ``mask`` (field -> bool) selects what is tuned; the rest stays
 at its base value.
@@ -28,10 +32,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scvjax.controller import ControllerParams
+from scvjax.controller import GB_COND_MAX, ControllerParams
+from scvjax.lqr import LQRParams
+from scvjax.pid import GAINS as PID_GAINS, PIDParams
 from scvjax.plant import plant_matrices
 
-KAPPA_MAX = 1.0e6
+KAPPA_MAX = GB_COND_MAX  # the controller's bound on cond(G B)
 RAW_CLIP = 30.0
 RHO_MAX = 0.99
 TUNABLE = ("G", "Gamma", "xi", "centres", "widths", "eta", "alpha", "w0", "boundary_layer", "fixed_gamma",
@@ -42,6 +48,13 @@ FREE = ("centres", "w0")
 FULL_MASK = {f: True for f in TUNABLE}
 DEFAULT_MASK = {f: f in ("G", "Gamma", "xi", "centres", "widths", "eta", "alpha", "w0", "boundary_layer")
                 for f in TUNABLE}
+# The families other than the sliding-mode one: params type -> tunable (all positive) fields.
+FAMILY_TUNABLE = {LQRParams: ("q", "r"), PIDParams: PID_GAINS}
+
+
+def tunable_fields(params_type=ControllerParams) -> tuple:
+    """The fields of a family's parameters that can be tuned."""
+    return TUNABLE if params_type is ControllerParams else FAMILY_TUNABLE[params_type]
 
 
 def _rot(phi):
@@ -69,7 +82,9 @@ def gb_from_raw(r):
 
 
 def from_raw(raw: Mapping[str, jnp.ndarray], base: ControllerParams) -> ControllerParams:
-    """Valid ControllerParams from raw values; fields absent from ``raw`` keep ``base``."""
+    """Valid parameters from raw values; fields absent from ``raw`` keep ``base``."""
+    if not isinstance(base, ControllerParams):  # LQR / PID: positive fields in log space
+        return base._replace(**{f: jnp.exp(_c(r)) for f, r in raw.items()})
     upd = {}
     if "G" in raw:
         r = raw["G"]
@@ -96,9 +111,19 @@ def from_raw(raw: Mapping[str, jnp.ndarray], base: ControllerParams) -> Controll
 
 def to_raw(params: ControllerParams, mask: Mapping[str, bool] = DEFAULT_MASK) -> Dict[str, object]:
     """Raw values that map back to ``params`` (for the fields selected by ``mask``)."""
-    unknown = set(mask) - set(TUNABLE)
+    allowed = tunable_fields(type(params))
+    unknown = set(mask) - set(allowed)
     if unknown:
-        raise ValueError(f"mask: unknown fields {sorted(unknown)}; tunable fields are {TUNABLE}")
+        raise ValueError(f"mask: unknown fields {sorted(unknown)}; tunable fields are {allowed}")
+    if not isinstance(params, ControllerParams):
+        raw = {}
+        for f, on in mask.items():
+            if on:
+                val = np.asarray(getattr(params, f), float)
+                if np.any(val <= 0):
+                    raise ValueError(f"{f}: must be > 0 to be tuned in log space, got {val.tolist()}")
+                raw[f] = jnp.asarray(np.log(val))
+        return raw
     raw = {}
     for f, on in mask.items():
         if not on:
@@ -136,13 +161,14 @@ def to_raw(params: ControllerParams, mask: Mapping[str, bool] = DEFAULT_MASK) ->
     return raw
 
 
-def validate_mask(mask) -> Dict[str, bool]:
+def validate_mask(mask, params_type=ControllerParams) -> Dict[str, bool]:
     if not isinstance(mask, Mapping):
         raise ValueError(f"mask: expected a mapping field -> bool, got {type(mask).__name__}")
+    allowed = tunable_fields(params_type)
     out = {}
     for k, val in mask.items():
-        if k not in TUNABLE:
-            raise ValueError(f"mask.{k}: unknown field; tunable fields are {TUNABLE}")
+        if k not in allowed:
+            raise ValueError(f"mask.{k}: unknown field; tunable fields are {allowed}")
         if not isinstance(val, bool):
             raise ValueError(f"mask.{k}: must be a bool, got {val!r}")
         out[k] = val

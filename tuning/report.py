@@ -86,7 +86,7 @@ def compare(start, tuned, config, cfg, obj):
     after = summarize(*evaluate(tuned, config, scen, sim, obj, reference=ref), tol=sc.tol)
     improvement = before["robust_cost"] / after["robust_cost"] if after["robust_cost"] > 0 else float("inf")
     eff_b, eff_a = before["control_effort_mean"], after["control_effort_mean"]
-    return dict(scenario=sc.to_dict(), holdout_samples=cfg.holdout, holdout_seed=seed, switching=config.switching,
+    return dict(scenario=sc.to_dict(), holdout_samples=cfg.holdout, holdout_seed=seed, switching=getattr(config, "switching", "none"),
                 saturation="exact", horizon_s=sc.horizon, dt_s=sc.dt, rms_window_start_s=sc.window_start,
                 aggregation=obj.aggregation, before=before, after=after, improvement=improvement,
                 effort_ratio=(eff_a / eff_b) if (eff_a is not None and eff_b) else None)

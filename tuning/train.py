@@ -46,7 +46,7 @@ from scvjax.scenario import Scenario, get_scenario
 from scvjax.uncertainty import UncertaintySpec
 from tuning import checkpoint as ckpt
 from tuning.objective import ObjectiveConfig, robust_loss
-from tuning.parameterization import DEFAULT_MASK, TUNABLE, from_raw, to_raw, validate_mask
+from tuning.parameterization import DEFAULT_MASK, TUNABLE, from_raw, to_raw, tunable_fields, validate_mask
 
 SCHEDULES = ("cosine", "constant")
 SURROGATES = ("tanh", "sat")
@@ -83,7 +83,7 @@ class TuneConfig:
     anneal: tuple = (2.0, 1.0)
     resample_every: int = 10
     checkpoint_every: int = 5
-    tune: tuple = ()                  # tuned fields; () = the default of the preset (default_tuned_fields)
+    fields: tuple = ()                # tuned fields; () = the default of the preset (default_tuned_fields)
     spec: Optional[dict] = None   # UncertaintySpec fields; None: the scenario's uncertainty set
     objective: Optional[dict] = None  # ObjectiveConfig fields; None: SCENARIO_OBJECTIVES or the defaults
     holdout: int = 256
@@ -142,11 +142,11 @@ class TuneConfig:
         if not (isinstance(a, tuple) and len(a) == 2 and all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0
                                                             for x in a)):
             raise ValueError(f"TuneConfig.anneal: must be a (start, end) tuple of numbers > 0, got {a!r}")
-        if not isinstance(self.tune, tuple):
-            raise ValueError(f"TuneConfig.tune: must be a tuple of field names (empty: the preset's default), "
-                             f"got {self.tune!r}")
-        if self.tune:
-            validate_mask({f: True for f in self.tune})
+        if not isinstance(self.fields, tuple):
+            raise ValueError(f"TuneConfig.fields: must be a tuple of field names (empty: the preset's default), "
+                             f"got {self.fields!r}")
+        if self.fields and self.gains is None:  # a gains file's family is known once it is read (make_problem)
+            validate_mask({f: True for f in self.fields}, type(scvjax.get_preset(self.preset).params))
         if self.spec is not None and not isinstance(self.spec, dict):
             raise ValueError("TuneConfig.spec: must be a mapping of UncertaintySpec fields")
         if self.objective is not None and not isinstance(self.objective, dict):
@@ -194,7 +194,7 @@ class TuneConfig:
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["scenario"] = self.resolved_scenario.to_dict()
-        for k in ("tune", "anneal", "limit_schedule", "smooth_width"):
+        for k in ("fields", "anneal", "limit_schedule", "smooth_width"):
             d[k] = list(getattr(self, k))
         return json.loads(json.dumps(d, default=str))
 
@@ -204,15 +204,19 @@ class TuneConfig:
             raise ValueError(f"{source}: expected a JSON object")
         names = {f.name for f in dataclasses.fields(cls)}
         for k in d:
+            if k == "tune":
+                continue
             if k not in names:
                 raise ValueError(f"{source}.{k}: unknown key (expected some of {sorted(names)})")
         d = dict(d)
-        for k in ("tune", "anneal", "limit_schedule", "smooth_width"):
+        if "tune" in d and "fields" not in d:  # the name of ``fields`` before version 0.2
+            d["fields"] = d.pop("tune")
+        for k in ("fields", "anneal", "limit_schedule", "smooth_width"):
             if k in d and isinstance(d[k], list):
                 d[k] = tuple(d[k])
         return cls(**d)
 
-    def fields(self) -> dict:
+    def settings(self) -> dict:
         """The settings that change the result of the run (the checkpoint's fingerprint)."""
         d = self.to_dict()
         # steps is left out so that --resume with a larger --steps extends a finished run (the
@@ -227,7 +231,7 @@ class TuneConfig:
         return d
 
     def fingerprint(self) -> str:
-        return hashlib.sha256(json.dumps(self.fields(), sort_keys=True).encode()).hexdigest()[:16]
+        return hashlib.sha256(json.dumps(self.settings(), sort_keys=True).encode()).hexdigest()[:16]
 
 
 def block_size(n_steps: int) -> int:
@@ -239,9 +243,9 @@ def block_size(n_steps: int) -> int:
 
 
 class TuneResult(NamedTuple):
-    params: scvjax.ControllerParams  # tuned gains (the best validation gains with keep_best)
-    start: scvjax.ControllerParams   # starting gains
-    config: scvjax.ControllerConfig  # the starting preset's exact structure
+    params: object                   # tuned gains of the preset's family (the best validation gains with keep_best)
+    start: object                    # starting gains
+    config: object                   # the starting preset's exact structure (ControllerConfig, LQRConfig, PIDConfig)
     history: list
     stopped: Optional[str]           # reason if the run stopped early, else None
     best_step: Optional[int] = None  # step whose gains are returned (keep_best), None: the last
@@ -284,7 +288,10 @@ def starting_preset(cfg: TuneConfig) -> scvjax.Preset:
 
 
 def default_tuned_fields(preset: scvjax.Preset) -> tuple:
-    """The fields tuned by default: the RBF controller's, or the fixed-gain baseline's."""
+    """The fields tuned by default: the RBF controller's, the fixed-gain baseline's, or every
+    tunable field of the LQR and PID families."""
+    if not isinstance(preset.params, scvjax.ControllerParams):
+        return tunable_fields(type(preset.params))
     if preset.config.use_rbf:
         return tuple(f for f in TUNABLE if DEFAULT_MASK[f])
     return ("G", "Gamma", "boundary_layer", "fixed_gamma")
@@ -301,7 +308,8 @@ def _with_limits(samples, limit_factor, width):
 def _loss(raw, base_params, samples, reference, scale, limit_factor, width, *, config, sim, obj):
     """Training loss: surrogate switching width x ``scale``, limits x ``limit_factor``, surrogate clip ``width``."""
     p = from_raw(raw, base_params)
-    p = p._replace(boundary_layer=p.boundary_layer * scale)
+    if isinstance(p, scvjax.ControllerParams):  # the annealed width of the switching surrogate
+        p = p._replace(boundary_layer=p.boundary_layer * scale)
     return robust_loss(p, _with_limits(samples, limit_factor, width), config=config, sim=sim, obj=obj,
                        reference=reference)
 
@@ -319,10 +327,12 @@ def _val_cost(raw, base_params, samples, reference, *, config, sim, obj):
 
 def make_problem(cfg: TuneConfig) -> Problem:
     base = starting_preset(cfg)
-    tuned = cfg.tune or default_tuned_fields(base)
-    mask = {f: f in tuned for f in TUNABLE}
+    tuned = cfg.fields or default_tuned_fields(base)
+    allowed = tunable_fields(type(base.params))
+    validate_mask({f: True for f in tuned}, type(base.params))
+    mask = {f: f in tuned for f in allowed}
     raw0 = to_raw(base.params, mask)
-    train_cfg = dataclasses.replace(base.config, switching=cfg.surrogate)
+    train_cfg = base.config.for_training(cfg.surrogate)
     sc = cfg.resolved_scenario
     ref = sc.reference()
     sim = training_sim(cfg)
@@ -397,7 +407,7 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
     validation: list = []
     start = 0
     fp = cfg.fingerprint()
-    settings = cfg.fields()
+    settings = cfg.settings()
     best = dict(raw=raw0, opt=opt_state, cost=np.asarray(np.inf), div=np.asarray(np.iinfo(np.int32).max),
                 step=np.asarray(-1), lr_scale=np.asarray(1.0))
     if resume:

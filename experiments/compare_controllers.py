@@ -1,0 +1,341 @@
+"""python -m experiments.compare_controllers --out DIR [--scenario admissible] [--budget-s 60]
+                                          [--families rbf,fixed,lqr,pid] [--holdout 1000] [--quick]
+
+Does the RBF network earn its place? Every controller family is tuned the same way and
+evaluated on the same samples:
+
+  rbf    the RBF adaptive sliding-mode controller (eqs. 17-37), from the ``recommended`` preset
+  fixed  the same sliding-mode controller with a fixed gamma (Fig. 11), from ``recommended_no_rbf``
+  lqr    LQR with integral action on depth (``scvjax.lqr``; Q and R tuned), from Bryson's rule
+  pid    cascade PID depth -> pitch -> fins with anti-windup (``scvjax.pid``), from loop separation
+
+Fairness (the same for every family):
+  * the tuner (``tuning.train.tune``): the same objective (the scenario's), training samples
+    (seed), batch, optimiser, learning-rate schedule, validation batch and keep-best rule;
+  * the same wall-clock budget of tuning steps: each family first runs a short probe (11 steps,
+    one validation), and gets ``floor(budget / its time per step)`` steps. Compilation is not
+    counted (it is shared by the probe and the run); the steps each family got, its time per
+    step and the measured wall time of its run are reported. Fixing the steps (not a timer) keeps
+    the run deterministic: rerun with ``--steps-from DIR/compare.json`` to repeat it exactly;
+  * under actuator limits the anti-windup thresholds of the LQR and the PID are the scenario's
+    amplitude limits (written into their start gains files, DIR/<family>/start.json);
+  * evaluation under the exact laws on the same ``--holdout`` held-out samples (a seed training and
+    validation never use) and on the same c_x0 x planing-disturbance grid (``--grid``).
+
+Writes DIR/compare.json (everything), DIR/compare.md (the table), DIR/<family>/{start,gains}.json
+and history.json, and the figures DIR/tradeoff.png (RMS depth error against control effort,
+every held-out sample), DIR/stability.png (the grid, one panel per family) and DIR/nominal.png
+(the nominal manoeuvre flown by each tuned family).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from scvjax.outputs import check_out_dir, save_figure, write_json
+
+FAMILY_STARTS = {"rbf": "recommended", "fixed": "recommended_no_rbf", "lqr": "lqr", "pid": "pid"}
+LABELS = {"rbf": "RBF adaptive SMC", "fixed": "fixed-gain SMC", "lqr": "LQR + integral", "pid": "cascade PID"}
+COLORS = {"rbf": "C0", "fixed": "C1", "lqr": "C2", "pid": "C3"}
+PROBE_STEPS = 11
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(prog="python -m experiments.compare_controllers",
+                                 description="Tune every controller family with the same budget and compare them on "
+                                             "the same held-out samples and robustness grid.")
+    ap.add_argument("--out", type=Path, default=Path("results/compare"), help="output folder (default results/compare)")
+    ap.add_argument("--scenario", default="admissible",
+                    help="scenario name (admissible, paper) or JSON file (default admissible)")
+    ap.add_argument("--families", default="rbf,fixed,lqr,pid",
+                    help=f"comma-separated families among {','.join(FAMILY_STARTS)} (default all)")
+    ap.add_argument("--budget-s", type=float, default=60.0,
+                    help="tuning budget per family, s of tuning steps after compilation (default 60)")
+    ap.add_argument("--steps-from", type=Path, default=None,
+                    help="take each family's number of steps from an earlier compare.json (exact rerun)")
+    ap.add_argument("--batch", type=int, default=16, help="training samples per step (default 16)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the training samples (default 0)")
+    ap.add_argument("--holdout", type=int, default=1000, help="held-out evaluation samples (default 1000)")
+    ap.add_argument("--holdout-seed", type=int, default=7_000_003, help="seed of the held-out samples")
+    ap.add_argument("--grid", type=float, nargs=6, default=(-0.3, 0.5, 33, 0.0, 0.2, 3),
+                    metavar=("CX0_LO", "CX0_HI", "N_CX0", "D_LO", "D_HI", "N_D"),
+                    help="c_x0 relative change x planing-disturbance grid (default -0.3 0.5 33 0 0.2 3)")
+    ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
+    ap.add_argument("--quick", action="store_true",
+                    help="a smoke run: 3 s budget, a horizon 0.5 s past the start of the RMS window, 32 held-out "
+                         "samples, a 5 x 2 grid")
+    return ap
+
+
+def _scenario(args):
+    from scvjax.scenario import get_scenario
+    sc = get_scenario(args.scenario)
+    if args.horizon is not None:
+        sc = dataclasses.replace(sc, horizon=args.horizon)
+    return sc
+
+
+def start_preset(family: str, sc):
+    """The documented start of a family; LQR / PID get the scenario's amplitude limits for anti-windup."""
+    import jax.numpy as jnp
+    import scvjax
+    pre = scvjax.get_preset(FAMILY_STARTS[family])
+    if family in ("lqr", "pid") and sc.actuators:
+        pre = pre._replace(params=pre.params._replace(u_max=jnp.asarray(sc.u_max, float)))
+    return pre
+
+
+def _tune_cfg(family, args, sc, gains_path, steps):
+    from tuning.train import TuneConfig
+    return TuneConfig(scenario=sc.to_dict(), gains=str(gains_path), steps=steps, batch=args.batch, seed=args.seed,
+                      holdout=1)
+
+
+def tune_family(family, args, sc, fam_dir: Path, steps_given=None) -> dict:
+    """Probe the time per step, then tune with the budget's number of steps."""
+    from scvjax.gains_io import save_gains
+    from tuning.train import tune
+    fam_dir.mkdir(parents=True, exist_ok=True)
+    start = start_preset(family, sc)
+    save_gains(fam_dir / "start.json", start, base_preset=FAMILY_STARTS[family])
+    stamps = []
+    t_c = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        probe_cfg = _tune_cfg(family, args, sc, fam_dir / "start.json", PROBE_STEPS)
+        tune(probe_cfg, Path(tmp), progress=False, on_progress=lambda e: stamps.append(time.perf_counter()))
+    probe_wall = time.perf_counter() - t_c
+    v = probe_cfg.val_every  # steps (v - 1, 2v - 1]: v steps and one validation, all compiled
+    per_step = (stamps[2 * v - 1] - stamps[v - 1]) / v
+    steps = steps_given if steps_given is not None else max(v, int(args.budget_s // per_step))
+    cfg = _tune_cfg(family, args, sc, fam_dir / "start.json", steps)
+    ck = fam_dir / "checkpoint.npz"
+    if ck.exists():
+        ck.unlink()
+    t0 = time.perf_counter()
+    res = tune(cfg, fam_dir, progress=True)
+    wall = time.perf_counter() - t0
+    tuned = start._replace(name=f"{family}_tuned", params=res.params, description=f"tuned on {sc.name}")
+    save_gains(fam_dir / "gains.json", tuned, base_preset=FAMILY_STARTS[family])
+    write_json(fam_dir / "history.json", dict(history=res.history, validation=res.validation))
+    print(f"{family}: {steps} steps ({per_step:.3f} s/step) in {wall:.1f} s; best step {res.best_step}", flush=True)
+    return dict(start=start, tuned=tuned, steps=steps, per_step_s=per_step, tune_wall_s=wall,
+                probe_wall_s=probe_wall, best_step=res.best_step, stopped=res.stopped, config=cfg)
+
+
+def evaluate_family(pre, sc, obj, scen, grid, tol) -> dict:
+    """Held-out summary and grid stability of one controller (exact laws)."""
+    from scvjax.sweep import stable_range, sweep
+    from tuning.report import evaluate, summarize
+    sim = sc.sim(record=False)
+    ref = sc.reference()
+    out, terms, robust = evaluate(pre.params, pre.config, scen, sim, obj, reference=ref)
+    s = summarize(out, terms, robust, tol=tol)
+    m = out.metrics
+    ok = ~np.asarray(out.diverged, bool)
+    per_sample = dict(rms_z_settled=np.where(ok, np.asarray(m.rms_z_settled, float), np.nan),
+                      effort=np.where(ok, np.asarray(m.u_sq_int, float).sum(axis=-1), np.nan))
+    planing = np.asarray(m.planing_time, float)[ok] / sc.horizon
+    cx, fr, gs = grid
+    gr = sweep(pre.params, gs, config=pre.config, sim=sim, reference=ref, chunk_size=256)
+    gdiv = gr.diverged.reshape(len(cx), len(fr))
+    row = dict(
+        success_rate=s.get("success_rate"), stable_rate=1.0 - s["diverged"] / s["samples"],
+        validity_rate=s["validity_rate"], robust_cost=s["robust_cost"],
+        ise_z_median=s["ise_z"]["median"], rms_z_settled_median=s["rms_z_settled"]["median"],
+        rms_z_settled_p95=s["rms_z_settled"]["p95"], effort_mean=s["control_effort_mean"],
+        u_max_abs_per_input=s.get("u_max_abs_per_input"), rate_max_abs_per_input=s.get("rate_max_abs_per_input"),
+        planing_fraction_median=float(np.median(planing)) if planing.size else None,
+        planing_fraction_p95=float(np.percentile(planing, 95)) if planing.size else None,
+        stable_cx0_rel_range=stable_range(cx, fr, gdiv), grid_diverged=gdiv.tolist())
+    return dict(summary=row, per_sample=per_sample)
+
+
+def _fmt(x, spec=".3g"):
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    return format(x, spec)
+
+
+def _rate(x):
+    return "undefined" if x is None else f"{x:.1%}"
+
+
+def markdown(result, command) -> str:
+    sc = result["scenario"]
+    lines = [f"# Controller families on `{sc['name']}`, each tuned with the same budget\n",
+             f"Command: `{command}`\n",
+             f"Budget {result['budget_s']} s of tuning steps per family (after compilation), batch "
+             f"{result['batch']}, seed {result['seed']}; held-out {result['holdout']} samples (seed "
+             f"{result['holdout_seed']}), exact laws; success = stable and RMS e_z after "
+             f"{result['rms_window_start_s']} s <= {sc['tol']} m; grid c_x0 {result['grid']['cx0_rel'][0]:+.0%} .. "
+             f"{result['grid']['cx0_rel'][-1]:+.0%} x planing disturbance {result['grid']['planing_fraction']}.\n",
+             "| family | start/tuned | success | stable | RMS e_z median (mm) | RMS p95 (mm) | ISE_z median (m^2 s) "
+             "| effort mean (rad^2 s) | peak abs u (rad) | peak rate (rad/s) | stable c_x0 range | planing fraction "
+             "median / p95 | in validity | tuning steps | tuning time (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for fam, r in result["families"].items():
+        for which in ("start", "tuned"):
+            s = r[which]
+            peak_u = None if s["u_max_abs_per_input"] is None else max(s["u_max_abs_per_input"])
+            peak_r = None if s["rate_max_abs_per_input"] is None else max(s["rate_max_abs_per_input"])
+            rng = s["stable_cx0_rel_range"]
+            rng = "none" if rng is None else f"[{rng[0]:+.1%}, {rng[1]:+.1%}]"
+            pl = f"{_fmt(s['planing_fraction_median'])} / {_fmt(s['planing_fraction_p95'])}"
+            steps = r["steps"] if which == "tuned" else ""
+            wall = _fmt(r["tune_wall_s"], ".1f") if which == "tuned" else ""
+            rms = None if s["rms_z_settled_median"] is None else 1e3 * s["rms_z_settled_median"]
+            rms95 = None if s["rms_z_settled_p95"] is None else 1e3 * s["rms_z_settled_p95"]
+            lines.append(f"| {LABELS[fam]} | {which} | {_rate(s['success_rate'])} | {s['stable_rate']:.1%} | "
+                         f"{_fmt(rms)} | {_fmt(rms95)} | {_fmt(s['ise_z_median'])} | {_fmt(s['effort_mean'])} | "
+                         f"{_fmt(peak_u)} | {_fmt(peak_r)} | {rng} | {pl} | {s['validity_rate']:.1%} | {steps} | {wall} |")
+    return "\n".join(lines) + "\n"
+
+
+def figures(out_dir, result, per_sample, grid, nominal):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fams = list(result["families"])
+    name = result["scenario"]["name"]
+    fig, ax = plt.subplots(figsize=(7.5, 4.8), layout="constrained")
+    for fam in fams:
+        ps = per_sample[fam]
+        rms, eff = ps["rms_z_settled"], ps["effort"]
+        ax.scatter(eff, np.maximum(rms, 1e-7), s=6, alpha=0.35, color=COLORS[fam])
+        ok = np.isfinite(rms)
+        if ok.any():
+            ax.scatter(np.median(eff[ok]), np.median(rms[ok]), s=90, marker="*", color=COLORS[fam], edgecolor="k",
+                       label=f"{LABELS[fam]} (median; {int((~ok).sum())} diverged)")
+    finite = any(np.isfinite(per_sample[f]["rms_z_settled"]).any() for f in fams)
+    ax.set(xscale="log", yscale="log" if finite else "linear",
+           xlabel="control effort int u^2 dt summed over inputs (rad^2 s)",
+           ylabel="RMS depth error after settling (m)",
+           title=f"{name}: tuned families on {result['holdout']} held-out samples")
+    ax.axhline(result["scenario"]["tol"], color="0.4", ls="--", lw=1, label="success tolerance")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    save_figure(fig, out_dir / "tradeoff.png")
+    plt.close(fig)
+
+    cx, fr = np.asarray(result["grid"]["cx0_rel"]), np.asarray(result["grid"]["planing_fraction"])
+    fig, axs = plt.subplots(1, len(fams), figsize=(3.2 * len(fams), 2.8), layout="constrained", squeeze=False)
+    for a, fam in zip(axs[0], fams):
+        g = np.asarray(result["families"][fam]["tuned"]["grid_diverged"], float)
+        a.pcolormesh(cx * 100, fr * 100, g.T, shading="nearest", cmap="RdYlGn_r", vmin=0, vmax=1)
+        rng = result["families"][fam]["tuned"]["stable_cx0_rel_range"]
+        a.set(title=f"{LABELS[fam]}\nstable c_x0 {'none' if rng is None else [round(100 * r) for r in rng]} %",
+              xlabel="c_x0 change (%)")
+        a.title.set_fontsize(9)
+    axs[0][0].set_ylabel("planing disturbance (% of F_p)")
+    fig.suptitle(f"{name}: red = diverged, green = stable (tuned gains)", fontsize=10)
+    save_figure(fig, out_dir / "stability.png")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(3, 1, figsize=(8, 7), sharex=True, layout="constrained")
+    for fam, ro in nominal.items():
+        t = np.asarray(ro.t)
+        ax[0].plot(t, np.asarray(ro.x[:, 0] - ro.x_d[:, 0]), color=COLORS[fam], label=LABELS[fam])
+        ax[1].plot(t[:-1], np.asarray(ro.u[:, 0]), color=COLORS[fam])
+        ax[2].plot(t[:-1], np.asarray(ro.u[:, 1]), color=COLORS[fam])
+    ax[0].set(ylabel="e_z = z - z_d (m)", title=f"{name}: the nominal manoeuvre, tuned gains")
+    ax[0].set_yscale("symlog", linthresh=1e-3)
+    ax[1].set(ylabel="delta_f applied (rad)")
+    ax[2].set(ylabel="delta_c applied (rad)", xlabel="t (s)")
+    ax[0].legend(fontsize=8)
+    for a in ax:
+        a.grid(alpha=0.3)
+    save_figure(fig, out_dir / "nominal.png")
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    fams = [f.strip() for f in args.families.split(",") if f.strip()]
+    bad = [f for f in fams if f not in FAMILY_STARTS]
+    if bad or not fams:
+        ap.error(f"--families: unknown {bad}; expected some of {','.join(FAMILY_STARTS)}")
+    if args.quick:
+        args.budget_s, args.holdout, args.grid = 3.0, 32, (-0.2, 0.2, 5, 0.0, 0.1, 2)
+    for f in ("budget_s",):
+        if not (math.isfinite(getattr(args, f)) and getattr(args, f) > 0):
+            ap.error(f"--budget-s: must be > 0, got {getattr(args, f)}")
+    for f in ("batch", "holdout"):
+        if getattr(args, f) < 1:
+            ap.error(f"--{f}: must be >= 1, got {getattr(args, f)}")
+    g = args.grid
+    if not (g[0] < g[1] and g[0] > -1 and g[2] >= 2 and g[3] <= g[4] and g[5] >= 1 and float(g[2]).is_integer()
+            and float(g[5]).is_integer()):
+        ap.error(f"--grid: need CX0_LO < CX0_HI, CX0_LO > -1, integer N_CX0 >= 2, D_LO <= D_HI, integer N_D >= 1; got {g}")
+    steps_given = {}
+    if args.steps_from is not None:
+        try:
+            prev = json.loads(args.steps_from.read_text())
+            steps_given = {f: int(r["steps"]) for f, r in prev["families"].items()}
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            ap.error(f"--steps-from: cannot read the steps of {args.steps_from} ({e})")
+    check_out_dir(args.out, ap)
+    jax.config.update("jax_enable_x64", True)
+    import scvjax
+    try:
+        sc = _scenario(args)
+        if args.quick and args.horizon is None:
+            sc = dataclasses.replace(sc, horizon=sc.window_start + 0.5)
+    except ValueError as e:
+        ap.error(str(e))
+    from tuning.train import TuneConfig
+    obj = TuneConfig(scenario=sc.to_dict(), holdout=1).objective_config
+    tol = sc.tol
+    scen = sc.samples(jax.random.PRNGKey(args.holdout_seed), args.holdout, sc.uncertainty)
+    cx = np.linspace(g[0], g[1], int(g[2]))
+    fr = np.linspace(g[3], g[4], int(g[5]))
+    grid = (cx, fr, sc.grid(cx, fr))
+    command = "python -m experiments.compare_controllers " + " ".join(sys.argv[1:] if argv is None else argv)
+    result = dict(command=command, scenario=sc.to_dict(), budget_s=args.budget_s, batch=args.batch, seed=args.seed,
+                  holdout=args.holdout, holdout_seed=args.holdout_seed, rms_window_start_s=sc.window_start,
+                  objective=dataclasses.asdict(obj), grid=dict(cx0_rel=cx.tolist(), planing_fraction=fr.tolist()),
+                  families={})
+    per_sample, nominal = {}, {}
+    t_all = time.perf_counter()
+    for fam in fams:
+        print(f"== {fam} ({LABELS[fam]}): probe, tune, evaluate", flush=True)
+        tr = tune_family(fam, args, sc, args.out / fam, steps_given.get(fam))
+        ev_start = evaluate_family(tr["start"], sc, obj, scen, grid, tol)
+        ev = evaluate_family(tr["tuned"], sc, obj, scen, grid, tol)
+        per_sample[fam] = ev["per_sample"]
+        result["families"][fam] = dict(start_preset=FAMILY_STARTS[fam], steps=tr["steps"], per_step_s=tr["per_step_s"],
+                                       tune_wall_s=tr["tune_wall_s"], probe_wall_s=tr["probe_wall_s"],
+                                       best_step=tr["best_step"], stopped=tr["stopped"],
+                                       start=ev_start["summary"], tuned=ev["summary"])
+        s = ev["summary"]
+        print(f"   tuned: success {_rate(s['success_rate'])}, stable {s['stable_rate']:.1%}, RMS median "
+              f"{_fmt(s['rms_z_settled_median'])} m, effort {_fmt(s['effort_mean'])}, stable c_x0 "
+              f"{s['stable_cx0_rel_range']}", flush=True)
+        nom = sc.nominal()
+        pre = tr["tuned"]
+        nominal[fam] = jax.tree_util.tree_map(lambda a: a[0], scvjax.rollout_batch(
+            nom.plant, pre.params, nom.x0, reference=sc.reference(), disturbance=nom.disturbance,
+            actuator=nom.actuator, config=pre.config, sim=sc.sim()))
+        write_json(args.out / "compare.json", result)  # after every family: an interrupted run keeps what it did
+    result["total_wall_s"] = time.perf_counter() - t_all
+    write_json(args.out / "compare.json", result)
+    (args.out / "compare.md").write_text(markdown(result, command))
+    figures(args.out, result, per_sample, grid, nominal)
+    write_json(args.out / "manifest.json", dict(command=command, files=[
+        "compare.json", "compare.md", "tradeoff.png", "stability.png", "nominal.png"] +
+        [f"{f}/{n}" for f in fams for n in ("start.json", "gains.json", "history.json", "checkpoint.npz")]))
+    print(f"wrote {args.out} in {result['total_wall_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,219 @@
+"""The closed loop in one ``lax.scan``: digital controller + zero-order hold + RK4 plant.
+
+At each control sample t_k = k dt (k = 0..T-1):
+  1. the reference gives x_d(t_k), u_d(t_k);
+  2. the controller (any family of ``scvjax.control_law``) maps (x_k, x_d, u_d) to u_k and
+     advances its own states;
+  3. u_k is held over [t_k, t_k + dt] while the true plant
+     dx/dt = A x + B u_k + C_g + D_p F_p(w) + f(t, x) is integrated with RK4 (or Euler)
+     in ``substeps`` sub-steps; with actuators the plant sees the servo position instead.
+The true plant (``plant``) and the controller's model (``params.model``) are separate: the
+paper's model uncertainty is ``plant.cx0`` differing from the controller's ``model.cx0``.
+
+Divergence: if the new state leaves ``SimConfig.state_bound`` or anything becomes
+non-finite, the run is frozen at its last valid state (every later output repeats it), the
+flag ``diverged`` is set and ``diverged_step`` records the step k whose update failed. No NaN
+or inf leaves the rollout, and the frozen state is finite, so gradients stay finite too.
+
+This module is the engine; the public, validated entry points are ``scvjax.rollout`` and
+``scvjax.rollout_batch`` (``scvjax.closed_loop``).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from scvjax import _linalg as la
+from scvjax import actuator as act
+from scvjax import metrics as met
+from scvjax.disturbance import time_constants, time_signal
+from scvjax.integrators import integrate_interval
+from scvjax.plant import plant_matrices, planing_constants, planing_force_from
+from scvjax.plant import rhs as plant_rhs
+from scvjax.reference import reference_at
+from scvjax.simconfig import SimConfig
+
+
+class Trajectory(NamedTuple):
+    """Time-major record of a rollout (``SimConfig.record``).
+
+    With T = n_steps and K = record_every: t, x, x_d, F_p have T/K + 1 samples
+    (t = 0, K dt, ..., T dt); u, u_cmd and the controller's record have T/K samples at t[:-1]
+    (the value used over [t_k, t_k + dt)).
+    """
+
+    t: jnp.ndarray         # (T+1,) s
+    x: jnp.ndarray         # (T+1, 4) [z m, theta rad, w m/s, q rad/s]
+    x_d: jnp.ndarray       # (T+1, 4) reference state
+    F_p: jnp.ndarray       # (T+1,) planing force of the true plant, N
+    u: jnp.ndarray         # (T, 2) [delta_f, delta_c] applied (servo position at t_k), rad
+    u_cmd: jnp.ndarray     # (T, 2) the controller's command before any saturation, rad
+    controller: object     # the family's record (``config.record``): e.g. SMCRecord (s, gamma_hat, ...)
+
+
+class Rollout(NamedTuple):
+    """A closed-loop run: metrics, the divergence flag, and the trajectory if recorded.
+
+    ``t``, ``x``, ``x_d``, ``F_p``, ``u`` and ``u_cmd`` read the trajectory (None when
+    ``record=False``); the controller's internals are ``trajectory.controller``.
+    """
+
+    metrics: met.Metrics
+    diverged: jnp.ndarray                  # () bool
+    diverged_step: jnp.ndarray             # () int32, step whose update failed; -1 if none
+    trajectory: Optional[Trajectory] = None
+
+    def _traj(self, name):
+        return None if self.trajectory is None else getattr(self.trajectory, name)
+
+    t = property(lambda self: self._traj("t"))
+    x = property(lambda self: self._traj("x"))
+    x_d = property(lambda self: self._traj("x_d"))
+    F_p = property(lambda self: self._traj("F_p"))
+    u = property(lambda self: self._traj("u"))
+    u_cmd = property(lambda self: self._traj("u_cmd"))
+
+
+def all_finite(tree, nb: int = 0):
+    """Per sample: every inexact leaf finite (reduced over all but the ``nb`` trailing batch axes)."""
+    # sum of x * 0 over a sample is NaN iff one of its entries is inf or NaN; the sums are
+    # unrolled element-wise adds (``la.lsum``), which XLA vectorises along the batch.
+    ok = jnp.asarray(True)
+    for l in jax.tree_util.tree_leaves(tree):
+        l = jnp.asarray(l)
+        if jnp.issubdtype(l.dtype, jnp.inexact):
+            z = l * 0
+            while z.ndim > nb:
+                z = la.lsum(z)
+            ok = ok & jnp.isfinite(z)
+    return ok
+
+
+def _tree_where(c, a, b):
+    return jax.tree_util.tree_map(lambda p, q: jnp.where(c, p, q), a, b)
+
+
+def cast_floats(tree, dtype):
+    """Every floating-point leaf of ``tree`` as ``dtype`` (float32 / float64); other leaves unchanged."""
+    def f(l):
+        a = jnp.asarray(l)
+        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+    return jax.tree_util.tree_map(f, tree)
+
+
+def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, config, sim: SimConfig,
+             batch_shape: tuple = ()) -> Rollout:
+    """The closed loop on inputs whose leaves end in ``batch_shape`` (or size-1 axes: shared).
+
+    ``batch_shape = ()`` is one sample; ``(B,)`` steps B samples with the batch as the minor
+    axis of every array (structure of arrays, ``scvjax._linalg``). Returns a Rollout whose
+    leaves keep the batch axes last (``scvjax.layout`` reorders them).
+
+    ``config`` is any family of ``scvjax.control_law`` and ``cparams`` its parameters.
+    ``actuator=None``: the controller's output drives the plant directly, held over the
+    interval (the paper). An ``Actuator``: the plant sees the servo position of
+    ``scvjax.actuator`` (its exact response at every RK4 stage), which starts at
+    ``actuator.u0`` and follows the saturated command.
+    """
+    dtype = jnp.asarray(x0).dtype
+    plant, cparams, x0, reference, disturbance, actuator = cast_floats(
+        (plant, cparams, x0, reference, disturbance, actuator), dtype)
+    nb = len(batch_shape)
+    ones = (1,) * nb
+    full = lambda a, natural: jnp.broadcast_to(a, natural + batch_shape)
+    dt = jnp.asarray(sim.dt, dtype)
+    T, K = sim.n_steps, sim.record_every
+    pm = plant_matrices(plant)
+    pc = planing_constants(plant)
+    consts = config.prepare(cparams, reference, dt)
+    dsig = time_constants(disturbance)
+    dist_Dp = disturbance.planing_fraction * pm.Dp
+    bound = jnp.asarray(sim.state_bound, dtype).reshape((4,) + ones)
+    u_soft = jnp.asarray(sim.u_soft_limit, dtype).reshape((2,) + ones)
+    x_soft = jnp.asarray(sim.x_soft_limit, dtype).reshape((4,) + ones)
+    servo = actuator is not None
+    smooth = sim.saturation == "smooth"
+    if servo:  # the excess of the command over the physical limit is always measured (a traced value)
+        u_soft = jnp.minimum(u_soft, actuator.u_max)
+
+    def one_step(carry, k):
+        x, cs, delta, diverged, div_step, acc, last_out = carry
+        t = k.astype(dtype) * dt
+        rp = reference_at(t, reference)
+        cs_new, out = config.step(cs, x, rp.x_d, rp.u_d, cparams, consts, dt)
+
+        if servo:
+            c = act.saturate(out.u, actuator, smooth=smooth)
+
+            def f(h, xx):
+                F = planing_force_from(xx[2], pc)
+                u_h = act.position(delta, c, h, actuator)
+                return plant_rhs(pm, xx, u_h, F) + (dist_Dp * F + time_signal(t + h, dsig))
+
+            x_new = integrate_interval(f, jnp.zeros((), dtype), x, dt, method=sim.integrator,
+                                       substeps=sim.substeps)
+            delta_new = act.position(delta, c, dt, actuator)
+            u_applied = delta
+            rate = act.start_rate(delta, c, actuator, dt)
+        else:
+            def f(tt, xx):
+                F = planing_force_from(xx[2], pc)
+                # eq. (13) + f(t, x) of eq. (14): extra planing fraction + time signal
+                return plant_rhs(pm, xx, out.u, F) + (dist_Dp * F + time_signal(tt, dsig))
+
+            x_new = integrate_interval(f, t, x, dt, method=sim.integrator, substeps=sim.substeps)
+            delta_new = out.u
+            u_applied = out.u
+            rate = None
+        ok = all_finite((x_new, cs_new, out, delta_new), nb) & la.lall(jnp.abs(x_new) <= bound)
+        failed_now = (~ok) & (~diverged)
+        div_new = diverged | (~ok)
+        div_step = jnp.where(failed_now, k, div_step).astype(jnp.int32)
+        x_next = jnp.where(div_new, x, x_new)
+        cs_next = _tree_where(div_new, cs, cs_new)
+        delta_next = jnp.where(div_new, delta, delta_new)
+        rec = _tree_where(div_new, last_out, out._replace(u=u_applied))
+        planing = jnp.abs(x[2]) > pc.w_threshold
+        acc = met.accumulate(acc, k, t, out.e, u_applied, dt, ~div_new, reach_tol=sim.reach_tol,
+                             settle_time=sim.settle_time, u_soft_limit=u_soft, x=x, x_soft_limit=x_soft,
+                             u_cmd=out.u_raw, rate=rate, planing=planing, inv_V=pc.inv_V)
+        snap = (rec.u, rec.u_raw, config.record(cs, rec))
+        return (x_next, cs_next, delta_next, div_new, div_step, acc, rec), snap
+
+    def block(carry, b):
+        k0 = b * K
+        carry, snap = one_step(carry, k0)
+        if K > 1:
+            carry, _ = jax.lax.scan(lambda c, k: (one_step(c, k)[0], None), carry, k0 + jnp.arange(1, K),
+                                    unroll=min(sim.unroll, K - 1))
+        out = (carry[0], snap) if sim.record else None
+        return carry, out
+
+    if sim.checkpoint:
+        block = jax.checkpoint(block)
+    u0 = None if actuator is None else actuator.u0
+    cs0 = config.init(cparams, consts, reference, u0)
+    cs0 = jax.tree_util.tree_map(lambda a: full(a, a.shape[:a.ndim - nb]), cs0)
+    x0 = full(x0, (4,))
+    delta0 = jnp.zeros((2,) + batch_shape, dtype) if actuator is None else full(actuator.u0, (2,))
+    # the output recorded when a run diverges at its first step: zeros, and the initial input
+    rp0 = reference_at(jnp.zeros((), dtype), reference)
+    out_shape = jax.eval_shape(lambda: config.step(cs0, x0, full(rp0.x_d, (4,)), rp0.u_d, cparams, consts, dt)[1])
+    zero_out = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape[:s.ndim - nb] + batch_shape, s.dtype), out_shape)
+    zero_out = zero_out._replace(u=delta0, u_raw=delta0)
+    carry0 = (x0, cs0, delta0, jnp.zeros(batch_shape, bool), jnp.full(batch_shape, -1, jnp.int32),
+              met.init(dtype, batch_shape), zero_out)
+    carry, outs = jax.lax.scan(block, carry0, jnp.arange(T // K), unroll=min(sim.unroll, T // K) if K == 1 else 1)
+    _, _, _, diverged, div_step, acc, _ = carry
+    metrics = met.finalize(acc, T, dt, diverged)
+    if not sim.record:
+        return Rollout(metrics=metrics, diverged=diverged, diverged_step=div_step)
+    xs_after, (u, u_raw, internals) = outs
+    x = jnp.concatenate([x0[None], xs_after], axis=0)
+    t = jnp.arange(T // K + 1, dtype=dtype) * (K * dt)
+    x_d = jax.vmap(lambda tt: full(reference_at(tt, reference).x_d, (4,)))(t)
+    F_p = planing_force_from(x[:, 2], jax.tree_util.tree_map(lambda a: a[None], pc))
+    traj = Trajectory(t=t, x=x, x_d=x_d, F_p=F_p, u=u, u_cmd=u_raw, controller=internals)
+    return Rollout(metrics=metrics, diverged=diverged, diverged_step=div_step, trajectory=traj)

@@ -1,0 +1,100 @@
+"""Static simulation settings of the closed loop (``SimConfig``; not a pytree node)."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from scvjax import _validation as v
+from scvjax.integrators import INTEGRATORS
+
+DT_MAX = 5.0e-3      # s: RK4 resolves the 10 ms planing time scale below this (dt study: docs/model.md)
+MAX_STEPS = 2_000_000  # default limit on horizon / dt
+SATURATION = ("exact", "smooth")
+DEFAULT_STATE_BOUND = (1.0e3, 0.5 * math.pi, 1.0e3, 1.0e3)  # |z| m, |theta| rad, |w| m/s, |q| rad/s
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static simulation settings (not a pytree node: changing them recompiles).
+
+    dt: control period and ZOH interval, s. The default 1 ms resolves the fastest plant
+      dynamics: the planing region has real eigenvalues of order +100 1/s at w = 2 m/s
+      (notes, point 9), i.e. a 10 ms time scale. See docs/model.md for the dt study.
+    horizon: simulated time, s; the number of steps is ceil(horizon/dt) (the last step may
+      overrun a non-multiple horizon by less than dt).
+    record_every: the scan runs in blocks of this many steps and records the first sample of
+      each block; with ``checkpoint=True`` every block is recomputed in the backward pass
+      (``jax.checkpoint``), so reverse-mode memory grows with T / record_every + record_every
+      instead of T (use record=False and record_every ~ sqrt(T) for gradients of long runs).
+    """
+
+    dt: float = 1.0e-3
+    horizon: float = 10.0
+    integrator: str = "rk4"
+    substeps: int = 1
+    state_bound: tuple = DEFAULT_STATE_BOUND
+    record: bool = True
+    record_every: int = 1
+    reach_tol: float = 0.1      # m, threshold of the reach-time metric
+    settle_time: float = 2.0    # s, start of the window of rms_z_settled
+    u_soft_limit: tuple = (math.inf, math.inf)  # rad, limits of the u_excess_sq metric
+    x_soft_limit: tuple = (math.inf, math.inf, math.inf, math.inf)  # limits of the x_excess_sq metric
+    checkpoint: bool = False    # rematerialise each block of record_every steps in the backward pass
+    unroll: int = 1             # lax.scan unroll factor (speed only; results are identical)
+    saturation: str = "exact"   # actuator amplitude law: 'exact' clip, or 'smooth' (training surrogate)
+    max_steps: int = MAX_STEPS  # refuse longer runs unless raised explicitly
+
+    def __post_init__(self):
+        for f in ("dt", "horizon", "reach_tol", "settle_time"):  # accept NumPy / JAX scalars as numbers
+            val = getattr(self, f)
+            if not isinstance(val, (bool, int, float)) and np.ndim(val) == 0 and v.is_concrete(val):
+                a = np.asarray(val)
+                if np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer):
+                    object.__setattr__(self, f, float(a))
+        for f in ("dt", "horizon", "reach_tol"):
+            val = getattr(self, f)
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
+                raise ValueError(f"SimConfig.{f}: must be a finite number > 0, got {val!r}")
+        if not isinstance(self.settle_time, (int, float)) or not math.isfinite(self.settle_time) or self.settle_time < 0:
+            raise ValueError(f"SimConfig.settle_time: must be a finite number >= 0, got {self.settle_time!r}")
+        v.check_choice("SimConfig.integrator", self.integrator, INTEGRATORS)
+        v.check_choice("SimConfig.saturation", self.saturation, SATURATION)
+        if self.dt > DT_MAX:
+            raise ValueError(f"SimConfig.dt: must be <= {DT_MAX} s to resolve the planing dynamics (eigenvalues "
+                             f"of order 100 1/s, a 10 ms time scale; docs/model.md), got {self.dt!r}")
+        if self.dt > self.horizon:
+            raise ValueError(f"SimConfig.dt: must not exceed the horizon {self.horizon!r} s, got {self.dt!r}")
+        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise ValueError(f"SimConfig.max_steps: must be an int >= 1, got {self.max_steps!r}")
+        if self.n_steps > self.max_steps:
+            raise ValueError(f"SimConfig: horizon {self.horizon} s / dt {self.dt} s is {self.n_steps} steps, more than "
+                             f"max_steps = {self.max_steps}; raise SimConfig.max_steps to allow it")
+        for f in ("substeps", "record_every", "unroll"):
+            val = getattr(self, f)
+            if isinstance(val, bool) or not isinstance(val, int) or val < 1:
+                raise ValueError(f"SimConfig.{f}: must be an int >= 1, got {val!r}")
+        for f in ("record", "checkpoint"):
+            if not isinstance(getattr(self, f), bool):
+                raise ValueError(f"SimConfig.{f}: must be a bool, got {getattr(self, f)!r}")
+        xl = self.x_soft_limit
+        if (not isinstance(xl, tuple) or len(xl) != 4
+                or not all(isinstance(b, (int, float)) and not math.isnan(b) and b > 0 for b in xl)):
+            raise ValueError(f"SimConfig.x_soft_limit: must be a tuple of 4 numbers > 0 (inf allowed), got {xl!r}")
+        ul = self.u_soft_limit
+        if (not isinstance(ul, tuple) or len(ul) != 2
+                or not all(isinstance(b, (int, float)) and not math.isnan(b) and b > 0 for b in ul)):
+            raise ValueError(f"SimConfig.u_soft_limit: must be a tuple of 2 numbers > 0 (inf allowed), got {ul!r}")
+        sb = self.state_bound
+        if (not isinstance(sb, tuple) or len(sb) != 4
+                or not all(isinstance(b, (int, float)) and b > 0 for b in sb)):
+            raise ValueError(f"SimConfig.state_bound: must be a tuple of 4 numbers > 0 (|z|, |theta|, |w|, |q|), got {sb!r}")
+        if self.n_steps % self.record_every:
+            raise ValueError(
+                f"SimConfig.record_every: must divide the number of steps {self.n_steps} "
+                f"(horizon {self.horizon} s / dt {self.dt} s), got {self.record_every}")
+
+    @property
+    def n_steps(self) -> int:
+        return max(1, int(math.ceil(self.horizon / self.dt - 1e-9)))
