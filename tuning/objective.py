@@ -96,10 +96,13 @@ class CostTerms(NamedTuple):
     diverged: jnp.ndarray    # (n,) bool
 
 
-def sample_costs(out: closed_loop.Rollout, obj: ObjectiveConfig, n_steps: int) -> CostTerms:
+def sample_costs(out: closed_loop.Rollout, obj: ObjectiveConfig, n_steps: int, effort_scale=None) -> CostTerms:
+    """Per-sample costs; ``effort_scale`` (traced, optional) multiplies the effort weight (Pareto fronts)."""
     m = out.metrics
     tracking = obj.w_ise_z * m.ise_z + obj.w_ise_theta * m.ise_theta + obj.w_iae_z * m.iae_z
     effort = obj.w_effort * jnp.sum(m.u_sq_int, axis=-1)
+    if effort_scale is not None:
+        effort = effort * effort_scale
     chatter = obj.w_tv * jnp.sum(m.u_tv, axis=-1)
     excess = obj.w_excess * jnp.sum(m.u_excess_sq, axis=-1)
     state = obj.w_state * m.x_excess_sq
@@ -123,8 +126,7 @@ def aggregate(costs, obj: ObjectiveConfig):
     return jnp.log(val) if obj.log_loss else val
 
 
-def batch_rollout(params: ControllerParams, scenarios: Samples, *, config: ControllerConfig,
-                  sim: closed_loop.SimConfig, reference: Reference | None = None) -> closed_loop.Rollout:
+def batch_rollout(params, scenarios: Samples, *, config, sim: closed_loop.SimConfig, reference: Reference | None = None) -> closed_loop.Rollout:
     """The closed loop over a batch of samples in one call (``scvjax.rollout_batch``, unchecked:
     callers validate once; inside the tuner's jit the values are tracers anyway)."""
     reference = paper_reference() if reference is None else reference
@@ -133,10 +135,10 @@ def batch_rollout(params: ControllerParams, scenarios: Samples, *, config: Contr
                                      config=config, sim=sim, check=False)
 
 
-def robust_loss(params: ControllerParams, scenarios: Samples, *, config: ControllerConfig,
-                sim: closed_loop.SimConfig, obj: ObjectiveConfig, reference: Reference | None = None):
-    """(aggregate loss, CostTerms) for ``params`` over ``scenarios``."""
+def robust_loss(params, scenarios: Samples, *, config, sim: closed_loop.SimConfig, obj: ObjectiveConfig,
+                reference: Reference | None = None, effort_scale=None):
+    """(aggregate loss, CostTerms) for ``params`` (any controller family) over ``scenarios``."""
     sim = sim_for(obj, sim)
     out = batch_rollout(params, scenarios, config=config, sim=sim, reference=reference)
-    terms = sample_costs(out, obj, sim.n_steps)
+    terms = sample_costs(out, obj, sim.n_steps, effort_scale)
     return aggregate(terms.cost, obj), terms

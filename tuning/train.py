@@ -264,6 +264,10 @@ class Problem(NamedTuple):
     reference: scvjax.Reference
     val_samples: object          # fixed validation Samples (exact laws, target limits)
     val_fn: Callable             # raw -> (robust cost, number diverged) under the exact laws
+    train_config: object = None  # the structure trained (smooth surrogates), static
+    train_sim: object = None     # the training SimConfig (no record, remat, smooth saturation)
+    objective: object = None     # the ObjectiveConfig
+    eval_sim: object = None      # the SimConfig of validation and evaluation (exact laws)
 
 
 def training_sim(cfg: TuneConfig) -> scvjax.SimConfig:
@@ -305,23 +309,24 @@ def _with_limits(samples, limit_factor, width):
                                                 smooth=jnp.broadcast_to(width, a.smooth.shape)))
 
 
-def _loss(raw, base_params, samples, reference, scale, limit_factor, width, *, config, sim, obj):
-    """Training loss: surrogate switching width x ``scale``, limits x ``limit_factor``, surrogate clip ``width``."""
+def _loss(raw, base_params, samples, reference, scale, limit_factor, width, effort_scale=None, *, config, sim, obj):
+    """Training loss: surrogate switching width x ``scale``, limits x ``limit_factor``, surrogate clip
+    ``width``; ``effort_scale`` (optional, traced) multiplies the effort weight (``tuning.pareto``)."""
     p = from_raw(raw, base_params)
     if isinstance(p, scvjax.ControllerParams):  # the annealed width of the switching surrogate
         p = p._replace(boundary_layer=p.boundary_layer * scale)
     return robust_loss(p, _with_limits(samples, limit_factor, width), config=config, sim=sim, obj=obj,
-                       reference=reference)
+                       reference=reference, effort_scale=effort_scale)
 
 
 _loss_vg = jax.jit(jax.value_and_grad(_loss, has_aux=True), static_argnames=("config", "sim", "obj"))
 
 
 @functools.partial(jax.jit, static_argnames=("config", "sim", "obj"))
-def _val_cost(raw, base_params, samples, reference, *, config, sim, obj):
+def _val_cost(raw, base_params, samples, reference, effort_scale=None, *, config, sim, obj):
     """(robust cost, number diverged) under the exact laws (``config`` and ``sim`` as given)."""
     robust, terms = robust_loss(from_raw(raw, base_params), samples, config=config, sim=sim, obj=obj,
-                                reference=reference)
+                                reference=reference, effort_scale=effort_scale)
     return robust, jnp.sum(terms.diverged)
 
 
@@ -368,7 +373,8 @@ def make_problem(cfg: TuneConfig) -> Problem:
         return _val_cost(raw, base.params, val_samples, ref, config=base.config, sim=eval_sim, obj=obj)
 
     return Problem(base=base, raw0=raw0, loss_fn=loss_fn, opt=opt, sampler=sampler, scenario=sc, reference=ref,
-                   val_samples=val_samples, val_fn=val_fn)
+                   val_samples=val_samples, val_fn=val_fn, train_config=train_cfg, train_sim=sim, objective=obj,
+                   eval_sim=eval_sim)
 
 
 def anneal_scale(cfg: TuneConfig, step: int) -> float:

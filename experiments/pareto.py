@@ -1,0 +1,168 @@
+"""python -m experiments.pareto --out DIR [--scenario admissible] [--families rbf,fixed,lqr,pid]
+                               [--factors 0.1 100 5] [--steps 30] [--holdout 256] [--quick]
+
+The trade-off between tracking and control effort of every controller family, each traced in
+one run (``tuning.pareto``): K weightings of the effort term (multipliers of the scenario's
+w_effort, geometric from FACTOR_LO to FACTOR_HI) tuned at once, one tuner state per weighting
+advanced in a single jitted step. Every family starts from its documented start
+(``experiments.compare_controllers.start_preset``) and gets the same steps, batch, samples and
+weightings. Each weighting's best validated gains are then evaluated under the exact laws on
+the same held-out samples: RMS depth error after settling (median over stable samples) against
+control effort (mean int u^2 dt over stable samples).
+
+Writes DIR/pareto.json, DIR/pareto.png (the fronts overlaid) and DIR/pareto_by_family.png
+(one panel per family, points labelled by their factor; dominated points hollow).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from experiments.compare_controllers import COLORS, FAMILY_STARTS, LABELS, start_preset
+from scvjax.outputs import check_out_dir, save_figure, write_json
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(prog="python -m experiments.pareto",
+                                 description="Tracking-effort Pareto fronts of the controller families, each traced "
+                                             "by tuning K weightings at once.")
+    ap.add_argument("--out", type=Path, default=Path("results/pareto"), help="output folder (default results/pareto)")
+    ap.add_argument("--scenario", default="admissible", help="scenario name or JSON file (default admissible)")
+    ap.add_argument("--families", default="rbf,fixed,lqr,pid",
+                    help=f"comma-separated families among {','.join(FAMILY_STARTS)} (default all)")
+    ap.add_argument("--factors", type=float, nargs=3, default=(0.1, 100.0, 5), metavar=("LO", "HI", "K"),
+                    help="K multipliers of the effort weight, geometric from LO to HI (default 0.1 100 5)")
+    ap.add_argument("--steps", type=int, default=30, help="tuning steps of every weighting (default 30)")
+    ap.add_argument("--batch", type=int, default=16, help="training samples per step (default 16)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the training samples (default 0)")
+    ap.add_argument("--holdout", type=int, default=256, help="held-out evaluation samples (default 256)")
+    ap.add_argument("--holdout-seed", type=int, default=7_000_003, help="seed of the held-out samples")
+    ap.add_argument("--quick", action="store_true",
+                    help="a smoke run: 3 steps, 3 weightings, 16 held-out samples, a horizon 0.5 s past the RMS "
+                         "window's start")
+    return ap
+
+
+def main(argv=None):
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    fams = [f.strip() for f in args.families.split(",") if f.strip()]
+    bad = [f for f in fams if f not in FAMILY_STARTS]
+    if bad or not fams:
+        ap.error(f"--families: unknown {bad}; expected some of {','.join(FAMILY_STARTS)}")
+    if args.quick:
+        args.steps, args.holdout, args.factors = 3, 16, (0.1, 10.0, 3)
+    lo, hi, k = args.factors
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi and float(k).is_integer() and k >= 1):
+        ap.error(f"--factors: need 0 < LO <= HI and an integer K >= 1, got {args.factors}")
+    for f in ("steps", "batch", "holdout"):
+        if getattr(args, f) < 1:
+            ap.error(f"--{f}: must be >= 1, got {getattr(args, f)}")
+    check_out_dir(args.out, ap)
+    jax.config.update("jax_enable_x64", True)
+    from scvjax.gains_io import save_gains
+    from scvjax.scenario import get_scenario
+    from tuning.pareto import dominated, geometric_factors, pareto_front
+    from tuning.report import evaluate
+    from tuning.train import TuneConfig
+    try:
+        sc = get_scenario(args.scenario)
+        if args.quick:
+            sc = dataclasses.replace(sc, horizon=sc.window_start + 0.5)
+    except ValueError as e:
+        ap.error(str(e))
+    factors = geometric_factors(lo, hi, int(k))
+    obj = TuneConfig(scenario=sc.to_dict(), holdout=1).objective_config
+    scen = sc.samples(jax.random.PRNGKey(args.holdout_seed), args.holdout, sc.uncertainty)
+    command = "python -m experiments.pareto " + " ".join(sys.argv[1:] if argv is None else argv)
+    result = dict(command=command, scenario=sc.to_dict(), factors=factors, steps=args.steps, batch=args.batch,
+                  seed=args.seed, holdout=args.holdout, holdout_seed=args.holdout_seed,
+                  objective=dataclasses.asdict(obj), families={})
+    t_all = time.perf_counter()
+    for fam in fams:
+        fam_dir = args.out / fam
+        fam_dir.mkdir(parents=True, exist_ok=True)
+        start = start_preset(fam, sc)
+        save_gains(fam_dir / "start.json", start, base_preset=FAMILY_STARTS[fam])
+        cfg = TuneConfig(scenario=sc.to_dict(), gains=str(fam_dir / "start.json"), steps=args.steps,
+                         batch=args.batch, seed=args.seed, holdout=1)
+        print(f"== {fam}: {len(factors)} weightings x {args.steps} steps in one jitted step", flush=True)
+        res = pareto_front(cfg, factors)
+        points = []
+        for j, (fac, p) in enumerate(zip(factors, res.params)):
+            out, terms, robust = evaluate(p, res.config, scen, sc.sim(record=False), obj, reference=sc.reference())
+            ok = ~np.asarray(out.diverged, bool)
+            rms = np.asarray(out.metrics.rms_z_settled, float)[ok]
+            eff = np.asarray(out.metrics.u_sq_int, float).sum(axis=-1)[ok]
+            rms = rms[np.isfinite(rms)]
+            points.append(dict(factor=fac, best_step=res.best_step[j], stable_rate=float(ok.mean()),
+                               rms_z_settled_median=float(np.median(rms)) if rms.size else None,
+                               effort_mean=float(eff.mean()) if eff.size else None))
+            save_gains(fam_dir / f"gains_factor_{j}.json", start._replace(name=f"{fam}_pareto_{j}", params=p),
+                       base_preset=FAMILY_STARTS[fam])
+        xy = [(np.nan if q["rms_z_settled_median"] is None else q["rms_z_settled_median"],
+               np.nan if q["effort_mean"] is None else q["effort_mean"]) for q in points]
+        for q, d in zip(points, dominated(xy)):
+            q["dominated"] = bool(d)
+        result["families"][fam] = dict(points=points, wall_s=res.wall_s, history=res.history)
+        print("   " + "; ".join(f"x{q['factor']:.3g}: RMS {q['rms_z_settled_median']} m, effort {q['effort_mean']}"
+                                for q in points), flush=True)
+        write_json(args.out / "pareto.json", result)
+    result["total_wall_s"] = time.perf_counter() - t_all
+    write_json(args.out / "pareto.json", result)
+    _figures(args.out, result)
+    print(f"wrote {args.out} in {result['total_wall_s']:.0f} s")
+    return 0
+
+
+def _figures(out_dir, result):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fams = list(result["families"])
+    name = result["scenario"]["name"]
+
+    def draw(ax, fam, annotate):
+        pts = result["families"][fam]["points"]
+        xs = [p["effort_mean"] for p in pts]
+        ys = [p["rms_z_settled_median"] for p in pts]
+        good = [(x, y, p) for x, y, p in zip(xs, ys, pts) if x is not None and y is not None]
+        if not good:
+            return
+        front = sorted([(x, y) for x, y, p in good if not p["dominated"]])
+        if front:
+            ax.plot(*zip(*front), color=COLORS[fam], lw=1.5, label=LABELS[fam])
+        for x, y, p in good:
+            ax.scatter(x, y, s=36, color=COLORS[fam] if not p["dominated"] else "none", edgecolor=COLORS[fam])
+            if annotate:
+                ax.annotate(f"x{p['factor']:.3g}", (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+
+    fig, ax = plt.subplots(figsize=(7, 4.6), layout="constrained")
+    for fam in fams:
+        draw(ax, fam, False)
+    ax.set(xscale="log", yscale="log", xlabel="control effort: mean int u^2 dt over inputs (rad^2 s)",
+           ylabel="RMS depth error after settling, median (m)",
+           title=f"{name}: tracking-effort fronts (each tuned in one run; hollow = dominated)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    save_figure(fig, out_dir / "pareto.png")
+    plt.close(fig)
+    fig, axs = plt.subplots(1, len(fams), figsize=(3.4 * len(fams), 3.2), layout="constrained", squeeze=False)
+    for a, fam in zip(axs[0], fams):
+        draw(a, fam, True)
+        a.set(xscale="log", yscale="log", title=LABELS[fam], xlabel="effort (rad^2 s)")
+        a.grid(alpha=0.3, which="both")
+    axs[0][0].set_ylabel("RMS e_z median (m)")
+    save_figure(fig, out_dir / "pareto_by_family.png")
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

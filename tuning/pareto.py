@@ -1,0 +1,123 @@
+"""The trade-off between tracking and control effort, traced in one run: K objective weightings
+tuned at once.
+
+For weighting k the objective of ``tuning.objective`` has its effort weight multiplied by
+lambda_k (``factors``): J_k = aggregate_i [tracking_i + lambda_k effort_i + chattering_i +
+excess_i] (+ the divergence penalty and the state barrier, unchanged). The K raw parameter
+sets and their optimiser states are stacked along a leading axis and advanced together by
+``jax.vmap`` of (value-and-gradient, optax update) inside one ``jax.jit``: one compilation, one
+dispatch per step, the K x batch rollouts in one batched program. Every weighting sees the
+same training samples at every step (the ``tuning.train`` sampler), the same surrogate
+annealing and the same limit continuation.
+
+Keep-best per weighting: every ``cfg.val_every`` steps each weighting is evaluated under the
+exact laws on the fixed validation batch with its own weighting; each returns its best. The
+cliff back-off of ``tuning.train`` is not used here (one state per weighting would need one
+learning-rate scale each; the keep-best rule already returns the best validated gains).
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from tuning import train
+from tuning.parameterization import from_raw
+
+
+class ParetoResult(NamedTuple):
+    factors: np.ndarray        # (K,) multipliers of the effort weight
+    params: list               # K tuned parameter sets (the best validation gains of each weighting)
+    best_step: list            # K steps whose gains are returned
+    history: list              # per step: {step, loss (K,), tracking (K,), effort (K,), diverged (K,)}
+    config: object             # the exact structure of the family (evaluation)
+    wall_s: float              # wall time of the steps (compilation included)
+
+
+def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callable[[dict], None]] = None
+                 ) -> ParetoResult:
+    """Tune ``len(factors)`` weightings of ``cfg``'s objective at once (see the module docstring)."""
+    factors = np.asarray(factors, float)
+    if factors.ndim != 1 or factors.size < 1 or not np.all(np.isfinite(factors)) or np.any(factors <= 0):
+        raise ValueError(f"factors: must be a non-empty list of finite numbers > 0, got {factors.tolist()}")
+    prob = train.make_problem(cfg)
+    K = factors.size
+    base = prob.base.params
+    statics = dict(config=prob.train_config, sim=prob.train_sim, obj=prob.objective)
+    lam = jnp.asarray(factors)
+    raws = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (K,) + jnp.shape(a)), prob.raw0)
+    states = jax.vmap(prob.opt.init)(raws)
+
+    def one(raw, state, samples, scale, lf, width, lam_k):
+        (loss, terms), g = jax.value_and_grad(train._loss, has_aux=True)(
+            raw, base, samples, prob.reference, scale, lf, width, lam_k, **statics)
+        upd, state = prob.opt.update(g, state, raw)
+        return (optax.apply_updates(raw, upd), state, loss, jnp.mean(terms.tracking), jnp.mean(terms.effort),
+                jnp.sum(terms.diverged))
+
+    step_fn = jax.jit(jax.vmap(one, in_axes=(0, 0, None, None, None, None, 0)))
+    val_fn = jax.jit(jax.vmap(lambda raw, lam_k: train._val_cost(
+        raw, base, prob.val_samples, prob.reference, lam_k, config=prob.base.config, sim=prob.eval_sim,
+        obj=prob.objective), in_axes=(0, 0)))
+
+    best = dict(raw=raws, cost=np.full(K, np.inf), step=np.zeros(K, int))
+
+    def validate(done):
+        cost, _ = (np.asarray(x) for x in val_fn(raws, lam))
+        cost = np.where(np.isfinite(cost), cost, np.inf)
+        better = cost < best["cost"]
+        if better.any():
+            sel = jnp.asarray(better)
+            best["raw"] = jax.tree_util.tree_map(
+                lambda new, old: jnp.where(sel.reshape((K,) + (1,) * (new.ndim - 1)), new, old), raws, best["raw"])
+            best["cost"] = np.where(better, cost, best["cost"])
+            best["step"] = np.where(better, done, best["step"])
+
+    history = []
+    t0 = time.perf_counter()
+    validate(0)
+    for step in range(cfg.steps):
+        samples = prob.sampler(step)
+        lf, width = train.limit_factor(cfg, step), train.smooth_width(cfg, step)
+        raws, states, loss, track, eff, ndiv = step_fn(raws, states, samples, jnp.asarray(train.anneal_scale(cfg, step)),
+                                                       jnp.asarray(lf), jnp.asarray(width), lam)
+        done = step + 1
+        if done % cfg.val_every == 0 or done == cfg.steps:
+            validate(done)
+        entry = dict(step=step, loss=np.asarray(loss).tolist(), tracking=np.asarray(track).tolist(),
+                     effort=np.asarray(eff).tolist(), diverged=np.asarray(ndiv).tolist())
+        history.append(entry)
+        if on_progress is not None:
+            on_progress(entry)
+    wall = time.perf_counter() - t0
+    params = [from_raw(jax.tree_util.tree_map(lambda a: a[k], best["raw"]), base) for k in range(K)]
+    return ParetoResult(factors=factors, params=params, best_step=best["step"].tolist(), history=history,
+                        config=prob.base.config, wall_s=wall)
+
+
+def dominated(points) -> np.ndarray:
+    """(K,) bool: point k = (tracking, effort) is dominated by another (both no larger, one smaller)."""
+    p = np.asarray(points, float)
+    out = np.zeros(len(p), bool)
+    for k in range(len(p)):
+        if not np.all(np.isfinite(p[k])):
+            out[k] = True
+            continue
+        others = np.delete(p, k, axis=0)
+        others = others[np.all(np.isfinite(others), axis=1)]
+        out[k] = bool(np.any(np.all(others <= p[k], axis=1) & np.any(others < p[k], axis=1)))
+    return out
+
+
+def geometric_factors(lo: float, hi: float, k: int) -> list:
+    """k multipliers spaced geometrically from lo to hi."""
+    if k == 1:
+        return [float(lo)]
+    return [float(lo * (hi / lo) ** (i / (k - 1))) for i in range(k)]
+
+
+__all__ = ["ParetoResult", "pareto_front", "dominated", "geometric_factors"]
