@@ -41,11 +41,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from experiments.families import COLORS, FAMILY_STARTS, LABELS, parse_families, start_preset
 from scvjax.outputs import check_out_dir, save_figure, write_json
 
-FAMILY_STARTS = {"rbf": "recommended", "fixed": "recommended_no_rbf", "lqr": "lqr", "pid": "pid"}
-LABELS = {"rbf": "RBF adaptive SMC", "fixed": "fixed-gain SMC", "lqr": "LQR + integral", "pid": "cascade PID"}
-COLORS = {"rbf": "C0", "fixed": "C1", "lqr": "C2", "pid": "C3"}
 PROBE_STEPS = 11
 
 
@@ -82,16 +80,6 @@ def _scenario(args):
     if args.horizon is not None:
         sc = dataclasses.replace(sc, horizon=args.horizon)
     return sc
-
-
-def start_preset(family: str, sc):
-    """The documented start of a family; LQR / PID get the scenario's amplitude limits for anti-windup."""
-    import jax.numpy as jnp
-    import scvjax
-    pre = scvjax.get_preset(FAMILY_STARTS[family])
-    if family in ("lqr", "pid") and sc.actuators:
-        pre = pre._replace(params=pre.params._replace(u_max=jnp.asarray(sc.u_max, float)))
-    return pre
 
 
 def _tune_cfg(family, args, sc, gains_path, steps):
@@ -260,10 +248,7 @@ def figures(out_dir, result, per_sample, grid, nominal):
 def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
-    fams = [f.strip() for f in args.families.split(",") if f.strip()]
-    bad = [f for f in fams if f not in FAMILY_STARTS]
-    if bad or not fams:
-        ap.error(f"--families: unknown {bad}; expected some of {','.join(FAMILY_STARTS)}")
+    fams = parse_families(args.families, ap)
     if args.quick:
         args.budget_s, args.holdout, args.grid = 3.0, 32, (-0.2, 0.2, 5, 0.0, 0.1, 2)
     for f in ("budget_s",):

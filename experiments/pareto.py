@@ -5,7 +5,7 @@ The trade-off between tracking and control effort of every controller family, ea
 one run (``tuning.pareto``): K weightings of the effort term (multipliers of the scenario's
 w_effort, geometric from FACTOR_LO to FACTOR_HI) tuned at once, one tuner state per weighting
 advanced in a single jitted step. Every family starts from its documented start
-(``experiments.compare_controllers.start_preset``) and gets the same steps, batch, samples and
+(``experiments.families.start_preset``) and gets the same steps, batch, samples and
 weightings. Each weighting's best validated gains are then evaluated under the exact laws on
 the same held-out samples: RMS depth error after settling (median over stable samples) against
 control effort (mean int u^2 dt over stable samples).
@@ -25,7 +25,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from experiments.compare_controllers import COLORS, FAMILY_STARTS, LABELS, start_preset
+from experiments.families import COLORS, FAMILY_STARTS, LABELS, parse_families, start_preset
 from scvjax.outputs import check_out_dir, save_figure, write_json
 
 
@@ -53,10 +53,7 @@ def build_parser():
 def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
-    fams = [f.strip() for f in args.families.split(",") if f.strip()]
-    bad = [f for f in fams if f not in FAMILY_STARTS]
-    if bad or not fams:
-        ap.error(f"--families: unknown {bad}; expected some of {','.join(FAMILY_STARTS)}")
+    fams = parse_families(args.families, ap)
     if args.quick:
         args.steps, args.holdout, args.factors = 3, 16, (0.1, 10.0, 3)
     lo, hi, k = args.factors

@@ -228,7 +228,7 @@ def _summary(args, sc, pre, scen, res, tol, spec, mc_wall):
     return dict(
         scenario=sc.to_dict(), controller=pre.name, spec="scenario" if args.spec is None else args.spec,
         spec_ranges=dataclasses.asdict(spec), samples=args.samples, seed=args.seed, devices=res.devices,
-        chunk=args.chunk, precision="float32" if args.float32 else "float64", switching=pre.config.switching,
+        chunk=args.chunk, precision="float32" if args.float32 else "float64", switching=getattr(pre.config, "switching", None), family=pre.config.family,
         saturation="exact", success_rate=success, stable_rate=float(stable.mean()),
         diverged=int(div.sum()), tracked_poorly=int(poor.sum()), tolerance_m=tol,
         validity_rate=float(valid.mean()), outside_validity=int((stable & ~valid).sum()),

@@ -3,22 +3,28 @@ adaptive sliding-mode controller (JAX).
 
 Architecture (one concept per module; the public entry points are ``rollout`` and ``rollout_batch``):
   plant        eqs. 1-13: PlantParams, plant_matrices, planing_force, dynamics
-  trim         constant flight-path trim and the inverse of eq. 13's input rows (feedforward)
+  trim         constant flight-path trim, the inverse of eq. 13's input rows, the gravity/planing feedforward
   reference    eq. 15 / Section IV, and consistent manoeuvres flown at zero angle of attack (dive, depth_sine)
   disturbance  f(t, x) of eq. 14: planing fraction, sinusoid, band-limited noise
   actuator     servos: amplitude saturation, rate limit, first-order lag (exact per interval), softclip
   rbf          eqs. 28-30, 37: the Gaussian RBF network and its updates
-  controller   eqs. 17-37: the adaptive sliding-mode controller (pure init/step)
+  controller   eqs. 17-37: the adaptive sliding-mode controller (pure init/step), family 'smc'
+  lqr          LQR with integral action on depth, family 'lqr' (riccati: ZOH + DARE by doubling, in JAX)
+  pid          cascade PID depth -> pitch -> fins with anti-windup, family 'pid'
+  control_law  the interface every controller family implements, and the table of families
   integrators  RK4 / Euler over a zero-order-hold interval
   metrics      IAE/ISE/ITAE, reach time, effort, chattering, peak rate, validity, planing time
-  closed_loop  the closed loop in one lax.scan: ``rollout`` (one sample), ``rollout_batch`` (many,
-               batch as the minor axis)
+  simconfig    SimConfig: the static settings of a rollout
+  loop         the closed loop in one lax.scan (any family; divergence freeze): Rollout, Trajectory
+  layout       the batch layout of rollout_batch (leading axes in, batch as the minor axis inside)
+  closed_loop  the validated entry points ``rollout`` (one sample) and ``rollout_batch`` (many)
   scenario     the study setting (manoeuvre, start, actuators, uncertainty, horizon): 'paper', 'admissible'
   uncertainty  seeded samplers of uncertainty sets (Samples)
   sweep        chunked, sharded, resumable robustness sweeps
-  presets      named (config, params) pairs: 'paper', 'paper_no_rbf', 'recommended', 'recommended_no_rbf'
-  gains_io     checked JSON gains files
-  outputs      checked output folders, JSON and figure writes (for the CLIs)
+  presets      named (config, params) pairs: 'paper', 'paper_no_rbf', 'recommended', 'recommended_no_rbf',
+               'lqr', 'pid'
+  gains_io     checked JSON gains files (any family)
+  outputs      checked output folders, JSON, figure writes, array digests (for the CLIs)
   _linalg, _validation, _io   private helpers
 """
 from scvjax.controller import ControllerConfig, ControllerParams, ControllerState, ControlOutput

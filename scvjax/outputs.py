@@ -12,7 +12,7 @@ import numpy as np
 
 from scvjax._io import write_atomic  # public here: temporary file + rename
 
-__all__ = ["check_out_dir", "to_jsonable", "write_json", "save_figure", "write_atomic"]
+__all__ = ["check_out_dir", "to_jsonable", "write_json", "save_figure", "write_atomic", "digest_arrays"]
 
 
 def check_out_dir(path, parser=None) -> Path:
@@ -75,3 +75,15 @@ def save_figure(fig, path: Path, dpi: int = 110) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     write_atomic(path, buf.getvalue())
+
+
+def digest_arrays(arrays, h=None):
+    """SHA-256 (a hashlib object) updated with the dtype, shape and bytes of every array, in order."""
+    import hashlib
+    h = hashlib.sha256() if h is None else h
+    for a in arrays:
+        a = np.ascontiguousarray(np.asarray(a))
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h

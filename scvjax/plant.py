@@ -227,6 +227,12 @@ def dynamics(t, x, u, p: PlantParams = PlantParams()):
     return la.mv(m.A, x) + la.mv(m.B, u) + m.Cg + m.Dp * planing_force(x[2], p)
 
 
+def _first(bad, batched: bool):
+    """(index of the first bad sample, its ' (sample i)' suffix or '' for one sample)."""
+    i = int(np.argmax(bad))
+    return i, v.first_bad(~np.asarray(bad)) if batched else ""
+
+
 def validate_plant_params(p: PlantParams, name: str = "plant", *, batched: bool = False) -> None:
     """Raise ValueError for non-physical constants (before compilation).
 
@@ -251,16 +257,14 @@ def validate_plant_params(p: PlantParams, name: str = "plant", *, batched: bool 
         q = PlantParams(*(np.broadcast_to(a, (n,)) for a in q))  # element-wise checks, one row per sample
         beta = 1.92 / q.sigma - 3.0
         if np.any(beta <= 0):
-            i = int(np.argmax(beta <= 0))
-            at = f" (sample {i})" if batched and n > 1 else ""
+            i, at = _first(beta <= 0, batched and n > 1)
             raise ValueError(f"{name}.sigma: 1.92/sigma - 3 must be > 0 (sigma < 0.64), got sigma={q.sigma[i]}{at}")
         kappa1 = (q.L / q.Rn) / beta - 1.0
         c1 = 1.0 - 4.5 * q.sigma / (1.0 + q.sigma)
         with np.errstate(invalid="ignore"):
             bad = (kappa1 <= 0) | ~(1.0 - c1 * np.abs(kappa1) ** (40.0 / 17.0) > 0)
         if np.any(bad):
-            i = int(np.argmax(bad))
-            at = f" (sample {i})" if batched and n > 1 else ""
+            i, at = _first(bad, batched and n > 1)
             raise ValueError(
                 f"{name}: cavity model (eqs. 11-12) undefined for L/Rn={q.L[i] / q.Rn[i]:.4g}, sigma={q.sigma[i]}: "
                 f"need kappa_1 > 0 and kappa_2^2 > 0{at}"
@@ -268,8 +272,7 @@ def validate_plant_params(p: PlantParams, name: str = "plant", *, batched: bool 
         with jax.ensure_compile_time_eval():  # concrete values: evaluate now, even under a user's jit
             Rc = np.asarray(cavity_geometry(q).Rc, float)
         if np.any(Rc <= q.R):
-            i = int(np.argmax(Rc <= q.R))
-            at = f" (sample {i})" if batched and n > 1 else ""
+            i, at = _first(Rc <= q.R, batched and n > 1)
             raise ValueError(
                 f"{name}: cavity radius R_c={Rc[i]:.6g} m must exceed body radius R={q.R[i]} m "
                 f"(eq. 10 needs R' = (R_c - R)/R > 0){at}"

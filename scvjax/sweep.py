@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import io
 import math
 import time
@@ -32,7 +31,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from scvjax import closed_loop
-from scvjax._io import write_atomic
+from scvjax.outputs import digest_arrays, write_atomic
 from scvjax.controller import ControllerConfig, ControllerParams
 from scvjax.reference import Reference, paper_reference
 from scvjax.uncertainty import Samples, scenario_count
@@ -50,7 +49,8 @@ class SweepResult(NamedTuple):
     wall_s: float
 
 
-def _pad(a, n_to):
+def pad_rows(a, n_to):
+    """``a`` with its last row repeated up to ``n_to`` rows (one compiled shape for every chunk)."""
     a = np.asarray(a)
     if a.shape[0] == n_to:
         return a
@@ -58,10 +58,7 @@ def _pad(a, n_to):
 
 
 def _fingerprint(params, config, sim, scenarios, trajectories, decimate, reference=None):
-    h = hashlib.sha256()
-    for leaf in jax.tree_util.tree_leaves((params, scenarios, reference)):
-        a = np.ascontiguousarray(np.asarray(leaf))
-        h.update(str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
+    h = digest_arrays(jax.tree_util.tree_leaves((params, scenarios, reference)))
     h.update(repr((config, sim, trajectories, decimate)).encode())
     return h.hexdigest()[:16]
 
@@ -132,7 +129,7 @@ def sweep(params: ControllerParams, scenarios: Samples, *, config: ControllerCon
             parts.append(got)
             loaded += 1
         else:
-            local = jax.tree_util.tree_map(lambda a: _pad(a[lo:hi], chunk), host)
+            local = jax.tree_util.tree_map(lambda a: pad_rows(a[lo:hi], chunk), host)
             args = jax.tree_util.tree_map(
                 lambda a: jax.make_array_from_callback(a.shape, NamedSharding(mesh, P("samples", *([None] * (a.ndim - 1)))),
                                                        lambda idx, a=a: a[idx]), local)

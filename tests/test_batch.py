@@ -70,6 +70,7 @@ def test_shared_and_batched_leaves_mix():
     np.testing.assert_allclose(got.u[1], one.u, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.slow  # 25 s; the forward equality is checked for every configuration in the default suite
 def test_gradient_through_rollout_batch_matches_vmap():
     cfg = dataclasses.replace(PRE.config, switching="tanh")
     sc = sample_scenarios(jax.random.PRNGKey(1), 3)

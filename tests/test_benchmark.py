@@ -6,6 +6,7 @@ import pytest
 from experiments.benchmark import main
 
 
+@pytest.mark.slow  # 75 s; the benchmark is a measuring tool, its numbers are checked by running it
 def test_quick_benchmark_schema(tmp_path):
     out = tmp_path / "b.json"
     assert main(["--quick", "--json", str(out)]) == 0

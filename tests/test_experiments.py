@@ -64,6 +64,7 @@ def test_cli_rejects_bad_flags(tmp_path, capsys):
     assert not (tmp_path / "summary.json").exists()
 
 
+@pytest.mark.slow  # 35 s; the main job itself runs in the paper_run fixture
 def test_gains_file_runs_as_extra_preset(tmp_path):
     import scvjax
     from scvjax.gains_io import save_gains
@@ -90,6 +91,7 @@ def test_main_job_has_the_admissible_part(paper_run):
     assert "## Under admissible actuators" in (paper_run / "summary.md").read_text()
 
 
+@pytest.mark.slow  # 90 s; the default suite checks the frontier's flag validation (test_frontier_rejects_bad_flags)
 def test_quick_frontier_writes_its_schema(tmp_path):
     from experiments import frontier
     out = tmp_path / "f"
@@ -110,3 +112,51 @@ def test_quick_frontier_writes_its_schema(tmp_path):
     assert frontier.main(["--quick", "--out", str(out), "--no-progress", "--resume"]) == 0
     s2 = json.loads((out / "frontier.json").read_text())
     assert {c["U"]: c["tune_wall_s"] for c in s2["cells"]} == before
+
+
+def test_frontier_rejects_bad_flags(tmp_path, capsys):
+    from experiments import frontier
+    for argv, msg in ((["--u-max", "-1"], "--u-max"), (["--steps", "0"], "--steps"), (["--horizon-pad", "0"],
+                                                                                      "--horizon-pad")):
+        with pytest.raises(SystemExit):
+            frontier.main(["--out", str(tmp_path / "f")] + argv)
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "f" / "frontier.json").exists()
+
+
+def test_compare_and_pareto_reject_bad_flags_before_any_work(tmp_path, capsys):
+    from experiments import compare_controllers, pareto
+    for mod, argv, msg in ((compare_controllers, ["--families", "rbf,bogus"], "--families"),
+                           (compare_controllers, ["--budget-s", "0"], "--budget-s"),
+                           (compare_controllers, ["--steps-from", str(tmp_path / "none.json")], "--steps-from"),
+                           (pareto, ["--factors", "1", "0.1", "3"], "--factors"),
+                           (pareto, ["--steps", "0"], "--steps")):
+        with pytest.raises(SystemExit):
+            mod.main(["--out", str(tmp_path / "o")] + argv)
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(SystemExit):
+        compare_controllers.main(["--out", str(tmp_path / "file")])
+    assert "--out" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # 4-5 min: four families probed, tuned and evaluated
+def test_quick_compare_controllers_writes_its_table(tmp_path):
+    from experiments import compare_controllers
+    assert compare_controllers.main(["--out", str(tmp_path), "--quick"]) == 0
+    res = json.loads((tmp_path / "compare.json").read_text())
+    assert set(res["families"]) == {"rbf", "fixed", "lqr", "pid"}
+    for r in res["families"].values():
+        assert r["steps"] >= 5 and r["tuned"]["stable_rate"] is not None
+    for f in ("compare.md", "tradeoff.png", "stability.png", "nominal.png"):
+        assert (tmp_path / f).exists()
+
+
+@pytest.mark.slow  # 2-3 min
+def test_quick_pareto_writes_its_fronts(tmp_path):
+    from experiments import pareto
+    assert pareto.main(["--out", str(tmp_path), "--quick", "--families", "lqr,pid"]) == 0
+    res = json.loads((tmp_path / "pareto.json").read_text())
+    assert [len(r["points"]) for r in res["families"].values()] == [3, 3]
+    assert (tmp_path / "pareto.png").exists()

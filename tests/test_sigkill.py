@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = dict(scenario="paper", spec=dict(x0_halfwidth=[1.0, 0.0, 0.5, 0.0]), steps=24, batch=2, horizon=0.2,
@@ -44,6 +45,7 @@ def _run(out, cfg_file, *extra, kill_at=None):
     p.wait()
 
 
+@pytest.mark.slow  # 100 s (real processes); the default suite checks the checkpoint's load path, checksum and refusal in test_tuning.py::test_bad_checkpoints_are_refused_and_kept and a sweep's resume in test_sweep.py::test_resume_skips_finished_chunks
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     cfg = tmp_path / "cfg.json"
     cfg.write_text(json.dumps(CFG))

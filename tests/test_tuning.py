@@ -58,6 +58,7 @@ OBJ = ObjectiveConfig(aggregation="smooth_max", smooth_max_tau=50.0, w_effort=1e
                       x_soft_limit=(float("inf"), 0.01, 5.0, 1.0))
 
 
+@pytest.mark.slow  # 40 s; the default suite checks gradients against central differences through the rollout (test_gradients.py) and the families' design (test_families.py)
 def test_objective_gradient_matches_finite_differences():
     scen = sample_scenarios(jax.random.PRNGKey(0), 3, UncertaintySpec(x0_halfwidth=(0.5, 0.0, 0.2, 0.0)))
     raw = to_raw(BASE.params._replace(w0=jnp.full(9, 0.2)), FULL_MASK)
@@ -76,6 +77,7 @@ def test_objective_gradient_matches_finite_differences():
         assert abs(ad - float(fd)) <= 1e-5 * abs(float(fd)), (ad, float(fd))
 
 
+@pytest.mark.slow  # 60 s
 def test_gradient_through_checkpointed_scan_equals_plain():
     scen = sample_scenarios(jax.random.PRNGKey(3), 2)
     raw = to_raw(BASE.params, FULL_MASK)
@@ -86,6 +88,7 @@ def test_gradient_through_checkpointed_scan_equals_plain():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-14)
 
 
+@pytest.mark.slow  # 30 s
 def test_parameter_recovery():
     """Gains that generated a target trajectory are recovered from a perturbed start."""
     sim = scvjax.SimConfig(horizon=0.3, record=True)
@@ -251,6 +254,7 @@ def test_tuning_race_runs(tmp_path):
     assert (tmp_path / "race.png").exists()
 
 
+@pytest.mark.slow  # 35 s; the keep-best test poisons a step with a non-finite gradient too
 def test_non_finite_gradients_are_skipped_counted_and_stop_the_run(tmp_path, monkeypatch):
     import tuning.train as tr
     real = tr.make_problem
@@ -273,6 +277,7 @@ def test_non_finite_gradients_are_skipped_counted_and_stop_the_run(tmp_path, mon
     assert (tmp_path / "checkpoint.npz").exists()
 
 
+@pytest.mark.slow  # 60 s; the default suite checks the forward isolation (test_sweep.py::test_diverging_sample_does_not_disturb_the_others)
 def test_gradients_of_the_others_unaffected_by_a_diverging_sample():
     from scvjax.uncertainty import grid_scenarios, take
     from tuning.objective import sample_costs, sim_for

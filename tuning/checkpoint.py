@@ -9,7 +9,6 @@ raises ``ValueError`` without touching the file.
 """
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 from pathlib import Path
@@ -17,17 +16,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from scvjax.outputs import write_atomic
+from scvjax.outputs import digest_arrays, write_atomic
 
 
 def _digest(leaves) -> str:
-    h = hashlib.sha256()
-    for a in leaves:
-        a = np.ascontiguousarray(a)
-        h.update(str(a.dtype).encode())
-        h.update(str(a.shape).encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
+    return digest_arrays(leaves).hexdigest()
 
 
 def save(path, tree, *, step: int, fingerprint: str, history: list, settings: dict | None = None) -> None:

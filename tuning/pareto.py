@@ -10,8 +10,9 @@ dispatch per step, the K x batch rollouts in one batched program. Every weightin
 same training samples at every step (the ``tuning.train`` sampler), the same surrogate
 annealing and the same limit continuation.
 
-Keep-best per weighting: every ``cfg.val_every`` steps each weighting is evaluated under the
-exact laws on the fixed validation batch with its own weighting; each returns its best. The
+Keep-best per weighting (``cfg.keep_best``): every ``cfg.val_every`` steps each weighting is
+evaluated under the exact laws on the fixed validation batch with its own weighting; each
+returns its best (without keep-best: its last). The
 cliff back-off of ``tuning.train`` is not used here (one state per weighting would need one
 learning-rate scale each; the keep-best rule already returns the best validated gains).
 """
@@ -53,20 +54,22 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
     states = jax.vmap(prob.opt.init)(raws)
 
     def one(raw, state, samples, scale, lf, width, lam_k):
-        (loss, terms), g = jax.value_and_grad(train._loss, has_aux=True)(
+        (loss, terms), g = jax.value_and_grad(train.training_loss, has_aux=True)(
             raw, base, samples, prob.reference, scale, lf, width, lam_k, **statics)
         upd, state = prob.opt.update(g, state, raw)
         return (optax.apply_updates(raw, upd), state, loss, jnp.mean(terms.tracking), jnp.mean(terms.effort),
                 jnp.sum(terms.diverged))
 
     step_fn = jax.jit(jax.vmap(one, in_axes=(0, 0, None, None, None, None, 0)))
-    val_fn = jax.jit(jax.vmap(lambda raw, lam_k: train._val_cost(
+    val_fn = jax.jit(jax.vmap(lambda raw, lam_k: train.validation_cost(
         raw, base, prob.val_samples, prob.reference, lam_k, config=prob.base.config, sim=prob.eval_sim,
         obj=prob.objective), in_axes=(0, 0)))
 
     best = dict(raw=raws, cost=np.full(K, np.inf), step=np.zeros(K, int))
 
     def validate(done):
+        if not cfg.keep_best:
+            return
         cost, _ = (np.asarray(x) for x in val_fn(raws, lam))
         cost = np.where(np.isfinite(cost), cost, np.inf)
         better = cost < best["cost"]
@@ -94,8 +97,10 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
         if on_progress is not None:
             on_progress(entry)
     wall = time.perf_counter() - t0
-    params = [from_raw(jax.tree_util.tree_map(lambda a: a[k], best["raw"]), base) for k in range(K)]
-    return ParetoResult(factors=factors, params=params, best_step=best["step"].tolist(), history=history,
+    final = best["raw"] if cfg.keep_best else raws
+    steps = best["step"].tolist() if cfg.keep_best else [cfg.steps] * K
+    params = [from_raw(jax.tree_util.tree_map(lambda a: a[k], final), base) for k in range(K)]
+    return ParetoResult(factors=factors, params=params, best_step=steps, history=history,
                         config=prob.base.config, wall_s=wall)
 
 

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from scvjax.sweep import pad_rows
 from scvjax.uncertainty import take
 from tuning.objective import aggregate, batch_rollout, sample_costs, sim_for
 
@@ -32,7 +33,7 @@ def evaluate(params, config, scenarios, sim, obj, *, reference=None, chunk: int 
     outs = []
     for i in range(0, n, chunk):
         idx = np.arange(i, min(i + chunk, n))
-        pad = np.concatenate([idx, np.full(chunk - len(idx), idx[-1])]) if len(idx) < chunk and n > chunk else idx
+        pad = pad_rows(idx, chunk) if n > chunk else idx
         o = f(take(scenarios, pad))
         outs.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: len(idx)], o))
     out = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=0), *outs)

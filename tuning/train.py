@@ -309,7 +309,7 @@ def _with_limits(samples, limit_factor, width):
                                                 smooth=jnp.broadcast_to(width, a.smooth.shape)))
 
 
-def _loss(raw, base_params, samples, reference, scale, limit_factor, width, effort_scale=None, *, config, sim, obj):
+def training_loss(raw, base_params, samples, reference, scale, limit_factor, width, effort_scale=None, *, config, sim, obj):
     """Training loss: surrogate switching width x ``scale``, limits x ``limit_factor``, surrogate clip
     ``width``; ``effort_scale`` (optional, traced) multiplies the effort weight (``tuning.pareto``)."""
     p = from_raw(raw, base_params)
@@ -319,11 +319,11 @@ def _loss(raw, base_params, samples, reference, scale, limit_factor, width, effo
                        reference=reference, effort_scale=effort_scale)
 
 
-_loss_vg = jax.jit(jax.value_and_grad(_loss, has_aux=True), static_argnames=("config", "sim", "obj"))
+_loss_vg = jax.jit(jax.value_and_grad(training_loss, has_aux=True), static_argnames=("config", "sim", "obj"))
 
 
 @functools.partial(jax.jit, static_argnames=("config", "sim", "obj"))
-def _val_cost(raw, base_params, samples, reference, effort_scale=None, *, config, sim, obj):
+def validation_cost(raw, base_params, samples, reference, effort_scale=None, *, config, sim, obj):
     """(robust cost, number diverged) under the exact laws (``config`` and ``sim`` as given)."""
     robust, terms = robust_loss(from_raw(raw, base_params), samples, config=config, sim=sim, obj=obj,
                                 reference=reference, effort_scale=effort_scale)
@@ -346,7 +346,7 @@ def make_problem(cfg: TuneConfig) -> Problem:
     statics = dict(config=train_cfg, sim=sim, obj=obj)
 
     def loss_fn(raw, samples, scale, limit_factor=1.0, width=0.01):
-        return _loss(raw, base.params, samples, ref, scale, limit_factor, width, **statics)
+        return training_loss(raw, base.params, samples, ref, scale, limit_factor, width, **statics)
 
     # the compiled value-and-grad is shared by every run with the same static settings (one
     # compilation per process, not per run: the frontier tunes dozens of cells)
@@ -370,7 +370,7 @@ def make_problem(cfg: TuneConfig) -> Problem:
     eval_sim = sc.sim(record=False)
 
     def val_fn(raw):
-        return _val_cost(raw, base.params, val_samples, ref, config=base.config, sim=eval_sim, obj=obj)
+        return validation_cost(raw, base.params, val_samples, ref, config=base.config, sim=eval_sim, obj=obj)
 
     return Problem(base=base, raw0=raw0, loss_fn=loss_fn, opt=opt, sampler=sampler, scenario=sc, reference=ref,
                    val_samples=val_samples, val_fn=val_fn, train_config=train_cfg, train_sim=sim, objective=obj,
