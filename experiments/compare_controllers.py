@@ -130,7 +130,7 @@ def evaluate_family(pre, sc, obj, scen, grid, tol) -> dict:
     m = out.metrics
     ok = ~np.asarray(out.diverged, bool)
     per_sample = dict(rms_z_settled=np.where(ok, np.asarray(m.rms_z_settled, float), np.nan),
-                      effort=np.where(ok, np.asarray(m.u_sq_int, float).sum(axis=-1), np.nan))
+                      effort=np.where(ok, np.asarray(m.u_dev_sq_int, float).sum(axis=-1), np.nan))
     planing = np.asarray(m.planing_time, float)[ok] / sc.horizon
     cx, fr, gs = grid
     gr = sweep(pre.params, gs, config=pre.config, sim=sim, reference=ref, chunk_size=256)
@@ -140,6 +140,7 @@ def evaluate_family(pre, sc, obj, scen, grid, tol) -> dict:
         validity_rate=s["validity_rate"], robust_cost=s["robust_cost"],
         ise_z_median=s["ise_z"]["median"], rms_z_settled_median=s["rms_z_settled"]["median"],
         rms_z_settled_p95=s["rms_z_settled"]["p95"], effort_mean=s["control_effort_mean"],
+        effort_above_start_mean=s["u_dev_sq_int"]["mean"], tv_median=s["u_tv"]["median"],
         u_max_abs_per_input=s.get("u_max_abs_per_input"), rate_max_abs_per_input=s.get("rate_max_abs_per_input"),
         planing_fraction_median=float(np.median(planing)) if planing.size else None,
         planing_fraction_p95=float(np.percentile(planing, 95)) if planing.size else None,
@@ -151,6 +152,11 @@ def _fmt(x, spec=".3g"):
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "n/a"
     return format(x, spec)
+
+
+def _peak(per_input):
+    vals = [v for v in (per_input or []) if v is not None]
+    return max(vals) if vals else None
 
 
 def _rate(x):
@@ -166,15 +172,17 @@ def markdown(result, command) -> str:
              f"{result['holdout_seed']}), exact laws; success = stable and RMS e_z after "
              f"{result['rms_window_start_s']} s <= {sc['tol']} m; grid c_x0 {result['grid']['cx0_rel'][0]:+.0%} .. "
              f"{result['grid']['cx0_rel'][-1]:+.0%} x planing disturbance {result['grid']['planing_fraction']}.\n",
+             "Effort: the mean over stable samples of int u^2 dt (summed over the two inputs), and of int (u - u(0))^2 dt, "
+             "the part above the trim deflection the servos start at (every controller must hold the trim). "
+             "TV: total variation of the applied deflections (rad), median.\n",
              "| family | start/tuned | success | stable | RMS e_z median (mm) | RMS p95 (mm) | ISE_z median (m^2 s) "
-             "| effort mean (rad^2 s) | peak abs u (rad) | peak rate (rad/s) | stable c_x0 range | planing fraction "
-             "median / p95 | in validity | tuning steps | tuning time (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| effort (rad^2 s) | effort above trim (rad^2 s) | TV (rad) | peak abs u (rad) | peak rate (rad/s) "
+             "| stable c_x0 range | planing fraction median / p95 | in validity | tuning steps | tuning time (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for fam, r in result["families"].items():
         for which in ("start", "tuned"):
             s = r[which]
-            peak_u = None if s["u_max_abs_per_input"] is None else max(s["u_max_abs_per_input"])
-            peak_r = None if s["rate_max_abs_per_input"] is None else max(s["rate_max_abs_per_input"])
+            peak_u, peak_r = _peak(s["u_max_abs_per_input"]), _peak(s["rate_max_abs_per_input"])
             rng = s["stable_cx0_rel_range"]
             rng = "none" if rng is None else f"[{rng[0]:+.1%}, {rng[1]:+.1%}]"
             pl = f"{_fmt(s['planing_fraction_median'])} / {_fmt(s['planing_fraction_p95'])}"
@@ -184,6 +192,7 @@ def markdown(result, command) -> str:
             rms95 = None if s["rms_z_settled_p95"] is None else 1e3 * s["rms_z_settled_p95"]
             lines.append(f"| {LABELS[fam]} | {which} | {_rate(s['success_rate'])} | {s['stable_rate']:.1%} | "
                          f"{_fmt(rms)} | {_fmt(rms95)} | {_fmt(s['ise_z_median'])} | {_fmt(s['effort_mean'])} | "
+                         f"{_fmt(s['effort_above_start_mean'])} | {_fmt(s['tv_median'])} | "
                          f"{_fmt(peak_u)} | {_fmt(peak_r)} | {rng} | {pl} | {s['validity_rate']:.1%} | {steps} | {wall} |")
     return "\n".join(lines) + "\n"
 
@@ -205,7 +214,7 @@ def figures(out_dir, result, per_sample, grid, nominal):
                        label=f"{LABELS[fam]} (median; {int((~ok).sum())} diverged)")
     finite = any(np.isfinite(per_sample[f]["rms_z_settled"]).any() for f in fams)
     ax.set(xscale="log", yscale="log" if finite else "linear",
-           xlabel="control effort int u^2 dt summed over inputs (rad^2 s)",
+           xlabel="control effort above trim: int (u - u(0))^2 dt, summed over inputs (rad^2 s)",
            ylabel="RMS depth error after settling (m)",
            title=f"{name}: tuned families on {result['holdout']} held-out samples")
     ax.axhline(result["scenario"]["tol"], color="0.4", ls="--", lw=1, label="success tolerance")

@@ -8,7 +8,9 @@ advanced in a single jitted step. Every family starts from its documented start
 (``experiments.families.start_preset``) and gets the same steps, batch, samples and
 weightings. Each weighting's best validated gains are then evaluated under the exact laws on
 the same held-out samples: RMS depth error after settling (median over stable samples) against
-control effort (mean int u^2 dt over stable samples).
+control effort above trim (mean int (u - u(0))^2 dt over stable samples). The objective is the
+scenario's with ``effort_about_start`` on: under gravity int u^2 dt is dominated by the trim
+deflection every controller must hold, so its weight would trade tracking against a constant.
 
 Writes DIR/pareto.json, DIR/pareto.png (the fronts overlaid) and DIR/pareto_by_family.png
 (one panel per family, points labelled by their factor; dominated points hollow).
@@ -76,7 +78,11 @@ def main(argv=None):
     except ValueError as e:
         ap.error(str(e))
     factors = geometric_factors(lo, hi, int(k))
-    obj = TuneConfig(scenario=sc.to_dict(), holdout=1).objective_config
+    # the scenario's objective with the effort measured above the starting (trim) input: under
+    # gravity int u^2 is dominated by the trim every controller must hold, so weighting it would
+    # trade tracking against a constant
+    obj = dataclasses.replace(TuneConfig(scenario=sc.to_dict(), holdout=1).objective_config, effort_about_start=True)
+    obj_dict = {k_: (list(v) if isinstance(v, tuple) else v) for k_, v in dataclasses.asdict(obj).items()}
     scen = sc.samples(jax.random.PRNGKey(args.holdout_seed), args.holdout, sc.uncertainty)
     command = "python -m experiments.pareto " + " ".join(sys.argv[1:] if argv is None else argv)
     result = dict(command=command, scenario=sc.to_dict(), factors=factors, steps=args.steps, batch=args.batch,
@@ -89,7 +95,7 @@ def main(argv=None):
         start = start_preset(fam, sc)
         save_gains(fam_dir / "start.json", start, base_preset=FAMILY_STARTS[fam])
         cfg = TuneConfig(scenario=sc.to_dict(), gains=str(fam_dir / "start.json"), steps=args.steps,
-                         batch=args.batch, seed=args.seed, holdout=1)
+                         batch=args.batch, seed=args.seed, holdout=1, objective=obj_dict)
         print(f"== {fam}: {len(factors)} weightings x {args.steps} steps in one jitted step", flush=True)
         res = pareto_front(cfg, factors)
         points = []
@@ -97,7 +103,7 @@ def main(argv=None):
             out, terms, robust = evaluate(p, res.config, scen, sc.sim(record=False), obj, reference=sc.reference())
             ok = ~np.asarray(out.diverged, bool)
             rms = np.asarray(out.metrics.rms_z_settled, float)[ok]
-            eff = np.asarray(out.metrics.u_sq_int, float).sum(axis=-1)[ok]
+            eff = np.asarray(out.metrics.u_dev_sq_int, float).sum(axis=-1)[ok]
             rms = rms[np.isfinite(rms)]
             points.append(dict(factor=fac, best_step=res.best_step[j], stable_rate=float(ok.mean()),
                                rms_z_settled_median=float(np.median(rms)) if rms.size else None,
@@ -144,7 +150,7 @@ def _figures(out_dir, result):
     fig, ax = plt.subplots(figsize=(7, 4.6), layout="constrained")
     for fam in fams:
         draw(ax, fam, False)
-    ax.set(xscale="log", yscale="log", xlabel="control effort: mean int u^2 dt over inputs (rad^2 s)",
+    ax.set(xscale="log", yscale="log", xlabel="control effort above trim: mean int (u - u(0))^2 dt (rad^2 s)",
            ylabel="RMS depth error after settling, median (m)",
            title=f"{name}: tracking-effort fronts (each tuned in one run; hollow = dominated)")
     ax.legend(fontsize=8)
@@ -154,7 +160,7 @@ def _figures(out_dir, result):
     fig, axs = plt.subplots(1, len(fams), figsize=(3.4 * len(fams), 3.2), layout="constrained", squeeze=False)
     for a, fam in zip(axs[0], fams):
         draw(a, fam, True)
-        a.set(xscale="log", yscale="log", title=LABELS[fam], xlabel="effort (rad^2 s)")
+        a.set(xscale="log", yscale="log", title=LABELS[fam], xlabel="effort above trim (rad^2 s)")
         a.grid(alpha=0.3, which="both")
     axs[0][0].set_ylabel("RMS e_z median (m)")
     save_figure(fig, out_dir / "pareto_by_family.png")

@@ -166,11 +166,14 @@ def make_figures(folder: Path, name, rbf, fixed):
     _finish(fig, ax, f"Fig. 4 ({name}): depth vs reference", rbf)
     save(fig, "fig04_depth.png")
 
-    fig, ax = plt.subplots(layout="constrained", figsize=(7, 3.2))
+    fig, ax = plt.subplots(2, 1, layout="constrained", figsize=(7, 5.4), sharex=True)
     for i, (c, _) in enumerate(CASES):
-        _series(ax, rbf, i, rbf.x[i, :, 0] - rbf.x_d[i, :, 0], rbf.x.shape[1], c)
-    ax.set(xlabel="t (s)", ylabel="e_z = z - z_d (m)")
-    _finish(fig, ax, f"Fig. 5 ({name}): depth error", rbf)
+        err = rbf.x[i, :, 0] - rbf.x_d[i, :, 0]
+        _series(ax[0], rbf, i, err, rbf.x.shape[1], c)
+        _series(ax[1], rbf, i, np.maximum(np.abs(np.asarray(err)), 1e-9), rbf.x.shape[1], c)
+    ax[0].set(ylabel="e_z = z - z_d (m)")
+    ax[1].set(xlabel="t (s)", ylabel="|e_z| (m), log scale", yscale="log")
+    _finish(fig, ax, f"Fig. 5 ({name}): depth error (below: |e_z| on a log scale, the mm-level convergence)", rbf)
     save(fig, "fig05_error.png")
 
     fig, ax = plt.subplots(3, 1, layout="constrained", figsize=(7, 6.5), sharex=True)
@@ -193,7 +196,7 @@ def make_figures(folder: Path, name, rbf, fixed):
     for j in range(2):
         for i, (c, _) in enumerate(CASES):
             _series(ax[j], rbf, i, rbf.trajectory.controller.s[i, :, j], rbf.trajectory.controller.s.shape[1], c)
-        ax[j].set(ylabel=f"s{j + 1}")
+        ax[j].set(ylabel=f"s{j + 1} (units of G e)")
     ax[-1].set(xlabel="t (s)")
     _finish(fig, ax, f"Fig. 8 ({name}): switching functions", rbf)
     save(fig, "fig08_switching.png")
@@ -202,7 +205,7 @@ def make_figures(folder: Path, name, rbf, fixed):
     for i, (c, _) in enumerate(CASES):
         _series(ax, rbf, i, rbf.trajectory.controller.gamma_hat[i], rbf.trajectory.controller.gamma_hat.shape[1], c)
     ax.axhline(float(fixed.trajectory.controller.gamma_hat[0, 0]), color="tab:gray", lw=1, ls="--", label="fixed gamma (no RBF)")
-    ax.set(xlabel="t (s)", ylabel="gamma_hat")
+    ax.set(xlabel="t (s)", ylabel="gamma_hat (units of dx/dt)")
     _finish(fig, ax, f"Fig. 9 ({name}): RBF compensation gamma_hat", rbf)
     save(fig, "fig09_gamma.png")
 
@@ -234,9 +237,13 @@ def make_figures(folder: Path, name, rbf, fixed):
                            ls=STYLE[c].get("ls", "-"), lw=0.9, label=f"M2[{r},{q}]" if i == 0 else None)
     ax[0].set(xlabel="t (s)", ylabel="M1_hat entries", title="M1_hat (solid nominal, -- +10 %, -. -10 %)")
     ax[1].set(xlabel="t (s)", ylabel="M2_hat entries", title="M2_hat")
+    from matplotlib.lines import Line2D
+    styles = [Line2D([], [], color="k", lw=0.9, ls=STYLE[c].get("ls", "-"), label=f"c_x0 {c}") for c, _ in CASES]
     for a in ax:
         a.grid(alpha=0.3)
-        a.legend(fontsize=7, ncol=2)
+        first = a.legend(fontsize=7, ncol=2, title="entry (colour)", title_fontsize=7, loc="upper left")
+        a.add_artist(first)
+        a.legend(handles=styles, fontsize=7, title="case (line style)", title_fontsize=7, loc="lower left")
     div = [c for i, (c, _) in enumerate(CASES) if rbf.diverged[i]]
     fig.suptitle(f"Fig. 12 ({name}): adaptive estimates" + (f"  [diverged: {', '.join(div)}]" if div else ""),
                  fontsize=10)
@@ -437,12 +444,23 @@ def main(argv=None):
                claims_table(adm_claims), "", "Criteria:", ""]
         md += [f"- {c['claim']}: {c['criterion']}" for c in adm_claims]
         md += ["", f"Figure: `{args.out / 'admissible' / 'admissible_fig.png'}`", ""]
+    md += ["## The claims about the RBF network under fair tuning\n",
+           "Whether the RBF network beats simpler controllers when every controller is tuned with the same budget, "
+           "objective, actuators and samples (the fixed-gain sliding-mode controller, an LQR with integral action, "
+           "a cascade PID) is answered in docs/results.md, section \"Does the RBF network earn its place?\" "
+           "(`python -m experiments.compare_controllers`, `python -m experiments.pareto`).", ""]
     for pre in presets:
         md += [f"## {pre.name}\n", paragraphs[pre.name], ""]
         if pre.name in MECHANISM:
             md += [MECHANISM[pre.name], ""]
         md += [f"Figures: `{args.out / pre.name}/`", ""]
     write_atomic(args.out / "summary.md", "\n".join(md) + "\n")
+    owned = ["summary.json", "summary.md"] + [str(Path(f).relative_to(args.out)) for fs in figures.values() for f in fs]
+    if adm_claims:
+        owned.append("admissible/admissible_fig.png")
+    # what this run wrote: folders of presets not run this time (an earlier --preset) are not this run's
+    write_json(args.out / "manifest.json", dict(command="python -m experiments.reproduce_paper " +
+                                                " ".join(sys.argv[1:] if argv is None else argv), files=owned))
     if args.docs_dir is not None:
         write_atomic(args.docs_dir / "claims.md", claims_table(claims) + "\n")
         if adm_claims:

@@ -12,6 +12,9 @@ divergence count (a diverged run is flagged, its metrics cover the valid part).
               or the window is empty because settle_time >= horizon)
   u_max_abs, u_abs_int = sum |u| dt, u_sq_int = sum u^2 dt, u_tv = sum |u_k - u_(k-1)|
   (per input, rad, rad s, rad^2 s, rad)
+  u_dev_sq_int = sum (u_k - u_0)^2 dt (per input, rad^2 s): the effort above the starting input
+              (the trim deflection with servos started at trim), which every controller must
+              hold and which dominates u_sq_int under gravity
   u_excess_sq = sum relu(|u_cmd| - u_soft_limit)^2 dt (per input, rad^2 s): a smooth penalty
               on the controller's command *before* any saturation, so that it still sees a
               command beyond a hard limit (zero with the default infinite limits)
@@ -59,6 +62,7 @@ class Metrics(NamedTuple):
     w_over_V_max: jnp.ndarray   # () -
     in_validity: jnp.ndarray    # () bool
     planing_time: jnp.ndarray   # () fraction of valid steps, -
+    u_dev_sq_int: jnp.ndarray   # (2,) rad^2 s, effort above the starting input
 
 
 class MetricAccumulator(NamedTuple):
@@ -80,6 +84,8 @@ class MetricAccumulator(NamedTuple):
     theta_max: jnp.ndarray  # ()
     wv_max: jnp.ndarray     # ()
     planing_n: jnp.ndarray  # ()
+    u_first: jnp.ndarray    # (2,) the first valid input
+    u_dev_sq: jnp.ndarray   # (2,)
 
 
 def init(dtype, batch_shape: tuple = ()) -> MetricAccumulator:
@@ -89,7 +95,7 @@ def init(dtype, batch_shape: tuple = ()) -> MetricAccumulator:
     return MetricAccumulator(iae=z2, ise=z2, itae=z2, last_violation=jnp.full(batch_shape, -1, jnp.int32),
                              settled_sq=z0, settled_n=z0, u_max_abs=z2, u_abs=z2, u_sq=z2, u_tv=z2,
                              u_last=z2, u_excess=z2, x_excess=z0, n_valid=jnp.zeros(batch_shape, jnp.int32),
-                             rate_max=z2, theta_max=z0, wv_max=z0, planing_n=z0)
+                             rate_max=z2, theta_max=z0, wv_max=z0, planing_n=z0, u_first=z2, u_dev_sq=z2)
 
 
 def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, settle_time,
@@ -117,6 +123,7 @@ def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, sett
     theta_abs = jnp.abs(x[1]) if x is not None else jnp.zeros_like(acc.theta_max)
     wv = jnp.abs(x[2]) * inv_V if (x is not None and inv_V is not None) else jnp.zeros_like(acc.wv_max)
     pl = jnp.where(valid & planing, 1.0, 0.0) if planing is not None else jnp.zeros_like(acc.planing_n)
+    u_first = jnp.where(valid & first, u, acc.u_first)
     violation = valid & (a[0] >= reach_tol)
     settled = valid & (t >= settle_time - 1e-9 * dt)
     return MetricAccumulator(
@@ -138,6 +145,8 @@ def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, sett
         theta_max=jnp.where(valid, jnp.maximum(acc.theta_max, theta_abs), acc.theta_max),
         wv_max=jnp.where(valid, jnp.maximum(acc.wv_max, wv), acc.wv_max),
         planing_n=acc.planing_n + pl,
+        u_first=u_first,
+        u_dev_sq=acc.u_dev_sq + w * (u - u_first) ** 2,
     )
 
 
@@ -155,4 +164,5 @@ def finalize(acc: MetricAccumulator, n_steps: int, dt, diverged) -> Metrics:
         rate_max_abs=acc.rate_max, theta_max_abs=acc.theta_max, w_over_V_max=acc.wv_max,
         in_validity=(acc.theta_max <= THETA_VALID) & (acc.wv_max <= W_OVER_V_VALID),
         planing_time=acc.planing_n / jnp.maximum(acc.n_valid, 1).astype(acc.planing_n.dtype),
+        u_dev_sq_int=acc.u_dev_sq,
     )

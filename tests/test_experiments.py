@@ -89,6 +89,7 @@ def test_main_job_has_the_admissible_part(paper_run):
     assert len(adm["runs"]) == 6
     assert (paper_run / "admissible" / "admissible_fig.png").stat().st_size > 5000
     assert "## Under admissible actuators" in (paper_run / "summary.md").read_text()
+    assert "Does the RBF network earn its place?" in (paper_run / "summary.md").read_text()
 
 
 @pytest.mark.slow  # 90 s; the default suite checks the frontier's flag validation (test_frontier_rejects_bad_flags)

@@ -164,6 +164,7 @@ def test_metrics_against_trajectory():
     assert float(m.itae_z) == pytest.approx(np.sum(t * np.abs(e[:, 0])) * dt, rel=1e-12)
     np.testing.assert_allclose(np.asarray(m.u_max_abs), np.abs(u).max(0), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(m.u_sq_int), (u**2).sum(0) * dt, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(m.u_dev_sq_int), ((u - u[0]) ** 2).sum(0) * dt, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(np.asarray(m.u_tv), np.abs(np.diff(u, axis=0)).sum(0), rtol=1e-12)
     viol = np.nonzero(np.abs(e[:, 0]) >= 15.0)[0]
     want = (viol[-1] + 1) * dt if len(viol) else 0.0

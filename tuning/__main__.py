@@ -90,8 +90,16 @@ def main(argv=None):
     sc = cfg.resolved_scenario
     for w in sc.feasibility().warnings():
         print(f"scenario {sc.name}: {w}", file=sys.stderr)
+    bar = None
+    if not args.no_progress:
+        from tuning.progress import ProgressBar
+        start = 0
+        if args.resume and (args.out / "checkpoint.npz").exists():
+            from tuning.checkpoint import peek_step
+            start = peek_step(args.out / "checkpoint.npz")
+        bar = ProgressBar(cfg.steps, initial=start)
     try:
-        res = tune(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+        res = tune(cfg, args.out, resume=args.resume, on_progress=bar)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -100,6 +108,9 @@ def main(argv=None):
         saved = f"the last checkpoint is {ck}" if ck.exists() else "no checkpoint was written yet"
         print(f"\ninterrupted: {saved}; rerun the same command with --resume to continue", file=sys.stderr)
         return 130
+    finally:
+        if bar is not None:
+            bar.close()
     t_tune = time.perf_counter() - t0
     import scvjax
     start_name = cfg.preset if cfg.gains is None else Path(cfg.gains).stem

@@ -66,3 +66,12 @@ def load(path, like, *, fingerprint: str, settings: dict | None = None):
     tree = jax.tree_util.tree_unflatten(treedef, [np.asarray(a, dtype=np.asarray(b).dtype)
                                                   for a, b in zip(leaves, ref_leaves)])
     return tree, int(meta["step"]), list(meta["history"])
+
+
+def peek_step(path) -> int:
+    """The step a checkpoint was written at (0 if it cannot be read: ``load`` then says why)."""
+    try:
+        with np.load(Path(path), allow_pickle=False) as z:
+            return int(json.loads(str(z["meta"]))["step"])
+    except Exception:
+        return 0

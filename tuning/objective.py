@@ -3,7 +3,9 @@
 Per sample i (metrics from ``scvjax.metrics``, accumulated over the horizon H):
 
   c_i = w_ise_z ISE_z + w_ise_theta ISE_theta + w_iae_z IAE_z          (tracking)
-      + w_effort sum_j int u_j^2 dt                                     (control effort)
+      + w_effort sum_j int u_j^2 dt                                     (control effort; with
+                                                                        effort_about_start, of
+                                                                        u_j - u_j(0): above trim)
       + w_tv sum_j TV(u_j)                                              (chattering)
       + w_excess sum_j int relu(|u_j| - u_soft_limit_j)^2 dt            (actuator limits; u_j the
                                                                         command before the clip, and
@@ -31,6 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from scvjax import closed_loop
+from scvjax import config_checks as cc
 from scvjax.controller import ControllerConfig, ControllerParams
 from scvjax.reference import Reference, paper_reference
 from scvjax.uncertainty import Samples
@@ -54,31 +57,22 @@ class ObjectiveConfig:
     cvar_alpha: float = 0.25
     smooth_max_tau: float = 1.0
     log_loss: bool = False
+    effort_about_start: bool = False  # effort of u - u(0) (above the trim the servos start at), not of u
 
     def __post_init__(self):
         for f in ("w_ise_z", "w_ise_theta", "w_iae_z", "w_effort", "w_tv", "w_excess", "w_state"):
-            val = getattr(self, f)
-            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val < 0:
-                raise ValueError(f"ObjectiveConfig.{f}: must be a finite number >= 0, got {val!r}")
-        if not (isinstance(self.divergence_penalty, (int, float)) and math.isfinite(self.divergence_penalty)
-                and self.divergence_penalty > 0):
-            raise ValueError(f"ObjectiveConfig.divergence_penalty: must be a finite number > 0, got {self.divergence_penalty!r}")
-        if self.aggregation not in AGGREGATIONS:
-            raise ValueError(f"ObjectiveConfig.aggregation: unknown option {self.aggregation!r}; expected one of {AGGREGATIONS}")
+            cc.check_number(f"ObjectiveConfig.{f}", getattr(self, f), strict=False)
+        cc.check_number("ObjectiveConfig.divergence_penalty", self.divergence_penalty)
+        cc.check_option("ObjectiveConfig.aggregation", self.aggregation, AGGREGATIONS)
         if not (isinstance(self.cvar_alpha, (int, float)) and 0 < self.cvar_alpha <= 1):
             raise ValueError(f"ObjectiveConfig.cvar_alpha: must lie in (0, 1], got {self.cvar_alpha!r}")
-        if not (isinstance(self.smooth_max_tau, (int, float)) and math.isfinite(self.smooth_max_tau) and self.smooth_max_tau > 0):
-            raise ValueError(f"ObjectiveConfig.smooth_max_tau: must be a finite number > 0, got {self.smooth_max_tau!r}")
+        cc.check_number("ObjectiveConfig.smooth_max_tau", self.smooth_max_tau)
         for f, n in (("u_soft_limit", 2), ("x_soft_limit", 4)):
-            val = getattr(self, f)
-            if isinstance(val, list):
-                object.__setattr__(self, f, tuple(val))
-                val = getattr(self, f)
-            if not (isinstance(val, tuple) and len(val) == n and all(
-                    isinstance(b, (int, float)) and not isinstance(b, bool) and not math.isnan(b) and b > 0 for b in val)):
-                raise ValueError(f"ObjectiveConfig.{f}: must be {n} numbers > 0 (inf allowed), got {val!r}")
-        if not isinstance(self.log_loss, bool):
-            raise ValueError(f"ObjectiveConfig.log_loss: must be a bool, got {self.log_loss!r}")
+            if isinstance(getattr(self, f), list):
+                object.__setattr__(self, f, tuple(getattr(self, f)))
+            cc.check_numbers(f"ObjectiveConfig.{f}", getattr(self, f), n=n, allow_inf=True)
+        for f in ("log_loss", "effort_about_start"):
+            cc.check_bool(f"ObjectiveConfig.{f}", getattr(self, f))
 
 
 def sim_for(obj: ObjectiveConfig, sim: closed_loop.SimConfig) -> closed_loop.SimConfig:
@@ -100,7 +94,7 @@ def sample_costs(out: closed_loop.Rollout, obj: ObjectiveConfig, n_steps: int, e
     """Per-sample costs; ``effort_scale`` (traced, optional) multiplies the effort weight (Pareto fronts)."""
     m = out.metrics
     tracking = obj.w_ise_z * m.ise_z + obj.w_ise_theta * m.ise_theta + obj.w_iae_z * m.iae_z
-    effort = obj.w_effort * jnp.sum(m.u_sq_int, axis=-1)
+    effort = obj.w_effort * jnp.sum(m.u_dev_sq_int if obj.effort_about_start else m.u_sq_int, axis=-1)
     if effort_scale is not None:
         effort = effort * effort_scale
     chatter = obj.w_tv * jnp.sum(m.u_tv, axis=-1)

@@ -42,6 +42,7 @@ import numpy as np
 import optax
 
 import scvjax
+from scvjax import config_checks as cc
 from scvjax.scenario import Scenario, get_scenario
 from scvjax.uncertainty import UncertaintySpec
 from tuning import checkpoint as ckpt
@@ -84,8 +85,8 @@ class TuneConfig:
     resample_every: int = 10
     checkpoint_every: int = 5
     fields: tuple = ()                # tuned fields; () = the default of the preset (default_tuned_fields)
-    spec: Optional[dict] = None   # UncertaintySpec fields; None: the scenario's uncertainty set
-    objective: Optional[dict] = None  # ObjectiveConfig fields; None: SCENARIO_OBJECTIVES or the defaults
+    spec: Optional[UncertaintySpec] = None     # (or a dict of its fields) None: the scenario's uncertainty set
+    objective: Optional[ObjectiveConfig] = None  # (or a dict of its fields) None: SCENARIO_OBJECTIVES or defaults
     holdout: int = 256
     holdout_seed: int = 1_000_003
     max_nonfinite: int = 10
@@ -99,66 +100,44 @@ class TuneConfig:
     backtrack: bool = True
 
     def __post_init__(self):
-        def posint(f, lo=1):
-            val = getattr(self, f)
-            if isinstance(val, bool) or not isinstance(val, int) or val < lo:
-                raise ValueError(f"TuneConfig.{f}: must be an int >= {lo}, got {val!r}")
         for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "max_nonfinite", "val_batch",
                   "val_every"):
-            posint(f)
-        posint("val_seed", 0)
-        posint("warmup", 0)
-        posint("seed", 0)
-        posint("holdout_seed", 0)
+            cc.check_int(f"TuneConfig.{f}", getattr(self, f), 1)
+        for f in ("val_seed", "warmup", "seed", "holdout_seed"):
+            cc.check_int(f"TuneConfig.{f}", getattr(self, f), 0)
         for f in ("horizon", "dt", "learning_rate", "clip_norm"):
-            val = getattr(self, f)
-            if val is None and f in ("horizon", "dt"):
-                continue
-            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
-                raise ValueError(f"TuneConfig.{f}: must be a finite number > 0, got {val!r}")
-        for f in ("keep_best", "backtrack"):
-            if not isinstance(getattr(self, f), bool):
-                raise ValueError(f"TuneConfig.{f}: must be a bool, got {getattr(self, f)!r}")
-        ls = self.limit_schedule
-        if not (isinstance(ls, tuple) and ls and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                                       and math.isfinite(x) and x >= 1 for x in ls) and ls[-1] == 1):
-            raise ValueError(f"TuneConfig.limit_schedule: must be a non-empty tuple of factors >= 1 ending in 1 "
-                             f"(loose -> the scenario's limits), got {ls!r}")
-        sw = self.smooth_width
-        if not (isinstance(sw, tuple) and len(sw) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                                                 and math.isfinite(x) and x > 0 for x in sw)):
-            raise ValueError(f"TuneConfig.smooth_width: must be a (start, end) tuple of widths > 0 rad, got {sw!r}")
+            cc.check_number(f"TuneConfig.{f}", getattr(self, f), allow_none=f in ("horizon", "dt"))
+        for f in ("keep_best", "backtrack", "remat"):
+            cc.check_bool(f"TuneConfig.{f}", getattr(self, f))
+        cc.check_numbers("TuneConfig.limit_schedule", self.limit_schedule, lo=1.0, strict=False,
+                         what="factors (loose -> the scenario's limits)")
+        if self.limit_schedule[-1] != 1:
+            raise ValueError(f"TuneConfig.limit_schedule: must end in 1 (the scenario's limits), got "
+                             f"{self.limit_schedule!r}")
+        cc.check_numbers("TuneConfig.smooth_width", self.smooth_width, n=2, what="widths (start, end), rad,")
+        cc.check_numbers("TuneConfig.anneal", self.anneal, n=2, what="factors (start, end)")
         if self.gains is not None and not isinstance(self.gains, str):
             raise ValueError(f"TuneConfig.gains: must be a path (string) or None, got {self.gains!r}")
         if self.preset not in scvjax.PRESETS:
             raise ValueError(f"TuneConfig.preset: unknown preset {self.preset!r}; expected one of {tuple(scvjax.PRESETS)}")
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"TuneConfig.schedule: unknown option {self.schedule!r}; expected one of {SCHEDULES}")
-        if not isinstance(self.remat, bool):
-            raise ValueError(f"TuneConfig.remat: must be a bool, got {self.remat!r}")
-        if self.surrogate not in SURROGATES:
-            raise ValueError(f"TuneConfig.surrogate: unknown option {self.surrogate!r}; expected one of {SURROGATES}")
-        a = self.anneal
-        if not (isinstance(a, tuple) and len(a) == 2 and all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0
-                                                            for x in a)):
-            raise ValueError(f"TuneConfig.anneal: must be a (start, end) tuple of numbers > 0, got {a!r}")
+        cc.check_option("TuneConfig.schedule", self.schedule, SCHEDULES)
+        cc.check_option("TuneConfig.surrogate", self.surrogate, SURROGATES)
         if not isinstance(self.fields, tuple):
             raise ValueError(f"TuneConfig.fields: must be a tuple of field names (empty: the preset's default), "
                              f"got {self.fields!r}")
         if self.fields and self.gains is None:  # a gains file's family is known once it is read (make_problem)
             validate_mask({f: True for f in self.fields}, type(scvjax.get_preset(self.preset).params))
-        if self.spec is not None and not isinstance(self.spec, dict):
-            raise ValueError("TuneConfig.spec: must be a mapping of UncertaintySpec fields")
-        if self.objective is not None and not isinstance(self.objective, dict):
-            raise ValueError("TuneConfig.objective: must be a mapping of ObjectiveConfig fields")
-        try:
-            self.uncertainty
-        except TypeError as e:
-            raise ValueError(f"TuneConfig.spec: {e}") from None
-        try:
-            self.objective_config
-        except TypeError as e:
-            raise ValueError(f"TuneConfig.objective: {e}") from None
+        # nested, typed: a dict of fields (a JSON config) becomes the config object, once
+        for f, typ in (("spec", UncertaintySpec), ("objective", ObjectiveConfig)):
+            val = getattr(self, f)
+            if val is None or isinstance(val, typ):
+                continue
+            if not isinstance(val, dict):
+                raise ValueError(f"TuneConfig.{f}: must be a {typ.__name__} or a mapping of its fields")
+            try:
+                object.__setattr__(self, f, typ(**_tuplify(val)))
+            except TypeError as e:
+                raise ValueError(f"TuneConfig.{f}: {e}") from None
         self.resolved_scenario  # validates the scenario and the horizon / dt overrides
 
     @functools.cached_property
@@ -180,20 +159,21 @@ class TuneConfig:
 
     @property
     def uncertainty(self) -> UncertaintySpec:
-        if self.spec is None:
-            return self.resolved_scenario.uncertainty
-        return UncertaintySpec(**_tuplify(self.spec))
+        return self.resolved_scenario.uncertainty if self.spec is None else self.spec
 
     @property
     def objective_config(self) -> ObjectiveConfig:
         if self.objective is not None:
-            return ObjectiveConfig(**_tuplify(self.objective))
+            return self.objective
         name = self.resolved_scenario.name
         return ObjectiveConfig(**_tuplify(SCENARIO_OBJECTIVES.get(name, {})))
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["scenario"] = self.resolved_scenario.to_dict()
+        for k in ("spec", "objective"):
+            if d[k] is not None:
+                d[k] = dataclasses.asdict(d[k])
         for k in ("fields", "anneal", "limit_schedule", "smooth_width"):
             d[k] = list(getattr(self, k))
         return json.loads(json.dumps(d, default=str))
@@ -396,12 +376,14 @@ def smooth_width(cfg: TuneConfig, step: int) -> float:
     return float(w0 * (w1 / w0) ** frac)
 
 
-def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool = True,
+def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool = False,
          on_step: Callable[[int], None] | None = None, on_progress: Callable[[dict], None] | None = None
          ) -> TuneResult:
     """Run (or resume) a tuning run; checkpoints go to ``out_dir / 'checkpoint.npz'``.
 
-    ``progress``: a tqdm bar on stderr; ``on_progress``: called with each history entry.
+    ``on_progress``: called with each history entry (e.g. ``tuning.progress.ProgressBar``, which
+    ``python -m tuning`` uses); ``on_step``: called with the number of finished steps.
+    ``progress=True`` is a shorthand for a ``ProgressBar`` on stderr.
     """
     out_dir = Path(out_dir)
     ck_path = out_dir / "checkpoint.npz"
@@ -445,9 +427,8 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
 
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=cfg.steps, initial=start, desc="tuning (first step compiles)", unit="step",
-                   dynamic_ncols=True)
+        from tuning.progress import ProgressBar
+        bar = ProgressBar(cfg.steps, initial=start)
 
     def validate(step_done):
         """Exact laws, target limits, the fixed validation batch: keep the best; back off a cliff."""
@@ -491,13 +472,7 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
             entry.update(val_cost=v["cost"], val_diverged=v["diverged"], val_accepted=v["accepted"])
         history.append(entry)
         if bar is not None:
-            if step == start:
-                bar.set_description("tuning")
-            post = dict(loss=f"{float(loss):.4g}", gnorm=f"{float(gnorm):.3g}", div=int(jnp.sum(terms.diverged)))
-            if "val_cost" in entry:
-                post["val_div"] = entry["val_diverged"]
-            bar.set_postfix(**post)
-            bar.update(1)
+            bar(entry)
         if on_progress is not None:
             on_progress(entry)
         if int(opt_state.notfinite_count) >= cfg.max_nonfinite:

@@ -1,0 +1,34 @@
+"""A tqdm progress bar as a callback of ``tuning.train.tune`` (the tuner itself prints nothing).
+
+    bar = ProgressBar(total=cfg.steps)
+    tune(cfg, out, on_progress=bar)   # one call per finished step with its history entry
+    bar.close()
+
+The description says that the first step compiles until it is done (compilation can take a
+minute, and a bar sitting at 0 % without a word looks like a hang).
+"""
+from __future__ import annotations
+
+
+class ProgressBar:
+    def __init__(self, total: int, initial: int = 0, desc: str = "tuning"):
+        from tqdm.auto import tqdm
+        self._desc = desc
+        self._bar = tqdm(total=total, initial=initial, desc=f"{desc} (first step compiles)", unit="step",
+                         dynamic_ncols=True)
+        self._first = True
+
+    def __call__(self, entry: dict) -> None:
+        if self._first:
+            self._bar.set_description(self._desc)
+            self._first = False
+        post = dict(loss="n/a" if entry.get("loss") is None else f"{entry['loss']:.4g}",
+                    gnorm="n/a" if entry.get("grad_norm") is None else f"{entry['grad_norm']:.3g}",
+                    div=entry.get("diverged"))
+        if "val_cost" in entry:
+            post["val_div"] = entry["val_diverged"]
+        self._bar.set_postfix(**post)
+        self._bar.update(1)
+
+    def close(self) -> None:
+        self._bar.close()
