@@ -43,9 +43,9 @@ def variants():
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m experiments.ablation", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("results/ablation"))
-    ap.add_argument("--horizon", type=float, default=10.0)
-    ap.add_argument("--dt", type=float, nargs="+", default=[1e-3, 5e-4])
+    ap.add_argument("--out", type=Path, default=Path("results/ablation"), help="output folder (default results/ablation)")
+    ap.add_argument("--horizon", type=float, default=10.0, help="simulated time, s (default 10)")
+    ap.add_argument("--dt", type=float, nargs="+", default=[1e-3, 5e-4], help="control periods to compare, s (default 1e-3 5e-4)")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.horizon) and args.horizon > 0):
         ap.error("--horizon: must be > 0")

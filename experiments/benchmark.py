@@ -109,7 +109,7 @@ def _median_time(f, *args, repeats):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m experiments.benchmark", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--json", type=Path, default=Path("results/benchmark.json"))
+    ap.add_argument("--json", type=Path, default=Path("results/benchmark.json"), help="output JSON (default results/benchmark.json)")
     ap.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)  # float64 available; each measurement picks its dtype

@@ -67,10 +67,10 @@ def _analyse(f, args, samples, steps, top):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m experiments.benchmark_profile", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--batch", type=int, default=4096)
-    ap.add_argument("--steps", type=int, default=50)
-    ap.add_argument("--top", type=int, default=8)
-    ap.add_argument("--json", type=Path, default=Path("results/profile.json"))
+    ap.add_argument("--batch", type=int, default=4096, help="samples per rollout (default 4096)")
+    ap.add_argument("--steps", type=int, default=50, help="control steps profiled (default 50)")
+    ap.add_argument("--top", type=int, default=8, help="most expensive ops listed (default 8)")
+    ap.add_argument("--json", type=Path, default=Path("results/profile.json"), help="output JSON (default results/profile.json)")
     args = ap.parse_args(argv)
     if args.batch < 1 or args.steps < 2:
         ap.error("--batch >= 1 and --steps >= 2")

@@ -41,10 +41,10 @@ print(json.dumps(dict(devices=res.devices, times=ts, sample_steps=%(n)d * sim.n_
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m experiments.benchmark_sweep", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--json", type=Path, default=Path("results/benchmark_sweep.json"))
-    ap.add_argument("--samples", type=int, default=1024)
-    ap.add_argument("--horizon", type=float, default=2.0)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", type=Path, default=Path("results/benchmark_sweep.json"), help="output JSON (default results/benchmark_sweep.json)")
+    ap.add_argument("--samples", type=int, default=1024, help="samples per sweep (default 1024)")
+    ap.add_argument("--horizon", type=float, default=2.0, help="simulated time, s (default 2)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed repeats, the median is reported (default 3)")
     args = ap.parse_args(argv)
     if args.samples < 2 or args.repeats < 1 or not args.horizon > 0:
         ap.error("--samples >= 2, --repeats >= 1, --horizon > 0")

@@ -29,8 +29,8 @@ STUDY_CONFIG = scvjax.ControllerConfig(integral=False, feedforward=True, switchi
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("results/dt_study"))
-    ap.add_argument("--horizon", type=float, default=5.0)
+    ap.add_argument("--out", type=Path, default=Path("results/dt_study"), help="output folder (default results/dt_study)")
+    ap.add_argument("--horizon", type=float, default=5.0, help="simulated time, s (default 5)")
     args = ap.parse_args(argv)
     if not args.horizon > 0:
         ap.error("--horizon: must be > 0")

@@ -9,7 +9,7 @@ Per control sample, with e = x - x_d (eq. 17):
     dw/dt = xi ||s|| phi(v)                                             (eq. 37)
     centres and widths: eq. (30), see ``scvjax.rbf``.
 
-Readings of the paper (``shared/paper_notes.md``), each also in ``docs/model.md``:
+Readings of the paper (``docs/paper_notes.md``), each also in ``docs/model.md``:
   * eq. (16) cannot hold (B_d has rank 1, so Gamma = M_2 Q cannot be SPD); Gamma is a 2x2
     SPD adaptation gain used in place of Q^T in eq. (35) (point 1);
   * M1_hat, M2_hat start at their nominal values (GB)^-1 G (A_d - A), (GB)^-1 G B_d, from

@@ -11,7 +11,7 @@ The state equation is eq. (13)::
     dx/dt = A x + B u + C_g + D_p F_p(w)
 
 with the planing force F_p of eqs. (9)-(12). The coefficients follow the closed forms in
-``shared/paper_notes.md`` ("State equation (13)"): the printed list of eq. (13) corresponds
+``docs/paper_notes.md`` ("State equation (13)"): the printed list of eq. (13) corresponds
 to a fin moment arm l_f = 3L/4 (``fin_arm=0.75``); eqs. (6)-(7) put the fin at l_f = L
 (``fin_arm=1.0``). The cavitator term atan(w/V) of eq. (5) is absent from eq. (13) and
 therefore absent here.

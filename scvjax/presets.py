@@ -2,7 +2,7 @@
 plus its parameters.
 
 ``paper``: eqs. 17-37 as printed wherever they are well defined, with the readings of
-``shared/paper_notes.md`` where they are not (see ``scvjax.controller``). Section IV gives
+``docs/paper_notes.md`` where they are not (see ``scvjax.controller``). Section IV gives
 G, the 4-9-1 network, the centres (-4..4 in every input) and the width 5. The quantities
 it does not give are chosen once here and kept for every case (``PAPER_UNSPECIFIED``):
 they are not tuned to make any figure resemble the paper.

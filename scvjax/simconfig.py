@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from scvjax import _validation as v
+from scvjax import config_checks as cc
 from scvjax.integrators import INTEGRATORS
 
 DT_MAX = 5.0e-3      # s: RK4 resolves the 10 ms planing time scale below this (dt study: docs/model.md)
@@ -54,42 +55,27 @@ class SimConfig:
                 if np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer):
                     object.__setattr__(self, f, float(a))
         for f in ("dt", "horizon", "reach_tol"):
-            val = getattr(self, f)
-            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
-                raise ValueError(f"SimConfig.{f}: must be a finite number > 0, got {val!r}")
-        if not isinstance(self.settle_time, (int, float)) or not math.isfinite(self.settle_time) or self.settle_time < 0:
-            raise ValueError(f"SimConfig.settle_time: must be a finite number >= 0, got {self.settle_time!r}")
-        v.check_choice("SimConfig.integrator", self.integrator, INTEGRATORS)
-        v.check_choice("SimConfig.saturation", self.saturation, SATURATION)
+            cc.check_number(f"SimConfig.{f}", getattr(self, f))
+        cc.check_number("SimConfig.settle_time", self.settle_time, strict=False)
+        cc.check_option("SimConfig.integrator", self.integrator, INTEGRATORS)
+        cc.check_option("SimConfig.saturation", self.saturation, SATURATION)
         if self.dt > DT_MAX:
             raise ValueError(f"SimConfig.dt: must be <= {DT_MAX} s to resolve the planing dynamics (eigenvalues "
                              f"of order 100 1/s, a 10 ms time scale; docs/model.md), got {self.dt!r}")
         if self.dt > self.horizon:
             raise ValueError(f"SimConfig.dt: must not exceed the horizon {self.horizon!r} s, got {self.dt!r}")
-        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
-            raise ValueError(f"SimConfig.max_steps: must be an int >= 1, got {self.max_steps!r}")
+        cc.check_int("SimConfig.max_steps", self.max_steps, 1)
         if self.n_steps > self.max_steps:
             raise ValueError(f"SimConfig: horizon {self.horizon} s / dt {self.dt} s is {self.n_steps} steps, more than "
                              f"max_steps = {self.max_steps}; raise SimConfig.max_steps to allow it")
         for f in ("substeps", "record_every", "unroll"):
-            val = getattr(self, f)
-            if isinstance(val, bool) or not isinstance(val, int) or val < 1:
-                raise ValueError(f"SimConfig.{f}: must be an int >= 1, got {val!r}")
+            cc.check_int(f"SimConfig.{f}", getattr(self, f), 1)
         for f in ("record", "checkpoint"):
-            if not isinstance(getattr(self, f), bool):
-                raise ValueError(f"SimConfig.{f}: must be a bool, got {getattr(self, f)!r}")
-        xl = self.x_soft_limit
-        if (not isinstance(xl, tuple) or len(xl) != 4
-                or not all(isinstance(b, (int, float)) and not math.isnan(b) and b > 0 for b in xl)):
-            raise ValueError(f"SimConfig.x_soft_limit: must be a tuple of 4 numbers > 0 (inf allowed), got {xl!r}")
-        ul = self.u_soft_limit
-        if (not isinstance(ul, tuple) or len(ul) != 2
-                or not all(isinstance(b, (int, float)) and not math.isnan(b) and b > 0 for b in ul)):
-            raise ValueError(f"SimConfig.u_soft_limit: must be a tuple of 2 numbers > 0 (inf allowed), got {ul!r}")
-        sb = self.state_bound
-        if (not isinstance(sb, tuple) or len(sb) != 4
-                or not all(isinstance(b, (int, float)) and b > 0 for b in sb)):
-            raise ValueError(f"SimConfig.state_bound: must be a tuple of 4 numbers > 0 (|z|, |theta|, |w|, |q|), got {sb!r}")
+            cc.check_bool(f"SimConfig.{f}", getattr(self, f))
+        cc.check_numbers("SimConfig.x_soft_limit", self.x_soft_limit, n=4, allow_inf=True)
+        cc.check_numbers("SimConfig.u_soft_limit", self.u_soft_limit, n=2, allow_inf=True)
+        cc.check_numbers("SimConfig.state_bound", self.state_bound, n=4, allow_inf=True,
+                         what="bounds on |z|, |theta|, |w|, |q|:")
         if self.n_steps % self.record_every:
             raise ValueError(
                 f"SimConfig.record_every: must divide the number of steps {self.n_steps} "

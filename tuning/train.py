@@ -44,14 +44,16 @@ import optax
 import scvjax
 from scvjax import config_checks as cc
 from scvjax.scenario import Scenario, get_scenario
-from scvjax.uncertainty import UncertaintySpec
+from scvjax.uncertainty import TUNING_SPEC, UncertaintySpec
 from tuning import checkpoint as ckpt
 from tuning.objective import ObjectiveConfig, robust_loss
 from tuning.parameterization import DEFAULT_MASK, TUNABLE, from_raw, to_raw, tunable_fields, validate_mask
 
 SCHEDULES = ("cosine", "constant")
 SURROGATES = ("tanh", "sat")
-DEFAULT_TUNE_SPEC = dict(cx0_rel=(-0.1, 0.1), planing_fraction=(0.0, 0.1), x0_halfwidth=(1.0, 0.0, 0.5, 0.0))
+# the paper scenario's former tuning set (c_x0 +-10 %, 0-10 % planing, a perturbed start): one definition,
+# scvjax.uncertainty.TUNING_SPEC, as a dict of its fields (JSON configs)
+DEFAULT_TUNE_SPEC = dataclasses.asdict(TUNING_SPEC)
 # Objective weights per scenario when TuneConfig.objective gives none (ObjectiveConfig fields).
 # admissible: depth errors are cm and deflections ~0.13 rad of trim, so the tracking weight is
 # raised to make 1 cm of RMS error cost about as much as the trim effort; the soft limit on the
