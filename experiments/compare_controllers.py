@@ -68,6 +68,8 @@ def build_parser():
                     metavar=("CX0_LO", "CX0_HI", "N_CX0", "D_LO", "D_HI", "N_D"),
                     help="c_x0 relative change x planing-disturbance grid (default -0.3 0.5 33 0 0.2 3)")
     ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
+    ap.add_argument("--replot", action="store_true",
+                    help="only redraw OUT/stability.png from OUT/compare.json (no tuning)")
     ap.add_argument("--quick", action="store_true",
                     help="a smoke run: 3 s budget, a horizon 0.5 s past the start of the RMS window, 32 held-out "
                          "samples, a 5 x 2 grid")
@@ -197,6 +199,29 @@ def markdown(result, command) -> str:
     return "\n".join(lines) + "\n"
 
 
+def stability_figure(out_dir, result):
+    """DIR/stability.png from compare.json alone (``--replot``)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fams = list(result["families"])
+    name = result["scenario"]["name"]
+    cx, fr = np.asarray(result["grid"]["cx0_rel"]), np.asarray(result["grid"]["planing_fraction"])
+    fig, axs = plt.subplots(1, len(fams), figsize=(3.2 * len(fams), 2.8), layout="constrained", squeeze=False)
+    for a, fam in zip(axs[0], fams):
+        g = np.asarray(result["families"][fam]["tuned"]["grid_diverged"], float)
+        a.pcolormesh(cx * 100, fr * 100, g.T, shading="nearest", cmap="RdYlGn_r", vmin=0, vmax=1)
+        rng = result["families"][fam]["tuned"]["stable_cx0_rel_range"]
+        a.set(title=f"{LABELS[fam]}\nstable c_x0 " + ("none" if rng is None else f"[{100 * rng[0]:+.1f}, {100 * rng[1]:+.1f}] %"),
+              xlabel="c_x0 change (%)")
+        a.title.set_fontsize(9)
+    axs[0][0].set_ylabel("planing disturbance (% of F_p)")
+    fig.suptitle(f"{name}: red = diverged, green = stable (tuned gains)", fontsize=10)
+    save_figure(fig, out_dir / "stability.png")
+    plt.close(fig)
+
+
+
 def figures(out_dir, result, per_sample, grid, nominal):
     import matplotlib
     matplotlib.use("Agg")
@@ -223,19 +248,7 @@ def figures(out_dir, result, per_sample, grid, nominal):
     save_figure(fig, out_dir / "tradeoff.png")
     plt.close(fig)
 
-    cx, fr = np.asarray(result["grid"]["cx0_rel"]), np.asarray(result["grid"]["planing_fraction"])
-    fig, axs = plt.subplots(1, len(fams), figsize=(3.2 * len(fams), 2.8), layout="constrained", squeeze=False)
-    for a, fam in zip(axs[0], fams):
-        g = np.asarray(result["families"][fam]["tuned"]["grid_diverged"], float)
-        a.pcolormesh(cx * 100, fr * 100, g.T, shading="nearest", cmap="RdYlGn_r", vmin=0, vmax=1)
-        rng = result["families"][fam]["tuned"]["stable_cx0_rel_range"]
-        a.set(title=f"{LABELS[fam]}\nstable c_x0 {'none' if rng is None else [round(100 * r) for r in rng]} %",
-              xlabel="c_x0 change (%)")
-        a.title.set_fontsize(9)
-    axs[0][0].set_ylabel("planing disturbance (% of F_p)")
-    fig.suptitle(f"{name}: red = diverged, green = stable (tuned gains)", fontsize=10)
-    save_figure(fig, out_dir / "stability.png")
-    plt.close(fig)
+    stability_figure(out_dir, result)
 
     fig, ax = plt.subplots(3, 1, figsize=(8, 7), sharex=True, layout="constrained")
     for fam, ro in nominal.items():
@@ -257,6 +270,14 @@ def figures(out_dir, result, per_sample, grid, nominal):
 def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
+    if args.replot:
+        try:
+            result = json.loads((args.out / "compare.json").read_text())
+        except (OSError, ValueError) as e:
+            ap.error(f"--replot: cannot read {args.out / 'compare.json'} ({e})")
+        stability_figure(args.out, result)
+        print(f"wrote {args.out / 'stability.png'}")
+        return 0
     fams = parse_families(args.families, ap)
     if args.quick:
         args.budget_s, args.holdout, args.grid = 3.0, 32, (-0.2, 0.2, 5, 0.0, 0.1, 2)
