@@ -12,7 +12,7 @@ milliseconds and compile in seconds), so two settings, for the tests only, make 
   less compile time for the gradient programs. It changes how fast the code runs, not what it
   computes (IEEE arithmetic, no fast-math either way); the tests' results are the same to the
   last digit in the runs checked (the README example's printed values, the rollout tests).
-  Benchmarks never run under these flags.
+  The benchmark numbers in docs/ come from the CLIs, which never set these flags.
 """
 import gc
 import os
