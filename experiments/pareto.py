@@ -5,7 +5,11 @@ The trade-off between tracking and control effort of every controller family, ea
 one run (``tuning.pareto``): K weightings of the effort term (multipliers of the scenario's
 w_effort, geometric from FACTOR_LO to FACTOR_HI) tuned at once, one tuner state per weighting
 advanced in a single jitted step. Every family starts from its documented start
-(``experiments.families.start_preset``) and gets the same steps, batch, samples and
+(``experiments.families.start_preset``), or with ``--start-from DIR`` from DIR/<family>/gains.json
+(the gains ``experiments.compare_controllers`` tuned with the same budget for every family: a
+family that does not fly yet, such as the RBF controller from ``recommended`` under the
+admissible limits, diverges on every training sample, and all its weightings then follow the
+same gradient, that of the divergence barrier), and gets the same steps, batch, samples and
 weightings. Each weighting's best validated gains are then evaluated under the exact laws on
 the same held-out samples: RMS depth error after settling (median over stable samples) against
 control effort above trim (mean int (u - u(0))^2 dt over stable samples). The objective is the
@@ -42,10 +46,14 @@ def build_parser():
     ap.add_argument("--factors", type=float, nargs=3, default=(0.1, 100.0, 5), metavar=("LO", "HI", "K"),
                     help="K multipliers of the effort weight, geometric from LO to HI (default 0.1 100 5)")
     ap.add_argument("--steps", type=int, default=30, help="tuning steps of every weighting (default 30)")
+    ap.add_argument("--start-from", type=Path, default=None,
+                    help="start each family from DIR/<family>/gains.json (e.g. the tuned gains of "
+                         "experiments.compare_controllers) instead of its documented start")
     ap.add_argument("--batch", type=int, default=16, help="training samples per step (default 16)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the training samples (default 0)")
     ap.add_argument("--holdout", type=int, default=256, help="held-out evaluation samples (default 256)")
     ap.add_argument("--holdout-seed", type=int, default=7_000_003, help="seed of the held-out samples")
+    ap.add_argument("--replot", action="store_true", help="only redraw the figures from OUT/pareto.json")
     ap.add_argument("--quick", action="store_true",
                     help="a smoke run: 3 steps, 3 weightings, 16 held-out samples, a horizon 0.5 s past the RMS "
                          "window's start")
@@ -55,6 +63,15 @@ def build_parser():
 def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
+    if args.replot:
+        import json
+        try:
+            result = json.loads((args.out / "pareto.json").read_text())
+        except (OSError, ValueError) as e:
+            ap.error(f"--replot: cannot read {args.out / 'pareto.json'} ({e})")
+        _figures(args.out, result)
+        print(f"wrote {args.out / 'pareto.png'} and {args.out / 'pareto_by_family.png'}")
+        return 0
     fams = parse_families(args.families, ap)
     if args.quick:
         args.steps, args.holdout, args.factors = 3, 16, (0.1, 10.0, 3)
@@ -86,13 +103,21 @@ def main(argv=None):
     scen = sc.samples(jax.random.PRNGKey(args.holdout_seed), args.holdout, sc.uncertainty)
     command = "python -m experiments.pareto " + " ".join(sys.argv[1:] if argv is None else argv)
     result = dict(command=command, scenario=sc.to_dict(), factors=factors, steps=args.steps, batch=args.batch,
+                  start_from=None if args.start_from is None else str(args.start_from),
                   seed=args.seed, holdout=args.holdout, holdout_seed=args.holdout_seed,
                   objective=dataclasses.asdict(obj), families={})
     t_all = time.perf_counter()
     for fam in fams:
         fam_dir = args.out / fam
         fam_dir.mkdir(parents=True, exist_ok=True)
-        start = start_preset(fam, sc)
+        if args.start_from is None:
+            start = start_preset(fam, sc)
+        else:
+            from scvjax.gains_io import load_gains
+            try:
+                start = load_gains(args.start_from / fam / "gains.json")
+            except ValueError as e:
+                ap.error(f"--start-from: {e}")
         save_gains(fam_dir / "start.json", start, base_preset=FAMILY_STARTS[fam])
         cfg = TuneConfig(scenario=sc.to_dict(), gains=str(fam_dir / "start.json"), steps=args.steps,
                          batch=args.batch, seed=args.seed, holdout=1, objective=obj_dict)
@@ -150,7 +175,8 @@ def _figures(out_dir, result):
     fig, ax = plt.subplots(figsize=(7, 4.6), layout="constrained")
     for fam in fams:
         draw(ax, fam, False)
-    ax.set(xscale="log", yscale="log", xlabel="control effort above trim: mean int (u - u(0))^2 dt (rad^2 s)",
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 2), useOffset=False)
+    ax.set(yscale="log", xlabel="control effort above trim: mean int (u - u(0))^2 dt (rad^2 s)",
            ylabel="RMS depth error after settling, median (m)",
            title=f"{name}: tracking-effort fronts (each tuned in one run; hollow = dominated)")
     ax.legend(fontsize=8)
@@ -160,7 +186,8 @@ def _figures(out_dir, result):
     fig, axs = plt.subplots(1, len(fams), figsize=(3.4 * len(fams), 3.2), layout="constrained", squeeze=False)
     for a, fam in zip(axs[0], fams):
         draw(a, fam, True)
-        a.set(xscale="log", yscale="log", title=LABELS[fam], xlabel="effort above trim (rad^2 s)")
+        a.ticklabel_format(axis="x", style="sci", scilimits=(-2, 2), useOffset=False)
+        a.set(yscale="log", title=LABELS[fam], xlabel="effort above trim (rad^2 s)")
         a.grid(alpha=0.3, which="both")
     axs[0][0].set_ylabel("RMS e_z median (m)")
     save_figure(fig, out_dir / "pareto_by_family.png")
