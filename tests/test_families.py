@@ -178,6 +178,7 @@ def test_pareto_dominance_and_factors():
     np.testing.assert_allclose(geometric_factors(0.1, 10.0, 3), [0.1, 1.0, 10.0])
 
 
+@pytest.mark.slow  # 30 s; the default suite checks the Pareto bookkeeping (test_pareto_dominance_and_factors) and the quick Pareto CLI is slow too
 def test_pareto_step_tunes_each_weighting_as_a_separate_run():
     """The vmapped step of tuning.pareto equals K separate runs of the same optimiser."""
     from tuning.pareto import pareto_front

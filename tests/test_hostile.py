@@ -78,6 +78,7 @@ def test_ctrl_c_prints_one_line_on_how_to_resume(tmp_path, capsys, monkeypatch):
     assert "interrupted" in err and "--resume" in err and "Traceback" not in err
 
 
+@pytest.mark.slow  # 25 s; test_tuning.py::test_bad_checkpoints_are_refused_and_kept checks the mismatch refusal in the default suite
 def test_resume_mismatch_names_the_setting(tmp_path):
     from tuning.train import TuneConfig, tune
     base = dict(scenario="paper", keep_best=False, steps=1, batch=1, horizon=0.05, holdout=1, remat=False, warmup=0)

@@ -110,6 +110,7 @@ SHARDED = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # 12 s (a subprocess with two forced host devices)
 def test_sharded_equals_unsharded_in_subprocess(tmp_path):
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
@@ -150,6 +151,7 @@ def test_robustness_cli(tmp_path):
     assert "heatmap.png" not in json.loads((out / "manifest.json").read_text())["files"]
 
 
+@pytest.mark.slow  # 12 s; test_robustness_cli runs the CLI in the default suite
 def test_robustness_cli_admissible_scenario_file(tmp_path):
     """A scenario from a JSON file flows through the CLI: actuators, trim start, dive reference."""
     import dataclasses

@@ -129,6 +129,7 @@ TINY = dict(scenario="paper", spec=dict(DEFAULT_TUNE_SPEC), keep_best=False, ste
             checkpoint_every=2, holdout=4, resample_every=2, learning_rate=0.02, warmup=1, remat=False)
 
 
+@pytest.mark.slow  # 30 s; the CLI end-to-end run and the admissible report test tune in the default suite
 def test_short_tuning_run_lowers_the_loss(tmp_path):
     cfg = TuneConfig(**dict(TINY, steps=6, resample_every=100, anneal=(1.0, 1.0), schedule="constant",
                             objective=dict(aggregation="mean")))
@@ -322,6 +323,7 @@ def _short_admissible_cfg(**kw):
     return TuneConfig(**base)
 
 
+@pytest.mark.slow  # 35 s; the keep-best bookkeeping also runs in test_admissible_tuning_reports_its_scenario and test_cli_end_to_end_and_gains_file_loads
 def test_keep_best_returns_the_best_validation_gains_despite_a_poisoned_step(tmp_path, monkeypatch):
     """A step that wrecks the gains (G scaled far off) must not be what the run returns."""
     import tuning.train as tr
