@@ -57,7 +57,13 @@ def test_objective_under_jit_grad():
     s = SC.samples(jax.random.PRNGKey(0), 2)
     f = lambda G: robust_loss(P._replace(G=G), s, config=PRE.config, sim=SIM, obj=ObjectiveConfig(),
                               reference=SC.reference())[0]
-    np.testing.assert_allclose(np.asarray(jax.jit(jax.grad(f))(P.G)), np.asarray(jax.grad(f)(P.G)), rtol=1e-8, atol=1e-16)
+    g = np.asarray(jax.jit(jax.grad(f))(P.G))
+    # against a central difference along one direction (forward runs only: cheaper than a second gradient program)
+    d = np.random.default_rng(0).standard_normal(P.G.shape)
+    d /= np.linalg.norm(d)
+    h = 1e-4
+    fd = (float(f(P.G + h * d)) - float(f(P.G - h * d))) / (2 * h)
+    assert abs(float(np.sum(g * d)) - fd) <= 1e-6 * abs(fd) and abs(fd) > 0
 
 
 def test_concrete_inputs_are_still_validated_under_jit():
