@@ -34,7 +34,6 @@ import jax.numpy as jnp
 
 from scvjax import closed_loop
 from scvjax import config_checks as cc
-from scvjax.controller import ControllerConfig, ControllerParams
 from scvjax.reference import Reference, paper_reference
 from scvjax.uncertainty import Samples
 
