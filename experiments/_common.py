@@ -1,4 +1,23 @@
-"""Helpers shared by the experiments (re-exported from ``scvjax.outputs``, where ``tuning`` uses them too)."""
+"""Helpers shared by the experiments (output helpers re-exported from ``scvjax.outputs``, where
+``tuning`` uses them too; and checks of flags several CLIs share)."""
 from __future__ import annotations
 
+import json
+
 from scvjax.outputs import check_out_dir, save_figure, to_jsonable, write_atomic, write_json  # noqa: F401
+
+
+def check_grid(g, parser) -> None:
+    """--grid CX0_LO CX0_HI N_CX0 D_LO D_HI N_D (a parser error naming the constraint otherwise)."""
+    if not (g[0] < g[1] and g[0] > -1 and g[2] >= 2 and g[3] <= g[4] and g[5] >= 1 and float(g[2]).is_integer()
+            and float(g[5]).is_integer()):
+        parser.error(f"--grid: need CX0_LO < CX0_HI, CX0_LO > -1, integer N_CX0 >= 2, D_LO <= D_HI, integer N_D >= 1; "
+                     f"got {g}")
+
+
+def read_json(path, parser, flag: str):
+    """The JSON in ``path``, or a parser error naming ``flag`` and why it cannot be read."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        parser.error(f"{flag}: cannot read {path} ({e})")

@@ -41,6 +41,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from experiments._common import check_grid, read_json
 from experiments.families import COLORS, FAMILY_STARTS, LABELS, parse_families, start_preset
 from scvjax.outputs import check_out_dir, save_figure, write_json
 
@@ -84,7 +85,7 @@ def _scenario(args):
     return sc
 
 
-def _tune_cfg(family, args, sc, gains_path, steps):
+def _tune_cfg(args, sc, gains_path, steps):
     from tuning.train import TuneConfig
     return TuneConfig(scenario=sc.to_dict(), gains=str(gains_path), steps=steps, batch=args.batch, seed=args.seed,
                       holdout=1)
@@ -100,13 +101,13 @@ def tune_family(family, args, sc, fam_dir: Path, steps_given=None) -> dict:
     stamps = []
     t_c = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        probe_cfg = _tune_cfg(family, args, sc, fam_dir / "start.json", PROBE_STEPS)
+        probe_cfg = _tune_cfg(args, sc, fam_dir / "start.json", PROBE_STEPS)
         tune(probe_cfg, Path(tmp), progress=False, on_progress=lambda e: stamps.append(time.perf_counter()))
     probe_wall = time.perf_counter() - t_c
     v = probe_cfg.val_every  # steps (v - 1, 2v - 1]: v steps and one validation, all compiled
     per_step = (stamps[2 * v - 1] - stamps[v - 1]) / v
     steps = steps_given if steps_given is not None else max(v, int(args.budget_s // per_step))
-    cfg = _tune_cfg(family, args, sc, fam_dir / "start.json", steps)
+    cfg = _tune_cfg(args, sc, fam_dir / "start.json", steps)
     ck = fam_dir / "checkpoint.npz"
     if ck.exists():
         ck.unlink()
@@ -271,26 +272,20 @@ def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
     if args.replot:
-        try:
-            result = json.loads((args.out / "compare.json").read_text())
-        except (OSError, ValueError) as e:
-            ap.error(f"--replot: cannot read {args.out / 'compare.json'} ({e})")
+        result = read_json(args.out / "compare.json", ap, "--replot")
         stability_figure(args.out, result)
         print(f"wrote {args.out / 'stability.png'}")
         return 0
     fams = parse_families(args.families, ap)
     if args.quick:
         args.budget_s, args.holdout, args.grid = 3.0, 32, (-0.2, 0.2, 5, 0.0, 0.1, 2)
-    for f in ("budget_s",):
-        if not (math.isfinite(getattr(args, f)) and getattr(args, f) > 0):
-            ap.error(f"--budget-s: must be > 0, got {getattr(args, f)}")
+    if not (math.isfinite(args.budget_s) and args.budget_s > 0):
+        ap.error(f"--budget-s: must be > 0, got {args.budget_s}")
     for f in ("batch", "holdout"):
         if getattr(args, f) < 1:
             ap.error(f"--{f}: must be >= 1, got {getattr(args, f)}")
     g = args.grid
-    if not (g[0] < g[1] and g[0] > -1 and g[2] >= 2 and g[3] <= g[4] and g[5] >= 1 and float(g[2]).is_integer()
-            and float(g[5]).is_integer()):
-        ap.error(f"--grid: need CX0_LO < CX0_HI, CX0_LO > -1, integer N_CX0 >= 2, D_LO <= D_HI, integer N_D >= 1; got {g}")
+    check_grid(g, ap)
     steps_given = {}
     if args.steps_from is not None:
         try:

@@ -31,6 +31,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from experiments._common import read_json
 from experiments.families import COLORS, FAMILY_STARTS, LABELS, parse_families, start_preset
 from scvjax.outputs import check_out_dir, save_figure, write_json
 
@@ -54,6 +55,9 @@ def build_parser():
     ap.add_argument("--holdout", type=int, default=256, help="held-out evaluation samples (default 256)")
     ap.add_argument("--holdout-seed", type=int, default=7_000_003, help="seed of the held-out samples")
     ap.add_argument("--replot", action="store_true", help="only redraw the figures from OUT/pareto.json")
+    ap.add_argument("--reevaluate", action="store_true",
+                    help="only evaluate the saved gains of every point again (OUT/<family>/gains_factor_<k>.json) on "
+                         "the held-out samples of OUT/pareto.json, and redraw (no tuning)")
     ap.add_argument("--quick", action="store_true",
                     help="a smoke run: 3 steps, 3 weightings, 16 held-out samples, a horizon 0.5 s past the RMS "
                          "window's start")
@@ -63,12 +67,11 @@ def build_parser():
 def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
+    if args.reevaluate:
+        jax.config.update("jax_enable_x64", True)
+        return _reevaluate(args, ap)
     if args.replot:
-        import json
-        try:
-            result = json.loads((args.out / "pareto.json").read_text())
-        except (OSError, ValueError) as e:
-            ap.error(f"--replot: cannot read {args.out / 'pareto.json'} ({e})")
+        result = read_json(args.out / "pareto.json", ap, "--replot")
         _figures(args.out, result)
         print(f"wrote {args.out / 'pareto.png'} and {args.out / 'pareto_by_family.png'}")
         return 0
@@ -85,8 +88,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     from scvjax.gains_io import save_gains
     from scvjax.scenario import get_scenario
-    from tuning.pareto import dominated, geometric_factors, pareto_front
-    from tuning.report import evaluate
+    from tuning.pareto import geometric_factors, pareto_front
     from tuning.train import TuneConfig
     try:
         sc = get_scenario(args.scenario)
@@ -123,22 +125,10 @@ def main(argv=None):
                          batch=args.batch, seed=args.seed, holdout=1, objective=obj_dict)
         print(f"== {fam}: {len(factors)} weightings x {args.steps} steps in one jitted step", flush=True)
         res = pareto_front(cfg, factors)
-        points = []
-        for j, (fac, p) in enumerate(zip(factors, res.params)):
-            out, terms, robust = evaluate(p, res.config, scen, sc.sim(record=False), obj, reference=sc.reference())
-            ok = ~np.asarray(out.diverged, bool)
-            rms = np.asarray(out.metrics.rms_z_settled, float)[ok]
-            eff = np.asarray(out.metrics.u_dev_sq_int, float).sum(axis=-1)[ok]
-            rms = rms[np.isfinite(rms)]
-            points.append(dict(factor=fac, best_step=res.best_step[j], stable_rate=float(ok.mean()),
-                               rms_z_settled_median=float(np.median(rms)) if rms.size else None,
-                               effort_mean=float(eff.mean()) if eff.size else None))
+        for j, p in enumerate(res.params):
             save_gains(fam_dir / f"gains_factor_{j}.json", start._replace(name=f"{fam}_pareto_{j}", params=p),
                        base_preset=FAMILY_STARTS[fam])
-        xy = [(np.nan if q["rms_z_settled_median"] is None else q["rms_z_settled_median"],
-               np.nan if q["effort_mean"] is None else q["effort_mean"]) for q in points]
-        for q, d in zip(points, dominated(xy)):
-            q["dominated"] = bool(d)
+        points = evaluate_points(res.params, res.config, factors, res.best_step, sc, scen, obj)
         result["families"][fam] = dict(points=points, wall_s=res.wall_s, history=res.history)
         print("   " + "; ".join(f"x{q['factor']:.3g}: RMS {q['rms_z_settled_median']} m, effort {q['effort_mean']}"
                                 for q in points), flush=True)
@@ -147,6 +137,59 @@ def main(argv=None):
     write_json(args.out / "pareto.json", result)
     _figures(args.out, result)
     print(f"wrote {args.out} in {result['total_wall_s']:.0f} s")
+    return 0
+
+
+def evaluate_points(params, config, factors, best_steps, sc, scen, obj) -> list:
+    """One point per weighting on the held-out samples (exact laws): tracking, effort above trim,
+    and what the gains command against the actuator limits and the model's validity range."""
+    from tuning.pareto import dominated
+    from tuning.report import evaluate
+    points = []
+    for fac, step, p in zip(factors, best_steps, params):
+        out, _, _ = evaluate(p, config, scen, sc.sim(record=False), obj, reference=sc.reference())
+        m = out.metrics
+        ok = ~np.asarray(out.diverged, bool)
+        rms = np.asarray(m.rms_z_settled, float)[ok]
+        rms = rms[np.isfinite(rms)]
+        eff = np.asarray(m.u_dev_sq_int, float).sum(axis=-1)[ok]
+        peak = lambda a: np.asarray(a, float)[ok].max(axis=0).tolist() if ok.any() else None
+        points.append(dict(factor=fac, best_step=step, stable_rate=float(ok.mean()),
+                           rms_z_settled_median=float(np.median(rms)) if rms.size else None,
+                           effort_mean=float(eff.mean()) if eff.size else None,
+                           u_max_abs_per_input=peak(m.u_max_abs), rate_max_abs_per_input=peak(m.rate_max_abs),
+                           validity_rate=float((np.asarray(m.in_validity, bool) & ok).mean()),
+                           planing_fraction_max=float(np.asarray(m.planing_time, float)[ok].max()) if ok.any()
+                           else None))
+    xy = [(np.nan if q["rms_z_settled_median"] is None else q["rms_z_settled_median"],
+           np.nan if q["effort_mean"] is None else q["effort_mean"]) for q in points]
+    for q, d in zip(points, dominated(xy)):
+        q["dominated"] = bool(d)
+    return points
+
+
+def _reevaluate(args, ap):
+    """--reevaluate: the points of OUT/pareto.json again, from OUT/<family>/gains_factor_<k>.json."""
+    from scvjax.gains_io import load_gains
+    from scvjax.scenario import Scenario
+    result = read_json(args.out / "pareto.json", ap, "--reevaluate")
+    sc = Scenario.from_dict(result["scenario"], source="pareto.json.scenario")
+    from tuning.objective import ObjectiveConfig
+    inf = lambda v: float("inf") if v is None else v  # JSON writes inf as null
+    obj = ObjectiveConfig(**{k: tuple(inf(x) for x in v) if isinstance(v, list) else v
+                             for k, v in result["objective"].items()})
+    scen = sc.samples(jax.random.PRNGKey(result["holdout_seed"]), result["holdout"], sc.uncertainty)
+    for fam, r in result["families"].items():
+        try:
+            pres = [load_gains(args.out / fam / f"gains_factor_{j}.json") for j in range(len(result["factors"]))]
+        except ValueError as e:
+            ap.error(f"--reevaluate: {e}")
+        r["points"] = evaluate_points([q.params for q in pres], pres[0].config, result["factors"],
+                                      [q["best_step"] for q in r["points"]], sc, scen, obj)
+        print(f"{fam}: re-evaluated {len(pres)} points", flush=True)
+    write_json(args.out / "pareto.json", result)
+    _figures(args.out, result)
+    print(f"wrote {args.out / 'pareto.json'} and the figures")
     return 0
 
 

@@ -48,7 +48,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments._common import check_out_dir, save_figure, write_json  # noqa: E402
+from experiments._common import check_grid, check_out_dir, save_figure, write_json  # noqa: E402
 from scvjax.sweep import stable_range  # noqa: E402
 
 SPECS = {
@@ -117,9 +117,7 @@ def main(argv=None):
     if args.tol is not None and not (math.isfinite(args.tol) and args.tol > 0):
         ap.error(f"--tol: must be > 0, got {args.tol}")
     g = args.grid
-    if not (g[0] < g[1] and g[0] > -1 and g[2] >= 2 and g[3] <= g[4] and g[5] >= 1 and float(g[2]).is_integer()
-            and float(g[5]).is_integer()):
-        ap.error(f"--grid: need CX0_LO < CX0_HI, CX0_LO > -1, integer N_CX0 >= 2, D_LO <= D_HI, integer N_D >= 1; got {g}")
+    check_grid(g, ap)
     check_out_dir(args.out, ap)
     if args.lqr_anchor:
         try:

@@ -51,8 +51,16 @@ def _T(a):
 
 
 def solve_dare(Phi, Gam, Q, R, iterations: int = DOUBLINGS):
-    """The stabilising solution P (..., n, n) of the DARE (doubling, ``iterations`` steps)."""
-    n = Phi.shape[-1]
+    """The stabilising solution P (..., n, n) of the DARE (doubling, ``iterations`` steps).
+
+    Phi (..., n, n), Gam (..., n, m), Q (..., n, n) symmetric >= 0, R (..., m, m) symmetric > 0.
+    """
+    n, m = Phi.shape[-1], Gam.shape[-1]
+    for name, a, shp in (("Phi", Phi, (n, n)), ("Gam", Gam, (n, m)), ("Q", Q, (n, n)), ("R", R, (m, m))):
+        if a.ndim < 2 or tuple(a.shape[-2:]) != shp:
+            raise ValueError(f"solve_dare: {name} must end in shape {shp}, got {tuple(a.shape)}")
+    if not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"solve_dare: iterations must be an int >= 1, got {iterations!r}")
     eye = jnp.eye(n, dtype=Phi.dtype)
     G0 = Gam @ jnp.linalg.solve(R, _T(Gam))
     G0 = 0.5 * (G0 + _T(G0))
