@@ -60,7 +60,7 @@ def main(argv=None):
     jobs = [(dt, name, pre) for dt in args.dt for name, pre in vs.items()]
     for i, (dt, name, pre) in enumerate(jobs):
         t0 = time.perf_counter()
-        sim = scvjax.SimConfig(dt=dt, horizon=args.horizon, reach_tol=TRACK_TOL, record=False)
+        sim = scvjax.SimConfig(dt=dt, horizon=args.horizon, metric_config=scvjax.MetricConfig(reach_tol=TRACK_TOL), record=False)
         out, _ = run_preset(pre, sim, jnp.asarray(scvjax.PAPER_X0), dist)
         m = out.metrics
         for j, (case, _) in enumerate(CASES):

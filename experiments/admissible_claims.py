@@ -51,7 +51,7 @@ def run_cases(preset, sc):
     cx0_rel = [m - 1.0 for _, m in CASES]
     s = sc.grid(cx0_rel, [DISTURBANCE_FRACTION])  # the three plants, each started at its own trim
     out = scvjax.rollout_batch(s.plant, preset.params, s.x0, reference=sc.reference(), disturbance=s.disturbance,
-                               actuator=s.actuator, config=preset.config, sim=sc.sim(reach_tol=0.1))
+                               actuator=s.actuator, config=preset.config, sim=sc.sim().with_metrics(reach_tol=0.1))
     return jax.tree_util.tree_map(np.asarray, out), np.asarray(s.actuator.u0)
 
 

@@ -95,13 +95,15 @@ def run_cell(sc, start_gains: Path | None, start_preset: str, args, work: Path):
     import scvjax
     from scvjax.gains_io import save_gains
     from tuning.report import evaluate, summarize
+    from tuning.optimizer import OptimizerConfig
     from tuning.train import TuneConfig, tune
     # objective={}: ObjectiveConfig's defaults, stated explicitly (the cells are renamed scenarios, so the
     # per-name SCENARIO_OBJECTIVES of the admissible scenario do not apply to them)
     cfg = TuneConfig(scenario=sc.to_dict(), objective={}, preset=start_preset, gains=None if start_gains is None else str(start_gains),
                      steps=args.steps, batch=args.batch, holdout=args.holdout, seed=args.seed,
                      val_batch=max(4, min(16, args.holdout)), val_every=max(1, args.steps // 3),
-                     checkpoint_every=max(args.steps, 1), warmup=min(2, args.steps - 1), resample_every=4)
+                     checkpoint_every=max(args.steps, 1), resample_every=4,
+                     optimizer=OptimizerConfig(warmup=min(2, args.steps - 1)))
     t0 = time.perf_counter()
     if work.exists():
         for f in work.glob("*"):

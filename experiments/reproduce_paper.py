@@ -285,7 +285,7 @@ def explain(name, rbf, fixed, dt, sim):
                 m = out.metrics
                 parts.append(f"{c}: no divergence, reach time {float(m.reach_time[i]):.2f} s "
                              f"({'reached' if m.reached[i] else 'never within tolerance'}), RMS e_z after "
-                             f"{sim.settle_time:g} s = {float(m.rms_z_settled[i]):.4f} m, max |delta_f| = "
+                             f"{sim.metric_config.settle_time:g} s = {float(m.rms_z_settled[i]):.4f} m, max |delta_f| = "
                              f"{float(m.u_max_abs[i, 0]):.2f} rad")
         lines.append(f"- {lab}: " + "; ".join(parts) + ".")
     return "\n".join(lines)
@@ -381,7 +381,8 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     t_start = time.perf_counter()
-    sim = scvjax.SimConfig(dt=args.dt, horizon=args.horizon, reach_tol=TRACK_TOL, settle_time=2.0)
+    sim = scvjax.SimConfig(dt=args.dt, horizon=args.horizon,
+                           metric_config=scvjax.MetricConfig(reach_tol=TRACK_TOL, settle_time=2.0))
     x0 = jnp.asarray(scvjax.PAPER_X0)
     dist = scvjax.planing_disturbance(DISTURBANCE_FRACTION)
     runs, claims, paragraphs, figures = [], [], {}, {}

@@ -50,13 +50,14 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     from tuning.cmaes import run_cmaes
     from tuning.parameterization import TUNABLE
+    from tuning.optimizer import OptimizerConfig
     from tuning.train import DEFAULT_TUNE_SPEC, TuneConfig, make_problem
     try:
         spec = DEFAULT_TUNE_SPEC if args.scenario == "paper" else None
         cfg = TuneConfig(scenario=args.scenario, spec=spec, keep_best=False,
                          preset=args.preset, horizon=args.horizon, batch=args.batch, seed=args.seed,
-                         fields=TUNABLE, steps=10_000, resample_every=10**9, learning_rate=args.learning_rate,
-                         schedule="constant", anneal=(1.0, 1.0), remat=False)
+                         fields=TUNABLE, steps=10_000, resample_every=10**9, anneal=(1.0, 1.0), remat=False,
+                         optimizer=OptimizerConfig(learning_rate=args.learning_rate, schedule="constant"))
     except ValueError as e:
         ap.error(str(e))
     prob = make_problem(cfg)
@@ -68,7 +69,7 @@ def main(argv=None):
     print(f"{flat0.size} raw parameters, batch {args.batch}, horizon {args.horizon} s", flush=True)
 
     # --- gradient (adam, clipped) ---
-    opt = optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adam(args.learning_rate))
+    opt = optax.chain(optax.clip_by_global_norm(cfg.optimizer.clip_norm), optax.adam(args.learning_rate))
     vg = jax.jit(jax.value_and_grad(loss_flat))
     t0 = time.perf_counter()
     jax.block_until_ready(vg(flat0))

@@ -30,7 +30,7 @@ Architecture (one concept per module; the public entry points are ``rollout`` an
 from scvjax.controller import ControllerConfig, ControllerParams, ControllerState, ControlOutput
 from scvjax.disturbance import (Disturbance, band_limited_noise, no_disturbance, planing_disturbance,
                                 sinusoidal_disturbance)
-from scvjax.metrics import Metrics
+from scvjax.metrics import MetricConfig, Metrics
 from scvjax.plant import (CavityGeometry, PlantMatrices, PlantParams, cavity_geometry, dynamics, plant_matrices,
                           planing_force)
 from scvjax.presets import PRESETS, Preset, get_preset, without_rbf
@@ -45,7 +45,7 @@ __all__ = [
     "dynamics", "Reference", "paper_reference", "sine_reference", "smooth_step_reference", "reference_at",
     "Disturbance", "no_disturbance", "planing_disturbance", "sinusoidal_disturbance", "band_limited_noise",
     "ControllerConfig", "ControllerParams", "ControllerState", "ControlOutput", "Metrics",
-    "Preset", "PRESETS", "get_preset", "without_rbf", "SimConfig", "Rollout", "rollout", "rollout_batch", "PAPER_X0", "cast_floats",
+    "Preset", "PRESETS", "get_preset", "without_rbf", "SimConfig", "MetricConfig", "Rollout", "rollout", "rollout_batch", "PAPER_X0", "cast_floats",
     "Trajectory", "FAMILIES", "LQRConfig", "LQRParams", "PIDConfig", "PIDParams",
 ]
 __version__ = "0.1.0"

@@ -131,8 +131,9 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, confi
     dsig = time_constants(disturbance)
     dist_Dp = disturbance.planing_fraction * pm.Dp
     bound = jnp.asarray(sim.state_bound, dtype).reshape((4,) + ones)
-    u_soft = jnp.asarray(sim.u_soft_limit, dtype).reshape((2,) + ones)
-    x_soft = jnp.asarray(sim.x_soft_limit, dtype).reshape((4,) + ones)
+    mc = sim.metric_config
+    u_soft = jnp.asarray(mc.u_soft_limit, dtype).reshape((2,) + ones)
+    x_soft = jnp.asarray(mc.x_soft_limit, dtype).reshape((4,) + ones)
     servo = actuator is not None
     smooth = sim.saturation == "smooth"
     if servo:  # the excess of the command over the physical limit is always measured (a traced value)
@@ -176,8 +177,8 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, confi
         delta_next = jnp.where(div_new, delta, delta_new)
         rec = _tree_where(div_new, last_out, out._replace(u=u_applied))
         planing = jnp.abs(x[2]) > pc.w_threshold
-        acc = met.accumulate(acc, k, t, out.e, u_applied, dt, ~div_new, reach_tol=sim.reach_tol,
-                             settle_time=sim.settle_time, u_soft_limit=u_soft, x=x, x_soft_limit=x_soft,
+        acc = met.accumulate(acc, k, t, out.e, u_applied, dt, ~div_new, reach_tol=mc.reach_tol,
+                             settle_time=mc.settle_time, u_soft_limit=u_soft, x=x, x_soft_limit=x_soft,
                              u_cmd=out.u_raw, rate=rate, planing=planing, inv_V=pc.inv_V)
         snap = (rec.u, rec.u_raw, config.record(cs, rec))
         return (x_next, cs_next, delta_next, div_new, div_step, acc, rec), snap

@@ -30,15 +30,46 @@ divergence count (a diverged run is flagged, its metrics cover the valid part).
 """
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from scvjax import _linalg as la
+from scvjax import _validation as v
+from scvjax import config_checks as cc
 
 
 THETA_VALID = 0.35    # rad (20 deg): sin(theta), cos(theta) within 2 %, 6 % of theta, 1
 W_OVER_V_VALID = 0.15  # - (8.6 deg angle of attack): atan(w/V) within 0.75 % of w/V, linear fin lift
+
+
+@dataclasses.dataclass(frozen=True)
+class MetricConfig:
+    """Static thresholds of the metrics (``SimConfig.metric_config``; not a pytree: changing them
+    recompiles). They define what is measured, not how the loop is simulated."""
+
+    reach_tol: float = 0.1      # m, threshold of the reach-time metric
+    settle_time: float = 2.0    # s, start of the window of rms_z_settled
+    u_soft_limit: tuple = (math.inf, math.inf)  # rad, limits of the u_excess_sq metric
+    x_soft_limit: tuple = (math.inf, math.inf, math.inf, math.inf)  # m, rad, m/s, rad/s: x_excess_sq
+
+    def __post_init__(self):
+        for f in ("reach_tol", "settle_time"):  # accept NumPy / JAX scalars as numbers
+            val = getattr(self, f)
+            if not isinstance(val, (bool, int, float)) and np.ndim(val) == 0 and v.is_concrete(val):
+                a = np.asarray(val)
+                if np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer):
+                    object.__setattr__(self, f, float(a))
+        for f in ("u_soft_limit", "x_soft_limit"):
+            if isinstance(getattr(self, f), list):
+                object.__setattr__(self, f, tuple(getattr(self, f)))
+        cc.check_number("MetricConfig.reach_tol", self.reach_tol)
+        cc.check_number("MetricConfig.settle_time", self.settle_time, strict=False)
+        cc.check_numbers("MetricConfig.x_soft_limit", self.x_soft_limit, n=4, allow_inf=True)
+        cc.check_numbers("MetricConfig.u_soft_limit", self.u_soft_limit, n=2, allow_inf=True)
 
 
 class Metrics(NamedTuple):

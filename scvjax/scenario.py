@@ -40,7 +40,7 @@ import numpy as np
 
 from scvjax import actuator as act
 from scvjax.closed_loop import SimConfig
-from scvjax.metrics import THETA_VALID, W_OVER_V_VALID
+from scvjax.metrics import THETA_VALID, W_OVER_V_VALID, MetricConfig
 from scvjax.plant import PlantParams, cavity_geometry
 from scvjax.reference import (PAPER_X0, Reference, depth_sine, dive, feedforward, paper_reference, reference_at)
 from scvjax.trim import trim
@@ -155,7 +155,8 @@ class Scenario:
         return 0.0 if self.manoeuvre == "dive" else (20.0 if self.manoeuvre == "paper" else self.offset)
 
     def sim(self, **overrides) -> SimConfig:
-        kw = dict(dt=self.dt, horizon=self.horizon, settle_time=self.window_start)
+        """The scenario's SimConfig (its dt, horizon and RMS window), with SimConfig ``overrides``."""
+        kw = dict(dt=self.dt, horizon=self.horizon, metric_config=MetricConfig(settle_time=self.window_start))
         kw.update(overrides)
         return SimConfig(**kw)
 

@@ -9,6 +9,7 @@ import numpy as np
 from scvjax import _validation as v
 from scvjax import config_checks as cc
 from scvjax.integrators import INTEGRATORS
+from scvjax.metrics import MetricConfig
 
 DT_MAX = 5.0e-3      # s: RK4 resolves the 10 ms planing time scale below this (dt study: docs/model.md)
 MAX_STEPS = 2_000_000  # default limit on horizon / dt
@@ -38,25 +39,29 @@ class SimConfig:
     state_bound: tuple = DEFAULT_STATE_BOUND
     record: bool = True
     record_every: int = 1
-    reach_tol: float = 0.1      # m, threshold of the reach-time metric
-    settle_time: float = 2.0    # s, start of the window of rms_z_settled
-    u_soft_limit: tuple = (math.inf, math.inf)  # rad, limits of the u_excess_sq metric
-    x_soft_limit: tuple = (math.inf, math.inf, math.inf, math.inf)  # limits of the x_excess_sq metric
+    metric_config: MetricConfig = MetricConfig()  # (or a dict of its fields) thresholds of the metrics
     checkpoint: bool = False    # rematerialise each block of record_every steps in the backward pass
     unroll: int = 1             # lax.scan unroll factor (speed only; results are identical)
     saturation: str = "exact"   # actuator amplitude law: 'exact' clip, or 'smooth' (training surrogate)
     max_steps: int = MAX_STEPS  # refuse longer runs unless raised explicitly
 
     def __post_init__(self):
-        for f in ("dt", "horizon", "reach_tol", "settle_time"):  # accept NumPy / JAX scalars as numbers
+        for f in ("dt", "horizon"):  # accept NumPy / JAX scalars as numbers
             val = getattr(self, f)
             if not isinstance(val, (bool, int, float)) and np.ndim(val) == 0 and v.is_concrete(val):
                 a = np.asarray(val)
                 if np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer):
                     object.__setattr__(self, f, float(a))
-        for f in ("dt", "horizon", "reach_tol"):
+        for f in ("dt", "horizon"):
             cc.check_number(f"SimConfig.{f}", getattr(self, f))
-        cc.check_number("SimConfig.settle_time", self.settle_time, strict=False)
+        if isinstance(self.metric_config, dict):
+            try:
+                object.__setattr__(self, "metric_config", MetricConfig(**self.metric_config))
+            except TypeError as e:
+                raise ValueError(f"SimConfig.metric_config: {e}") from None
+        elif not isinstance(self.metric_config, MetricConfig):
+            raise ValueError(f"SimConfig.metric_config: must be a MetricConfig or a mapping of its fields, "
+                             f"got {self.metric_config!r}")
         cc.check_option("SimConfig.integrator", self.integrator, INTEGRATORS)
         cc.check_option("SimConfig.saturation", self.saturation, SATURATION)
         if self.dt > DT_MAX:
@@ -72,14 +77,16 @@ class SimConfig:
             cc.check_int(f"SimConfig.{f}", getattr(self, f), 1)
         for f in ("record", "checkpoint"):
             cc.check_bool(f"SimConfig.{f}", getattr(self, f))
-        cc.check_numbers("SimConfig.x_soft_limit", self.x_soft_limit, n=4, allow_inf=True)
-        cc.check_numbers("SimConfig.u_soft_limit", self.u_soft_limit, n=2, allow_inf=True)
         cc.check_numbers("SimConfig.state_bound", self.state_bound, n=4, allow_inf=True,
                          what="bounds on |z|, |theta|, |w|, |q|:")
         if self.n_steps % self.record_every:
             raise ValueError(
                 f"SimConfig.record_every: must divide the number of steps {self.n_steps} "
                 f"(horizon {self.horizon} s / dt {self.dt} s), got {self.record_every}")
+
+    def with_metrics(self, **kw) -> "SimConfig":
+        """A copy with the given ``MetricConfig`` fields replaced."""
+        return dataclasses.replace(self, metric_config=dataclasses.replace(self.metric_config, **kw))
 
     @property
     def n_steps(self) -> int:

@@ -176,7 +176,7 @@ def test_paper_scenario_is_the_papers_setting():
     ref = PAPER.reference()
     np.testing.assert_array_equal(np.asarray(ref.A_d), np.asarray(scvjax.paper_reference().A_d))
     assert ref.U_d is None and PAPER.actuator() is None
-    assert PAPER.x0 == tuple(scvjax.PAPER_X0) and PAPER.sim().settle_time == 2.0 and PAPER.horizon == 10.0
+    assert PAPER.x0 == tuple(scvjax.PAPER_X0) and PAPER.sim().metric_config.settle_time == 2.0 and PAPER.horizon == 10.0
 
 
 def test_validity_and_planing_metrics():

@@ -81,7 +81,7 @@ def test_ctrl_c_prints_one_line_on_how_to_resume(tmp_path, capsys, monkeypatch):
 @pytest.mark.slow  # 25 s; test_tuning.py::test_bad_checkpoints_are_refused_and_kept checks the mismatch refusal in the default suite
 def test_resume_mismatch_names_the_setting(tmp_path):
     from tuning.train import TuneConfig, tune
-    base = dict(scenario="paper", keep_best=False, steps=1, batch=1, horizon=0.05, holdout=1, remat=False, warmup=0)
+    base = dict(scenario="paper", keep_best=False, steps=1, batch=1, horizon=0.05, holdout=1, remat=False, optimizer=dict(warmup=0))
     tune(TuneConfig(**base), tmp_path, progress=False)
     with pytest.raises(ValueError, match=r"settings that differ: batch \(checkpoint 1, now 2\)"):
         tune(TuneConfig(**dict(base, batch=2)), tmp_path, resume=True, progress=False)

@@ -62,7 +62,7 @@ def test_random_valid_gains_give_finite_or_flagged_rollouts(G_scale, gamma, xi, 
                                    scvjax.planing_disturbance(frac), config=PRE.config, sim=SIM)
     for name, leaf in out.metrics._asdict().items():
         if name == "rms_z_settled":  # undefined (NaN) when diverged or when the window is empty
-            assert np.isnan(float(leaf)) == (bool(out.diverged) or SIM.horizon <= SIM.settle_time)
+            assert np.isnan(float(leaf)) == (bool(out.diverged) or SIM.horizon <= SIM.metric_config.settle_time)
             continue
         assert np.all(np.isfinite(np.asarray(leaf, float))), name
     assert bool(out.diverged) == (int(out.diverged_step) >= 0)

@@ -152,7 +152,7 @@ def test_record_every_and_no_record_keep_metrics():
 
 def test_metrics_against_trajectory():
     p = smooth_params()
-    sim = short_sim(0.5, reach_tol=15.0, settle_time=0.25)
+    sim = short_sim(0.5, metric_config=scvjax.MetricConfig(reach_tol=15.0, settle_time=0.25))
     out = scvjax.rollout(scvjax.PlantParams(), p, config=SMOOTH_CONFIG, sim=sim)
     e = np.asarray(out.x - out.x_d)[:-1]
     u = np.asarray(out.u)

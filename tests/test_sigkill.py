@@ -13,7 +13,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = dict(scenario="paper", spec=dict(x0_halfwidth=[1.0, 0.0, 0.5, 0.0]), steps=24, batch=2, horizon=0.2,
-           checkpoint_every=2, holdout=4, resample_every=2, warmup=1, learning_rate=0.02, remat=False,
+           checkpoint_every=2, holdout=4, resample_every=2, optimizer=dict(warmup=1, learning_rate=0.02), remat=False,
            val_batch=2, val_every=3)  # remat off: half the compile time, irrelevant to the resume; keep-best on
 
 

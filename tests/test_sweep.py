@@ -59,7 +59,7 @@ def test_diverging_sample_does_not_disturb_the_others():
         np.testing.assert_array_equal(res.metrics[k][0], good.metrics[k][0], err_msg=k)  # bitwise
         np.testing.assert_allclose(res.metrics[k][0].astype(float), alone.metrics[k][0].astype(float), rtol=1e-12)
         if k == "rms_z_settled":  # undefined (NaN) when diverged or the window after settle_time is empty
-            undefined = res.diverged | (SIM.horizon <= SIM.settle_time)
+            undefined = res.diverged | (SIM.horizon <= SIM.metric_config.settle_time)
             np.testing.assert_array_equal(np.isnan(res.metrics[k]), undefined)
         else:
             assert np.all(np.isfinite(res.metrics[k].astype(float))), k

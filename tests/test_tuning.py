@@ -126,12 +126,13 @@ def test_parameter_recovery():
 # the paper scenario with the former default uncertainty set, and keep-best off: these tests are about the
 # optimiser itself (keep-best, continuation and the admissible scenario have tests of their own below)
 TINY = dict(scenario="paper", spec=dict(DEFAULT_TUNE_SPEC), keep_best=False, steps=4, batch=2, horizon=0.2,
-            checkpoint_every=2, holdout=4, resample_every=2, learning_rate=0.02, warmup=1, remat=False)
+            checkpoint_every=2, holdout=4, resample_every=2, optimizer=dict(learning_rate=0.02, warmup=1), remat=False)
 
 
 @pytest.mark.slow  # 30 s; the CLI end-to-end run and the admissible report test tune in the default suite
 def test_short_tuning_run_lowers_the_loss(tmp_path):
-    cfg = TuneConfig(**dict(TINY, steps=6, resample_every=100, anneal=(1.0, 1.0), schedule="constant",
+    cfg = TuneConfig(**dict(TINY, steps=6, resample_every=100, anneal=(1.0, 1.0),
+                            optimizer=dict(TINY["optimizer"], schedule="constant"),
                             objective=dict(aggregation="mean")))
     res = tune(cfg, tmp_path, progress=False)
     losses = [h["loss"] for h in res.history]
@@ -173,7 +174,7 @@ def test_bad_checkpoints_are_refused_and_kept(tmp_path):
     with pytest.raises(ValueError, match="pass --resume"):
         tune(cfg, tmp_path, progress=False)
     with pytest.raises(ValueError, match="different settings"):
-        tune(dataclasses.replace(cfg, learning_rate=0.5), tmp_path, resume=True, progress=False)
+        tune(dataclasses.replace(cfg, optimizer=dataclasses.replace(cfg.optimizer, learning_rate=0.5)), tmp_path, resume=True, progress=False)
     ck.write_bytes(good[: len(good) // 2])
     with pytest.raises(ValueError, match="unreadable or truncated"):
         tune(cfg, tmp_path, resume=True, progress=False)
@@ -204,10 +205,28 @@ def test_bad_checkpoints_are_refused_and_kept(tmp_path):
     (dict(objective=dict(aggregation="max")), r"ObjectiveConfig.aggregation"),
     (dict(objective=dict(colour=1)), r"TuneConfig.objective"),
     (dict(surrogate="sign"), r"TuneConfig.surrogate"),
+    (dict(optimizer=dict(schedule="linear")), r"OptimizerConfig.schedule"),
+    (dict(optimizer=dict(learning_rate=-1.0)), r"OptimizerConfig.learning_rate"),
+    (dict(optimizer=dict(momentum=0.9)), r"TuneConfig.optimizer"),
 ])
 def test_bad_tune_config(kw, match):
     with pytest.raises(ValueError, match=match):
         TuneConfig(**kw)
+
+
+def test_tune_config_nests_typed_configs_and_reads_old_flat_json():
+    from tuning.optimizer import OptimizerConfig
+    cfg = TuneConfig(optimizer=dict(learning_rate=0.1), objective=dict(w_tv=0.5), spec=dict(DEFAULT_TUNE_SPEC))
+    assert cfg.optimizer == OptimizerConfig(learning_rate=0.1)
+    assert isinstance(cfg.objective, ObjectiveConfig) and isinstance(cfg.spec, UncertaintySpec)
+    back = TuneConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))  # a JSON round trip
+    assert back.to_dict() == cfg.to_dict() and back.fingerprint() == cfg.fingerprint()
+    assert back.optimizer == cfg.optimizer and back.resolved_scenario == cfg.resolved_scenario
+    # version <= 0.2 JSON: a flat optimiser and ``tune`` for ``fields``
+    old = TuneConfig.from_dict(dict(learning_rate=0.1, warmup=2, tune=["G", "Gamma"]))
+    assert old.optimizer == OptimizerConfig(learning_rate=0.1, warmup=2) and old.fields == ("G", "Gamma")
+    with pytest.raises(ValueError, match="config.colour: unknown key"):
+        TuneConfig.from_dict(dict(colour=1))
 
 
 def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
@@ -268,7 +287,7 @@ def test_non_finite_gradients_are_skipped_counted_and_stop_the_run(tmp_path, mon
             return val * jnp.nan, terms  # every gradient is NaN
         return prob._replace(loss_fn=bad_loss)
     monkeypatch.setattr(tr, "make_problem", poisoned)
-    cfg = TuneConfig(**dict(TINY, steps=10, max_nonfinite=3))
+    cfg = TuneConfig(**dict(TINY, steps=10, optimizer=dict(TINY["optimizer"], max_nonfinite=3)))
     res = tr.tune(cfg, tmp_path, progress=False)
     assert res.stopped is not None and "3 consecutive non-finite gradients" in res.stopped
     assert len(res.history) == 3 and all(h["skipped"] for h in res.history)
@@ -317,7 +336,7 @@ SHORT_ADMISSIBLE = dict(name="short_admissible", duration=0.2, horizon=0.3)
 def _short_admissible_cfg(**kw):
     from scvjax.scenario import ADMISSIBLE
     sc = dict(ADMISSIBLE.to_dict(), **SHORT_ADMISSIBLE)
-    base = dict(scenario=sc, steps=4, batch=2, holdout=4, resample_every=100, learning_rate=0.05, warmup=1,
+    base = dict(scenario=sc, steps=4, batch=2, holdout=4, resample_every=100, optimizer=dict(learning_rate=0.05, warmup=1),
                 remat=False, val_batch=2, val_every=1, checkpoint_every=100, limit_schedule=(3.0, 1.0))
     base.update(kw)
     return TuneConfig(**base)

@@ -29,6 +29,11 @@ def no_compilation():
     (dict(substeps=0), r"SimConfig.substeps: must be an int >= 1"),
     (dict(record_every=3, horizon=0.01), r"SimConfig.record_every: must divide"),
     (dict(state_bound=(1.0, 2.0)), r"SimConfig.state_bound"),
+    (dict(metric_config=dict(reach_tol=0.0)), r"MetricConfig.reach_tol: must be a finite number > 0"),
+    (dict(metric_config=dict(settle_time=float("nan"))), r"MetricConfig.settle_time"),
+    (dict(metric_config=dict(u_soft_limit=(0.3,))), r"MetricConfig.u_soft_limit"),
+    (dict(metric_config=dict(colour=1)), r"SimConfig.metric_config: .*colour"),
+    (dict(metric_config=0.1), r"SimConfig.metric_config: must be a MetricConfig"),
 ])
 def test_bad_sim_config(kw, match):
     with pytest.raises(ValueError, match=match):

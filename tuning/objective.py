@@ -76,7 +76,7 @@ class ObjectiveConfig:
 
 def sim_for(obj: ObjectiveConfig, sim: closed_loop.SimConfig) -> closed_loop.SimConfig:
     """``sim`` with the objective's soft limits (the metrics they need are accumulated in the scan)."""
-    return dataclasses.replace(sim, u_soft_limit=tuple(obj.u_soft_limit), x_soft_limit=tuple(obj.x_soft_limit))
+    return sim.with_metrics(u_soft_limit=tuple(obj.u_soft_limit), x_soft_limit=tuple(obj.x_soft_limit))
 
 
 class CostTerms(NamedTuple):

@@ -47,9 +47,10 @@ from scvjax.scenario import Scenario, get_scenario
 from scvjax.uncertainty import TUNING_SPEC, UncertaintySpec
 from tuning import checkpoint as ckpt
 from tuning.objective import ObjectiveConfig, robust_loss
+from tuning.optimizer import FIELDS as OPTIMIZER_FIELDS
+from tuning.optimizer import OptimizerConfig
 from tuning.parameterization import DEFAULT_MASK, TUNABLE, from_raw, to_raw, tunable_fields, validate_mask
 
-SCHEDULES = ("cosine", "constant")
 SURROGATES = ("tanh", "sat")
 # the paper scenario's former tuning set (c_x0 +-10 %, 0-10 % planing, a perturbed start): one definition,
 # scvjax.uncertainty.TUNING_SPEC, as a dict of its fields (JSON configs)
@@ -78,10 +79,7 @@ class TuneConfig:
     horizon: Optional[float] = None   # s; None: the scenario's
     dt: Optional[float] = None        # s; None: the scenario's
     seed: int = 0
-    learning_rate: float = 0.03
-    schedule: str = "cosine"
-    warmup: int = 5
-    clip_norm: float = 1.0
+    optimizer: OptimizerConfig = OptimizerConfig()  # (or a dict of its fields) the optax chain and its schedule
     surrogate: str = "tanh"
     anneal: tuple = (2.0, 1.0)
     resample_every: int = 10
@@ -91,7 +89,6 @@ class TuneConfig:
     objective: Optional[ObjectiveConfig] = None  # (or a dict of its fields) None: SCENARIO_OBJECTIVES or defaults
     holdout: int = 256
     holdout_seed: int = 1_000_003
-    max_nonfinite: int = 10
     remat: bool = True            # jax.checkpoint on sqrt(T)-step blocks (memory ~ sqrt(T))
     limit_schedule: tuple = (1.0,)        # continuation factors on u_max, rate_max (>= 1, last 1)
     smooth_width: tuple = (0.05, 0.002)   # rad, saturation surrogate width, start -> end
@@ -102,13 +99,12 @@ class TuneConfig:
     backtrack: bool = True
 
     def __post_init__(self):
-        for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "max_nonfinite", "val_batch",
-                  "val_every"):
+        for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "val_batch", "val_every"):
             cc.check_int(f"TuneConfig.{f}", getattr(self, f), 1)
-        for f in ("val_seed", "warmup", "seed", "holdout_seed"):
+        for f in ("val_seed", "seed", "holdout_seed"):
             cc.check_int(f"TuneConfig.{f}", getattr(self, f), 0)
-        for f in ("horizon", "dt", "learning_rate", "clip_norm"):
-            cc.check_number(f"TuneConfig.{f}", getattr(self, f), allow_none=f in ("horizon", "dt"))
+        for f in ("horizon", "dt"):
+            cc.check_number(f"TuneConfig.{f}", getattr(self, f), allow_none=True)
         for f in ("keep_best", "backtrack", "remat"):
             cc.check_bool(f"TuneConfig.{f}", getattr(self, f))
         cc.check_numbers("TuneConfig.limit_schedule", self.limit_schedule, lo=1.0, strict=False,
@@ -122,7 +118,6 @@ class TuneConfig:
             raise ValueError(f"TuneConfig.gains: must be a path (string) or None, got {self.gains!r}")
         if self.preset not in scvjax.PRESETS:
             raise ValueError(f"TuneConfig.preset: unknown preset {self.preset!r}; expected one of {tuple(scvjax.PRESETS)}")
-        cc.check_option("TuneConfig.schedule", self.schedule, SCHEDULES)
         cc.check_option("TuneConfig.surrogate", self.surrogate, SURROGATES)
         if not isinstance(self.fields, tuple):
             raise ValueError(f"TuneConfig.fields: must be a tuple of field names (empty: the preset's default), "
@@ -130,9 +125,9 @@ class TuneConfig:
         if self.fields and self.gains is None:  # a gains file's family is known once it is read (make_problem)
             validate_mask({f: True for f in self.fields}, type(scvjax.get_preset(self.preset).params))
         # nested, typed: a dict of fields (a JSON config) becomes the config object, once
-        for f, typ in (("spec", UncertaintySpec), ("objective", ObjectiveConfig)):
+        for f, typ in (("spec", UncertaintySpec), ("objective", ObjectiveConfig), ("optimizer", OptimizerConfig)):
             val = getattr(self, f)
-            if val is None or isinstance(val, typ):
+            if (val is None and f != "optimizer") or isinstance(val, typ):
                 continue
             if not isinstance(val, dict):
                 raise ValueError(f"TuneConfig.{f}: must be a {typ.__name__} or a mapping of its fields")
@@ -173,7 +168,7 @@ class TuneConfig:
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["scenario"] = self.resolved_scenario.to_dict()
-        for k in ("spec", "objective"):
+        for k in ("spec", "objective", "optimizer"):
             if d[k] is not None:
                 d[k] = dataclasses.asdict(d[k])
         for k in ("fields", "anneal", "limit_schedule", "smooth_width"):
@@ -186,13 +181,20 @@ class TuneConfig:
             raise ValueError(f"{source}: expected a JSON object")
         names = {f.name for f in dataclasses.fields(cls)}
         for k in d:
-            if k == "tune":
+            if k == "tune" or k in OPTIMIZER_FIELDS:  # names before version 0.3 (``fields``; a flat optimiser)
                 continue
             if k not in names:
                 raise ValueError(f"{source}.{k}: unknown key (expected some of {sorted(names)})")
         d = dict(d)
         if "tune" in d and "fields" not in d:  # the name of ``fields`` before version 0.2
             d["fields"] = d.pop("tune")
+        flat = {k: d.pop(k) for k in OPTIMIZER_FIELDS if k in d}
+        if flat:
+            if isinstance(d.get("optimizer"), dict):
+                flat.update(d["optimizer"])
+            elif d.get("optimizer") is not None:
+                raise ValueError(f"{source}.optimizer: expected a JSON object of OptimizerConfig fields")
+            d["optimizer"] = flat
         for k in ("fields", "anneal", "limit_schedule", "smooth_width"):
             if k in d and isinstance(d[k], list):
                 d[k] = tuple(d[k])
@@ -335,13 +337,7 @@ def make_problem(cfg: TuneConfig) -> Problem:
     loss_fn.value_and_grad = lambda raw, samples, scale, limit_factor, width: _loss_vg(
         raw, base.params, samples, ref, scale, limit_factor, width, **statics)
 
-    if cfg.schedule == "cosine":
-        lr = optax.warmup_cosine_decay_schedule(0.0, cfg.learning_rate, cfg.warmup, max(cfg.steps, cfg.warmup + 1),
-                                                end_value=0.1 * cfg.learning_rate)
-    else:
-        lr = optax.constant_schedule(cfg.learning_rate)
-    opt = optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adam(lr)),
-                                max_consecutive_errors=cfg.max_nonfinite + 1)
+    opt = cfg.optimizer.build(cfg.steps)
     key = jax.random.PRNGKey(cfg.seed)
     spec = cfg.uncertainty
 
@@ -477,8 +473,8 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
             bar(entry)
         if on_progress is not None:
             on_progress(entry)
-        if int(opt_state.notfinite_count) >= cfg.max_nonfinite:
-            stopped = (f"stopped at step {done}: {cfg.max_nonfinite} consecutive non-finite gradients; "
+        if int(opt_state.notfinite_count) >= cfg.optimizer.max_nonfinite:
+            stopped = (f"stopped at step {done}: {cfg.optimizer.max_nonfinite} consecutive non-finite gradients; "
                        f"the last good gains are kept")
         if done % cfg.checkpoint_every == 0 or done == cfg.steps or stopped:
             ckpt.save(ck_path, {"raw": raw, "opt": opt_state, "best": best}, step=done, fingerprint=fp,
