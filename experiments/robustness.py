@@ -104,6 +104,8 @@ def build_parser():
                          "(dive scenarios with actuators only)")
     ap.add_argument("--resume", action="store_true", help="reuse finished chunks in OUT/chunks")
     ap.add_argument("--float32", action="store_true", help="run in float32 (faster; default float64)")
+    from scvjax import distributed
+    distributed.add_arguments(ap)
     return ap
 
 
@@ -126,6 +128,17 @@ def main(argv=None):
             ap.error("--lqr-anchor: needs scipy (pip install -e '.[bench]')")
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
+    from scvjax import distributed
+    group = distributed.from_arguments(args, ap)  # before anything starts JAX's backend
+    try:
+        with distributed.session(group):
+            return _run(args, ap, group, argv)
+    except distributed.ProcessFailure as e:
+        print(f"error (process {group.index}): {e}", file=sys.stderr, flush=True)
+        return 3
+
+
+def _run(args, ap, group, argv):
     import scvjax
     from scvjax.scenario import get_scenario
     from scvjax.uncertainty import UncertaintySpec
@@ -153,13 +166,17 @@ def main(argv=None):
     if args.float32:
         scen = scvjax.cast_floats(scen, jnp.float32)
     try:
-        res, decimate, mc_wall = _monte_carlo(args, sc, pre, scen)
+        res, decimate, mc_wall = _monte_carlo(args, sc, pre, scen, group)
     except ValueError as e:
         ap.error(str(e))
+    if not group.is_writer:  # process 0 merges and writes; the others only share the grid's chunks
+        if not args.no_grid:
+            _grid(args, sc, pre, {}, tol, group)
+        return 0
     summary = _summary(args, sc, pre, scen, res, tol, spec, mc_wall)
     div, poor, ok = classify(res, tol)
     succ = "undefined (empty RMS window)" if summary["success_rate"] is None else f"{ok.mean():.1%}"
-    print(f"Monte Carlo: {args.samples} samples in {mc_wall:.1f} s on {res.devices} device(s): success "
+    print(f"Monte Carlo: {args.samples} samples in {mc_wall:.1f} s on {res.devices} device(s) in {res.processes} process(es): success "
           f"{succ}, stable {1 - div.mean():.1%}, diverged {div.sum()}, tracked poorly {poor.sum()}, "
           f"in validity {summary['validity_rate']:.1%}", flush=True)
     if args.lqr_anchor:
@@ -169,7 +186,7 @@ def main(argv=None):
               f"RMS median {a['rms_z_settled_median_m']}", flush=True)
     written += _figures(args, sc, pre, res, div, decimate)
     if not args.no_grid:
-        written += _grid(args, sc, pre, summary, tol)
+        written += _grid(args, sc, pre, summary, tol, group)
     elif (args.out / "heatmap.png").exists():
         (args.out / "heatmap.png").unlink()
     summary["total_wall_s"] = time.perf_counter() - t0
@@ -181,24 +198,34 @@ def main(argv=None):
     return 0
 
 
-def _monte_carlo(args, sc, pre, scen):
+def _fresh_chunks(args, group, name):
+    """OUT/<name>: emptied by process 0 unless --resume, then a barrier (no process starts early)."""
+    from scvjax import distributed
+    d = args.out / name
+    if group.is_writer and not args.resume and d.exists():
+        for f in d.glob("chunk_*.npz"):
+            f.unlink()
+    distributed.require_all_alive(group, "the start of the sweep")
+    return d
+
+
+def _monte_carlo(args, sc, pre, scen, group):
     from tqdm.auto import tqdm
     from scvjax.sweep import sweep
     sim = sc.sim()
     decimate = 50 if sim.n_steps % 50 == 0 else 1
-    bar = tqdm(total=1, desc=f"Monte Carlo ({args.samples} samples; the first chunk compiles)", unit="chunk")
+    who = f"process {group.index}/{group.count}: " if group.distributed else ""
+    bar = tqdm(total=1, desc=f"{who}Monte Carlo ({args.samples} samples; the first chunk compiles)", unit="chunk",
+               disable=not group.is_writer)
 
     def prog(done, total):
         bar.total = total
         bar.n = done
         bar.refresh()
-    chunks_dir = args.out / "chunks"  # every finished chunk is saved; --resume reuses them
-    if not args.resume and chunks_dir.exists():
-        for f in chunks_dir.glob("chunk_*.npz"):
-            f.unlink()
+    chunks_dir = _fresh_chunks(args, group, "chunks")  # every finished chunk is saved; --resume reuses them
     t0 = time.perf_counter()
     res = sweep(pre.params, scen, config=pre.config, sim=sim, reference=sc.reference(), chunk_size=args.chunk,
-                trajectories=True, decimate=decimate, resume_dir=chunks_dir, progress=prog)
+                trajectories=True, decimate=decimate, resume_dir=chunks_dir, progress=prog, processes=group)
     bar.close()
     return res, decimate, time.perf_counter() - t0
 
@@ -225,7 +252,7 @@ def _summary(args, sc, pre, scen, res, tol, spec, mc_wall):
     success = None if sc.window_empty else float(ok.mean())
     return dict(
         scenario=sc.to_dict(), controller=pre.name, spec="scenario" if args.spec is None else args.spec,
-        spec_ranges=dataclasses.asdict(spec), samples=args.samples, seed=args.seed, devices=res.devices,
+        spec_ranges=dataclasses.asdict(spec), samples=args.samples, seed=args.seed, devices=res.devices, processes=res.processes,
         chunk=args.chunk, precision="float32" if args.float32 else "float64", switching=getattr(pre.config, "switching", None), family=pre.config.family,
         saturation="exact", success_rate=success, stable_rate=float(stable.mean()),
         diverged=int(div.sum()), tracked_poorly=int(poor.sum()), tolerance_m=tol,
@@ -309,7 +336,7 @@ def _figures(args, sc, pre, res, div, decimate):
     return ["envelope.png", "histograms.png"]
 
 
-def _grid(args, sc, pre, summary, tol):
+def _grid(args, sc, pre, summary, tol, group):
     import scvjax
     import matplotlib
     matplotlib.use("Agg")
@@ -322,8 +349,11 @@ def _grid(args, sc, pre, summary, tol):
     if args.float32:
         gs = scvjax.cast_floats(gs, jnp.float32)
     t1 = time.perf_counter()
+    gdir = _fresh_chunks(args, group, "grid_chunks") if group.distributed else None
     gr = sweep(pre.params, gs, config=pre.config, sim=sc.sim(record=False), reference=sc.reference(),
-               chunk_size=args.chunk)
+               chunk_size=args.chunk, resume_dir=gdir, processes=group)
+    if not group.is_writer:
+        return []
     gdiv = gr.diverged.reshape(len(cx), len(fr))
     grms = gr.metrics["rms_z_settled"].reshape(len(cx), len(fr))
     rng = stable_range(cx, fr, gdiv)

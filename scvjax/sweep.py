@@ -8,12 +8,18 @@ JAX device present along the sample axis (a 1-D ``Mesh`` named 'samples' with
 ``NamedSharding``; XLA partitions the batched rollout, the core of ``scvjax.rollout_batch``).
 The chunk is padded to a multiple of the device count, so the number of samples need not
 divide it. Inputs are built with
-``jax.make_array_from_callback`` from the host copy of the chunk, which is what a multi-host
-run under ``jax.distributed`` needs (each process provides its addressable shards); results
-are gathered with ``multihost_utils.process_allgather`` when there are several processes.
+``jax.make_array_from_callback`` from the host copy of the chunk (each device gets its shard).
 
 ``resume_dir``: each finished chunk is saved atomically as ``chunk_<i>.npz``; a rerun with
 the same directory loads finished chunks instead of recomputing them.
+
+Several processes (``processes``, a ``scvjax.distributed.ProcessGroup``): chunk c is computed
+by process c mod P on that process's own devices and saved in ``resume_dir``, which every
+process must see (one machine, or a shared file system); no data crosses processes. Then a
+barrier over the live processes (``distributed.require_all_alive``): if one died, the others
+raise ``ProcessFailure`` within its heartbeat timeout, naming it (a rerun resumes from the
+saved chunks); otherwise every process reads the others' chunks and returns the whole result,
+identical to a one-process sweep (chunk boundaries depend on ``chunk_size`` only).
 """
 from __future__ import annotations
 
@@ -31,6 +37,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from scvjax import closed_loop
+from scvjax import distributed as dist_
 from scvjax.outputs import digest_arrays, write_atomic
 from scvjax.controller import ControllerConfig, ControllerParams
 from scvjax.reference import Reference, paper_reference
@@ -45,8 +52,9 @@ class SweepResult(NamedTuple):
     t: Optional[np.ndarray]      # (T/K + 1,) s
     devices: int
     chunks: int
-    chunks_loaded: int       # chunks read back from resume_dir instead of recomputed
+    chunks_loaded: int       # this process's chunks read back from resume_dir instead of recomputed
     wall_s: float
+    processes: int = 1       # processes that shared the chunks (devices counts all of theirs)
 
 
 def pad_rows(a, n_to):
@@ -57,9 +65,9 @@ def pad_rows(a, n_to):
     return np.concatenate([a, np.repeat(a[-1:], n_to - a.shape[0], axis=0)], axis=0)
 
 
-def _fingerprint(params, config, sim, scenarios, trajectories, decimate, reference=None):
+def _fingerprint(params, config, sim, scenarios, trajectories, decimate, reference=None, chunk=None):
     h = digest_arrays(jax.tree_util.tree_leaves((params, scenarios, reference)))
-    h.update(repr((config, sim, trajectories, decimate)).encode())
+    h.update(repr((config, sim, trajectories, decimate, chunk)).encode())
     return h.hexdigest()[:16]
 
 
@@ -95,8 +103,13 @@ def _sweep_chunk(params, reference, plant, dist, x0, actuator, *, config, sim):
 def sweep(params: ControllerParams, scenarios: Samples, *, config: ControllerConfig,
           sim: closed_loop.SimConfig | None = None, reference: Reference | None = None, chunk_size: int = 1024,
           trajectories: bool = False, decimate: int = 50, devices=None, resume_dir: str | Path | None = None,
-          progress: Callable[[int, int], None] | None = None) -> SweepResult:
-    """Run ``params`` on every scenario of the batch ``scenarios``; see the module docstring."""
+          progress: Callable[[int, int], None] | None = None,
+          processes: dist_.ProcessGroup = dist_.SINGLE) -> SweepResult:
+    """Run ``params`` on every scenario of the batch ``scenarios``; see the module docstring.
+
+    ``devices``: this process's devices to shard each chunk over (default: all of its local
+    devices). ``progress(done, total)``: called after each of this process's chunks.
+    """
     sim = closed_loop.SimConfig() if sim is None else sim
     reference = paper_reference() if reference is None else reference
     n = scenario_count(scenarios)
@@ -107,50 +120,68 @@ def sweep(params: ControllerParams, scenarios: Samples, *, config: ControllerCon
     # every sample is validated (vectorised checks; the message names the first bad sample)
     closed_loop.validate_inputs(scenarios.plant, params, scenarios.x0, reference, scenarios.disturbance, config, sim,
                                 scenarios.actuator, batched=True)
-    devs = list(jax.devices() if devices is None else devices)
+    if not isinstance(processes, dist_.ProcessGroup):
+        raise ValueError(f"processes: expected a scvjax.distributed.ProcessGroup, got {type(processes).__name__}")
+    if processes.distributed and resume_dir is None:
+        raise ValueError("resume_dir: a multi-process sweep needs a folder that every process shares (the chunks "
+                         "are exchanged through it)")
+    devs = list(jax.local_devices() if devices is None else devices)
     nd = len(devs)
     mesh = Mesh(np.asarray(devs), ("samples",))
-    chunk = min(chunk_size, n)
-    chunk = int(math.ceil(chunk / nd) * nd)
+    chunk = min(chunk_size, n)           # chunk boundaries: independent of the device and process counts
+    padded = int(math.ceil(chunk / nd) * nd)  # each chunk padded to a multiple of the devices
     run_sim = dataclasses.replace(sim, record=trajectories, record_every=decimate if trajectories else sim.record_every)
 
     fn = lambda plant, dist, x0, a: _sweep_chunk(params, reference, plant, dist, x0, a, config=config, sim=run_sim)
     host = jax.tree_util.tree_map(np.asarray, (scenarios.plant, scenarios.disturbance, scenarios.x0,
                                                scenarios.actuator))
-    fp = _fingerprint(params, config, sim, scenarios, trajectories, decimate, reference) if resume_dir is not None else ""
+    fp = (_fingerprint(params, config, sim, scenarios, trajectories, decimate, reference, chunk)
+          if resume_dir is not None else "")
     rdir = Path(resume_dir) if resume_dir is not None else None
-    parts, loaded = [], 0
+    if rdir is not None:
+        rdir.mkdir(parents=True, exist_ok=True)
+    path = lambda c: rdir / f"chunk_{c:05d}.npz"
+    parts, loaded = {}, 0
     n_chunks = int(math.ceil(n / chunk))
+    mine = [c for c in range(n_chunks) if c % processes.count == processes.index]
     t0 = time.perf_counter()
-    for c in range(n_chunks):
+    for i, c in enumerate(mine):
         lo, hi = c * chunk, min((c + 1) * chunk, n)
-        got = _load_chunk(rdir / f"chunk_{c:05d}.npz", fp) if rdir is not None and (rdir / f"chunk_{c:05d}.npz").exists() else None
+        got = _load_chunk(path(c), fp) if rdir is not None and path(c).exists() else None
         if got is not None:
-            parts.append(got)
+            parts[c] = got
             loaded += 1
         else:
-            local = jax.tree_util.tree_map(lambda a: pad_rows(a[lo:hi], chunk), host)
+            local = jax.tree_util.tree_map(lambda a: pad_rows(a[lo:hi], padded), host)
             args = jax.tree_util.tree_map(
                 lambda a: jax.make_array_from_callback(a.shape, NamedSharding(mesh, P("samples", *([None] * (a.ndim - 1)))),
                                                        lambda idx, a=a: a[idx]), local)
             m, d, k, z = fn(*args)
-            if jax.process_count() > 1:  # pragma: no cover - multi-host only
-                from jax.experimental import multihost_utils
-                m, d, k, z = multihost_utils.process_allgather((m, d, k, z), tiled=True)
             arrays = {f"m_{f}": np.asarray(getattr(m, f))[: hi - lo] for f in m._fields}
             arrays.update(diverged=np.asarray(d)[: hi - lo], diverged_step=np.asarray(k)[: hi - lo],
                           depth=np.asarray(z)[: hi - lo])
             if rdir is not None:
-                _save_chunk(rdir / f"chunk_{c:05d}.npz", arrays, fp)
-            parts.append(arrays)
+                _save_chunk(path(c), arrays, fp)
+            parts[c] = arrays
         if progress is not None:
-            progress(c + 1, n_chunks)
+            progress(i + 1, len(mine))
+    if processes.distributed:  # wait for the others; a dead one is named, not waited for forever
+        dist_.require_all_alive(processes, f"finishing their sweep chunks (the finished chunks are saved in "
+                                           f"{rdir}; rerun the same command with --resume to continue)")
+        for c in range(n_chunks):
+            if c not in parts:
+                got = _load_chunk(path(c), fp) if path(c).exists() else None
+                if got is None:
+                    raise dist_.ProcessFailure(f"{path(c)}: missing or unreadable after every process finished; is "
+                                               f"{rdir} shared by all processes?")
+                parts[c] = got
+    parts = [parts[c] for c in range(n_chunks)]
     cat = {k: np.concatenate([p[k] for p in parts], axis=0) for k in parts[0]}
     metrics = {k[2:]: v for k, v in cat.items() if k.startswith("m_")}
     t = (np.arange(sim.n_steps // decimate + 1) * decimate * sim.dt) if trajectories else None
     return SweepResult(metrics=metrics, diverged=cat["diverged"], diverged_step=cat["diverged_step"],
-                       depth=cat["depth"] if trajectories else None, t=t, devices=nd, chunks=n_chunks,
-                       chunks_loaded=loaded, wall_s=time.perf_counter() - t0)
+                       depth=cat["depth"] if trajectories else None, t=t, devices=nd * processes.count, chunks=n_chunks,
+                       chunks_loaded=loaded, wall_s=time.perf_counter() - t0, processes=processes.count)
 
 
 def stable_range(cx0_rel, fractions, diverged_grid):
