@@ -122,12 +122,15 @@ def main(argv=None):
 
     q = args.quick
     batches = (1, 16, 256, 4096)
+    accel = jax.default_backend() != "cpu"
+    ladder = () if q or not accel else (16_384, 65_536, 262_144, 1_048_576)  # an accelerator: up to 1e6 samples
     steps = 20 if q else 1000
     repeats = 2 if q else 5
     pre = scvjax.get_preset("recommended")
     res = dict(command="python -m experiments.benchmark" + (" --quick" if q else ""), quick=q, preset=pre.name,
                machine=dict(platform=platform.platform(), python=sys.version.split()[0], jax=jax.__version__,
-                            devices=[str(d) for d in jax.devices()], cpu_count=os.cpu_count()))
+                            devices=[str(d) for d in jax.devices()], cpu_count=os.cpu_count(),
+                            backend=jax.default_backend(), device_kind=jax.devices()[0].device_kind))
     p32, p64, desc = cpu_peak()
     res["peak_flops"] = dict(float32=p32, float64=p64, derivation=desc)
 
@@ -146,6 +149,11 @@ def main(argv=None):
             t = _median_time(f, sc, repeats=repeats)
             fwd[dtype][str(B)] = B * sim.n_steps / t
             print(f"forward {dtype} batch {B}: {fwd[dtype][str(B)]:.3g} sample-steps/s", flush=True)
+    for B in ladder:  # float32 only: float64 is a fraction of the rate on most accelerators
+        f, sc = forward_fn(sim, "float32", B)
+        t = _median_time(f, sc, repeats=repeats)
+        fwd["float32"][str(B)] = B * sim.n_steps / t
+        print(f"forward float32 batch {B}: {fwd['float32'][str(B)]:.3g} sample-steps/s", flush=True)
     res["forward_sample_steps_per_s"] = fwd
     res["forward_steps"] = sim.n_steps
     res["forward_path"] = ("tuning.objective.batch_rollout = scvjax.rollout_batch's jitted core (structure of arrays, "
@@ -166,9 +174,10 @@ def main(argv=None):
           f"(batched path {res['batched_over_vmap_float32']:.2f}x faster)", flush=True)
 
     # 1c. two forced host devices, batch sharded (one XLA CPU device runs a step on one core)
-    two = two_device_forward(steps, (256, 1024, 4096) if not q else (16,), repeats)
-    res["forward_float32_two_devices"] = two["rates"]
-    print("2 host devices, float32: " + ", ".join(f"batch {b}: {r:.3g}" for b, r in two["rates"].items()), flush=True)
+    if not accel:  # forced host devices are a CPU measurement
+        two = two_device_forward(steps, (256, 1024, 4096) if not q else (16,), repeats)
+        res["forward_float32_two_devices"] = two["rates"]
+        print("2 host devices, float32: " + ", ".join(f"batch {b}: {r:.3g}" for b, r in two["rates"].items()), flush=True)
 
     # 2. grad / forward (float32, batch 256)
     Bg = 16 if q else 256

@@ -4,11 +4,9 @@
 and returns per-sample metrics (and, if asked, decimated depth trajectories). The samples
 are processed in chunks of ``chunk_size`` (memory stays bounded whatever the count; the last
 chunk is padded so that one program is compiled), and each chunk is sharded across every
-JAX device present along the sample axis (a 1-D ``Mesh`` named 'samples' with
-``NamedSharding``; XLA partitions the batched rollout, the core of ``scvjax.rollout_batch``).
-The chunk is padded to a multiple of the device count, so the number of samples need not
-divide it. Inputs are built with
-``jax.make_array_from_callback`` from the host copy of the chunk (each device gets its shard).
+local JAX device along the sample axis (``scvjax.sharding``; XLA partitions the batched
+rollout, the core of ``scvjax.rollout_batch``). The chunk is padded to a multiple of the
+device count, so the number of samples need not divide it.
 
 ``resume_dir``: each finished chunk is saved atomically as ``chunk_<i>.npz``; a rerun with
 the same directory loads finished chunks instead of recomputing them.
@@ -34,10 +32,10 @@ from typing import Callable, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from scvjax import closed_loop
 from scvjax import distributed as dist_
+from scvjax import sharding
 from scvjax.outputs import digest_arrays, write_atomic
 from scvjax.controller import ControllerConfig, ControllerParams
 from scvjax.reference import Reference, paper_reference
@@ -125,9 +123,8 @@ def sweep(params: ControllerParams, scenarios: Samples, *, config: ControllerCon
     if processes.distributed and resume_dir is None:
         raise ValueError("resume_dir: a multi-process sweep needs a folder that every process shares (the chunks "
                          "are exchanged through it)")
-    devs = list(jax.local_devices() if devices is None else devices)
-    nd = len(devs)
-    mesh = Mesh(np.asarray(devs), ("samples",))
+    mesh = sharding.sample_mesh(jax.local_devices() if devices is None else devices)
+    nd = sharding.size(mesh)
     chunk = min(chunk_size, n)           # chunk boundaries: independent of the device and process counts
     padded = int(math.ceil(chunk / nd) * nd)  # each chunk padded to a multiple of the devices
     run_sim = dataclasses.replace(sim, record=trajectories, record_every=decimate if trajectories else sim.record_every)
@@ -153,10 +150,7 @@ def sweep(params: ControllerParams, scenarios: Samples, *, config: ControllerCon
             loaded += 1
         else:
             local = jax.tree_util.tree_map(lambda a: pad_rows(a[lo:hi], padded), host)
-            args = jax.tree_util.tree_map(
-                lambda a: jax.make_array_from_callback(a.shape, NamedSharding(mesh, P("samples", *([None] * (a.ndim - 1)))),
-                                                       lambda idx, a=a: a[idx]), local)
-            m, d, k, z = fn(*args)
+            m, d, k, z = fn(*sharding.shard_batch(local, mesh))
             arrays = {f"m_{f}": np.asarray(getattr(m, f))[: hi - lo] for f in m._fields}
             arrays.update(diverged=np.asarray(d)[: hi - lo], diverged_step=np.asarray(k)[: hi - lo],
                           depth=np.asarray(z)[: hi - lo])

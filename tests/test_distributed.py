@@ -121,3 +121,79 @@ def test_launcher_and_sweep_refuse_bad_arguments():
         sweep(pre.params, sc, config=pre.config, processes=distributed.ProcessGroup(index=0, count=2))
     with pytest.raises(ValueError, match="processes: expected a scvjax.distributed.ProcessGroup"):
         sweep(pre.params, sc, config=pre.config, processes=2)
+
+
+DATA_PARALLEL = """
+import os, sys, json, tempfile, warnings
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from tuning.train import DEFAULT_TUNE_SPEC, TuneConfig, make_problem, tune
+assert len(jax.devices()) == 2
+base = dict(scenario="paper", spec=dict(DEFAULT_TUNE_SPEC), keep_best=True, steps=3, batch=4, horizon=0.05,
+            holdout=4, resample_every=2, remat=False, val_batch=2, val_every=1, checkpoint_every=100)
+out = {}
+for dp in (True, False):
+    cfg = TuneConfig(**base, data_parallel=dp)
+    prob = make_problem(cfg)
+    leaf = jax.tree_util.tree_leaves(prob.sampler(0))[0]
+    res = tune(cfg, tempfile.mkdtemp())
+    out[str(dp)] = dict(devices=len(leaf.sharding.device_set), loss=[h["loss"] for h in res.history],
+                        params={k: np.asarray(v, float).tolist() for k, v in res.params._asdict().items() if k != "model"},
+                        step_s=[h["step_time_s"] for h in res.history])
+with warnings.catch_warnings(record=True) as w:
+    warnings.simplefilter("always")
+    assert make_problem(TuneConfig(**dict(base, batch=3))).mesh is None  # not a multiple of 2: one device
+out["warning"] = str(w[0].message) if w else None
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow  # 100 s (two 3-step tuning runs); test_sharded_training_gradient_equals_one_device is its short counterpart
+def test_data_parallel_tuning_on_two_devices_equals_one_device(tmp_path):
+    r = subprocess.run([sys.executable, "-c", DATA_PARALLEL], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    two, one = out["True"], out["False"]
+    assert two["devices"] == 2 and one["devices"] == 1  # the training batch is split over both devices
+    np.testing.assert_allclose(two["loss"], one["loss"], rtol=1e-12)
+    for k in one["params"]:
+        a, b = np.asarray(two["params"][k], float), np.asarray(one["params"][k], float)
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, err_msg=k)
+    # no recompilation after the first step: later steps take a fraction of the first
+    assert max(two["step_s"][1:]) < 0.5 * two["step_s"][0]
+    assert "batch 3 is not a multiple of the 2 devices" in out["warning"]
+
+
+GRADIENT = """
+import os, json
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+import jax
+jax.config.update("jax_enable_x64", True)
+import dataclasses
+import numpy as np
+from tuning.train import DEFAULT_TUNE_SPEC, TuneConfig, make_problem
+cfg = TuneConfig(scenario="paper", spec=dict(DEFAULT_TUNE_SPEC), batch=4, horizon=0.05, remat=False)
+out = {}
+for dp in (True, False):
+    prob = make_problem(dataclasses.replace(cfg, data_parallel=dp))
+    s = prob.sampler(0)
+    (loss, _), g = prob.loss_fn.value_and_grad(prob.raw0, s, 1.0, 1.0, 0.01)
+    out[str(dp)] = dict(devices=len(jax.tree_util.tree_leaves(s)[0].sharding.device_set), loss=float(loss),
+                        grad=[np.asarray(x, float).ravel().tolist() for x in jax.tree_util.tree_leaves(g)])
+print(json.dumps(out))
+"""
+
+
+def test_sharded_training_gradient_equals_one_device():
+    r = subprocess.run([sys.executable, "-c", GRADIENT], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    two, one = out["True"], out["False"]
+    assert two["devices"] == 2 and one["devices"] == 1
+    assert two["loss"] == pytest.approx(one["loss"], rel=1e-12)
+    for a, b in zip(two["grad"], one["grad"]):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-300)

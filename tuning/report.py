@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from scvjax import sharding
 from scvjax.sweep import pad_rows
 from scvjax.uncertainty import take
 from tuning.objective import aggregate, batch_rollout, sample_costs, sim_for
@@ -23,8 +24,9 @@ from tuning.objective import aggregate, batch_rollout, sample_costs, sim_for
 CHUNK = 64
 
 
-def evaluate(params, config, scenarios, sim, obj, *, reference=None, chunk: int = CHUNK):
-    """Per-sample rollouts (metrics only), costs and the robust cost (exact laws: ``config`` as given)."""
+def evaluate(params, config, scenarios, sim, obj, *, reference=None, chunk: int = CHUNK, mesh=None):
+    """Per-sample rollouts (metrics only), costs and the robust cost (exact laws: ``config`` as given);
+    with a device ``mesh`` (``scvjax.sharding``) each chunk is split over its devices."""
     sim = sim_for(obj, sim)
     n = int(scenarios.x0.shape[0])
     # batch_rollout is a module-level jit with static (config, sim): the start and the tuned gains
@@ -34,7 +36,10 @@ def evaluate(params, config, scenarios, sim, obj, *, reference=None, chunk: int 
     for i in range(0, n, chunk):
         idx = np.arange(i, min(i + chunk, n))
         pad = pad_rows(idx, chunk) if n > chunk else idx
-        o = f(take(scenarios, pad))
+        part = take(scenarios, pad)
+        if mesh is not None and len(pad) % sharding.size(mesh) == 0:
+            part = sharding.shard_batch(part, mesh)
+        o = f(part)
         outs.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: len(idx)], o))
     out = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=0), *outs)
     terms = sample_costs(jax.tree_util.tree_map(jnp.asarray, out), obj, sim.n_steps)
@@ -83,8 +88,9 @@ def compare(start, tuned, config, cfg, obj):
     ref = sc.reference()
     seed = cfg.holdout_seed + cfg.seed
     scen = sc.samples(jax.random.PRNGKey(seed), cfg.holdout, cfg.uncertainty)
-    before = summarize(*evaluate(start, config, scen, sim, obj, reference=ref), tol=sc.tol)
-    after = summarize(*evaluate(tuned, config, scen, sim, obj, reference=ref), tol=sc.tol)
+    mesh = sharding.sample_mesh() if cfg.data_parallel and len(jax.devices()) > 1 else None
+    before = summarize(*evaluate(start, config, scen, sim, obj, reference=ref, mesh=mesh), tol=sc.tol)
+    after = summarize(*evaluate(tuned, config, scen, sim, obj, reference=ref, mesh=mesh), tol=sc.tol)
     improvement = before["robust_cost"] / after["robust_cost"] if after["robust_cost"] > 0 else float("inf")
     eff_b, eff_a = before["control_effort_mean"], after["control_effort_mean"]
     return dict(scenario=sc.to_dict(), holdout_samples=cfg.holdout, holdout_seed=seed, switching=getattr(config, "switching", "none"),

@@ -33,6 +33,7 @@ import hashlib
 import json
 import math
 import time
+import warnings
 from pathlib import Path
 from typing import Callable, NamedTuple, Optional
 
@@ -43,6 +44,7 @@ import optax
 
 import scvjax
 from scvjax import config_checks as cc
+from scvjax import sharding
 from scvjax.scenario import Scenario, get_scenario
 from scvjax.uncertainty import TUNING_SPEC, UncertaintySpec
 from tuning import checkpoint as ckpt
@@ -97,6 +99,7 @@ class TuneConfig:
     val_seed: int = 2_000_003
     keep_best: bool = True
     backtrack: bool = True
+    data_parallel: bool = True    # split every batch over all devices when there are several (scvjax.sharding)
 
     def __post_init__(self):
         for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "val_batch", "val_every"):
@@ -105,7 +108,7 @@ class TuneConfig:
             cc.check_int(f"TuneConfig.{f}", getattr(self, f), 0)
         for f in ("horizon", "dt"):
             cc.check_number(f"TuneConfig.{f}", getattr(self, f), allow_none=True)
-        for f in ("keep_best", "backtrack", "remat"):
+        for f in ("keep_best", "backtrack", "remat", "data_parallel"):
             cc.check_bool(f"TuneConfig.{f}", getattr(self, f))
         cc.check_numbers("TuneConfig.limit_schedule", self.limit_schedule, lo=1.0, strict=False,
                          what="factors (loose -> the scenario's limits)")
@@ -205,7 +208,8 @@ class TuneConfig:
         d = self.to_dict()
         # steps is left out so that --resume with a larger --steps extends a finished run (the
         # learning-rate schedule and the continuation then follow the new total from there on)
-        for k in ("holdout", "holdout_seed", "checkpoint_every", "steps"):
+        # data_parallel changes where the samples run, not the result (up to the summation order)
+        for k in ("holdout", "holdout_seed", "checkpoint_every", "steps", "data_parallel"):
             d.pop(k)
         if self.gains is not None:  # the file's content, not its name
             try:
@@ -252,6 +256,21 @@ class Problem(NamedTuple):
     train_sim: object = None     # the training SimConfig (no record, remat, smooth saturation)
     objective: object = None     # the ObjectiveConfig
     eval_sim: object = None      # the SimConfig of validation and evaluation (exact laws)
+    mesh: object = None          # the device mesh the batches are split over (None: one device)
+
+
+def data_mesh(cfg: TuneConfig, batch: int | None = None, name: str = "batch"):
+    """The mesh of every device when ``cfg.data_parallel`` and there are several, else None. A
+    batch that is not a multiple of the device count runs on one device (with a warning)."""
+    n = len(jax.devices())
+    if not cfg.data_parallel or n == 1:
+        return None
+    batch = cfg.batch if batch is None else batch
+    if batch % n:
+        warnings.warn(f"TuneConfig.{name} {batch} is not a multiple of the {n} devices: it runs on one device",
+                      stacklevel=2)
+        return None
+    return sharding.sample_mesh()
 
 
 def training_sim(cfg: TuneConfig) -> scvjax.SimConfig:
@@ -340,11 +359,17 @@ def make_problem(cfg: TuneConfig) -> Problem:
     opt = cfg.optimizer.build(cfg.steps)
     key = jax.random.PRNGKey(cfg.seed)
     spec = cfg.uncertainty
+    mesh = data_mesh(cfg)
+    # every process draws the same batch (seeded); with a mesh each device gets its block of samples
+    place = (lambda s: s) if mesh is None else (lambda s: sharding.shard_batch(s, mesh))
 
     def sampler(step):
-        return sc.samples(jax.random.fold_in(key, step // cfg.resample_every), cfg.batch, spec)
+        return place(sc.samples(jax.random.fold_in(key, step // cfg.resample_every), cfg.batch, spec))
 
     val_samples = sc.samples(jax.random.PRNGKey(cfg.val_seed + cfg.seed), cfg.val_batch, spec)
+    val_mesh = data_mesh(cfg, cfg.val_batch, "val_batch")
+    if val_mesh is not None:
+        val_samples = sharding.shard_batch(val_samples, val_mesh)
     eval_sim = sc.sim(record=False)
 
     def val_fn(raw):
@@ -352,7 +377,7 @@ def make_problem(cfg: TuneConfig) -> Problem:
 
     return Problem(base=base, raw0=raw0, loss_fn=loss_fn, opt=opt, sampler=sampler, scenario=sc, reference=ref,
                    val_samples=val_samples, val_fn=val_fn, train_config=train_cfg, train_sim=sim, objective=obj,
-                   eval_sim=eval_sim)
+                   eval_sim=eval_sim, mesh=mesh)
 
 
 def anneal_scale(cfg: TuneConfig, step: int) -> float:
@@ -413,6 +438,10 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
         validation = [h["validation"] for h in meta_hist if "validation" in h]
     elif ck_path.exists():
         raise ValueError(f"{ck_path} exists: pass --resume to continue that run, or choose another --out")
+    if prob.mesh is not None:  # parameters and optimiser state whole on every device: one compiled step
+        put = lambda t: sharding.replicate(t, prob.mesh)
+        raw, opt_state = put(raw), put(opt_state)
+        best["raw"], best["opt"] = put(best["raw"]), put(best["opt"])
 
     vg = getattr(loss_fn, "value_and_grad", None) or jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
 
