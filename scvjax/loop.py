@@ -103,6 +103,11 @@ def cast_floats(tree, dtype):
     return jax.tree_util.tree_map(f, tree)
 
 
+def _not_broadcasts(prim, *_, **__):
+    """Remat policy of the scan body: save every intermediate but the outputs of broadcasts."""
+    return prim is not jax.lax.broadcast_in_dim_p
+
+
 def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, config, sim: SimConfig,
              batch_shape: tuple = ()) -> Rollout:
     """The closed loop on inputs whose leaves end in ``batch_shape`` (or size-1 axes: shared).
@@ -182,6 +187,12 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, confi
                              u_cmd=out.u_raw, rate=rate, planing=planing, inv_V=pc.inv_V)
         snap = (rec.u, rec.u_raw, config.record(cs, rec))
         return (x_next, cs_next, delta_next, div_new, div_step, acc, rec), snap
+
+    # Reverse mode saves every intermediate of a step for the backward pass (one stacked array,
+    # one store per step each) except the outputs of broadcasts (shared, size-1 batch axes
+    # expanded to the batch; masks of jnp.where): those are recomputed in the backward pass,
+    # where XLA fuses them into their consumers for free. Fewer stores, the same numbers.
+    one_step = jax.checkpoint(one_step, prevent_cse=False, policy=_not_broadcasts)
 
     def block(carry, b):
         k0 = b * K
