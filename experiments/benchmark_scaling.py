@@ -79,6 +79,7 @@ def _worker_tune(args):
     st = [h["step_time_s"] for h in res.history]
     (Path(args.work) / "tune.json").write_text(json.dumps(dict(
         devices=len(jax.devices()), step_time_s=st, median_step_s=float(np.median(st[1:])) if len(st) > 1 else None,
+        loss=[h["loss"] for h in res.history], grad_norm=[h["grad_norm"] for h in res.history],
         params={k: np.asarray(v, float).tolist() for k, v in res.params._asdict().items() if k != "model"})))
 
 
@@ -159,6 +160,10 @@ def main(argv=None):
     t1, t2 = res["tuning"]["1 device(s)"], res["tuning"]["2 device(s)"]
     res["tuning_step_speedup"] = (t1["median_step_s"] / t2["median_step_s"]) if t2["median_step_s"] else None
     res["tuning_max_rel_diff_params"] = max(_max_rel(t1["params"][k], t2["params"][k]) for k in t1["params"])
+    # the first step's loss and gradient norm see the same gains and samples on both: equal to rounding
+    res["tuning_first_step_rel_diff"] = dict(loss=_max_rel(t1["loss"][:1], t2["loss"][:1]),
+                                             grad_norm=_max_rel(t1["grad_norm"][:1], t2["grad_norm"][:1]))
+    res["tuning_loss_rel_diff_by_step"] = [_max_rel([a], [b]) for a, b in zip(t1["loss"], t2["loss"])]
     for d in (t1, t2):
         d.pop("params")
     write_json(args.out / "scaling.json", res)
@@ -168,8 +173,10 @@ def main(argv=None):
               f"{v['max_rel_diff_vs_one_process']:.1e} |")
     sp = res["tuning_step_speedup"]
     print(f"\ntuning step (batch {args.batch}): 1 device {t1['median_step_s']:.3f} s, 2 devices "
-          f"{t2['median_step_s']:.3f} s: {sp:.2f}x; tuned gains differ by {res['tuning_max_rel_diff_params']:.1e} "
-          f"(relative)\nwrote {args.out / 'scaling.json'}")
+          f"{t2['median_step_s']:.3f} s: {sp:.2f}x; first-step loss and gradient norm differ by "
+          f"{res['tuning_first_step_rel_diff']['loss']:.1e} and {res['tuning_first_step_rel_diff']['grad_norm']:.1e}, "
+          f"the loss by step {['%.0e' % d for d in res['tuning_loss_rel_diff_by_step']]}, the tuned gains by "
+          f"{res['tuning_max_rel_diff_params']:.1e} (relative)\nwrote {args.out / 'scaling.json'}")
     return 0
 
 

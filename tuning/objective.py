@@ -31,8 +31,10 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import PartitionSpec as P
 
 from scvjax import closed_loop
+from scvjax import sharding
 from scvjax import config_checks as cc
 from scvjax.reference import Reference, paper_reference
 from scvjax.uncertainty import Samples
@@ -129,9 +131,30 @@ def batch_rollout(params, scenarios: Samples, *, config, sim: closed_loop.SimCon
 
 
 def robust_loss(params, scenarios: Samples, *, config, sim: closed_loop.SimConfig, obj: ObjectiveConfig,
-                reference: Reference | None = None, effort_scale=None):
-    """(aggregate loss, CostTerms) for ``params`` (any controller family) over ``scenarios``."""
+                reference: Reference | None = None, effort_scale=None, mesh=None):
+    """(aggregate loss, CostTerms) for ``params`` (any controller family) over ``scenarios``.
+
+    ``mesh`` (a 1-D ``scvjax.sharding`` mesh; static): data parallel. Each device runs the
+    closed loop of its own block of samples with no communication inside the scan
+    (``jax.shard_map``); the per-sample costs are all-gathered (B numbers) and aggregated on
+    every device, and the gradient of the replicated parameters is summed over the devices
+    once, by the transpose of the shard_map. The samples must be split over the mesh.
+    """
     sim = sim_for(obj, sim)
-    out = batch_rollout(params, scenarios, config=config, sim=sim, reference=reference)
-    terms = sample_costs(out, obj, sim.n_steps, effort_scale)
-    return aggregate(terms.cost, obj), terms
+
+    def local(params, scenarios, reference, effort_scale):
+        out = batch_rollout(params, scenarios, config=config, sim=sim, reference=reference)
+        return sample_costs(out, obj, sim.n_steps, effort_scale)
+
+    if mesh is None:
+        terms = local(params, scenarios, reference, effort_scale)
+        return aggregate(terms.cost, obj), terms
+
+    def sharded(params, scenarios, reference, effort_scale):
+        terms = local(params, scenarios, reference, effort_scale)
+        terms = jax.tree_util.tree_map(lambda a: jax.lax.all_gather(a, sharding.AXIS, tiled=True), terms)
+        return aggregate(terms.cost, obj), terms
+
+    return jax.shard_map(sharded, mesh=mesh, in_specs=(P(), P(sharding.AXIS), P(), P()), out_specs=(P(), P()),
+                         check_vma=False)(
+        params, scenarios, reference, effort_scale)

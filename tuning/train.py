@@ -312,24 +312,26 @@ def _with_limits(samples, limit_factor, width):
                                                 smooth=jnp.broadcast_to(width, a.smooth.shape)))
 
 
-def training_loss(raw, base_params, samples, reference, scale, limit_factor, width, effort_scale=None, *, config, sim, obj):
+def training_loss(raw, base_params, samples, reference, scale, limit_factor, width, effort_scale=None, *, config, sim,
+                  obj, mesh=None):
     """Training loss: surrogate switching width x ``scale``, limits x ``limit_factor``, surrogate clip
-    ``width``; ``effort_scale`` (optional, traced) multiplies the effort weight (``tuning.pareto``)."""
+    ``width``; ``effort_scale`` (optional, traced) multiplies the effort weight (``tuning.pareto``);
+    ``mesh``: the samples are split over its devices (``robust_loss``)."""
     p = from_raw(raw, base_params)
     if isinstance(p, scvjax.ControllerParams):  # the annealed width of the switching surrogate
         p = p._replace(boundary_layer=p.boundary_layer * scale)
     return robust_loss(p, _with_limits(samples, limit_factor, width), config=config, sim=sim, obj=obj,
-                       reference=reference, effort_scale=effort_scale)
+                       reference=reference, effort_scale=effort_scale, mesh=mesh)
 
 
-_loss_vg = jax.jit(jax.value_and_grad(training_loss, has_aux=True), static_argnames=("config", "sim", "obj"))
+_loss_vg = jax.jit(jax.value_and_grad(training_loss, has_aux=True), static_argnames=("config", "sim", "obj", "mesh"))
 
 
-@functools.partial(jax.jit, static_argnames=("config", "sim", "obj"))
-def validation_cost(raw, base_params, samples, reference, effort_scale=None, *, config, sim, obj):
+@functools.partial(jax.jit, static_argnames=("config", "sim", "obj", "mesh"))
+def validation_cost(raw, base_params, samples, reference, effort_scale=None, *, config, sim, obj, mesh=None):
     """(robust cost, number diverged) under the exact laws (``config`` and ``sim`` as given)."""
     robust, terms = robust_loss(from_raw(raw, base_params), samples, config=config, sim=sim, obj=obj,
-                                reference=reference, effort_scale=effort_scale)
+                                reference=reference, effort_scale=effort_scale, mesh=mesh)
     return robust, jnp.sum(terms.diverged)
 
 
@@ -346,7 +348,8 @@ def make_problem(cfg: TuneConfig) -> Problem:
     sim = training_sim(cfg)
     obj = cfg.objective_config
 
-    statics = dict(config=train_cfg, sim=sim, obj=obj)
+    mesh = data_mesh(cfg)  # None: one device
+    statics = dict(config=train_cfg, sim=sim, obj=obj, mesh=mesh)
 
     def loss_fn(raw, samples, scale, limit_factor=1.0, width=0.01):
         return training_loss(raw, base.params, samples, ref, scale, limit_factor, width, **statics)
@@ -359,7 +362,6 @@ def make_problem(cfg: TuneConfig) -> Problem:
     opt = cfg.optimizer.build(cfg.steps)
     key = jax.random.PRNGKey(cfg.seed)
     spec = cfg.uncertainty
-    mesh = data_mesh(cfg)
     # every process draws the same batch (seeded); with a mesh each device gets its block of samples
     place = (lambda s: s) if mesh is None else (lambda s: sharding.shard_batch(s, mesh))
 
@@ -373,7 +375,8 @@ def make_problem(cfg: TuneConfig) -> Problem:
     eval_sim = sc.sim(record=False)
 
     def val_fn(raw):
-        return validation_cost(raw, base.params, val_samples, ref, config=base.config, sim=eval_sim, obj=obj)
+        return validation_cost(raw, base.params, val_samples, ref, config=base.config, sim=eval_sim, obj=obj,
+                               mesh=val_mesh)
 
     return Problem(base=base, raw0=raw0, loss_fn=loss_fn, opt=opt, sampler=sampler, scenario=sc, reference=ref,
                    val_samples=val_samples, val_fn=val_fn, train_config=train_cfg, train_sim=sim, objective=obj,
