@@ -197,3 +197,26 @@ def test_sharded_training_gradient_equals_one_device():
     assert two["loss"] == pytest.approx(one["loss"], rel=1e-12)
     for a, b in zip(two["grad"], one["grad"]):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-300)
+
+
+@pytest.mark.slow  # 90 s (a two-process and a one-process tuning run); the sharded gradient test above is its short counterpart
+def test_two_process_data_parallel_tuning_equals_one_process(tmp_path):
+    cfg = dict(scenario="paper", spec=dict(cx0_rel=[-0.1, 0.1], planing_fraction=[0.0, 0.1]), keep_best=True, steps=3,
+               batch=4, horizon=0.05, holdout=4, resample_every=2, remat=False, val_batch=2, val_every=1,
+               checkpoint_every=2)
+    (tmp_path / "c.json").write_text(json.dumps(cfg))
+    tune_cmd = [sys.executable, "-m", "tuning", "--config", str(tmp_path / "c.json"), "--no-progress", "--out"]
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1"
+    r = subprocess.run(tune_cmd + [str(tmp_path / "one")], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                       env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = subprocess.run([sys.executable, "-m", "scvjax.launch", "2", "--", *tune_cmd, str(tmp_path / "two")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    one, two = (json.loads((tmp_path / d / "gains.json").read_text())["params"] for d in ("one", "two"))
+    for k, v in one.items():
+        if isinstance(v, (int, float, list)):
+            np.testing.assert_allclose(np.asarray(two[k], float), np.asarray(v, float), rtol=1e-12, err_msg=k)
+    h1, h2 = (json.loads((tmp_path / d / "history.json").read_text())["history"] for d in ("one", "two"))
+    np.testing.assert_allclose([h["loss"] for h in h2], [h["loss"] for h in h1], rtol=1e-12)

@@ -79,10 +79,22 @@ def main(argv=None):
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz (same settings; a larger "
                     "--steps extends a finished run)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from scvjax import distributed
+    distributed.add_arguments(ap)
     args = ap.parse_args(argv)
     check_out_dir(args.out, ap)
     cfg = build_config(args, ap)
     jax.config.update("jax_enable_x64", True)
+    group = distributed.from_arguments(args, ap)  # before anything starts JAX's backend
+    try:
+        with distributed.session(group):
+            return _run(args, argv, cfg, group)
+    except distributed.ProcessFailure as e:
+        print(f"error (process {group.index}): {e}", file=sys.stderr, flush=True)
+        return 3
+
+
+def _run(args, argv, cfg, group):
     from scvjax.gains_io import save_gains
     from tuning.report import compare, report_markdown
     from tuning.train import tune
@@ -91,7 +103,7 @@ def main(argv=None):
     for w in sc.feasibility().warnings():
         print(f"scenario {sc.name}: {w}", file=sys.stderr)
     bar = None
-    if not args.no_progress:
+    if not args.no_progress and group.is_writer:
         from tuning.progress import ProgressBar
         start = 0
         if args.resume and (args.out / "checkpoint.npz").exists():
@@ -99,7 +111,7 @@ def main(argv=None):
             start = peek_step(args.out / "checkpoint.npz")
         bar = ProgressBar(cfg.steps, initial=start)
     try:
-        res = tune(cfg, args.out, resume=args.resume, on_progress=bar)
+        res = tune(cfg, args.out, resume=args.resume, on_progress=bar, processes=group)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -112,6 +124,8 @@ def main(argv=None):
         if bar is not None:
             bar.close()
     t_tune = time.perf_counter() - t0
+    if not group.is_writer:  # process 0 writes the gains and the report
+        return 0
     import scvjax
     start_name = cfg.preset if cfg.gains is None else Path(cfg.gains).stem
     tuned = scvjax.Preset(f"tuned_{start_name}", f"tuned from {start_name} by python -m tuning", res.config, res.params)

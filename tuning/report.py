@@ -88,7 +88,8 @@ def compare(start, tuned, config, cfg, obj):
     ref = sc.reference()
     seed = cfg.holdout_seed + cfg.seed
     scen = sc.samples(jax.random.PRNGKey(seed), cfg.holdout, cfg.uncertainty)
-    mesh = sharding.sample_mesh() if cfg.data_parallel and len(jax.devices()) > 1 else None
+    # one process's devices: the report runs on process 0 alone in a multi-process run
+    mesh = sharding.sample_mesh(jax.local_devices()) if cfg.data_parallel and len(jax.local_devices()) > 1 else None
     before = summarize(*evaluate(start, config, scen, sim, obj, reference=ref, mesh=mesh), tol=sc.tol)
     after = summarize(*evaluate(tuned, config, scen, sim, obj, reference=ref, mesh=mesh), tol=sc.tol)
     improvement = before["robust_cost"] / after["robust_cost"] if after["robust_cost"] > 0 else float("inf")

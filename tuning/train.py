@@ -44,6 +44,7 @@ import optax
 
 import scvjax
 from scvjax import config_checks as cc
+from scvjax import distributed as dist_
 from scvjax import sharding
 from scvjax.scenario import Scenario, get_scenario
 from scvjax.uncertainty import TUNING_SPEC, UncertaintySpec
@@ -403,9 +404,14 @@ def smooth_width(cfg: TuneConfig, step: int) -> float:
 
 
 def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool = False,
-         on_step: Callable[[int], None] | None = None, on_progress: Callable[[dict], None] | None = None
-         ) -> TuneResult:
+         on_step: Callable[[int], None] | None = None, on_progress: Callable[[dict], None] | None = None,
+         processes: dist_.ProcessGroup = dist_.SINGLE) -> TuneResult:
     """Run (or resume) a tuning run; checkpoints go to ``out_dir / 'checkpoint.npz'``.
+
+    ``processes``: a run of several processes (``scvjax.distributed``): every process calls
+    ``tune`` with the same config; the batches are split over every device of every process
+    (``data_parallel``), and only process 0 writes the checkpoint (``out_dir`` must be shared
+    for a resume). Every process returns the same result.
 
     ``on_progress``: called with each history entry (e.g. ``tuning.progress.ProgressBar``, which
     ``python -m tuning`` uses); ``on_step``: called with the number of finished steps.
@@ -508,7 +514,7 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
         if int(opt_state.notfinite_count) >= cfg.optimizer.max_nonfinite:
             stopped = (f"stopped at step {done}: {cfg.optimizer.max_nonfinite} consecutive non-finite gradients; "
                        f"the last good gains are kept")
-        if done % cfg.checkpoint_every == 0 or done == cfg.steps or stopped:
+        if (done % cfg.checkpoint_every == 0 or done == cfg.steps or stopped) and processes.is_writer:
             ckpt.save(ck_path, {"raw": raw, "opt": opt_state, "best": best}, step=done, fingerprint=fp,
                       history=history + [dict(validation=v) for v in validation], settings=settings)
         if on_step is not None:
@@ -519,6 +525,8 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
         bar.close()
     use_best = cfg.keep_best and int(best["step"]) >= 0 and stopped is None
     final = best["raw"] if use_best else raw
+    if prob.mesh is not None:  # host values (replicated on every device, so each process can read them)
+        final = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)), final)
     return TuneResult(params=from_raw(final, base.params), start=base.params, config=base.config,
                       history=history, stopped=stopped, best_step=int(best["step"]) if use_best else None,
                       validation=validation)
