@@ -106,8 +106,13 @@ def live_processes(group: ProcessGroup) -> set:
     if not group.distributed:
         return {0}
     from jax.experimental import multihost_utils
-    with multihost_utils.live_devices(jax.devices()) as devs:
-        return {d.process_index for d in devs}
+    try:
+        with multihost_utils.live_devices(jax.devices()) as devs:
+            live = {d.process_index for d in devs}
+    except multihost_utils.ProcessFailureError as e:  # a process died inside the barrier itself
+        failed = e.args[0] if e.args and isinstance(e.args[0], (set, frozenset, list, tuple)) else ()
+        return set(range(group.count)) - {getattr(d, "process_index", -1) for d in failed}
+    return live
 
 
 def require_all_alive(group: ProcessGroup, what: str) -> None:
