@@ -130,12 +130,7 @@ def main(argv=None):
         jax.config.update("jax_enable_x64", True)
     from scvjax import distributed
     group = distributed.from_arguments(args, ap)  # before anything starts JAX's backend
-    try:
-        with distributed.session(group):
-            return _run(args, ap, group, argv)
-    except distributed.ProcessFailure as e:
-        print(f"error (process {group.index}): {e}", file=sys.stderr, flush=True)
-        return 3
+    return distributed.run(group, _run, args, ap, group, argv)
 
 
 def _run(args, ap, group, argv):

@@ -5,9 +5,24 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
+from scvjax import _validation as v
+
 
 def _num(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def coerce_scalars(cfg, fields) -> None:
+    """On a frozen dataclass ``cfg``: each of ``fields`` that holds a concrete NumPy / JAX scalar
+    (integer or floating) becomes a Python float, so that it is hashable and checked as a number."""
+    for f in fields:
+        val = getattr(cfg, f)
+        if not isinstance(val, (bool, int, float)) and np.ndim(val) == 0 and v.is_concrete(val):
+            a = np.asarray(val)
+            if np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer):
+                object.__setattr__(cfg, f, float(a))
 
 
 def check_int(name: str, val, lo: int = 1) -> None:

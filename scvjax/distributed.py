@@ -164,6 +164,18 @@ def session(group: ProcessGroup):
             os._exit(code)
 
 
+def run(group: ProcessGroup, body, *args) -> int:
+    """``body(*args)`` inside ``session(group)``; its return value is the exit code, and a
+    ``ProcessFailure`` on process 0 becomes its message on stderr and exit code 3 (the others
+    exit inside ``session``). The entry point of every CLI that takes ``add_arguments``."""
+    try:
+        with session(group):
+            return body(*args)
+    except ProcessFailure as e:
+        print(f"error (process {group.index}): {e}", file=sys.stderr, flush=True)
+        return 3
+
+
 def add_arguments(ap) -> None:
     """The multi-process flags of every command that supports them (argparse)."""
     g = ap.add_argument_group("multi-process (jax.distributed; python -m scvjax.launch P -- COMMAND starts P "

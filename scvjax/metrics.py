@@ -35,10 +35,8 @@ import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
-import numpy as np
 
 from scvjax import _linalg as la
-from scvjax import _validation as v
 from scvjax import config_checks as cc
 
 
@@ -57,12 +55,7 @@ class MetricConfig:
     x_soft_limit: tuple = (math.inf, math.inf, math.inf, math.inf)  # m, rad, m/s, rad/s: x_excess_sq
 
     def __post_init__(self):
-        for f in ("reach_tol", "settle_time"):  # accept NumPy / JAX scalars as numbers
-            val = getattr(self, f)
-            if not isinstance(val, (bool, int, float)) and np.ndim(val) == 0 and v.is_concrete(val):
-                a = np.asarray(val)
-                if np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer):
-                    object.__setattr__(self, f, float(a))
+        cc.coerce_scalars(self, ("reach_tol", "settle_time"))  # accept NumPy / JAX scalars as numbers
         for f in ("u_soft_limit", "x_soft_limit"):
             if isinstance(getattr(self, f), list):
                 object.__setattr__(self, f, tuple(getattr(self, f)))

@@ -4,9 +4,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import numpy as np
 
-from scvjax import _validation as v
 from scvjax import config_checks as cc
 from scvjax.integrators import INTEGRATORS
 from scvjax.metrics import MetricConfig
@@ -46,12 +44,7 @@ class SimConfig:
     max_steps: int = MAX_STEPS  # refuse longer runs unless raised explicitly
 
     def __post_init__(self):
-        for f in ("dt", "horizon"):  # accept NumPy / JAX scalars as numbers
-            val = getattr(self, f)
-            if not isinstance(val, (bool, int, float)) and np.ndim(val) == 0 and v.is_concrete(val):
-                a = np.asarray(val)
-                if np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer):
-                    object.__setattr__(self, f, float(a))
+        cc.coerce_scalars(self, ("dt", "horizon"))  # accept NumPy / JAX scalars as numbers
         for f in ("dt", "horizon"):
             cc.check_number(f"SimConfig.{f}", getattr(self, f))
         if isinstance(self.metric_config, dict):

@@ -86,12 +86,7 @@ def main(argv=None):
     cfg = build_config(args, ap)
     jax.config.update("jax_enable_x64", True)
     group = distributed.from_arguments(args, ap)  # before anything starts JAX's backend
-    try:
-        with distributed.session(group):
-            return _run(args, argv, cfg, group)
-    except distributed.ProcessFailure as e:
-        print(f"error (process {group.index}): {e}", file=sys.stderr, flush=True)
-        return 3
+    return distributed.run(group, _run, args, argv, cfg, group)
 
 
 def _run(args, argv, cfg, group):
