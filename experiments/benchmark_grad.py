@@ -43,7 +43,8 @@ def main(argv=None):
     from scvjax.uncertainty import sample_scenarios
     from tuning.objective import ObjectiveConfig, batch_rollout, robust_loss
     from tuning.parameterization import DEFAULT_MASK, from_raw, to_raw
-    print(f"scvjax from {scvjax.__file__}", file=sys.stderr)
+    import importlib.util
+    print(f"scvjax from {importlib.util.find_spec('scvjax').origin}", file=sys.stderr)
     f32 = lambda t: scvjax.cast_floats(t, jnp.float32)
     pre = scvjax.get_preset("recommended")
     sim = scvjax.SimConfig(horizon=1.0, record=False)
