@@ -78,17 +78,22 @@ class Rollout(NamedTuple):
 
 def all_finite(tree, nb: int = 0):
     """Per sample: every inexact leaf finite (reduced over all but the ``nb`` trailing batch axes)."""
-    # sum of x * 0 over a sample is NaN iff one of its entries is inf or NaN; the sums are
-    # unrolled element-wise adds (``la.lsum``), which XLA vectorises along the batch.
-    ok = jnp.asarray(True)
+    # One (M, ...) matrix of every entry times 0, contracted with ones by a single dot: the sum is
+    # NaN iff one entry is inf or NaN. A dot is one library kernel that reads the matrix once.
+    # The earlier form (unrolled element-wise sums of every leaf's slices) was one XLA fusion of
+    # about 450 ops that XLA also duplicated for ``diverged_step``: two thirds of the forward's
+    # time per step at batch 256 (docs/BENCHMARKS.md, issue 15).
+    rows = []
     for l in jax.tree_util.tree_leaves(tree):
         l = jnp.asarray(l)
         if jnp.issubdtype(l.dtype, jnp.inexact):
-            z = l * 0
-            while z.ndim > nb:
-                z = la.lsum(z)
-            ok = ok & jnp.isfinite(z)
-    return ok
+            rows.append(l.reshape((-1,) + l.shape[l.ndim - nb:]))
+    if not rows:
+        return jnp.asarray(True)
+    dtype = jnp.result_type(*rows)
+    bs = jnp.broadcast_shapes(*(r.shape[1:] for r in rows))
+    X = jnp.concatenate([jnp.broadcast_to(r.astype(dtype), r.shape[:1] + bs) for r in rows], axis=0)
+    return jnp.isfinite(jnp.tensordot(jnp.ones(X.shape[0], dtype), X * 0, axes=1))
 
 
 def _tree_where(c, a, b):

@@ -119,6 +119,40 @@ def test_divergence_is_flagged_and_frozen_without_nan():
     assert not bool(out.metrics.reached)
 
 
+def test_an_overflowing_rbf_shape_adaptation_is_flagged_and_nothing_non_finite_leaves():
+    # a huge centre learning rate sends the RBF centres (eq. 30) to ~1e302 in one step while the
+    # plant state is still small
+    pre = scvjax.get_preset("recommended")
+    p = pre.params._replace(eta=jnp.asarray(1e307))
+    out = scvjax.rollout(scvjax.PlantParams(), p, config=pre.config, sim=short_sim(0.05))
+    assert bool(out.diverged)
+    k = int(out.diverged_step)
+    assert 0 <= k < 10
+    for leaf in jax.tree_util.tree_leaves(out.trajectory):
+        a = np.asarray(leaf)
+        if np.issubdtype(a.dtype, np.floating):
+            assert np.all(np.isfinite(a))
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_the_divergence_check_sees_every_entry_of_every_leaf(batch):
+    from scvjax.loop import all_finite
+    nb = len(batch)
+    tree = dict(x=jnp.ones((4,) + batch), c=jnp.ones((4, 9) + batch), shared=jnp.ones((2,) + (1,) * nb),
+                k=jnp.zeros(batch, jnp.int32), w=jnp.ones(batch))
+    f = jax.jit(lambda t: all_finite(t, nb))
+    assert np.all(np.asarray(f(tree)))
+    for name, idx in (("x", (3,)), ("c", (2, 8)), ("w", ()), ("shared", (1,))):
+        for bad in (np.nan, np.inf, -np.inf):
+            a = np.array(tree[name])
+            a[idx + ((1,) if nb and name != "shared" else (0,) * nb)] = bad
+            got = np.asarray(f({**tree, name: jnp.asarray(a)}))
+            if nb == 0 or name == "shared":  # a shared leaf is every sample's
+                assert not np.any(got), (name, bad)
+            else:
+                np.testing.assert_array_equal(got, [True, False, True])
+
+
 def test_huge_gains_flag_divergence_and_keep_gradients_finite():
     p = smooth_params()._replace(fixed_gamma=jnp.asarray(1e6))
     cfg = dataclasses.replace(SMOOTH_CONFIG, use_rbf=False)
