@@ -29,6 +29,7 @@ small-angle range.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
@@ -163,7 +164,8 @@ class Scenario:
     def initial_state(self, plant: PlantParams = PlantParams()):
         """(x0, u0) for a (possibly batched) true plant: the trim of that plant, or the given x0."""
         if self.x0 == "trim":
-            z_start = float(reference_at(jnp.asarray(0.0), self.reference()).x_d[0])
+            with jax.ensure_compile_time_eval():  # a constant of the scenario, also under jit
+                z_start = float(reference_at(jnp.asarray(0.0), self.reference()).x_d[0])
             tr = trim(plant, z=z_start)
             return tr.x, tr.u
         x0 = jnp.asarray(self.x0, dtype=jnp.result_type(float))
@@ -194,7 +196,13 @@ class Scenario:
     def samples(self, key, n: int, spec: Optional[UncertaintySpec] = None) -> Samples:
         """``n`` samples of the uncertainty set; each starts at its own plant's trim (x0 = 'trim')."""
         spec = self.uncertainty if spec is None else spec
-        return self.start(sample_scenarios(key, n, spec, x0=PAPER_X0 if self.x0 == "trim" else self.x0))
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n: must be an int >= 1, got {n!r}")
+        if not isinstance(spec, UncertaintySpec):
+            raise ValueError(f"spec: expected UncertaintySpec, got {type(spec).__name__}")
+        # one compiled program per (scenario, n, spec): drawn eagerly, the ~100 small operations of
+        # a draw each compiled on first use (about 4 s before a tuning run's first step)
+        return _draw(self, key, int(n), spec)
 
     def grid(self, cx0_rel, planing_fraction=(0.1,)) -> Samples:
         """The grid c_x0 change x planing fraction (``uncertainty.grid_scenarios``), started as ``samples``."""
@@ -330,3 +338,8 @@ def with_limits(s: Scenario, *, u_max=None, rate_max=None, duration=None, name=N
     if name is not None:
         kw["name"] = name
     return dataclasses.replace(s, **kw)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2, 3))
+def _draw(scenario: "Scenario", key, n: int, spec: UncertaintySpec) -> Samples:
+    return scenario.start(sample_scenarios(key, n, spec, x0=PAPER_X0 if scenario.x0 == "trim" else scenario.x0))

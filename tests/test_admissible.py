@@ -172,6 +172,23 @@ def test_scenario_samples_start_at_each_plants_trim():
     assert g.x0.shape == (6, 4) and g.actuator.u0.shape == (6, 2)
 
 
+def test_scenario_samples_are_one_compiled_draw_equal_to_the_eager_one_and_compose_with_jit():
+    from scvjax.reference import PAPER_X0
+    from scvjax.uncertainty import sample_scenarios
+    for sc in (ADMISSIBLE, PAPER):
+        key = jax.random.PRNGKey(5)
+        got = sc.samples(key, 3)
+        want = sc.start(sample_scenarios(key, 3, sc.uncertainty, x0=PAPER_X0 if sc.x0 == "trim" else sc.x0))
+        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-15)
+        inside = jax.jit(lambda k: sc.samples(k, 3).x0)(key)  # under a user's jit, traced key
+        np.testing.assert_allclose(np.asarray(inside), np.asarray(got.x0), rtol=1e-13, atol=1e-15)
+    with pytest.raises(ValueError, match="n: must be an int >= 1"):
+        ADMISSIBLE.samples(jax.random.PRNGKey(0), 0)
+    with pytest.raises(ValueError, match="spec: expected UncertaintySpec"):
+        ADMISSIBLE.samples(jax.random.PRNGKey(0), 2, spec={"cx0_rel": (0, 0)})
+
+
 def test_paper_scenario_is_the_papers_setting():
     ref = PAPER.reference()
     np.testing.assert_array_equal(np.asarray(ref.A_d), np.asarray(scvjax.paper_reference().A_d))

@@ -88,3 +88,22 @@ def test_resume_mismatch_names_the_setting(tmp_path):
     # a finished run is extended by resuming with more steps
     res = tune(TuneConfig(**dict(base, steps=2)), tmp_path, resume=True, progress=False)
     assert [h["step"] for h in res.history] == [0, 1]
+
+
+def test_compile_cache_flag(tmp_path, monkeypatch, capsys):
+    import argparse
+    import jax
+    from scvjax import compile_cache
+    ap = argparse.ArgumentParser()
+    compile_cache.add_argument(ap)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setattr(jax.config, "update", lambda *a: None)  # configure only; leave this process's cache alone
+    assert compile_cache.configure(ap.parse_args(["--compile-cache", "none"]).compile_cache) is None
+    assert compile_cache.configure(str(tmp_path / "c")) == tmp_path / "c" and (tmp_path / "c").is_dir()
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(SystemExit):
+        compile_cache.configure(str(blocker / "sub"), ap)
+    assert "--compile-cache: cannot create" in capsys.readouterr().err
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "env"))  # the environment wins (the tests)
+    assert compile_cache.configure(str(tmp_path / "c")) == tmp_path / "env"

@@ -1,5 +1,6 @@
 """python -m tuning [--out DIR] [--scenario NAME|FILE] [--preset NAME | --gains FILE] [--steps N]
                  [--batch B] [--horizon S] [--seed K] [--holdout N] [--config FILE] [--resume]
+                 [--compile-cache DIR|none]
 
 Tunes the gains of a preset (or of a gains file: warm start) by gradient descent through the
 closed loop on a scenario (default ``admissible``: a 20 m dive over 3 s through 0.35 rad,
@@ -79,12 +80,14 @@ def main(argv=None):
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz (same settings; a larger "
                     "--steps extends a finished run)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    from scvjax import distributed
+    from scvjax import compile_cache, distributed
+    compile_cache.add_argument(ap)
     distributed.add_arguments(ap)
     args = ap.parse_args(argv)
     check_out_dir(args.out, ap)
     cfg = build_config(args, ap)
     jax.config.update("jax_enable_x64", True)
+    compile_cache.configure(args.compile_cache, ap)
     group = distributed.from_arguments(args, ap)  # before anything starts JAX's backend
     return distributed.run(group, _run, args, argv, cfg, group)
 
