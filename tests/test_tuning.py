@@ -234,7 +234,11 @@ def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
     cfgfile = tmp_path / "c.json"
     cfgfile.write_text(json.dumps(dict(TINY, steps=2)))
     out = tmp_path / "run"
+    import tuning.train
+    n_programs = tuning.train._loss_vg._cache_size()
     assert main(["--out", str(out), "--config", str(cfgfile), "--no-progress"]) == 0
+    # the second step reuses the first step's compiled value-and-grad (no recompilation)
+    assert tuning.train._loss_vg._cache_size() <= n_programs + 1
     for f in ("gains.json", "history.json", "loss_curve.png", "report.json", "report.md", "checkpoint.npz"):
         assert (out / f).exists(), f
     rep = json.loads((out / "report.json").read_text())
