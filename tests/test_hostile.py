@@ -105,5 +105,8 @@ def test_compile_cache_flag(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit):
         compile_cache.configure(str(blocker / "sub"), ap)
     assert "--compile-cache: cannot create" in capsys.readouterr().err
+    monkeypatch.setattr(compile_cache, "DEFAULT", blocker / "sub")  # the default folder: a warning, no cache
+    assert compile_cache.configure(ap.parse_args([]).compile_cache, ap) is None
+    assert "running without the compilation cache" in capsys.readouterr().err
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "env"))  # the environment wins (the tests)
     assert compile_cache.configure(str(tmp_path / "c")) == tmp_path / "env"

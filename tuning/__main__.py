@@ -1,6 +1,6 @@
 """python -m tuning [--out DIR] [--scenario NAME|FILE] [--preset NAME | --gains FILE] [--steps N]
                  [--batch B] [--horizon S] [--seed K] [--holdout N] [--config FILE] [--resume]
-                 [--compile-cache DIR|none]
+                 [--compile-cache DIR|auto|none]
 
 Tunes the gains of a preset (or of a gains file: warm start) by gradient descent through the
 closed loop on a scenario (default ``admissible``: a 20 m dive over 3 s through 0.35 rad,
