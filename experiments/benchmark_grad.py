@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 
 
+# Self-contained on purpose (not experiments.benchmark's timer): run from another checkout with
+# PYTHONPATH=DIR, it must import nothing of this package but scvjax and tuning, which are what it times.
 def _median(f, *args, n=7):
     import jax
     import numpy as np

@@ -41,18 +41,18 @@ def configure(value, parser=None):
     if value is not None and str(value).lower() == AUTO:
         value = None
     path = DEFAULT if value is None else Path(value).expanduser()
-    msg = None
+    problem = None
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        msg = f"--compile-cache: cannot create {path} ({e.strerror}); pass '{OFF}' to run without a cache"
-    if msg is None and not os.access(path, os.W_OK | os.X_OK):
-        msg = f"--compile-cache: {path} is not writable; pass '{OFF}' to run without a cache"
-    if msg is not None:
-        if value is None:
-            print(f"warning: {msg.replace(f'; pass {OFF!r} to run without a cache', '')}; running without "
-                  f"the compilation cache", file=sys.stderr)
+        problem = f"cannot create {path} ({e.strerror})"
+    if problem is None and not os.access(path, os.W_OK | os.X_OK):
+        problem = f"{path} is not writable"
+    if problem is not None:
+        if value is None:  # the default folder: never stop a run for it
+            print(f"warning: --compile-cache: {problem}; running without the compilation cache", file=sys.stderr)
             return None
+        msg = f"--compile-cache: {problem}; pass '{OFF}' to run without a cache"
         if parser is not None:
             parser.error(msg)
         raise ValueError(msg)

@@ -45,7 +45,7 @@ from scvjax.metrics import THETA_VALID, W_OVER_V_VALID, MetricConfig
 from scvjax.plant import PlantParams, cavity_geometry
 from scvjax.reference import (PAPER_X0, Reference, depth_sine, dive, feedforward, paper_reference, reference_at)
 from scvjax.trim import trim
-from scvjax.uncertainty import Samples, UncertaintySpec, grid_scenarios, sample_scenarios
+from scvjax.uncertainty import Samples, UncertaintySpec, check_draw, grid_scenarios, sample_scenarios
 
 MANOEUVRES = ("paper", "dive", "depth_sine")
 
@@ -196,10 +196,7 @@ class Scenario:
     def samples(self, key, n: int, spec: Optional[UncertaintySpec] = None) -> Samples:
         """``n`` samples of the uncertainty set; each starts at its own plant's trim (x0 = 'trim')."""
         spec = self.uncertainty if spec is None else spec
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"n: must be an int >= 1, got {n!r}")
-        if not isinstance(spec, UncertaintySpec):
-            raise ValueError(f"spec: expected UncertaintySpec, got {type(spec).__name__}")
+        check_draw(n, spec)  # before the static arguments of the compiled draw are hashed
         # one compiled program per (scenario, n, spec): drawn eagerly, the ~100 small operations of
         # a draw each compiled on first use (about 4 s before a tuning run's first step)
         return _draw(self, key, int(n), spec)

@@ -90,13 +90,18 @@ def _stack_dist(n, fraction, key, spec: UncertaintySpec) -> Disturbance:
     return d._replace(planing_fraction=jnp.asarray(fraction))
 
 
-def sample_scenarios(key, n: int, spec: UncertaintySpec = PAPER_SPEC, *, nominal: PlantParams = PlantParams(),
-                     x0: Sequence[float] = PAPER_X0) -> Samples:
-    """``n`` scenarios drawn from ``spec`` with PRNG ``key`` (reproducible)."""
+def check_draw(n, spec) -> None:
+    """A draw of ``n`` samples (an int >= 1) from ``spec`` (an UncertaintySpec); named ValueErrors."""
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n: must be an int >= 1, got {n!r}")
     if not isinstance(spec, UncertaintySpec):
         raise ValueError(f"spec: expected UncertaintySpec, got {type(spec).__name__}")
+
+
+def sample_scenarios(key, n: int, spec: UncertaintySpec = PAPER_SPEC, *, nominal: PlantParams = PlantParams(),
+                     x0: Sequence[float] = PAPER_X0) -> Samples:
+    """``n`` scenarios drawn from ``spec`` with PRNG ``key`` (reproducible)."""
+    check_draw(n, spec)
     v.check_shape("x0", x0, (4,))
     v.check_finite("x0", x0)
     ks = jax.random.split(key, 7)
