@@ -31,11 +31,10 @@ one core, and two devices give 1.96x the throughput of one on this 2-core machin
 """
 from __future__ import annotations
 
-import os
+from scvjax.sharding import use_host_cores  # imports JAX, whose backend starts later
 
-if __name__ == "__main__" and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
+if __name__ == "__main__":
+    use_host_cores()
 
 import argparse  # noqa: E402  (after the device count is fixed, before JAX starts)
 import sys  # noqa: E402

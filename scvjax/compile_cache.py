@@ -57,5 +57,6 @@ def configure(value, parser=None):
             parser.error(msg)
         raise ValueError(msg)
     jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)  # the large programs only
+    # every program: JAX's default (1 s) leaves out ~190 small ones, 5 s of a warm tuning run
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path

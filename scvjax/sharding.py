@@ -12,11 +12,46 @@ CPU: the same calls shard over GPUs.
 """
 from __future__ import annotations
 
+import os
+
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 AXIS = "samples"
+
+
+FLAG = "--xla_force_host_platform_device_count"
+
+
+def host_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def use_host_cores(divides: int | None = None) -> int | None:
+    """One XLA host device per CPU core: what a command calls first, before JAX starts its backend.
+
+    Sets ``XLA_FLAGS=--xla_force_host_platform_device_count=D`` with D the number of cores
+    (``host_cores``), or the largest D <= cores that divides ``divides`` (a batch size) when it is
+    given, unless XLA_FLAGS already sets a count (a user's choice, or ``scvjax.launch``). One XLA
+    CPU device runs a batched loop on one core, so the data-parallel paths (``shard_batch``) need
+    one device per core to use them all. On a GPU machine the flag changes nothing. Returns the
+    D set, or None when nothing was set (a count already there, or D = 1).
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if FLAG in flags:
+        return None
+    n = host_cores()
+    if divides is not None:
+        n = max(d for d in range(1, n + 1) if divides % d == 0)
+    if n == 1:
+        return None
+    os.environ["XLA_FLAGS"] = f"{flags} {FLAG}={n}".strip()
+    return n
 
 
 def sample_mesh(devices=None) -> Mesh:

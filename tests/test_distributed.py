@@ -220,3 +220,20 @@ def test_two_process_data_parallel_tuning_equals_one_process(tmp_path):
             np.testing.assert_allclose(np.asarray(two[k], float), np.asarray(v, float), rtol=1e-12, err_msg=k)
     h1, h2 = (json.loads((tmp_path / d / "history.json").read_text())["history"] for d in ("one", "two"))
     np.testing.assert_allclose([h["loss"] for h in h2], [h["loss"] for h in h1], rtol=1e-12)
+
+
+def test_use_host_cores_sets_one_device_per_core_unless_a_count_is_set(monkeypatch):
+    from scvjax import sharding
+    monkeypatch.setattr(sharding, "host_cores", lambda: 8)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    assert sharding.use_host_cores(divides=12) == 6  # the largest count <= 8 that divides the batch
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false --xla_force_host_platform_device_count=6"
+    assert sharding.use_host_cores() is None  # a count is set now: left as it is
+    monkeypatch.delenv("XLA_FLAGS")
+    assert sharding.use_host_cores(divides=7) == 7
+    monkeypatch.delenv("XLA_FLAGS")
+    assert sharding.use_host_cores(divides=11) is None and "XLA_FLAGS" not in os.environ  # 1 device: nothing set
+    monkeypatch.setattr(sharding, "host_cores", lambda: 2)
+    assert sharding.use_host_cores() == 2
+    monkeypatch.undo()
+    assert sharding.host_cores() >= 1

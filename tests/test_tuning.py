@@ -197,6 +197,22 @@ def test_bad_checkpoints_are_refused_and_kept(tmp_path):
         tune(cfg, tmp_path / "empty", resume=True, progress=False)
 
 
+def test_float32_training_runs_the_rollout_in_float32_and_returns_float64_gradients():
+    from tuning.train import make_problem
+    probs = {p: make_problem(TuneConfig(**dict(TINY, precision=p))) for p in ("float64", "float32")}
+    assert probs["float64"].precision is None and probs["float32"].precision == "float32"
+    samples = probs["float64"].sampler(0)
+    out = {p: pr.loss_fn.value_and_grad(pr.raw0, samples, 1.0, 1.0, 0.01) for p, pr in probs.items()}
+    (l32, terms32), g32 = out["float32"]
+    (l64, _), g64 = out["float64"]
+    assert l32.dtype == jnp.float32 and terms32.tracking.dtype == jnp.float32 and l64.dtype == jnp.float64
+    f32, _ = jax.flatten_util.ravel_pytree(g32)
+    f64, _ = jax.flatten_util.ravel_pytree(g64)
+    assert f32.dtype == jnp.float64  # the optimiser and the master parameters stay float64
+    assert abs(float(l32) - float(l64)) <= 1e-4 * abs(float(l64))
+    assert float(jnp.linalg.norm(f32 - f64)) <= 1e-3 * float(jnp.linalg.norm(f64))
+
+
 @pytest.mark.parametrize("kw,match", [
     (dict(steps=0), r"TuneConfig.steps: must be an int >= 1"),
     (dict(preset="nope"), r"TuneConfig.preset: unknown preset"),
@@ -205,6 +221,7 @@ def test_bad_checkpoints_are_refused_and_kept(tmp_path):
     (dict(objective=dict(aggregation="max")), r"ObjectiveConfig.aggregation"),
     (dict(objective=dict(colour=1)), r"TuneConfig.objective"),
     (dict(surrogate="sign"), r"TuneConfig.surrogate"),
+    (dict(precision="float16"), r"TuneConfig.precision"),
     (dict(optimizer=dict(schedule="linear")), r"OptimizerConfig.schedule"),
     (dict(optimizer=dict(learning_rate=-1.0)), r"OptimizerConfig.learning_rate"),
     (dict(optimizer=dict(momentum=0.9)), r"TuneConfig.optimizer"),

@@ -1,12 +1,14 @@
 """python -m tuning [--out DIR] [--scenario NAME|FILE] [--preset NAME | --gains FILE] [--steps N]
-                 [--batch B] [--horizon S] [--seed K] [--holdout N] [--config FILE] [--resume]
+                 [--batch B] [--horizon S] [--seed K] [--holdout N] [--precision P] [--config FILE] [--resume]
                  [--compile-cache DIR|auto|none]
 
 Tunes the gains of a preset (or of a gains file: warm start) by gradient descent through the
 closed loop on a scenario (default ``admissible``: a 20 m dive over 3 s through 0.35 rad,
 10 rad/s, 20 ms servos) and writes, in DIR: gains.json (loadable by ``--gains`` everywhere),
 history.json, loss_curve.png, report.json and report.md (held-out comparison on the same
-scenario, exact laws), checkpoint.npz.
+scenario, exact laws), checkpoint.npz. On a CPU it gives XLA one host device per core (the
+largest count <= cores that divides the batches; not when XLA_FLAGS sets a count) and splits
+every batch over them.
 """
 from __future__ import annotations
 
@@ -35,7 +37,7 @@ def build_config(args, ap):
         if not isinstance(d, dict):
             ap.error(f"--config: {args.config} must hold a JSON object of TuneConfig fields, got a "
                      f"{type(d).__name__}")
-    for k in ("scenario", "preset", "gains", "steps", "batch", "horizon", "seed", "holdout"):
+    for k in ("scenario", "preset", "gains", "steps", "batch", "horizon", "seed", "holdout", "precision"):
         val = getattr(args, k)
         if val is not None:
             d[k] = str(val) if k == "gains" else val
@@ -63,7 +65,9 @@ def plot_history(history, path):
     plt.close(fig)
 
 
-def main(argv=None):
+def main(argv=None, host_devices=False):
+    """The command; ``host_devices`` (True when run as ``python -m tuning``, never when imported):
+    one XLA host device per core before JAX starts (``scvjax.sharding.use_host_cores``)."""
     ap = argparse.ArgumentParser(prog="python -m tuning", description=__doc__.split("\n\n")[1],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results/tuning"), help="output folder")
@@ -76,6 +80,9 @@ def main(argv=None):
     ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
     ap.add_argument("--seed", type=int, default=None, help="seed of the training samples (default 0)")
     ap.add_argument("--holdout", type=int, default=None, help="held-out samples of the report (default 256)")
+    ap.add_argument("--precision", choices=("float64", "float32"), default=None,
+                    help="dtype of the training rollouts and their gradient (default float64); the gains, the "
+                         "optimiser, validation and the report stay float64")
     ap.add_argument("--config", type=Path, default=None, help="JSON of TuneConfig fields (flags override it)")
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz (same settings; a larger "
                     "--steps extends a finished run)")
@@ -86,6 +93,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
     check_out_dir(args.out, ap)
     cfg = build_config(args, ap)
+    single = args.coordinator is None and args.num_processes is None and not args.distributed_auto
+    if host_devices and single:  # the training and validation batches split over one device per core
+        import math
+        from scvjax.sharding import use_host_cores
+        use_host_cores(divides=math.gcd(cfg.batch, cfg.val_batch))
     jax.config.update("jax_enable_x64", True)
     compile_cache.configure(args.compile_cache, ap)
     group = distributed.from_arguments(args, ap)  # before anything starts JAX's backend
@@ -150,4 +162,4 @@ def _run(args, argv, cfg, group):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(host_devices=True))

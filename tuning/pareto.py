@@ -48,7 +48,7 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
     prob = train.make_problem(cfg)
     K = factors.size
     base = prob.base.params
-    statics = dict(config=prob.train_config, sim=prob.train_sim, obj=prob.objective)
+    statics = dict(config=prob.train_config, sim=prob.train_sim, obj=prob.objective, precision=prob.precision)
     lam = jnp.asarray(factors)
     raws = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (K,) + jnp.shape(a)), prob.raw0)
     states = jax.vmap(prob.opt.init)(raws)

@@ -55,6 +55,9 @@ from tuning.optimizer import OptimizerConfig
 from tuning.parameterization import DEFAULT_MASK, TUNABLE, from_raw, to_raw, tunable_fields, validate_mask
 
 SURROGATES = ("tanh", "sat")
+# TuneConfig.precision: the dtype of the training rollouts and their gradient (mixed precision:
+# the raw parameters, the optimiser and every validation and evaluation stay in float64)
+PRECISIONS = ("float64", "float32")
 # the paper scenario's former tuning set (c_x0 +-10 %, 0-10 % planing, a perturbed start): one definition,
 # scvjax.uncertainty.TUNING_SPEC, as a dict of its fields (JSON configs)
 DEFAULT_TUNE_SPEC = dataclasses.asdict(TUNING_SPEC)
@@ -101,6 +104,8 @@ class TuneConfig:
     keep_best: bool = True
     backtrack: bool = True
     data_parallel: bool = True    # split every batch over all devices when there are several (scvjax.sharding)
+    precision: str = "float64"    # dtype of the training rollouts and their gradient (PRECISIONS); the
+    #                               parameters, optimiser state, validation and evaluation stay float64
 
     def __post_init__(self):
         for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "val_batch", "val_every"):
@@ -123,6 +128,7 @@ class TuneConfig:
         if self.preset not in scvjax.PRESETS:
             raise ValueError(f"TuneConfig.preset: unknown preset {self.preset!r}; expected one of {tuple(scvjax.PRESETS)}")
         cc.check_option("TuneConfig.surrogate", self.surrogate, SURROGATES)
+        cc.check_option("TuneConfig.precision", self.precision, PRECISIONS)
         if not isinstance(self.fields, tuple):
             raise ValueError(f"TuneConfig.fields: must be a tuple of field names (empty: the preset's default), "
                              f"got {self.fields!r}")
@@ -258,6 +264,7 @@ class Problem(NamedTuple):
     objective: object = None     # the ObjectiveConfig
     eval_sim: object = None      # the SimConfig of validation and evaluation (exact laws)
     mesh: object = None          # the device mesh the batches are split over (None: one device)
+    precision: object = None     # dtype name the training loss casts to (None: the inputs' own, float64)
 
 
 def data_mesh(cfg: TuneConfig, batch: int | None = None, name: str = "batch"):
@@ -314,10 +321,15 @@ def _with_limits(samples, limit_factor, width):
 
 
 def training_loss(raw, base_params, samples, reference, scale, limit_factor, width, effort_scale=None, *, config, sim,
-                  obj, mesh=None):
+                  obj, mesh=None, precision=None):
     """Training loss: surrogate switching width x ``scale``, limits x ``limit_factor``, surrogate clip
     ``width``; ``effort_scale`` (optional, traced) multiplies the effort weight (``tuning.pareto``);
-    ``mesh``: the samples are split over its devices (``robust_loss``)."""
+    ``mesh``: the samples are split over its devices (``robust_loss``); ``precision`` (static, a
+    name of ``PRECISIONS`` or None: the inputs' own): every input is cast to it first, so that the
+    rollout and its gradient run in that dtype while the gradient comes back in ``raw``'s."""
+    if precision is not None:
+        (raw, base_params, samples, reference, scale, limit_factor, width, effort_scale) = scvjax.cast_floats(
+            (raw, base_params, samples, reference, scale, limit_factor, width, effort_scale), jnp.dtype(precision))
     p = from_raw(raw, base_params)
     if isinstance(p, scvjax.ControllerParams):  # the annealed width of the switching surrogate
         p = p._replace(boundary_layer=p.boundary_layer * scale)
@@ -325,7 +337,8 @@ def training_loss(raw, base_params, samples, reference, scale, limit_factor, wid
                        reference=reference, effort_scale=effort_scale, mesh=mesh)
 
 
-_loss_vg = jax.jit(jax.value_and_grad(training_loss, has_aux=True), static_argnames=("config", "sim", "obj", "mesh"))
+_loss_vg = jax.jit(jax.value_and_grad(training_loss, has_aux=True),
+                   static_argnames=("config", "sim", "obj", "mesh", "precision"))
 
 
 @functools.partial(jax.jit, static_argnames=("config", "sim", "obj", "mesh"))
@@ -350,7 +363,11 @@ def make_problem(cfg: TuneConfig) -> Problem:
     obj = cfg.objective_config
 
     mesh = data_mesh(cfg)  # None: one device
-    statics = dict(config=train_cfg, sim=sim, obj=obj, mesh=mesh)
+    # None when the inputs already have it (float64 under x64; without x64 everything is float32)
+    precision = None if jnp.dtype(cfg.precision) == jnp.result_type(float) else cfg.precision
+    if precision == "float64":
+        precision = None
+    statics = dict(config=train_cfg, sim=sim, obj=obj, mesh=mesh, precision=precision)
 
     def loss_fn(raw, samples, scale, limit_factor=1.0, width=0.01):
         return training_loss(raw, base.params, samples, ref, scale, limit_factor, width, **statics)
@@ -381,7 +398,7 @@ def make_problem(cfg: TuneConfig) -> Problem:
 
     return Problem(base=base, raw0=raw0, loss_fn=loss_fn, opt=opt, sampler=sampler, scenario=sc, reference=ref,
                    val_samples=val_samples, val_fn=val_fn, train_config=train_cfg, train_sim=sim, objective=obj,
-                   eval_sim=eval_sim, mesh=mesh)
+                   eval_sim=eval_sim, mesh=mesh, precision=precision)
 
 
 def anneal_scale(cfg: TuneConfig, step: int) -> float:
