@@ -161,3 +161,25 @@ def test_quick_pareto_writes_its_fronts(tmp_path):
     res = json.loads((tmp_path / "pareto.json").read_text())
     assert [len(r["points"]) for r in res["families"].values()] == [3, 3]
     assert (tmp_path / "pareto.png").exists()
+
+
+def test_tuning_seeds_collects_runs_and_refuses_mixed_settings(tmp_path, capsys):
+    import json
+    import shutil
+    from pathlib import Path
+    from experiments import tuning_seeds
+    src = Path(__file__).resolve().parent.parent / "docs" / "figures" / "tuning_seeds"
+    out = tmp_path / "seeds"
+    for s in (3, 7):  # committed runs: collected, not rerun
+        shutil.copytree(src / "default" / f"seed_{s}", out / f"seed_{s}")
+    assert tuning_seeds.main(["--out", str(out), "--seeds", "3", "7"]) == 0
+    res = json.loads((out / "seeds.json").read_text())
+    assert [r["seed"] for r in res["runs"]] == [3, 7]
+    assert [r["diverged"] for r in res["runs"]] == [256, 0] and res["runs_without_divergence"] == 1
+    assert res["runs"][0]["rms_z_settled_median_m"] is None  # undefined for a run with no stable sample
+    assert "**1 / 2**" in (out / "seeds.md").read_text()
+    shutil.copytree(src / "continuation" / "seed_0", out / "seed_0")  # other settings: refused
+    assert tuning_seeds.main(["--out", str(out), "--seeds", "3", "0"]) == 2
+    assert "other settings" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        tuning_seeds.main(["--out", str(out), "--", "--seed", "4"])

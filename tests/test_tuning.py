@@ -253,7 +253,7 @@ def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
     out = tmp_path / "run"
     import tuning.train
     n_programs = tuning.train._loss_vg._cache_size()
-    assert main(["--out", str(out), "--config", str(cfgfile), "--no-progress"]) == 0
+    assert main(["--out", str(out), "--config", str(cfgfile), "--no-progress", "--limit-schedule", "2", "1"]) == 0
     # the second step reuses the first step's compiled value-and-grad (no recompilation)
     assert tuning.train._loss_vg._cache_size() <= n_programs + 1
     for f in ("gains.json", "history.json", "loss_curve.png", "report.json", "report.md", "checkpoint.npz"):
@@ -263,6 +263,7 @@ def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
     assert rep["holdout_samples"] == 4 and rep["switching"] == "sat"
     hist = json.loads((out / "history.json").read_text())["history"]
     assert set(hist[0]) >= {"loss", "tracking", "effort", "grad_norm", "step_time_s"}
+    assert [h["limit_factor"] for h in hist] == [2.0, 1.0]  # --limit-schedule overrides the config file
     from scvjax.gains_io import load_gains
     pre = load_gains(out / "gains.json")
     assert pre.config == BASE.config

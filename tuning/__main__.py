@@ -1,5 +1,6 @@
 """python -m tuning [--out DIR] [--scenario NAME|FILE] [--preset NAME | --gains FILE] [--steps N]
-                 [--batch B] [--horizon S] [--seed K] [--holdout N] [--precision P] [--config FILE] [--resume]
+                 [--batch B] [--horizon S] [--seed K] [--holdout N] [--limit-schedule F ...]
+                 [--precision P] [--config FILE] [--resume]
                  [--compile-cache DIR|auto|none]
 
 Tunes the gains of a preset (or of a gains file: warm start) by gradient descent through the
@@ -37,10 +38,11 @@ def build_config(args, ap):
         if not isinstance(d, dict):
             ap.error(f"--config: {args.config} must hold a JSON object of TuneConfig fields, got a "
                      f"{type(d).__name__}")
-    for k in ("scenario", "preset", "gains", "steps", "batch", "horizon", "seed", "holdout", "precision"):
+    for k in ("scenario", "preset", "gains", "steps", "batch", "horizon", "seed", "holdout", "precision",
+              "limit_schedule"):
         val = getattr(args, k)
         if val is not None:
-            d[k] = str(val) if k == "gains" else val
+            d[k] = str(val) if k == "gains" else tuple(val) if k == "limit_schedule" else val
     try:
         return TuneConfig.from_dict(d, source=str(args.config) if args.config else "config")
     except ValueError as e:
@@ -80,6 +82,9 @@ def main(argv=None, host_devices=False):
     ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
     ap.add_argument("--seed", type=int, default=None, help="seed of the training samples (default 0)")
     ap.add_argument("--holdout", type=int, default=None, help="held-out samples of the report (default 256)")
+    ap.add_argument("--limit-schedule", type=float, nargs="+", default=None, metavar="F",
+                    help="continuation: factors on the servo limits over equal segments of the run, ending in 1 "
+                         "(e.g. 3 1.5 1; default 1: the scenario's limits from the start)")
     ap.add_argument("--precision", choices=("float64", "float32"), default=None,
                     help="dtype of the training rollouts and their gradient (default float64); the gains, the "
                          "optimiser, validation and the report stay float64")

@@ -1,0 +1,86 @@
+"""How reliable is a tuning run? The default ``python -m tuning`` over several training seeds.
+
+    python -m experiments.tuning_seeds [--out DIR] [--seeds 0 1 2 3 4 5 6 7] [-- EXTRA TUNING FLAGS]
+    # e.g. the continuation over the servo limits:
+    python -m experiments.tuning_seeds --out results/seeds_continuation -- --limit-schedule 3 1.5 1
+
+Runs ``python -m tuning --out DIR/seed_K --seed K EXTRA --no-progress`` for every seed, one
+after the other (each run uses every core), and writes DIR/seeds.json and DIR/seeds.md: per seed
+the held-out report of that run (256 samples, exact laws: diverged, success, robust cost,
+median settled RMS error), the best step and the tuning wall time, and the count of runs with
+no held-out divergence. A seed whose folder already holds a report.json is read, not rerun
+(an interrupted study resumes), provided its history.json records the same settings.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from scvjax.outputs import check_out_dir, write_atomic, write_json
+
+
+def _settings(run: Path):
+    return json.loads((run / "history.json").read_text())["config"]
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    own = argv[:argv.index("--")] if "--" in argv else argv
+    ap = argparse.ArgumentParser(prog="python -m experiments.tuning_seeds", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("results/tuning_seeds"), help="output folder")
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(range(8)), help="training seeds (--seed of each run)")
+    args = ap.parse_args(own)
+    if any(s < 0 for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):
+        ap.error(f"--seeds: distinct integers >= 0, got {args.seeds}")
+    for f in ("--out", "--seed", "--resume", "--no-progress"):
+        if f in extra:
+            ap.error(f"{f} after '--': this command sets it for every run")
+    check_out_dir(args.out, ap)
+    rows, reference = [], None
+    for s in args.seeds:
+        run = args.out / f"seed_{s}"
+        if not (run / "report.json").exists():
+            cmd_extra = ["--resume"] if (run / "checkpoint.npz").exists() else []  # an interrupted run: continue it
+            cmd = [sys.executable, "-m", "tuning", "--out", str(run), "--seed", str(s), "--no-progress", *extra,
+                   *cmd_extra]
+            print(" ".join(cmd[1:]), flush=True)
+            if subprocess.call(cmd) != 0:
+                print(f"error: the run of seed {s} failed (its folder {run} is kept)", file=sys.stderr)
+                return 1
+        cfg = _settings(run)
+        cfg.pop("seed")
+        if reference is None:
+            reference = cfg
+        elif cfg != reference:
+            print(f"error: {run} was tuned with other settings than the first seed's; use another --out",
+                  file=sys.stderr)
+            return 2
+        rep = json.loads((run / "report.json").read_text())
+        hist = json.loads((run / "history.json").read_text())
+        a = rep["after"]
+        rows.append(dict(seed=s, diverged=a["diverged"], samples=a["samples"], success_rate=a["success_rate"],
+                         robust_cost=a["robust_cost"], rms_z_settled_median_m=a["rms_z_settled"]["median"],
+                         best_step=hist["best_step"], tune_wall_s=hist["tune_wall_s"]))
+    clean = sum(r["diverged"] == 0 for r in rows)
+    res = dict(command="python -m experiments.tuning_seeds " + " ".join(argv), tuning_flags=extra,
+               runs=rows, runs_without_divergence=clean, n_runs=len(rows))
+    write_json(args.out / "seeds.json", res)
+    lines = [f"# {res['command']}", "", f"runs with no held-out divergence: **{clean} / {len(rows)}**", "",
+             "| seed | diverged (held out) | success | robust cost | RMS e_z settled, median (mm) | best step | tuning (s) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        rms = "n/a" if r["rms_z_settled_median_m"] is None else f"{1e3 * r['rms_z_settled_median_m']:.2f}"
+        lines.append(f"| {r['seed']} | {r['diverged']}/{r['samples']} | {r['success_rate']:.1%} | "
+                     f"{r['robust_cost']:.3g} | {rms} | {r['best_step']} | {r['tune_wall_s']:.0f} |")
+    write_atomic(args.out / "seeds.md", "\n".join(lines) + "\n")
+    print("\n".join(lines[2:]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
