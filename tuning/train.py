@@ -218,6 +218,8 @@ class TuneConfig:
         # data_parallel changes where the samples run, not the result (up to the summation order)
         for k in ("holdout", "holdout_seed", "checkpoint_every", "steps", "data_parallel"):
             d.pop(k)
+        if d["precision"] == "float64":  # the default, which runs before the field existed had too
+            d.pop("precision")
         if self.gains is not None:  # the file's content, not its name
             try:
                 d["gains"] = hashlib.sha256(Path(self.gains).read_bytes()).hexdigest()[:16]
