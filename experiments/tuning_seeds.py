@@ -4,8 +4,9 @@
     # e.g. the continuation over the servo limits:
     python -m experiments.tuning_seeds --out results/seeds_continuation -- --limit-schedule 3 1.5 1
 
-Runs ``python -m tuning --out DIR/seed_K --seed K EXTRA --no-progress`` for every seed, one
-after the other (each run uses every core), and writes DIR/seeds.json and DIR/seeds.md: per seed
+Runs ``python -m tuning --out DIR/seed_K --seed K --restarts 0 EXTRA --no-progress`` for every
+seed, one after the other (each run uses every core; one run per seed unless EXTRA sets
+``--restarts``), and writes DIR/seeds.json and DIR/seeds.md: per seed
 the held-out report of that run (256 samples, exact laws: diverged, success, robust cost,
 median settled RMS error), the best step and the tuning wall time, and the count of runs with
 no held-out divergence. A seed whose folder already holds a report.json is read, not rerun
@@ -46,8 +47,9 @@ def main(argv=None):
         run = args.out / f"seed_{s}"
         if not (run / "report.json").exists():
             cmd_extra = ["--resume"] if (run / "checkpoint.npz").exists() else []  # an interrupted run: continue it
-            cmd = [sys.executable, "-m", "tuning", "--out", str(run), "--seed", str(s), "--no-progress", *extra,
-                   *cmd_extra]
+            once = [] if "--restarts" in extra else ["--restarts", "0"]  # one run per seed, unless asked
+            cmd = [sys.executable, "-m", "tuning", "--out", str(run), "--seed", str(s), "--no-progress", *once,
+                   *extra, *cmd_extra]
             print(" ".join(cmd[1:]), flush=True)
             if subprocess.call(cmd) != 0:
                 print(f"error: the run of seed {s} failed (its folder {run} is kept)", file=sys.stderr)

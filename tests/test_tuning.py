@@ -272,6 +272,9 @@ def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
     assert main(["--out", str(out), "--config", str(cfgfile), "--no-progress"]) == 2
     assert "pass --resume" in capsys.readouterr().err
     assert (out / "gains.json").read_bytes() == before
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "x"), "--restarts", "-1"])
+    assert "--restarts: must be an int >= 0" in capsys.readouterr().err
     cfgfile.write_text("{not json")
     with pytest.raises(SystemExit):
         main(["--out", str(tmp_path / "x"), "--config", str(cfgfile)])
@@ -415,3 +418,39 @@ def test_admissible_tuning_reports_its_scenario(tmp_path):
         assert k in rep["after"]
     if rep["after"]["u_max_abs_per_input"][0] is not None:
         assert max(rep["after"]["u_max_abs_per_input"]) <= 0.35 + 1e-12  # the exact clip in evaluation
+
+
+def test_a_run_that_never_leaves_the_diverged_region_is_restarted_with_the_next_seed(tmp_path, monkeypatch):
+    import tuning.train as train
+    from tuning.train import TuneResult, never_escaped, tune_with_restarts
+    cfg = TuneConfig(**dict(TINY, keep_best=True, val_batch=4, seed=5))
+    calls = []
+
+    def fake_tune(c, out, *, resume=False, **kw):  # seeds 5 and 6 never escape, 7 does
+        calls.append((c.seed, out, resume))
+        div = 4 if c.seed < 7 else 1
+        return TuneResult(params=None, start=None, config=None, history=[], stopped=None,
+                          validation=[dict(step=0, cost=1.0, diverged=4, accepted=True),
+                                      dict(step=2, cost=1.0, diverged=div, accepted=True)])
+
+    monkeypatch.setattr(train, "tune", fake_tune)
+    seen = []
+    res, last = tune_with_restarts(cfg, tmp_path, restarts=3, on_restart=lambda k, s: seen.append((k, s)))
+    assert [c[0] for c in calls] == [5, 6, 7] and last.seed == 7 and not never_escaped(res, last)
+    assert [c[1] for c in calls] == [tmp_path, tmp_path / "restart_1", tmp_path / "restart_2"]
+    assert seen == [(1, 6), (2, 7)]
+    calls.clear()
+    res, last = tune_with_restarts(cfg, tmp_path, restarts=1)  # out of restarts: the last run is returned
+    assert [c[0] for c in calls] == [5, 6] and never_escaped(res, last)
+    calls.clear()
+    (tmp_path / "restart_1").mkdir(exist_ok=True)
+    (tmp_path / "restart_1" / "checkpoint.npz").write_bytes(b"")
+    tune_with_restarts(cfg, tmp_path, restarts=2, resume=True)  # each run resumes where it has a checkpoint
+    assert [(c[0], c[2]) for c in calls] == [(5, True), (6, True), (7, False)]
+    calls.clear()
+    tune_with_restarts(cfg, tmp_path, restarts=0)
+    assert [c[0] for c in calls] == [5]
+    with pytest.raises(ValueError, match="restarts: must be an int >= 0"):
+        tune_with_restarts(cfg, tmp_path, restarts=-1)
+    # no validations (keep_best off): never judged as not escaped, never restarted
+    assert not never_escaped(TuneResult(None, None, None, [], None, validation=[]), cfg)

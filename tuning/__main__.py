@@ -1,6 +1,6 @@
 """python -m tuning [--out DIR] [--scenario NAME|FILE] [--preset NAME | --gains FILE] [--steps N]
                  [--batch B] [--horizon S] [--seed K] [--holdout N] [--limit-schedule F ...]
-                 [--precision P] [--config FILE] [--resume]
+                 [--restarts K] [--precision P] [--config FILE] [--resume]
                  [--compile-cache DIR|auto|none]
 
 Tunes the gains of a preset (or of a gains file: warm start) by gradient descent through the
@@ -9,7 +9,8 @@ closed loop on a scenario (default ``admissible``: a 20 m dive over 3 s through 
 history.json, loss_curve.png, report.json and report.md (held-out comparison on the same
 scenario, exact laws), checkpoint.npz. On a CPU it gives XLA one host device per core (the
 largest count <= cores that divides the batches; not when XLA_FLAGS sets a count) and splits
-every batch over them.
+every batch over them. A run that never leaves the diverged region (every validation sample
+diverged at every validation) is restarted with the next seed (``--restarts``, default 1).
 """
 from __future__ import annotations
 
@@ -85,6 +86,10 @@ def main(argv=None, host_devices=False):
     ap.add_argument("--limit-schedule", type=float, nargs="+", default=None, metavar="F",
                     help="continuation: factors on the servo limits over equal segments of the run, ending in 1 "
                          "(e.g. 3 1.5 1; default 1: the scenario's limits from the start)")
+    ap.add_argument("--restarts", type=int, default=1,
+                    help="if a run never leaves the diverged region (every validation sample diverged at every "
+                         "validation), restart it from the same start with seed + 1, ... up to this many times "
+                         "(in DIR/restart_K); 0: never")
     ap.add_argument("--precision", choices=("float64", "float32"), default=None,
                     help="dtype of the training rollouts and their gradient (default float64); the gains, the "
                          "optimiser, validation and the report stay float64")
@@ -97,6 +102,8 @@ def main(argv=None, host_devices=False):
     distributed.add_arguments(ap)
     args = ap.parse_args(argv)
     check_out_dir(args.out, ap)
+    if args.restarts < 0:
+        ap.error(f"--restarts: must be an int >= 0, got {args.restarts}")
     cfg = build_config(args, ap)
     single = args.coordinator is None and args.num_processes is None and not args.distributed_auto
     if host_devices and single:  # the training and validation batches split over one device per core
@@ -112,21 +119,35 @@ def main(argv=None, host_devices=False):
 def _run(args, argv, cfg, group):
     from scvjax.gains_io import save_gains
     from tuning.report import compare, report_markdown
-    from tuning.train import tune
+    from tuning.train import never_escaped, tune_with_restarts
     t0 = time.perf_counter()
     sc = cfg.resolved_scenario
     for w in sc.feasibility().warnings():
         print(f"scenario {sc.name}: {w}", file=sys.stderr)
-    bar = None
-    if not args.no_progress and group.is_writer:
+    bars = [None]
+    show = not args.no_progress and group.is_writer
+
+    def new_bar(where, desc="tuning"):
         from tuning.progress import ProgressBar
-        start = 0
-        if args.resume and (args.out / "checkpoint.npz").exists():
-            from tuning.checkpoint import peek_step
-            start = peek_step(args.out / "checkpoint.npz")
-        bar = ProgressBar(cfg.steps, initial=start)
+        from tuning.checkpoint import peek_step
+        start = peek_step(where / "checkpoint.npz") if args.resume and (where / "checkpoint.npz").exists() else 0
+        bars[0] = ProgressBar(cfg.steps, initial=start, desc=desc)
+
+    def on_restart(k, seed):
+        if group.is_writer:
+            print(f"\nthe run never left the diverged region (every validation sample diverged): restart {k} "
+                  f"with --seed {seed} in {args.out / f'restart_{k}'}", file=sys.stderr, flush=True)
+        if bars[0] is not None:
+            bars[0].close()
+            new_bar(args.out / f"restart_{k}", desc=f"tuning, restart {k}")
+
+    if show:
+        new_bar(args.out)
     try:
-        res = tune(cfg, args.out, resume=args.resume, on_progress=bar, processes=group)
+        first_seed = cfg.seed
+        res, cfg = tune_with_restarts(cfg, args.out, restarts=args.restarts, resume=args.resume,
+                                      on_restart=on_restart, on_progress=lambda e: bars[0] and bars[0](e),
+                                      processes=group)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -136,8 +157,8 @@ def _run(args, argv, cfg, group):
         print(f"\ninterrupted: {saved}; rerun the same command with --resume to continue", file=sys.stderr)
         return 130
     finally:
-        if bar is not None:
-            bar.close()
+        if bars[0] is not None:
+            bars[0].close()
     t_tune = time.perf_counter() - t0
     if not group.is_writer:  # process 0 writes the gains and the report
         return 0
@@ -147,6 +168,7 @@ def _run(args, argv, cfg, group):
     save_gains(args.out / "gains.json", tuned, base_preset=cfg.preset)
     write_json(args.out / "history.json", dict(config=cfg.to_dict(), history=res.history, stopped=res.stopped,
                                                best_step=res.best_step, validation=res.validation,
+                                               restart=cfg.seed - first_seed, never_escaped=never_escaped(res, cfg),
                                                tune_wall_s=t_tune))
     plot_history(res.history, args.out / "loss_curve.png")
     print("evaluating start and tuned gains on held-out samples (exact switching law)...", flush=True)
@@ -163,6 +185,9 @@ def _run(args, argv, cfg, group):
           f"best step {res.best_step}; wrote {args.out} in {rep['total_wall_s']:.0f} s")
     if res.stopped:
         print(res.stopped, file=sys.stderr)
+    if never_escaped(res, cfg):
+        print(f"warning: the run never left the diverged region after {args.restarts} restart(s); try another --seed, "
+              f"more --restarts or --limit-schedule 3 1.5 1", file=sys.stderr)
     return 0
 
 

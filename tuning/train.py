@@ -23,7 +23,9 @@ horizon), from a preset or a gains file (``cfg.gains``, warm start), with
     or held-out seed); the run returns the best validation gains, not the last;
   * a cliff safeguard (``backtrack``): in the last continuation segment, a validation
     that diverges on more samples than the best one so far restores the best gains and
-    optimiser state and halves the step size.
+    optimiser state and halves the step size;
+  * ``tune_with_restarts``: a run that never leaves the diverged region its start may sit in
+    (``never_escaped``) is run again from the same start with the next training seed.
 """
 from __future__ import annotations
 
@@ -549,3 +551,38 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
     return TuneResult(params=from_raw(final, base.params), start=base.params, config=base.config,
                       history=history, stopped=stopped, best_step=int(best["step"]) if use_best else None,
                       validation=validation)
+
+
+def never_escaped(res: TuneResult, cfg: TuneConfig) -> bool:
+    """True when every validation of the run diverged on every validation sample: the run never
+    left the diverged region its start may sit in (the admissible scenario's ``recommended`` does).
+    Runs without validations (``keep_best=False``) are never judged so."""
+    return bool(res.validation) and all(v["diverged"] >= cfg.val_batch for v in res.validation)
+
+
+def tune_with_restarts(cfg: TuneConfig, out_dir: Path, *, restarts: int = 0, resume: bool = False,
+                       on_restart: Callable[[int, int], None] | None = None, **kw):
+    """``tune``, then while the last run ``never_escaped``, up to ``restarts`` more runs from the same
+    start with training seeds ``cfg.seed + k`` (k = 1, 2, ...), run ``k`` in ``out_dir/restart_k``.
+
+    Whether a run escapes depends on its path, not on a setting (docs/results.md: about 1 run in 8
+    fails, a different seed for each setting), so a restart is the remedy. With ``resume``, the
+    first run resumes from ``out_dir``'s checkpoint and a restart from its own when it has one.
+    ``on_restart(k, seed)`` is called before restart ``k``; ``kw`` goes to ``tune``. Returns
+    ``(result, config)`` of the last run.
+    """
+    cc.check_int("restarts", restarts, 0)
+    out_dir = Path(out_dir)
+    run_cfg, res = cfg, None
+    for k in range(restarts + 1):
+        where = out_dir
+        if k:
+            run_cfg = dataclasses.replace(cfg, seed=cfg.seed + k)
+            where = out_dir / f"restart_{k}"
+            if on_restart is not None:
+                on_restart(k, run_cfg.seed)
+        again = resume if k == 0 else (where / "checkpoint.npz").exists()
+        res = tune(run_cfg, where, resume=again, **kw)
+        if not never_escaped(res, run_cfg):
+            break
+    return res, run_cfg
