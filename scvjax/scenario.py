@@ -219,8 +219,7 @@ class Scenario:
         t_end = self.horizon
         ts = jnp.linspace(0.0, t_end, n)
         with jax.ensure_compile_time_eval():
-            uff = np.asarray(jax.vmap(lambda t: feedforward(t, ref, model))(ts))            # (n, 2)
-            xd = np.asarray(jax.vmap(lambda t: reference_at(t, ref).x_d)(ts))              # (n, 4)
+            uff, xd = (np.asarray(a) for a in _path_curves(ts, ref, model))               # (n, 2), (n, 4)
             thr = float(cavity_geometry(model).w_threshold)
         rate = np.abs(np.diff(uff, axis=0)) / float(ts[1] - ts[0])
         peak = np.abs(uff).max(axis=0)
@@ -340,3 +339,10 @@ def with_limits(s: Scenario, *, u_max=None, rate_max=None, duration=None, name=N
 @functools.partial(jax.jit, static_argnums=(0, 2, 3))
 def _draw(scenario: "Scenario", key, n: int, spec: UncertaintySpec) -> Samples:
     return scenario.start(sample_scenarios(key, n, spec, x0=PAPER_X0 if scenario.x0 == "trim" else scenario.x0))
+
+
+@jax.jit
+def _path_curves(ts, ref, model):
+    """The nominal feedforward (n, 2) and the desired state (n, 4) at the times ``ts``: one compiled
+    program (evaluated eagerly, its few dozen operations were each compiled on first use)."""
+    return (jax.vmap(lambda t: feedforward(t, ref, model))(ts), jax.vmap(lambda t: reference_at(t, ref).x_d)(ts))

@@ -387,8 +387,14 @@ def make_problem(cfg: TuneConfig) -> Problem:
     # every process draws the same batch (seeded); with a mesh each device gets its block of samples
     place = (lambda s: s) if mesh is None else (lambda s: sharding.shard_batch(s, mesh))
 
+    drawn = {}  # the batch of the current resampling block, drawn and placed once for its steps
+
     def sampler(step):
-        return place(sc.samples(jax.random.fold_in(key, step // cfg.resample_every), cfg.batch, spec))
+        block = step // cfg.resample_every
+        if block not in drawn:
+            drawn.clear()
+            drawn[block] = place(sc.samples(jax.random.fold_in(key, block), cfg.batch, spec))
+        return drawn[block]
 
     val_samples = sc.samples(jax.random.PRNGKey(cfg.val_seed + cfg.seed), cfg.val_batch, spec)
     val_mesh = data_mesh(cfg, cfg.val_batch, "val_batch")
