@@ -7,8 +7,9 @@
 Runs ``python -m tuning --out DIR/seed_K --seed K --restarts 0 EXTRA --no-progress`` for every
 seed, one after the other (each run uses every core; one run per seed unless EXTRA sets
 ``--restarts``), and writes DIR/seeds.json and DIR/seeds.md: per seed
-the held-out report of that run (256 samples, exact laws: diverged, success, robust cost,
-median settled RMS error), the best step and the tuning wall time, and the count of runs with
+the held-out report of that run (256 samples, exact laws: diverged, success, share inside the
+model's validity range, peak deflection of each servo against the scenario's limits, robust
+cost, median settled RMS error), the best step and the tuning wall time, and the count of runs with
 no held-out divergence. A seed whose folder already holds a report.json is read, not rerun
 (an interrupted study resumes), provided its history.json records the same settings.
 """
@@ -21,10 +22,6 @@ import sys
 from pathlib import Path
 
 from scvjax.outputs import check_out_dir, write_atomic, write_json
-
-
-def _settings(run: Path):
-    return json.loads((run / "history.json").read_text())["config"]
 
 
 def main(argv=None):
@@ -54,7 +51,8 @@ def main(argv=None):
             if subprocess.call(cmd) != 0:
                 print(f"error: the run of seed {s} failed (its folder {run} is kept)", file=sys.stderr)
                 return 1
-        cfg = _settings(run)
+        hist = json.loads((run / "history.json").read_text())
+        cfg = dict(hist["config"])
         cfg.pop("seed")
         if reference is None:
             reference = cfg
@@ -62,10 +60,9 @@ def main(argv=None):
             print(f"error: {run} was tuned with other settings than the first seed's; use another --out",
                   file=sys.stderr)
             return 2
-        rep = json.loads((run / "report.json").read_text())
-        hist = json.loads((run / "history.json").read_text())
-        a = rep["after"]
+        a = json.loads((run / "report.json").read_text())["after"]
         rows.append(dict(seed=s, diverged=a["diverged"], samples=a["samples"], success_rate=a["success_rate"],
+                         validity_rate=a["validity_rate"], u_peak_rad=a["u_max_abs_per_input"],
                          robust_cost=a["robust_cost"], rms_z_settled_median_m=a["rms_z_settled"]["median"],
                          best_step=hist["best_step"], tune_wall_s=hist["tune_wall_s"]))
     clean = sum(r["diverged"] == 0 for r in rows)
@@ -73,12 +70,15 @@ def main(argv=None):
                runs=rows, runs_without_divergence=clean, n_runs=len(rows))
     write_json(args.out / "seeds.json", res)
     lines = [f"# {res['command']}", "", f"runs with no held-out divergence: **{clean} / {len(rows)}**", "",
-             "| seed | diverged (held out) | success | robust cost | RMS e_z settled, median (mm) | best step | tuning (s) |",
-             "|---|---|---|---|---|---|---|"]
+             "| seed | diverged (held out) | success | in validity | peak abs u fin / cav (rad) | robust cost | "
+             "RMS e_z settled, median (mm) | best step | tuning (s) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         rms = "n/a" if r["rms_z_settled_median_m"] is None else f"{1e3 * r['rms_z_settled_median_m']:.2f}"
+        peak = " / ".join("n/a" if u is None else f"{u:.3f}" for u in r["u_peak_rad"])
         lines.append(f"| {r['seed']} | {r['diverged']}/{r['samples']} | {r['success_rate']:.1%} | "
-                     f"{r['robust_cost']:.3g} | {rms} | {r['best_step']} | {r['tune_wall_s']:.0f} |")
+                     f"{r['validity_rate']:.1%} | {peak} | {r['robust_cost']:.3g} | {rms} | {r['best_step']} | "
+                     f"{r['tune_wall_s']:.0f} |")
     write_atomic(args.out / "seeds.md", "\n".join(lines) + "\n")
     print("\n".join(lines[2:]))
     return 0

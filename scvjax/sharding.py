@@ -18,6 +18,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from scvjax import config_checks as cc
+
 AXIS = "samples"
 
 
@@ -42,6 +44,8 @@ def use_host_cores(divides: int | None = None) -> int | None:
     one device per core to use them all. On a GPU machine the flag changes nothing. Returns the
     D set, or None when nothing was set (a count already there, or D = 1).
     """
+    if divides is not None:
+        cc.check_int("use_host_cores.divides", divides)
     flags = os.environ.get("XLA_FLAGS", "")
     if FLAG in flags:
         return None

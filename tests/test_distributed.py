@@ -234,6 +234,8 @@ def test_use_host_cores_sets_one_device_per_core_unless_a_count_is_set(monkeypat
     monkeypatch.delenv("XLA_FLAGS")
     assert sharding.use_host_cores(divides=11) is None and "XLA_FLAGS" not in os.environ  # 1 device: nothing set
     monkeypatch.setattr(sharding, "host_cores", lambda: 2)
+    with pytest.raises(ValueError, match="use_host_cores.divides: must be an int >= 1"):
+        sharding.use_host_cores(divides=0)
     assert sharding.use_host_cores() == 2
     monkeypatch.undo()
     assert sharding.host_cores() >= 1

@@ -177,6 +177,7 @@ def test_tuning_seeds_collects_runs_and_refuses_mixed_settings(tmp_path, capsys)
     assert [r["seed"] for r in res["runs"]] == [3, 7]
     assert [r["diverged"] for r in res["runs"]] == [256, 0] and res["runs_without_divergence"] == 1
     assert res["runs"][0]["rms_z_settled_median_m"] is None  # undefined for a run with no stable sample
+    assert res["runs"][1]["validity_rate"] == 1.0 and max(res["runs"][1]["u_peak_rad"]) <= 0.35  # the servo limit
     assert "**1 / 2**" in (out / "seeds.md").read_text()
     shutil.copytree(src / "continuation" / "seed_0", out / "seed_0")  # other settings: refused
     assert tuning_seeds.main(["--out", str(out), "--seeds", "3", "0"]) == 2

@@ -90,7 +90,8 @@ def main(argv=None, host_devices=False):
                     help="if a run never leaves the diverged region (every validation sample diverged at every "
                          "validation), restart it from the same start with seed + 1, ... up to this many times "
                          "(in DIR/restart_K); 0: never")
-    ap.add_argument("--precision", choices=("float64", "float32"), default=None,
+    from tuning.train import PRECISIONS
+    ap.add_argument("--precision", choices=PRECISIONS, default=None,
                     help="dtype of the training rollouts and their gradient (default float64); the gains, the "
                          "optimiser, validation and the report stay float64")
     ap.add_argument("--config", type=Path, default=None, help="JSON of TuneConfig fields (flags override it)")

@@ -367,10 +367,9 @@ def make_problem(cfg: TuneConfig) -> Problem:
     obj = cfg.objective_config
 
     mesh = data_mesh(cfg)  # None: one device
-    # None when the inputs already have it (float64 under x64; without x64 everything is float32)
-    precision = None if jnp.dtype(cfg.precision) == jnp.result_type(float) else cfg.precision
-    if precision == "float64":
-        precision = None
+    # the cast only where it changes something: float32 under x64 (float64 is the inputs' own, and
+    # without x64 everything is float32 already)
+    precision = "float32" if cfg.precision == "float32" and jnp.result_type(float) != jnp.float32 else None
     statics = dict(config=train_cfg, sim=sim, obj=obj, mesh=mesh, precision=precision)
 
     def loss_fn(raw, samples, scale, limit_factor=1.0, width=0.01):
@@ -579,7 +578,7 @@ def tune_with_restarts(cfg: TuneConfig, out_dir: Path, *, restarts: int = 0, res
     """
     cc.check_int("restarts", restarts, 0)
     out_dir = Path(out_dir)
-    run_cfg, res = cfg, None
+    run_cfg = cfg
     for k in range(restarts + 1):
         where = out_dir
         if k:
