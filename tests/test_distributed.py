@@ -175,7 +175,10 @@ jax.config.update("jax_enable_x64", True)
 import dataclasses
 import numpy as np
 from tuning.train import DEFAULT_TUNE_SPEC, TuneConfig, make_problem
-cfg = TuneConfig(scenario="paper", spec=dict(DEFAULT_TUNE_SPEC), batch=4, horizon=0.05, remat=False)
+# the fixed-gain family (its gains shared, the plant's batched): the same data-parallel mechanics as
+# the RBF family in a third less compile time (the slow test above runs the RBF family)
+cfg = TuneConfig(scenario="paper", preset="paper_no_rbf", spec=dict(DEFAULT_TUNE_SPEC), batch=4, horizon=0.05,
+                 remat=False)
 out = {}
 for dp in (True, False):
     prob = make_problem(dataclasses.replace(cfg, data_parallel=dp))
