@@ -9,17 +9,21 @@ milliseconds and compile in seconds), so two settings, for the tests only, make 
   module or process that needs it again. Nothing survives the run, so CI times are those of a
   fresh machine;
 * XLA's CPU backend at optimisation level 0 with LLVM's expensive passes off: about a third
-  less compile time for the gradient programs. It changes how fast the code runs, not what it
-  computes (IEEE arithmetic, no fast-math either way); the tests' results are the same to the
-  last digit in the runs checked (the README example's printed values, the rollout tests).
-  The benchmark numbers in docs/ come from the CLIs, which never set these flags.
+  less compile time for the gradient programs; and XLA's older CPU emitters
+  (``--xla_cpu_use_fusion_emitters=false``): another quarter less (the suite took 245 s
+  instead of 293 s on the 2-core machine). They change how fast the code runs, not what it
+  computes to rounding (IEEE arithmetic, no fast-math either way), but the older emitters may
+  round one program differently from another in the last bit: seen once, a metric 1 ulp apart
+  with and without recording. The one test that asserts such bit-for-bit equality between two
+  programs runs them in a subprocess without these flags (``tests/test_rollout.py``). The
+  benchmark numbers in docs/ come from the CLIs, which never set these flags.
 """
 import gc
 import os
 import shutil
 import tempfile
 
-_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false"
 if _FLAGS not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAGS).strip()
 _run = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())

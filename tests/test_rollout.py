@@ -172,6 +172,26 @@ def test_deterministic():
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+RECORD_METRICS = """
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, "tests")
+import numpy as np
+import scvjax
+from helpers import SMOOTH_CONFIG, short_sim, smooth_params
+p = smooth_params()
+out = {}
+for name, sim in (("full", short_sim(0.1)), ("none", short_sim(0.1, record=False))):
+    m = scvjax.rollout(scvjax.PlantParams(), p, config=SMOOTH_CONFIG, sim=sim).metrics
+    out[name] = [[float(v).hex() for v in np.ravel(np.asarray(x, float))] for x in jax.tree_util.tree_leaves(m)]
+print(json.dumps(out))
+"""
+
+# the suite's fast-compile flags (conftest.py); the production compiler runs without them
+_TEST_FLAGS = ("--xla_backend_optimization_level", "--xla_llvm_disable_expensive_passes", "--xla_cpu_use_fusion_emitters")
+
+
 def test_record_every_and_no_record_keep_metrics():
     p = smooth_params()
     full = scvjax.rollout(scvjax.PlantParams(), p, config=SMOOTH_CONFIG, sim=short_sim(0.1))
@@ -180,8 +200,23 @@ def test_record_every_and_no_record_keep_metrics():
     assert dec.x.shape == (11, 4) and dec.u.shape == (10, 2) and none.x is None
     np.testing.assert_allclose(np.asarray(dec.x), np.asarray(full.x[::10]), rtol=1e-13)
     np.testing.assert_allclose(np.asarray(dec.u), np.asarray(full.u[::10]), rtol=1e-13)
+    # under the suite's fast-compile flags the two programs may round one metric differently
+    # (seen: 1 ulp with XLA's older CPU emitters), so the bit-for-bit equality is checked below,
+    # under the compiler settings the library runs with
     for a, b in zip(full.metrics, none.metrics):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-15, atol=0)
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(_TEST_FLAGS))
+    r = subprocess.run([sys.executable, "-c", RECORD_METRICS], cwd=root, capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(root)))
+    assert r.returncode == 0, r.stderr[-3000:]
+    import json
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["full"] == out["none"]  # recording changes no metric, to the last bit
 
 
 def test_metrics_against_trajectory():
