@@ -33,3 +33,54 @@ def test_profile_harness_runs(tmp_path):
     d = json.loads(out.read_text())
     for k in ("forward", "value_and_grad"):
         assert d[k]["while_body_fusions"] > 0 and d[k]["bytes_accessed_per_sample_step"] > 0
+
+
+def test_loop_kernels_names_every_loop_of_a_nested_scan_and_its_gradient():
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.benchmark_tuning_step import loop_kernels
+
+    def f(w, x):
+        def inner(c, _):
+            return jnp.sin(c * w) + jnp.exp(-c), None
+
+        def outer(c, _):
+            return jax.lax.scan(inner, c, None, length=5)[0], None
+
+        return jnp.sum(jax.lax.scan(outer, x, None, length=3)[0])
+
+    x = jnp.linspace(0.1, 1.0, 8)
+    fwd = loop_kernels(jax.jit(f).lower(1.0, x).compile().as_text())
+    assert [lp["path"] for lp in fwd] == ["while 1", "while 1/while 1"]  # one loop per scan, nested
+    grad = loop_kernels(jax.jit(jax.grad(f)).lower(1.0, x).compile().as_text())
+    paths = [lp["path"] for lp in grad]
+    assert len([p for p in paths if "/" not in p]) == 2  # the forward pass and the backward pass
+    assert any("/" in p for p in paths)
+    assert all(lp["kernels"] == sum(lp["by_kind"].values()) > 0 for lp in grad)
+    # the forward pass of a gradient stores its residuals into loop buffers, in place
+    assert any("in-place store fusion" in lp["by_kind"] for lp in grad)
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--batches", "0"], "--batches: every batch must be >= 1"),
+    (["--calls", "0"], "--calls: must be >= 1"),
+    (["--horizon", "-1"], "--horizon: must be > 0"),
+])
+def test_tuning_step_benchmark_refuses_bad_arguments(argv, match, capsys):
+    from experiments.benchmark_tuning_step import main as step_main
+    with pytest.raises(SystemExit):
+        step_main(argv)
+    assert match in capsys.readouterr().err
+
+
+@pytest.mark.slow  # 40 s: compiles the tuner's forward and value-and-grad
+def test_tuning_step_benchmark_writes_times_and_kernel_counts(tmp_path):
+    from experiments.benchmark_tuning_step import main as step_main
+    out = tmp_path / "t.json"
+    step_main(["--batches", "2", "--calls", "1", "--horizon", "0.05", "--json", str(out)])
+    d = json.loads(out.read_text())
+    (row,) = d["rows"]
+    assert row["batch"] == 2 and row["control_steps"] == 50 and row["forward_s"] > 0 and row["value_and_grad_s"] > 0
+    assert d["kernels"]["batch"] == 2 and len(d["kernels"]["loops"]) >= 3
+    assert any(lp["by_kind"].get("in-place store fusion") for lp in d["kernels"]["loops"])

@@ -1,0 +1,180 @@
+"""The tuning step at its real size: forward against value-and-grad, and the kernels of each loop.
+
+    python -m experiments.benchmark_tuning_step [--batches 16 32 64] [--calls 9] [--json results/tuning_step.json]
+
+The step ``python -m tuning`` pays 60 times is ``value_and_grad`` of the training loss
+(``tuning.train``) on the default ``TuneConfig``: the admissible scenario, 6000 control steps,
+batch 16, the sqrt(T) block checkpoint, split over one XLA host device per core as that command
+does. For each batch this times the loss alone (forward) and its value-and-grad, medians of
+``--calls`` calls in one process, alternating the two so that both see the same machine state.
+
+It then counts, for the default batch, the kernels in the body of every while loop of the
+compiled value-and-grad (the HLO text, one loop per ``lax.scan``), by kind: fusions that store
+into a loop buffer in place (``dynamic-update-slice``: the residuals the backward pass reads and
+the block carries), ``pad`` fusions (transposes of slices), reductions, other fusions, copies and
+the rest. A loop's count is per iteration; the loops nest (blocks of steps). It backs the
+"tuning step" part of docs/BENCHMARKS.md.
+"""
+from __future__ import annotations
+
+from scvjax.sharding import use_host_cores  # imports JAX, whose backend starts later
+
+if __name__ == "__main__":
+    use_host_cores()
+
+import argparse  # noqa: E402  (after the device count is fixed, before JAX starts)
+import collections  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import re  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+_SKIP = ("parameter", "get-tuple-element", "tuple", "bitcast", "constant")
+
+
+def _computations(text: str) -> dict:
+    """HLO module text -> {computation name: its instruction lines}."""
+    comps, cur = {}, None
+    for line in text.split("\n"):
+        if line.startswith("%") or line.startswith("ENTRY"):
+            cur = re.match(r"(?:ENTRY )?%?([\w.\-]+)", line).group(1)
+            comps[cur] = []
+        elif cur is not None and line.startswith("  "):
+            comps[cur].append(line)
+    return comps
+
+
+def _kind(line: str, comps: dict):
+    m = re.search(r"= (?:\([^=]*?\)|\S+) ([a-z][\w\-]*)\(", line)
+    if m is None or m.group(1) in _SKIP:
+        return None
+    op = m.group(1)
+    if op != "fusion":
+        return op
+    called = re.search(r"calls=%?([\w.\-]+)", line)
+    inner = " ".join(comps.get(called.group(1), [])) if called else ""
+    if "dynamic-update-slice(" in inner:
+        return "in-place store fusion"
+    if " pad(" in inner:
+        return "pad fusion"
+    if " reduce(" in inner:
+        return "reduction fusion"
+    return "other fusion"
+
+
+def loop_kernels(hlo_text: str) -> list:
+    """Every while loop of a compiled module: [{path, kernels, by_kind}], outermost first.
+
+    ``path`` names the loop by its nesting (``while 2/while 1`` is the first loop inside the
+    second top-level loop); ``kernels`` counts the instructions of one iteration of its body
+    that run as kernels (fusions, copies, library calls, conditionals; not tuples, parameters,
+    bitcasts or constants), not counting those of the loops inside it."""
+    comps = _computations(hlo_text)
+    entry = next(k for k in reversed(list(comps)) if k.startswith("main"))
+    out = []
+
+    def walk(name, prefix, count):
+        for line in comps.get(name, []):
+            m = re.search(r" while\(.*?body=%?([\w.\-]+)", line)
+            if m is None:  # XLA wraps loops in calls (and they may sit in conditionals): look inside
+                for called in re.findall(r"(?:to_apply|branch_computations)=\{?([^}]*?)\}?(?:,|$)", line):
+                    for c in called.split(","):
+                        walk(c.strip().lstrip("%"), prefix, count)
+                continue
+            count[0] += 1
+            body, path = m.group(1), f"{prefix}while {count[0]}"
+            kinds = collections.Counter(k for k in (_kind(l, comps) for l in comps.get(body, [])) if k)
+            for k in ("while", "call"):
+                kinds.pop(k, None)
+            out.append(dict(path=path, kernels=sum(kinds.values()), by_kind=dict(kinds.most_common())))
+            walk(body, path + "/", [0])
+
+    walk(entry, "", [0])
+    return out
+
+
+def _median_alternating(fns: dict, calls: int) -> dict:
+    times = {k: [] for k in fns}
+    for _ in range(calls):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f())
+            times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def measure(batches=(16, 32, 64), calls: int = 9, horizon: float | None = None) -> dict:
+    """Times and kernel counts (the JSON ``main`` writes); the value-and-grad is the tuner's own
+    function (``jax.value_and_grad(tuning.train.training_loss)`` with the problem's static settings)."""
+    from scvjax import sharding
+    from tuning import train as tr
+
+    base = tr.TuneConfig() if horizon is None else tr.TuneConfig(horizon=horizon)
+    rows, kernels = [], None
+    for batch in batches:
+        cfg = dataclasses.replace(base, batch=batch)
+        prob = tr.make_problem(cfg)
+        raw = prob.raw0 if prob.mesh is None else sharding.replicate(prob.raw0, prob.mesh)
+        args = (raw, prob.base.params, prob.sampler(0), prob.reference, jnp.asarray(1.0), jnp.asarray(1.0),
+                jnp.asarray(0.01))
+        kw = dict(config=prob.train_config, sim=prob.train_sim, obj=prob.objective, mesh=prob.mesh,
+                  precision=prob.precision)
+        forward = jax.jit(tr.training_loss, static_argnames=tuple(kw))
+        print(f"batch {batch}: compiling the forward and the value-and-grad...", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+        jax.block_until_ready(forward(*args, **kw))
+        t1 = time.perf_counter()
+        vg = jax.jit(jax.value_and_grad(tr.training_loss, has_aux=True), static_argnames=tuple(kw))
+        compiled = vg.lower(*args, **kw).compile()
+        jax.block_until_ready(compiled(*args))
+        t2 = time.perf_counter()
+        med = _median_alternating(dict(forward=lambda: forward(*args, **kw), grad=lambda: compiled(*args)), calls)
+        rows.append(dict(batch=batch, devices=1 if prob.mesh is None else sharding.size(prob.mesh),
+                         control_steps=prob.train_sim.n_steps, block=prob.train_sim.record_every,
+                         forward_s=med["forward"], value_and_grad_s=med["grad"],
+                         ratio=med["grad"] / med["forward"], forward_compile_s=t1 - t0, grad_compile_s=t2 - t1))
+        print(f"batch {batch}: forward {med['forward']:.4f} s, value_and_grad {med['grad']:.4f} s, "
+              f"ratio {med['grad'] / med['forward']:.2f}", flush=True)
+        if kernels is None:
+            kernels = dict(batch=batch, loops=loop_kernels(compiled.as_text()))
+    return dict(command="python -m experiments.benchmark_tuning_step", calls=calls, dtype=str(jnp.result_type(float)),
+                rows=rows, kernels=kernels)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m experiments.benchmark_tuning_step",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("--batches", type=int, nargs="+", default=[16, 32, 64],
+                    help="training batch sizes timed (default 16 32 64; the first is the one whose kernels are counted)")
+    ap.add_argument("--calls", type=int, default=9, help="timed calls of each function per batch, median (default 9)")
+    ap.add_argument("--horizon", type=float, default=None,
+                    help="simulated seconds (default: the scenario's, 6 s for the default admissible scenario)")
+    ap.add_argument("--json", type=Path, default=Path("results/tuning_step.json"),
+                    help="output JSON (default results/tuning_step.json)")
+    args = ap.parse_args(argv)
+    if min(args.batches) < 1:
+        ap.error(f"--batches: every batch must be >= 1, got {args.batches}")
+    if args.calls < 1:
+        ap.error(f"--calls: must be >= 1, got {args.calls}")
+    if args.horizon is not None and not args.horizon > 0:
+        ap.error(f"--horizon: must be > 0, got {args.horizon}")
+    jax.config.update("jax_enable_x64", True)
+    res = measure(tuple(args.batches), args.calls, args.horizon)
+    print(f"kernels per iteration of each loop (batch {res['kernels']['batch']}):")
+    for loop in res["kernels"]["loops"]:
+        top = ", ".join(f"{v} {k}" for k, v in list(loop["by_kind"].items())[:4])
+        print(f"  {loop['path']}: {loop['kernels']} ({top})")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(res, indent=1))
+    print(f"wrote {args.json}")
+    return res
+
+
+if __name__ == "__main__":
+    main()
