@@ -1,4 +1,9 @@
 import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -205,16 +210,11 @@ def test_record_every_and_no_record_keep_metrics():
     # under the compiler settings the library runs with
     for a, b in zip(full.metrics, none.metrics):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-15, atol=0)
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
     root = Path(__file__).resolve().parents[1]
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(_TEST_FLAGS))
     r = subprocess.run([sys.executable, "-c", RECORD_METRICS], cwd=root, capture_output=True, text=True, timeout=300,
                        env=dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(root)))
     assert r.returncode == 0, r.stderr[-3000:]
-    import json
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["full"] == out["none"]  # recording changes no metric, to the last bit
 
