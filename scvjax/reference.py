@@ -237,7 +237,10 @@ def _check_state_equation(ref: Reference, name: str, batched: bool) -> None:
         pred = np.einsum("ij...,j...->i...", Ad, xd) + np.einsum("ij...,j...->i...", Bd, ud)
         err = np.abs(pred - xdot)
         scale = 1.0 + np.abs(xdot) + np.einsum("ij...,j...->i...", np.abs(Ad), np.abs(xd))
-        bad = ~(err <= 1e-9 * scale)
+        # 1e-9 relative in float64; in float32 (JAX without x64) the reference's own rounding is
+        # about 1e-7, so the bound is 1000 ulps there. An inconsistent model is off by O(1).
+        tol = max(1e-9, 1e3 * float(np.finfo(np.asarray(p.x_d).dtype).eps))
+        bad = ~(err <= tol * scale)
         if np.any(bad):
             at = ""
             if nb:

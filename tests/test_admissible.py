@@ -68,6 +68,15 @@ def test_inconsistent_reference_is_refused_naming_it():
         validate_reference(bad)
 
 
+def test_reference_check_in_float32_accepts_the_dive_and_still_refuses_an_inconsistent_one():
+    # JAX without x64 (``python -m experiments.robustness --float32``) evaluates the check in float32,
+    # whose rounding (~5e-7 on the dive) a float64 bound refused: the documented float32 sweep failed
+    with jax.enable_x64(False):
+        validate_reference(dive())
+        with pytest.raises(ValueError, match=r"reference: x_d\(t\) must satisfy its state equation"):
+            validate_reference(dive()._replace(V=50.0))
+
+
 A = act.actuator(u_max=0.35, rate_max=10.0, tau=0.02)
 
 
