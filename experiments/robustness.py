@@ -213,6 +213,8 @@ def _monte_carlo(args, sc, pre, scen, group):
                disable=not group.is_writer)
 
     def prog(done, total):
+        if done and bar.n == 0:  # compiled: the label says so no longer
+            bar.set_description(f"{who}Monte Carlo ({args.samples} samples)", refresh=False)
         bar.total = total
         bar.n = done
         bar.refresh()
