@@ -10,7 +10,7 @@ milliseconds and compile in seconds), so two settings, for the tests only, make 
   fresh machine;
 * XLA's CPU backend at optimisation level 0 with LLVM's expensive passes off: about a third
   less compile time for the gradient programs; and XLA's older CPU emitters
-  (``--xla_cpu_use_fusion_emitters=false``): another quarter less (the suite took 245 s
+  (``--xla_cpu_use_fusion_emitters=false``): another quarter less (the suite took 236 s
   instead of 293 s on the 2-core machine). They change how fast the code runs, not what it
   computes to rounding (IEEE arithmetic, no fast-math either way), but the older emitters may
   round one program differently from another in the last bit: seen once, a metric 1 ulp apart

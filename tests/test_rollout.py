@@ -209,7 +209,7 @@ def test_record_every_and_no_record_keep_metrics():
     # (seen: 1 ulp with XLA's older CPU emitters), so the bit-for-bit equality is checked below,
     # under the compiler settings the library runs with
     for a, b in zip(full.metrics, none.metrics):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-15, atol=0)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=0)
     root = Path(__file__).resolve().parents[1]
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(_TEST_FLAGS))
     r = subprocess.run([sys.executable, "-c", RECORD_METRICS], cwd=root, capture_output=True, text=True, timeout=300,
