@@ -13,7 +13,7 @@ milliseconds and compile in seconds), so two settings, for the tests only, make 
   (``--xla_cpu_use_fusion_emitters=false``): another quarter less (the suite took 236 s
   instead of 293 s on the 2-core machine). They change how fast the code runs, not what it
   computes to rounding (IEEE arithmetic, no fast-math either way), but the older emitters may
-  round one program differently from another in the last bit: seen once, a metric 1 ulp apart
+  round one program differently from another in the last bits: seen once, a metric 9e-16 apart
   with and without recording. The one test that asserts such bit-for-bit equality between two
   programs runs them in a subprocess without these flags (``tests/test_rollout.py``). The
   benchmark numbers in docs/ come from the CLIs, which never set these flags.

@@ -206,7 +206,7 @@ def test_record_every_and_no_record_keep_metrics():
     np.testing.assert_allclose(np.asarray(dec.x), np.asarray(full.x[::10]), rtol=1e-13)
     np.testing.assert_allclose(np.asarray(dec.u), np.asarray(full.u[::10]), rtol=1e-13)
     # under the suite's fast-compile flags the two programs may round one metric differently
-    # (seen: 1 ulp with XLA's older CPU emitters), so the bit-for-bit equality is checked below,
+    # (seen: 9e-16 relative, a few ulps, with XLA's older CPU emitters), so the bit-for-bit equality is checked below,
     # under the compiler settings the library runs with
     for a, b in zip(full.metrics, none.metrics):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=0)
