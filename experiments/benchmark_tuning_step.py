@@ -83,9 +83,11 @@ def loop_kernels(hlo_text: str) -> list:
         for line in comps.get(name, []):
             m = re.search(r" while\(.*?body=%?([\w.\-]+)", line)
             if m is None:  # XLA wraps loops in calls (and they may sit in conditionals): look inside
-                for called in re.findall(r"(?:to_apply|branch_computations)=\{?([^}]*?)\}?(?:,|$)", line):
-                    for c in called.split(","):
-                        walk(c.strip().lstrip("%"), prefix, count)
+                called = re.findall(r"to_apply=%?([\w.\-]+)", line)
+                for branches in re.findall(r"branch_computations=\{([^}]*)\}", line):
+                    called += [c.strip().lstrip("%") for c in branches.split(",")]
+                for c in called:
+                    walk(c, prefix, count)
                 continue
             count[0] += 1
             body, path = m.group(1), f"{prefix}while {count[0]}"
@@ -111,7 +113,15 @@ def _median_alternating(fns: dict, calls: int) -> dict:
 
 def measure(batches=(16, 32, 64), calls: int = 9, horizon: float | None = None) -> dict:
     """Times and kernel counts (the JSON ``main`` writes); the value-and-grad is the tuner's own
-    function (``jax.value_and_grad(tuning.train.training_loss)`` with the problem's static settings)."""
+    function (``jax.value_and_grad(tuning.train.training_loss)`` with the problem's static settings).
+    ``batches``: training batch sizes, each >= 1; ``calls`` >= 1; ``horizon``: simulated s, > 0, or
+    None for the scenario's."""
+    if not batches or min(batches) < 1:
+        raise ValueError(f"--batches: every batch must be >= 1, got {list(batches)}")
+    if calls < 1:
+        raise ValueError(f"--calls: must be >= 1, got {calls}")
+    if horizon is not None and not horizon > 0:
+        raise ValueError(f"--horizon: must be > 0, got {horizon}")
     from scvjax import sharding
     from tuning import train as tr
 
@@ -158,14 +168,11 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, default=Path("results/tuning_step.json"),
                     help="output JSON (default results/tuning_step.json)")
     args = ap.parse_args(argv)
-    if min(args.batches) < 1:
-        ap.error(f"--batches: every batch must be >= 1, got {args.batches}")
-    if args.calls < 1:
-        ap.error(f"--calls: must be >= 1, got {args.calls}")
-    if args.horizon is not None and not args.horizon > 0:
-        ap.error(f"--horizon: must be > 0, got {args.horizon}")
     jax.config.update("jax_enable_x64", True)
-    res = measure(tuple(args.batches), args.calls, args.horizon)
+    try:
+        res = measure(tuple(args.batches), args.calls, args.horizon)
+    except ValueError as e:  # checked before anything is compiled
+        ap.error(str(e))
     print(f"kernels per iteration of each loop (batch {res['kernels']['batch']}):")
     for loop in res["kernels"]["loops"]:
         top = ", ".join(f"{v} {k}" for k, v in list(loop["by_kind"].items())[:4])

@@ -24,6 +24,7 @@ import shutil
 import tempfile
 
 _FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false"
+os.environ["SCVJAX_TEST_XLA_FLAGS"] = _FLAGS  # so that a test can run a subprocess without them
 if _FLAGS not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAGS).strip()
 _run = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())

@@ -193,10 +193,6 @@ for name, sim in (("full", short_sim(0.1)), ("none", short_sim(0.1, record=False
 print(json.dumps(out))
 """
 
-# the suite's fast-compile flags (conftest.py); the production compiler runs without them
-_TEST_FLAGS = ("--xla_backend_optimization_level", "--xla_llvm_disable_expensive_passes", "--xla_cpu_use_fusion_emitters")
-
-
 def test_record_every_and_no_record_keep_metrics():
     p = smooth_params()
     full = scvjax.rollout(scvjax.PlantParams(), p, config=SMOOTH_CONFIG, sim=short_sim(0.1))
@@ -211,7 +207,8 @@ def test_record_every_and_no_record_keep_metrics():
     for a, b in zip(full.metrics, none.metrics):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=0)
     root = Path(__file__).resolve().parents[1]
-    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(_TEST_FLAGS))
+    test_flags = os.environ["SCVJAX_TEST_XLA_FLAGS"].split()  # the suite's fast-compile flags (conftest.py)
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in test_flags)
     r = subprocess.run([sys.executable, "-c", RECORD_METRICS], cwd=root, capture_output=True, text=True, timeout=300,
                        env=dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(root)))
     assert r.returncode == 0, r.stderr[-3000:]
