@@ -37,10 +37,26 @@ Options (``ControllerConfig``, static) beyond the paper, all off in the ``paper`
     matching holds);
   * ``adapt_M=False`` freezes M1_hat, M2_hat at their nominal values;
     ``adapt_rbf_shape=False`` freezes the centres and widths (eq. 30 off).
+
+Robust adaptive laws (``ControllerConfig``, static; values in ``ControllerParams``), each
+off by default and in every preset but the ``recommended_<law>`` ones (``docs/model.md``,
+"Robust adaptive laws"). With theta any adapted quantity (M1_hat^T, M2_hat, w, c_i,
+sigma_i) and theta0 its starting value:
+  * ``leakage='sigma'``: d theta/dt = (law) - leak (theta - theta0) (sigma-modification,
+    Ioannou & Kokotovic 1983); ``leakage='e'``: - leak ||s|| (theta - theta0)
+    (e-modification, Narendra & Annaswamy 1987);
+  * ``dead_zone=True``: every s of eqs. (30), (35), (37) replaced by
+    s_D = s max(0, 1 - d0/||s||), d0 = ``dead_zone_width`` (||s_D|| = max(||s|| - d0, 0));
+  * ``projection=True``: after each Euler step w is clipped to [0, ``w_max``] and
+    [M1_hat^T  M2_hat] (2 x 6) is projected onto the Frobenius ball of radius ``m_radius``
+    about its nominal value (Ioannou & Sun 1996, ch. 8);
+  * ``freeze_on_saturation=True``: no adaptation at a sample where any |u_raw_i| >
+    ``adapt_limit_i`` (conditional integration of the adaptive law).
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
@@ -56,6 +72,11 @@ SWITCHING = ("sign", "sat", "tanh")
 RBF_INPUTS = ("state", "error")
 GAIN_NORMS = ("spectral", "frobenius")
 ADAPTATION = ("paper", "gb")
+LEAKAGE = ("none", "sigma", "e")
+# The robust adaptive laws' static options and traced parameters (appended to the paper's; absent
+# from older gains files, which load with these defaults: ``scvjax.gains_io``).
+ROBUST_OPTIONS = ("leakage", "dead_zone", "projection", "freeze_on_saturation")
+ROBUST_FIELDS = ("leak", "dead_zone_width", "w_max", "m_radius", "adapt_limit")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,15 +92,27 @@ class ControllerConfig:
     adapt_rbf_shape: bool = True   # eq. (30) on/off
     gain_norm: str = "spectral"    # norm of G in ||G|| gamma
     adaptation: str = "paper"      # regressor of eq. (35): 'paper' B_d^T G^T s, 'gb' (G B)^T s
+    # Robust adaptive laws (not in the paper; all off = the paper's laws, bit for bit):
+    leakage: str = "none"          # 'none', 'sigma' (rate params.leak) or 'e' (rate params.leak ||s||)
+    dead_zone: bool = False        # adapt on s_D (width params.dead_zone_width)
+    projection: bool = False       # w in [0, params.w_max], [M1T M2] within params.m_radius of nominal
+    freeze_on_saturation: bool = False  # no adaptation while any |u_raw_i| > params.adapt_limit_i
 
     def __post_init__(self):
-        for f in ("integral", "feedforward", "use_rbf", "adapt_M", "adapt_rbf_shape"):
+        for f in ("integral", "feedforward", "use_rbf", "adapt_M", "adapt_rbf_shape", "dead_zone", "projection",
+                  "freeze_on_saturation"):
             if not isinstance(getattr(self, f), bool):
                 raise ValueError(f"ControllerConfig.{f}: must be a bool, got {getattr(self, f)!r}")
         v.check_choice("ControllerConfig.switching", self.switching, SWITCHING)
         v.check_choice("ControllerConfig.rbf_input", self.rbf_input, RBF_INPUTS)
         v.check_choice("ControllerConfig.gain_norm", self.gain_norm, GAIN_NORMS)
         v.check_choice("ControllerConfig.adaptation", self.adaptation, ADAPTATION)
+        v.check_choice("ControllerConfig.leakage", self.leakage, LEAKAGE)
+
+    @property
+    def robust(self) -> bool:
+        """Whether any robust modification of the adaptive laws is on."""
+        return (self.leakage != "none" or self.dead_zone or self.projection or self.freeze_on_saturation)
 
     # -- the control-law interface (scvjax.control_law): the sliding-mode family --
     family = "smc"
@@ -115,8 +148,11 @@ class ControllerConfig:
 # The one shape table of the tunable quantities (one sample; N = number of RBF centres). Read by
 # validation, the batch layout (``scvjax.layout``) and the gains files (``scvjax.gains_io``).
 SHAPES = dict(G=(2, 4), Gamma=(2, 2), xi=(), centres=(4, "N"), widths=("N",), eta=(), alpha=(), w0=("N",),
-              boundary_layer=(), fixed_gamma=(), input_scale=(4,), u_max=(2,), rate_max=(2,))
+              boundary_layer=(), fixed_gamma=(), input_scale=(4,), u_max=(2,), rate_max=(2,),
+              leak=(), dead_zone_width=(), w_max=(), m_radius=(), adapt_limit=(2,))
 GB_COND_MAX = 1.0e6  # bound on cond(G B): validation here, and the range of tuning.parameterization
+_INF2 = np.full(2, np.inf)  # default adapt_limit (a NumPy leaf: no JAX computation at import)
+_INF2.flags.writeable = False  # shared by every default construction
 
 
 class ControllerParams(NamedTuple):
@@ -136,6 +172,13 @@ class ControllerParams(NamedTuple):
     u_max: jnp.ndarray          # (2,) actuator saturation, rad (inf: none)
     rate_max: jnp.ndarray       # (2,) actuator rate limit, rad/s (inf: none)
     model: PlantParams          # the controller's nominal model of the plant
+    # Robust adaptive laws (read only when their ControllerConfig option is on); defaults so that
+    # the 14-field constructions of the paper's quantities keep working:
+    leak: jnp.ndarray = 0.0             # () leakage rate, >= 0: 1/s ('sigma'), 1/(s [s]) ('e')
+    dead_zone_width: jnp.ndarray = 0.0  # () d0 of the dead zone, units of s, >= 0
+    w_max: jnp.ndarray = math.inf       # () upper bound of every RBF weight, units of gamma, > 0 (inf: none)
+    m_radius: jnp.ndarray = math.inf    # () radius of the ball of [M1T M2] about nominal, Frobenius, > 0 (inf)
+    adapt_limit: jnp.ndarray = _INF2    # (2,) |u_raw| beyond which adaptation freezes, rad, > 0 (inf: never)
 
 
 class ControllerState(NamedTuple):
@@ -177,6 +220,8 @@ class ControllerConstants(NamedTuple):
     Cg: jnp.ndarray         # (4,)
     Dp: jnp.ndarray         # (4,)
     planing: object         # PlaningConstants of the nominal model
+    M1T0: object = None     # (2, 4) nominal M1_hat^T (the prior of leakage / centre of projection), else None
+    M20: object = None      # (2, 2) nominal M2_hat, likewise
 
 
 def gain_norm(G, kind: str = "spectral"):
@@ -195,6 +240,9 @@ def constants(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> C
     m = plant_matrices(params.model)
     GB = la.mm(params.G, m.B)
     GB_inv = la.inv2(GB)
+    priors = {}
+    if config.adapt_M and (config.leakage != "none" or config.projection):
+        priors["M1T0"], priors["M20"] = nominal_M(params, A_d, B_d)  # exactly init's starting values
     return ControllerConstants(
         GB_inv=GB_inv,
         G_norm=gain_norm(params.G, config.gain_norm),
@@ -204,6 +252,7 @@ def constants(params: ControllerParams, config: ControllerConfig, A_d, B_d) -> C
         Cg=m.Cg,
         Dp=m.Dp,
         planing=planing_constants(params.model),
+        **priors,
     )
 
 
@@ -242,6 +291,84 @@ def switching_direction(s, config: ControllerConfig, boundary_layer):
     return psi / jnp.sqrt(jnp.maximum(1.0, la.sumsq(psi)))
 
 
+def safe_norm(s):
+    """||s|| over the leading axis, with a zero (not NaN) gradient at s = 0, where d||s||/ds is undefined."""
+    s_sq = la.sumsq(s)
+    return jnp.where(s_sq > 0, jnp.sqrt(jnp.where(s_sq > 0, s_sq, 1.0)), 0.0)
+
+
+def dead_zone(s, s_norm, width):
+    """(s_D, ||s_D||) of the continuous dead zone: s_D = s max(0, 1 - d0/||s||), d0 = ``width``.
+
+    ||s_D|| = max(||s|| - d0, 0): s_D is zero inside the band ||s|| <= d0, continuous at its edge,
+    and s itself for d0 = 0. Both branches are evaluated safely, so the gradient is finite
+    everywhere (zero inside the band and at s = 0; -s/||s|| with respect to d0 outside it).
+    """
+    active = s_norm > width
+    factor = jnp.where(active, 1.0 - width / jnp.where(active, s_norm, 1.0), 0.0)
+    return s * factor, jnp.where(active, s_norm - width, 0.0)
+
+
+def project_ball(M1T, M2, M1T0, M20, radius):
+    """The Euclidean projection of [M1T M2] (2 x 6) onto the Frobenius ball of ``radius`` about
+    [M1T0 M20]: the deviation scaled by min(1, radius / ||deviation||_F) (radius = inf: identity)."""
+    d1, d2 = M1T - M1T0, M2 - M20
+    n_sq = la.lsum(la.sumsq(d1)) + la.lsum(la.sumsq(d2))
+    out = n_sq > radius * radius
+    scale = jnp.where(out, radius / jnp.sqrt(jnp.where(out, n_sq, 1.0)), 1.0)
+    return M1T0 + scale * d1, M20 + scale * d2
+
+
+def robust_adaptation(state: ControllerState, s, x, u_d, u_raw, rin, phi, params: ControllerParams,
+                      config: ControllerConfig, consts: ControllerConstants, dt):
+    """Eqs. (35), (37) and (30) with the robust modifications that ``config`` selects (Euler at dt).
+
+    In order: the dead zone replaces s by s_D (and ||s|| by ||s_D||) in every law, the e-
+    modification's ||s|| included; the leakage term -k (theta - theta0), k = leak ('sigma') or
+    leak ||s_D|| ('e'), is added to every law, theta0 the starting value (M: nominal_M, kept in
+    ``consts``; w, c, sigma: params.w0, params.centres, params.widths); after the Euler step the
+    projection clips w to [0, w_max] and pulls [M1T M2] into its ball; a sample where any
+    |u_raw_i| > adapt_limit_i keeps every adaptive quantity (M1T, M2 and the whole RBF state,
+    its momentum included) as it was. Returns (M1T, M2, RBFState).
+    """
+    s_norm = safe_norm(s) if (config.use_rbf or config.dead_zone or config.leakage == "e") else None
+    if config.dead_zone:
+        s, s_norm = dead_zone(s, s_norm, params.dead_zone_width)
+    if config.leakage == "none":
+        k = None
+    else:
+        k = params.leak if config.leakage == "sigma" else params.leak * s_norm
+    if config.adapt_M:
+        g = la.mv(params.Gamma, la.mv(consts.adapt_T, s))
+        dM1 = -la.outer(g, x)                                 # eq. (35)
+        dM2 = -la.outer(g, u_d)
+        if k is not None:
+            dM1 = dM1 - k * (state.M1T - consts.M1T0)
+            dM2 = dM2 - k * (state.M2 - consts.M20)
+        M1T = state.M1T + dt * dM1
+        M2 = state.M2 + dt * dM2
+        if config.projection:
+            M1T, M2 = project_ball(M1T, M2, consts.M1T0, consts.M20, params.m_radius)
+    else:
+        M1T, M2 = state.M1T, state.M2
+    if config.use_rbf:
+        dtype = state.rbf.weights.dtype
+        prior = None if k is None else rbf.init(jnp.asarray(params.w0, dtype), jnp.asarray(params.centres, dtype),
+                                                jnp.asarray(params.widths, dtype))
+        new_rbf = rbf.update(state.rbf, rin, phi, s_norm, params.xi, params.eta, params.alpha, dt,
+                             adapt_shape=config.adapt_rbf_shape, leak=k, prior=prior,
+                             w_max=params.w_max if config.projection else None)
+    else:
+        new_rbf = state.rbf
+    if config.freeze_on_saturation:
+        over = jnp.abs(u_raw) > params.adapt_limit
+        frozen = over[0] | over[1]                              # (...) any channel beyond its limit
+        keep = lambda old, new: jnp.where(frozen, old, new)
+        M1T, M2 = keep(state.M1T, M1T), keep(state.M2, M2)
+        new_rbf = jax.tree_util.tree_map(keep, state.rbf, new_rbf)
+    return M1T, M2, new_rbf
+
+
 def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, config: ControllerConfig,
          consts: ControllerConstants, dt):
     """One control sample: returns (next state, output). Pure; dt in s.
@@ -259,6 +386,7 @@ def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, confi
         rin = (x if config.rbf_input == "state" else e) * params.input_scale
         gamma_hat, phi = rbf.output(state.rbf, rin)
     else:
+        rin = phi = None
         gamma_hat = jnp.asarray(params.fixed_gamma, x.dtype)
 
     direction = switching_direction(s, config, params.boundary_layer)
@@ -272,6 +400,11 @@ def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, confi
 
     # Adaptive laws, explicit Euler at the control period.
     e_int = state.e_int + dt * e
+    if config.robust:
+        M1T, M2, new_rbf = robust_adaptation(state, s, x, u_d, u_raw, rin, phi, params, config, consts, dt)
+        new_state = ControllerState(e_int=e_int, M1T=M1T, M2=M2, rbf=new_rbf, u_prev=u)
+        return new_state, ControlOutput(u=u, u_raw=u_raw, s=s, gamma_hat=gamma_hat, e=e)
+    # The paper's laws (every robust option off: this path is the one of the faithful presets).
     if config.adapt_M:
         g = la.mv(params.Gamma, la.mv(consts.adapt_T, s))       # (2,)
         M1T = state.M1T - dt * la.outer(g, x)              # eq. (35)
@@ -279,9 +412,7 @@ def step(state: ControllerState, t, x, x_d, u_d, params: ControllerParams, confi
     else:
         M1T, M2 = state.M1T, state.M2
     if config.use_rbf:
-        # ||s|| with a safe gradient at s = 0 (d||s||/ds is undefined there).
-        s_sq = la.sumsq(s)
-        s_norm = jnp.where(s_sq > 0, jnp.sqrt(jnp.where(s_sq > 0, s_sq, 1.0)), 0.0)
+        s_norm = safe_norm(s)
         new_rbf = rbf.update(state.rbf, rin, phi, s_norm, params.xi, params.eta, params.alpha, dt,
                              adapt_shape=config.adapt_rbf_shape)
     else:
@@ -321,6 +452,10 @@ def validate_controller_params(p: ControllerParams, config: ControllerConfig, na
     v.check_positive(f"{name}.input_scale", p.input_scale)
     v.check_positive(f"{name}.u_max", p.u_max, allow_inf=True)
     v.check_positive(f"{name}.rate_max", p.rate_max, allow_inf=True)
+    v.check_nonnegative(f"{name}.leak", p.leak)
+    v.check_nonnegative(f"{name}.dead_zone_width", p.dead_zone_width)
+    for f in ("w_max", "m_radius", "adapt_limit"):
+        v.check_positive(f"{name}.{f}", getattr(p, f), allow_inf=True)
     validate_plant_params(p.model, f"{name}.model", batched=b)
     if v.is_concrete(p.G) and all(v.is_concrete(getattr(p.model, f)) for f in PlantParams._fields):
         with jax.ensure_compile_time_eval():  # concrete values: evaluate now, even under a user's jit

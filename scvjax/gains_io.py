@@ -10,6 +10,14 @@ Format (``format`` = "scvjax-gains", ``version`` = 2)::
 Version 1 files (no "family": the sliding-mode controller) are read as before. The
 shapes are the family's shape table (``config.shapes``, ``scvjax.control_law``).
 
+Fields added after files were first written (the robust adaptive laws' options
+``ControllerConfig.leakage, dead_zone, projection, freeze_on_saturation`` and parameters
+``ControllerParams.leak, dead_zone_width, w_max, m_radius, adapt_limit``; any parameter with a
+default) are optional: a file without them loads with their defaults, and they are written
+only where they differ from those defaults. A preset that uses none of them is therefore
+written exactly as before, readable by older versions of this module; one that uses them
+round-trips them. The format and version are unchanged.
+
 Loading validates the schema (unknown keys, missing keys, shapes, non-finite numbers,
 checksum) and raises ``ValueError`` naming the path of the offending entry. Infinite
 actuator limits are stored as the string "inf".
@@ -27,6 +35,7 @@ import numpy as np
 
 from scvjax._io import write_atomic
 from scvjax.control_law import FAMILIES, check_pair
+from scvjax.controller import ROBUST_OPTIONS
 from scvjax.plant import PlantParams
 from scvjax.presets import Preset
 
@@ -34,7 +43,9 @@ FORMAT = "scvjax-gains"
 VERSION = 2
 _TOP = ("format", "version", "family", "name", "base_preset", "config", "params", "sha256")
 _TOP_V1 = tuple(k for k in _TOP if k != "family")
-_INF_OK = ("u_max", "rate_max")
+_INF_OK = ("u_max", "rate_max", "w_max", "m_radius", "adapt_limit")
+# Configuration fields that a file may omit (their defaults), per family.
+_OPTIONAL_CONFIG = {"smc": ROBUST_OPTIONS}
 
 
 def _enc(a):
@@ -49,12 +60,23 @@ def _canonical(d) -> str:
     return json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=True)
 
 
+def _is_default(value, default) -> bool:
+    a, b = np.asarray(value, dtype=float), np.asarray(default, dtype=float)
+    return a.shape == b.shape and bool(np.array_equal(a, b))
+
+
 def gains_to_dict(preset: Preset, base_preset: str | None = None) -> dict:
     check_pair(preset.config, preset.params, "preset.params")
-    params = {f: _enc(getattr(preset.params, f)) for f in preset.params._fields if f != "model"}
+    optional = preset.params._field_defaults
+    params = {f: _enc(getattr(preset.params, f)) for f in preset.params._fields
+              if f != "model" and not (f in optional and _is_default(getattr(preset.params, f), optional[f]))}
     params["model"] = {f: float(getattr(preset.params.model, f)) for f in PlantParams._fields}
+    config = dataclasses.asdict(preset.config)
+    for f in _OPTIONAL_CONFIG.get(preset.config.family, ()):
+        if config[f] == type(preset.config).__dataclass_fields__[f].default:
+            del config[f]
     body = {"format": FORMAT, "version": VERSION, "family": preset.config.family, "name": preset.name,
-            "base_preset": base_preset or preset.name, "config": dataclasses.asdict(preset.config), "params": params}
+            "base_preset": base_preset or preset.name, "config": config, "params": params}
     body["sha256"] = hashlib.sha256(_canonical(body).encode()).hexdigest()
     return body
 
@@ -86,15 +108,15 @@ def _dec(path: str, value, shape, allow_inf: bool):
     return np.asarray(flat, dtype=float).reshape(shape)
 
 
-def _check_keys(obj, allowed, path: str) -> None:
-    """obj must be a JSON object with exactly the keys ``allowed``."""
+def _check_keys(obj, allowed, path: str, optional=()) -> None:
+    """obj must be a JSON object with the keys ``allowed``, each present unless in ``optional``."""
     if not isinstance(obj, dict):
         raise ValueError(f"{path}: expected a JSON object, got {type(obj).__name__}")
     for k in obj:
         if k not in allowed:
             raise ValueError(f"{path}.{k}: unknown key (expected {tuple(allowed)})")
     for k in allowed:
-        if k not in obj:
+        if k not in obj and k not in optional:
             raise ValueError(f"{path}.{k}: missing key")
 
 
@@ -116,10 +138,13 @@ def gains_from_dict(d: dict, *, source: str = "gains") -> Preset:
         raise ValueError(f"{source}.family: expected one of {tuple(FAMILIES)}, got {family!r}")
     config_type, params_type = FAMILIES[family]
     cfg = d["config"]
-    _check_keys(cfg, [f.name for f in dataclasses.fields(config_type)], f"{source}.config")
+    _check_keys(cfg, [f.name for f in dataclasses.fields(config_type)], f"{source}.config",
+                _OPTIONAL_CONFIG.get(family, ()))
     config = config_type(**cfg)
     p = d["params"]
-    _check_keys(p, params_type._fields, f"{source}.params")
+    defaults = params_type._field_defaults
+    _check_keys(p, params_type._fields, f"{source}.params", tuple(defaults))
+    p = {**{k: _enc(val) for k, val in defaults.items()}, **p}  # absent: the default (as it would be written)
     if "centres" in p:  # the number of RBF centres fixes the other shapes of the table
         c = np.asarray(p["centres"], dtype=object)
         if c.ndim != 2 or c.shape[0] != 4:

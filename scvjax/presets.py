@@ -14,6 +14,11 @@ controller track the paper's scenario for c_x0 +-10 % with the 10 % planing dist
 (``RECOMMENDED_DEVIATIONS``; each is justified by a run of ``python -m experiments.ablation``,
 see docs/model.md). ``recommended_no_rbf`` is its fixed-gain baseline.
 
+``recommended_sigma``, ``recommended_e``, ``recommended_dead_zone``, ``recommended_projection``,
+``recommended_freeze``: ``recommended`` with one robust adaptive law on
+(``with_adaptive_law``, ``ADAPTIVE_LAWS``; docs/model.md, "Robust adaptive laws"), at the
+default values of ``ADAPTIVE_LAW_DEFAULTS``.
+
 ``lqr`` and ``pid``: the linear baselines of the controller comparison, at their documented
 starts (``scvjax.lqr.default_params``: Bryson's rule; ``scvjax.pid.default_params``: loop
 separation). Both are designed on the nominal model about trim, for the consistent manoeuvres
@@ -89,6 +94,12 @@ def paper_params(dtype=None) -> ControllerParams:
         u_max=f(np.full(2, np.inf)),
         rate_max=f(np.full(2, np.inf)),
         model=PlantParams(),
+        # the robust adaptive laws' parameters at their neutral values (read only when their option is on)
+        leak=f(0.0),
+        dead_zone_width=f(0.0),
+        w_max=f(np.inf),
+        m_radius=f(np.inf),
+        adapt_limit=f(np.full(2, np.inf)),
     )
 
 
@@ -120,6 +131,66 @@ def _recommended_no_rbf() -> Preset:
     return without_rbf(_recommended())
 
 
+# The robust adaptive laws (scvjax.controller.robust_adaptation): law -> (ControllerConfig options,
+# default values of its ControllerParams fields).
+ADAPTIVE_LAWS = {
+    "sigma": (dict(leakage="sigma"), dict(leak=0.01)),
+    "e": (dict(leakage="e"), dict(leak=1e-3)),
+    "dead_zone": (dict(dead_zone=True), dict(dead_zone_width=0.05)),
+    "projection": (dict(projection=True), dict(w_max=10.0, m_radius=1.0)),
+    "freeze": (dict(freeze_on_saturation=True), dict(adapt_limit=(0.35, 0.35))),
+}
+# Why each default value (evidence: the paper scenario, 10 s, dt = 1 ms, c_x0 nominal/+10 %/-10 %, 10 %
+# planing disturbance, RMS e_z after 2 s of `recommended` = 0.83 / 11.8 / 2.27 mm; docs/model.md).
+ADAPTIVE_LAW_DEFAULTS = {
+    "leak (sigma)": "0.01 1/s: a time constant of 100 s, ten times the scenario, and small against the weights' "
+                    "adaptation rate xi ||s|| ~ 10 1/s of the reaching phase; RMS e_z 0.82 / 11.1 / 2.32 mm "
+                    "(0.1 1/s: up to 4.07 mm; 1 1/s diverges for -10 %)",
+    "leak (e)": "1e-3 1/(s [s]): the leak k = leak ||s|| is 0.1 1/s in the reaching phase (||s|| ~ 100) and "
+                "<= 2e-4 1/s once ||s|| < 0.2; at equilibrium w_i = xi phi_i / leak, far above the weights "
+                "learnt (<= 1.6); RMS e_z 0.83 / 11.7 / 2.27 mm (0.1: up to 21.5 mm)",
+    "dead_zone_width": "0.05 (units of s): the sliding variable of a 1 cm depth error, G_11 x 1 cm = 0.055 m/s, "
+                       "a sensor-noise level; adaptation stops once ||s|| < 0.05 (the settled ||s|| of the "
+                       "nominal case is ~0.004, of +10 % ~0.19); RMS e_z 0.83 / 11.6 / 2.27 mm",
+    "w_max": "10 = twice the fixed-gain twin's gamma (fixed_gamma = 5): a priori bound of every weight, "
+             "inactive in these cases (weights <= 1.6, gamma_hat <= 6.1)",
+    "m_radius": "1.0 (Frobenius, about the nominal [M1T M2], norm 5.6): contains the matching M of every plant "
+                "of c_x0 +-10 % (0.51 at +10 %, 0.62 at -10 %), as projection requires; eq. (35) moves M by "
+                "< 1e-3 here with Gamma = 1e-6 I, so it is inactive",
+    "adapt_limit": "0.35 rad in both channels: the admissible servos' amplitude limit (scenario 'admissible'). "
+                   "In the paper scenario, which has no servo model, the raw command reaches 12.8-19.3 rad in the "
+                   "reaching phase and adaptation freezes there: the +10 % case ends 11.6 m RMS off and the -10 % "
+                   "case diverges. The law is meant for actuated scenarios: on the committed admissible gains "
+                   "(docs/figures/admissible/gains.json, scenario 'admissible') |u_raw| stays below 0.34 rad in "
+                   "the three cases, so it never freezes and changes nothing there",
+}
+
+
+def with_adaptive_law(preset: Preset, law: str, **values) -> Preset:
+    """``preset`` (sliding-mode) with the robust adaptive law ``law`` on (``ADAPTIVE_LAWS``).
+
+    ``values`` override the law's default values (``ADAPTIVE_LAW_DEFAULTS``); only the law's own
+    fields are accepted. The other options of ``preset.config`` are kept, so laws compose
+    ('sigma' and 'e' are the two values of one option: the later one wins). Named
+    ``<preset>_<law>``.
+    """
+    if not isinstance(preset.config, ControllerConfig):
+        raise ValueError(f"preset: {preset.name!r} is not a sliding-mode preset (no adaptive laws)")
+    if law not in ADAPTIVE_LAWS:
+        raise ValueError(f"law: unknown adaptive law {law!r}; expected one of {tuple(ADAPTIVE_LAWS)}")
+    options, defaults = ADAPTIVE_LAWS[law]
+    for k in values:
+        if k not in defaults:
+            raise ValueError(f"{k}: not a parameter of the adaptive law {law!r} (its parameters: {tuple(defaults)})")
+    dtype = jnp.result_type(preset.params.G)
+    params = preset.params._replace(**{k: jnp.asarray(values.get(k, d), dtype=dtype) for k, d in defaults.items()})
+    config = dataclasses.replace(preset.config, **options)
+    config.validate(params, "params")
+    vals = ", ".join(f"{k}={np.asarray(getattr(params, k)).tolist()}" for k in defaults)
+    return Preset(f"{preset.name}_{law}", f"{preset.description}; robust adaptive law {law!r} ({vals})", config,
+                  params)
+
+
 def _lqr() -> Preset:
     return Preset("lqr", "LQR with integral action on depth, Bryson's-rule weights (scvjax.lqr)", lqr.LQRConfig(),
                   lqr.default_params())
@@ -135,6 +206,7 @@ PRESETS: Dict[str, Callable[[], Preset]] = {
     "paper_no_rbf": _paper_no_rbf,
     "recommended": _recommended,
     "recommended_no_rbf": _recommended_no_rbf,
+    **{f"recommended_{law}": (lambda law=law: with_adaptive_law(_recommended(), law)) for law in ADAPTIVE_LAWS},
     "lqr": _lqr,
     "pid": _pid,
 }

@@ -6,6 +6,8 @@
     c_i(k) = c_i(k-1) + eta dt Dc_i + alpha [c_i(k-1) - c_i(k-2)]        (eq. 30)
     sigma_i(k) = sigma_i(k-1) + eta dt Dsigma_i + alpha [sigma_i(k-1) - sigma_i(k-2)]
 
+(and, as options, the leakage and projection of the robust adaptive laws: ``update``).
+
 The paper leaves Dc_i and Dsigma_i to its ref. [32]. Reading (notes, point 7): the centres
 and widths move along the gradient of the network output, scaled by ||s|| like the weights
 in eq. (37):
@@ -56,13 +58,23 @@ def output(state: RBFState, v):
     return la.lsum(state.weights * phi), phi
 
 
-def update(state: RBFState, v, phi, s_norm, xi, eta, alpha, dt, *, adapt_shape: bool = True) -> RBFState:
+def update(state: RBFState, v, phi, s_norm, xi, eta, alpha, dt, *, adapt_shape: bool = True, leak=None,
+           prior: RBFState | None = None, w_max=None) -> RBFState:
     """One control sample of eqs. (37) (explicit Euler) and (30).
 
     Written with one reciprocal 1/sigma_i per centre and no other division (divisions are
     "expensive" operations that XLA keeps as separate kernels when they have several users).
+
+    Robust modifications (``scvjax.controller.robust_adaptation``; None: off, the paper's laws):
+    ``leak`` (k, 1/s: sigma-modification, or k = leak ||s||: e-modification) adds
+    -k dt (theta - theta0) to the weights, centres and widths, theta0 those of ``prior`` (the
+    starting network); ``w_max`` clips the new weights to [0, w_max] (projection onto a box).
     """
     w_new = state.weights + (dt * xi) * (s_norm * phi)
+    if leak is not None:
+        w_new = w_new - (dt * leak) * (state.weights - prior.weights)
+    if w_max is not None:
+        w_new = jnp.clip(w_new, 0.0, w_max)
     if not adapt_shape:
         return state._replace(weights=w_new)
     inv = 1.0 / state.widths                                # (N,)
@@ -72,6 +84,9 @@ def update(state: RBFState, v, phi, s_norm, xi, eta, alpha, dt, *, adapt_shape: 
     g = (eta * dt) * (s_norm * state.weights * phi) * inv2  # (N,) eta dt ||s|| w_i phi_i / sigma_i^2
     c_new = state.centres + g * diff + alpha * state.centres_step
     s_new = state.widths + (g * d2) * inv + alpha * state.widths_step
+    if leak is not None:
+        c_new = c_new - (dt * leak) * (state.centres - prior.centres)
+        s_new = s_new - (dt * leak) * (state.widths - prior.widths)
     # The last increment is carried instead of the previous value (same numbers: c(k) - c(k-1)
     # is exactly what the next step would compute), which saves a copy of the centres per step.
     return RBFState(weights=w_new, centres=c_new, widths=s_new,

@@ -13,6 +13,9 @@ raw (a dict of arrays, unconstrained)  ->  ControllerParams (valid by constructi
   xi, widths, boundary_layer, fixed_gamma, input_scale     exp(raw): > 0
   eta, alpha     sigmoid(raw): in (0, 1)
   centres, w0    free
+  leak, dead_zone_width, w_max, m_radius, adapt_limit     exp(raw): > 0 (the robust adaptive laws'
+                 parameters, ``ROBUST_TUNABLE``: tunable, never tuned by default; to be tuned a value
+                 must be finite and > 0, so a law that is off (leak = 0, w_max = inf) is not)
 Every raw argument of exp/sigmoid is clipped to +-RAW_CLIP (30) first, so that extreme raw
 values saturate instead of overflowing to inf or rounding alpha to exactly 1.
 
@@ -22,7 +25,8 @@ theta_max (``FAMILY_TUNABLE``).
 
 ``to_raw`` is the inverse on valid gains (used for initialisation); ``from_raw(to_raw(p))``
 reproduces ``p`` to rounding. A ``mask`` (field -> bool) selects what is tuned; the rest stays
-at its base value.
+at its base value. ``TUNABLE`` (and ``FULL_MASK``, every one of them) are the paper's
+quantities; ``tunable_fields(ControllerParams)`` adds ``ROBUST_TUNABLE``.
 """
 from __future__ import annotations
 
@@ -45,6 +49,7 @@ TUNABLE = ("G", "Gamma", "xi", "centres", "widths", "eta", "alpha", "w0", "bound
 POSITIVE = ("xi", "widths", "boundary_layer", "fixed_gamma", "input_scale")
 UNIT = ("eta", "alpha")
 FREE = ("centres", "w0")
+ROBUST_TUNABLE = ("leak", "dead_zone_width", "w_max", "m_radius", "adapt_limit")  # positive, log space
 FULL_MASK = {f: True for f in TUNABLE}
 DEFAULT_MASK = {f: f in ("G", "Gamma", "xi", "centres", "widths", "eta", "alpha", "w0", "boundary_layer")
                 for f in TUNABLE}
@@ -54,7 +59,7 @@ FAMILY_TUNABLE = {LQRParams: ("q", "r"), PIDParams: PID_GAINS}
 
 def tunable_fields(params_type=ControllerParams) -> tuple:
     """The fields of a family's parameters that can be tuned."""
-    return TUNABLE if params_type is ControllerParams else FAMILY_TUNABLE[params_type]
+    return TUNABLE + ROBUST_TUNABLE if params_type is ControllerParams else FAMILY_TUNABLE[params_type]
 
 
 def _rot(phi):
@@ -97,7 +102,7 @@ def from_raw(raw: Mapping[str, jnp.ndarray], base: ControllerParams) -> Controll
         rho = RHO_MAX * jnp.tanh(r[2])
         off = rho * d[0] * d[1]
         upd["Gamma"] = jnp.stack([jnp.stack([d[0] ** 2, off]), jnp.stack([off, d[1] ** 2])])
-    for f in POSITIVE:
+    for f in POSITIVE + ROBUST_TUNABLE:
         if f in raw:
             upd[f] = jnp.exp(_c(raw[f]))
     for f in UNIT:
@@ -148,9 +153,9 @@ def to_raw(params: ControllerParams, mask: Mapping[str, bool] = DEFAULT_MASK) ->
             if abs(rho) >= RHO_MAX:
                 raise ValueError(f"Gamma: correlation {rho:.4g} outside the tunable range |rho| < {RHO_MAX}")
             raw[f] = jnp.asarray([np.log(dd[0]), np.log(dd[1]), np.arctanh(rho / RHO_MAX)])
-        elif f in POSITIVE:
-            if np.any(val <= 0):
-                raise ValueError(f"{f}: must be > 0 to be tuned in log space, got {val.tolist()}")
+        elif f in POSITIVE or f in ROBUST_TUNABLE:
+            if np.any(val <= 0) or not np.all(np.isfinite(val)):
+                raise ValueError(f"{f}: must be finite and > 0 to be tuned in log space, got {val.tolist()}")
             raw[f] = jnp.asarray(np.log(val))
         elif f in UNIT:
             if np.any(val <= 0) or np.any(val >= 1):
