@@ -12,7 +12,10 @@ Measures in one run (medians of several timed calls after compilation):
   5. baselines on the same closed loop: NumPy stepping all samples together in a Python loop,
      and one SciPy ``solve_ivp`` per sample per control interval (``experiments._numpy_loop``);
   6. FLOPs per sample-step from XLA's cost analysis and the fraction of this CPU's peak rate
-     (cores x clock x SIMD lanes x FMA units x 2).
+     (cores x clock x SIMD lanes x FMA units x 2);
+  7. the cost of the sensing model (``scvjax.sensing``: the ``sensed`` scenario's suite, Kalman
+     estimate of w, latency, 500 Hz control) against the noise-free forward on the same samples,
+     batch and dtype, the two timed alternately in one run (``--only sensing`` runs this alone).
 ``--quick`` shrinks every size (for the test suite); its numbers are not meaningful.
 """
 from __future__ import annotations
@@ -107,10 +110,45 @@ def _median_time(f, *args, repeats):
     return float(np.median(ts))
 
 
+def sensing_cost(batches, steps, repeats, dtypes=("float32", "float64")):
+    """{dtype: {batch: {forward_s, sensing_s, ratio}}}: the sensed scenario's samples flown with and without
+    their sensors (the same jitted path, ``tuning.objective.batch_rollout``), timed alternately, medians."""
+    import scvjax
+    from scvjax.scenario import get_scenario
+    from tuning.objective import batch_rollout
+    sc = get_scenario("sensed")
+    pre = scvjax.get_preset("recommended")
+    ref = sc.reference()
+    sim_s = sc.sim(horizon=steps * sc.dt, record=False)
+    sim_0 = dataclasses.replace(sim_s, sensing=scvjax.SimConfig().sensing)
+    out = {}
+    for dtype in dtypes:
+        out[dtype] = {}
+        params, r = _cast(pre.params, dtype), _cast(ref, dtype)
+        for B in batches:
+            s = _cast(sc.samples(jax.random.PRNGKey(0), B), dtype)
+            f0 = jax.jit(lambda s: batch_rollout(params, s._replace(sensors=None), config=pre.config, sim=sim_0,
+                                                 reference=r).metrics.ise_z)
+            fs = jax.jit(lambda s: batch_rollout(params, s, config=pre.config, sim=sim_s, reference=r).metrics.ise_z)
+            jax.block_until_ready((f0(s), fs(s)))
+            t0s, tss = [], []
+            for _ in range(repeats):  # alternating: a load change on the machine hits both
+                for f, ts in ((f0, t0s), (fs, tss)):
+                    t = time.perf_counter()
+                    jax.block_until_ready(f(s))
+                    ts.append(time.perf_counter() - t)
+            a, b = float(np.median(t0s)), float(np.median(tss))
+            out[dtype][str(B)] = dict(forward_s=a, sensing_s=b, ratio=b / a)
+            print(f"sensing {dtype} batch {B}: forward {a:.3f} s, with sensing {b:.3f} s, ratio {b / a:.2f}", flush=True)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m experiments.benchmark", description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, default=Path("results/benchmark.json"), help="output JSON (default results/benchmark.json)")
     ap.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
+    ap.add_argument("--only", choices=("sensing",), default=None,
+                    help="run one section alone: 'sensing' (the sensing model against the noise-free forward)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)  # float64 available; each measurement picks its dtype
     import scvjax
@@ -133,6 +171,14 @@ def main(argv=None):
                             backend=jax.default_backend(), device_kind=jax.devices()[0].device_kind))
     p32, p64, desc = cpu_peak()
     res["peak_flops"] = dict(float32=p32, float64=p64, derivation=desc)
+    sens_batches, sens_steps = ((16,), 20) if q else ((256, 4096), 1000)
+    if args.only == "sensing":
+        res["command"] += " --only sensing"
+        res["sensing_over_forward"] = sensing_cost(sens_batches, sens_steps, repeats)
+        res["sensing_setup"] = dict(steps=sens_steps, scenario="sensed", preset=pre.name)
+        write_json(args.json, res)
+        print(f"wrote {args.json}")
+        return 0
 
     def forward_fn(sim, dtype, B):
         sc = _cast(sample_scenarios(jax.random.PRNGKey(0), B), dtype)
@@ -272,6 +318,9 @@ def main(argv=None):
     res["roofline_fraction"] = achieved / p32
     print(f"{per_step:.0f} FLOPs per sample-step; {achieved / 1e9:.2f} GFLOP/s at batch 4096 float32 = "
           f"{100 * res['roofline_fraction']:.2f} % of {p32 / 1e9:.0f} GFLOP/s peak", flush=True)
+    # 7. the sensing model against the noise-free forward
+    res["sensing_over_forward"] = sensing_cost(sens_batches, sens_steps, repeats)
+    res["sensing_setup"] = dict(steps=sens_steps, scenario="sensed", preset=pre.name)
     write_json(args.json, res)
     print(f"wrote {args.json}")
     return 0

@@ -19,6 +19,8 @@ from scvjax import controller as ctl
 from scvjax import layout
 from scvjax.actuator import Actuator, validate_actuator
 from scvjax.disturbance import Disturbance, no_disturbance, validate_disturbance
+from scvjax.fault import Fault, validate_fault
+from scvjax.sensing import Sensors, validate_sensors
 from scvjax.loop import Rollout, Trajectory, cast_floats, simulate
 from scvjax.plant import PlantParams, validate_plant_params
 from scvjax.reference import PAPER_X0, Reference, paper_reference, validate_reference
@@ -28,16 +30,18 @@ __all__ = ["rollout", "rollout_batch", "validate_inputs", "SimConfig", "Rollout"
            "PAPER_X0", "DT_MAX", "MAX_STEPS"]
 
 
-def _rollout_impl(plant, cparams, x0, reference, disturbance, actuator=None, *, config, sim: SimConfig):
+def _rollout_impl(plant, cparams, x0, reference, disturbance, actuator=None, sensors=None, fault=None, *, config,
+                  sim: SimConfig):
     """One sample (every leaf has its natural shape)."""
-    return simulate(plant, cparams, x0, reference, disturbance, actuator, config=config, sim=sim)
+    return simulate(plant, cparams, x0, reference, disturbance, actuator, sensors, fault, config=config, sim=sim)
 
 
 _rollout_jit = jax.jit(_rollout_impl, static_argnames=("config", "sim"))
 
 
-def _rollout_batch_impl(plant, cparams, x0, reference, disturbance, actuator=None, *, config, sim: SimConfig):
-    args = (plant, cparams, x0, reference, disturbance, actuator)
+def _rollout_batch_impl(plant, cparams, x0, reference, disturbance, actuator=None, sensors=None, fault=None, *,
+                        config, sim: SimConfig):
+    args = (plant, cparams, x0, reference, disturbance, actuator, sensors, fault)
     B = layout.batch_size_of(*args, config=config)
     minor = [layout.to_minor(a, layout.natural(n, a, config)) for n, a in zip(layout.ARGS, args)]
     out = simulate(*minor, config=config, sim=sim, batch_shape=(B,))
@@ -47,8 +51,8 @@ def _rollout_batch_impl(plant, cparams, x0, reference, disturbance, actuator=Non
 _rollout_batch_jit = jax.jit(_rollout_batch_impl, static_argnames=("config", "sim"))
 
 
-def validate_inputs(plant, controller, x0, reference, disturbance, config, sim, actuator=None, *,
-                    batched: bool = False) -> None:
+def validate_inputs(plant, controller, x0, reference, disturbance, config, sim, actuator=None, sensors=None,
+                    fault=None, *, batched: bool = False) -> None:
     """Named ValueErrors for bad inputs; ``batched``: leaves may carry a leading sample axis.
 
     Checks of values run only on concrete inputs (inside a user's ``jit``/``vmap``/``grad``
@@ -58,14 +62,21 @@ def validate_inputs(plant, controller, x0, reference, disturbance, config, sim, 
         raise ValueError(f"sim: expected SimConfig, got {type(sim).__name__}")
     control_law.check_config(config)
     v.check_dtypes(dict(plant=plant, controller=controller, x0=x0, reference=reference, disturbance=disturbance,
-                        actuator=actuator))
+                        actuator=actuator, sensors=sensors, fault=fault))
     # reference and disturbance first: the rank and batch-size check needs their fields set
     validate_reference(reference, "reference", batched=batched)
     validate_disturbance(disturbance, "disturbance", batched=batched)
     if actuator is not None:
         validate_actuator(actuator, "actuator", batched=batched)
+    if sensors is not None:
+        validate_sensors(sensors, "sensors", batched=batched, sim=sim)
+        if v.is_concrete(sensors.control_every) and np.unique(np.asarray(sensors.control_every)).size > 1:
+            raise ValueError(f"sensors.control_every: must be the same for every sample of a batch (one control "
+                             f"period per compiled loop), got {np.unique(np.asarray(sensors.control_every)).tolist()}")
+    if fault is not None:
+        validate_fault(fault, "fault", batched=batched, horizon=sim.n_steps * sim.dt)
     if batched:  # ranks and a common batch size before the per-field checks, which assume them
-        layout.batch_size_of(plant, controller, x0, reference, disturbance, actuator, config=config)
+        layout.batch_size_of(plant, controller, x0, reference, disturbance, actuator, sensors, fault, config=config)
     else:
         control_law.check_pair(config, controller)
     validate_plant_params(plant, "plant", batched=batched)
@@ -99,8 +110,8 @@ def _with_defaults(x0, reference, disturbance, config, sim):
 
 def rollout(plant: PlantParams, controller, x0=None, *,
             reference: Reference | None = None, disturbance: Disturbance | None = None,
-            actuator: Actuator | None = None, config=None,
-            sim: SimConfig | None = None, check: bool = True) -> Rollout:
+            actuator: Actuator | None = None, sensors: Sensors | None = None, fault: Fault | None = None,
+            config=None, sim: SimConfig | None = None, check: bool = True) -> Rollout:
     """Simulate the closed loop (jitted; compiled once per (config, sim, shapes, dtype)).
 
     Args:
@@ -114,6 +125,10 @@ def rollout(plant: PlantParams, controller, x0=None, *,
       disturbance: default none; ``planing_disturbance(0.1)`` is the paper's 10 % F_p.
       actuator: default none (the paper: the command acts directly); an ``Actuator``
         (``scvjax.actuator``: saturation, rate limit, servo lag, initial position).
+      sensors: default none (the paper: the controller knows the true state at every plant step);
+        a ``Sensors`` (``scvjax.sensing``: noise, bias, drift, latency, control rate, estimator of w;
+        its static structure is ``sim.sensing``).
+      fault: default none; a ``Fault`` (``scvjax.fault``): fin loss, a step in V or sigma at t_fault.
       config: controller structure and family (``ControllerConfig``, default the paper's;
         ``LQRConfig``; ``PIDConfig``: ``scvjax.control_law``).
       sim: ``SimConfig`` (dt, horizon, integrator, recording).
@@ -142,14 +157,14 @@ def rollout(plant: PlantParams, controller, x0=None, *,
     """
     x0, reference, disturbance, config, sim = _with_defaults(x0, reference, disturbance, config, sim)
     if check:
-        validate_inputs(plant, controller, x0, reference, disturbance, config, sim, actuator)
-    return _rollout_jit(plant, controller, x0, reference, disturbance, actuator, config=config, sim=sim)
+        validate_inputs(plant, controller, x0, reference, disturbance, config, sim, actuator, sensors, fault)
+    return _rollout_jit(plant, controller, x0, reference, disturbance, actuator, sensors, fault, config=config, sim=sim)
 
 
 def rollout_batch(plant: PlantParams, controller, x0=None, *,
                   reference: Reference | None = None, disturbance: Disturbance | None = None,
-                  actuator: Actuator | None = None, config=None,
-                  sim: SimConfig | None = None, check: bool = True) -> Rollout:
+                  actuator: Actuator | None = None, sensors: Sensors | None = None, fault: Fault | None = None,
+                  config=None, sim: SimConfig | None = None, check: bool = True) -> Rollout:
     """Simulate B closed loops at once (jitted; the fast path for batches).
 
     Every input leaf either has its one-sample shape (shared by all samples) or one extra
@@ -174,5 +189,7 @@ def rollout_batch(plant: PlantParams, controller, x0=None, *,
     """
     x0, reference, disturbance, config, sim = _with_defaults(x0, reference, disturbance, config, sim)
     if check:
-        validate_inputs(plant, controller, x0, reference, disturbance, config, sim, actuator, batched=True)
-    return _rollout_batch_jit(plant, controller, x0, reference, disturbance, actuator, config=config, sim=sim)
+        validate_inputs(plant, controller, x0, reference, disturbance, config, sim, actuator, sensors, fault,
+                        batched=True)
+    return _rollout_batch_jit(plant, controller, x0, reference, disturbance, actuator, sensors, fault, config=config,
+                              sim=sim)

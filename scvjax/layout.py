@@ -15,11 +15,14 @@ import numpy as np
 from scvjax import control_law
 from scvjax.actuator import Actuator
 from scvjax.disturbance import Disturbance
+from scvjax.fault import Fault
+from scvjax.sensing import Sensors
 from scvjax.loop import Rollout, Trajectory
 from scvjax.plant import PlantParams
 from scvjax.reference import Reference
 
-ARGS = ("plant", "controller", "x0", "reference", "disturbance", "actuator")
+ARGS = ("plant", "controller", "x0", "reference", "disturbance", "actuator", "sensors", "fault")
+OPTIONAL = ("actuator", "sensors", "fault")  # None: not in the loop
 _SCALARS = lambda typ: typ(*([0] * len(typ._fields)))
 _FIXED = dict(
     plant=_SCALARS(PlantParams),
@@ -28,6 +31,9 @@ _FIXED = dict(
     disturbance=Disturbance(planing_fraction=0, sine_amplitude=1, sine_freq=0, sine_phase=0, noise_amplitude=1,
                             noise_freqs=1, noise_phases=2),
     actuator=Actuator(u_max=1, rate_max=1, tau=1, u0=1, smooth=0),
+    sensors=Sensors(noise_rms=1, bias=1, drift_rms=1, latency=0, control_every=0, key=1, kf_q=1, kf_r=1,
+                    model=_SCALARS(PlantParams)),
+    fault=Fault(0, 0, 0, 0),
 )
 
 
@@ -35,7 +41,7 @@ def natural(arg: str, tree, config=None):
     """The natural-rank table of input ``arg`` (``tree`` with ints for leaves; None parts kept None)."""
     if arg == "controller":
         return control_law.natural_ndims(config, tree)
-    if arg == "actuator" and tree is None:
+    if arg in OPTIONAL and tree is None:
         return None
     nat = _FIXED[arg]
     if arg == "reference" and isinstance(tree, Reference) and tree.U_d is None:
@@ -43,7 +49,8 @@ def natural(arg: str, tree, config=None):
     return nat
 
 
-def batch_size_of(plant, controller, x0, reference, disturbance, actuator=None, *, config=None) -> int:
+def batch_size_of(plant, controller, x0, reference, disturbance, actuator=None, sensors=None, fault=None, *,
+                  config=None) -> int:
     """The common leading batch size B of the batched leaves (1 if none is batched).
 
     ``config``: the controller's family (default: the sliding-mode one). Raises ValueError
@@ -54,8 +61,8 @@ def batch_size_of(plant, controller, x0, reference, disturbance, actuator=None, 
         config = ControllerConfig()
     control_law.check_pair(config, controller)
     sizes = {}
-    for arg, tree in zip(ARGS, (plant, controller, x0, reference, disturbance, actuator)):
-        if arg == "actuator" and tree is None:
+    for arg, tree in zip(ARGS, (plant, controller, x0, reference, disturbance, actuator, sensors, fault)):
+        if arg in OPTIONAL and tree is None:
             continue
         table = natural(arg, tree, config)
         typ = type(table)

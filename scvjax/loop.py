@@ -27,6 +27,8 @@ import jax.numpy as jnp
 
 from scvjax import _linalg as la
 from scvjax import actuator as act
+from scvjax import fault as flt
+from scvjax import sensing as sen
 from scvjax import metrics as met
 from scvjax.disturbance import time_constants, time_signal
 from scvjax.integrators import integrate_interval
@@ -51,6 +53,7 @@ class Trajectory(NamedTuple):
     u: jnp.ndarray         # (T, 2) [delta_f, delta_c] applied (servo position at t_k), rad
     u_cmd: jnp.ndarray     # (T, 2) the controller's command before any saturation, rad
     controller: object     # the family's record (``config.record``): e.g. SMCRecord (s, gamma_hat, ...)
+    x_seen: Optional[jnp.ndarray] = None  # (T, 4) what the controller saw at t[:-1] (with sensors; else None)
 
 
 class Rollout(NamedTuple):
@@ -113,8 +116,8 @@ def _not_broadcasts(prim, *_, **__):
     return prim is not jax.lax.broadcast_in_dim_p
 
 
-def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, config, sim: SimConfig,
-             batch_shape: tuple = ()) -> Rollout:
+def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=None, fault=None, *, config,
+             sim: SimConfig, batch_shape: tuple = ()) -> Rollout:
     """The closed loop on inputs whose leaves end in ``batch_shape`` (or size-1 axes: shared).
 
     ``batch_shape = ()`` is one sample; ``(B,)`` steps B samples with the batch as the minor
@@ -126,10 +129,15 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, confi
     interval (the paper). An ``Actuator``: the plant sees the servo position of
     ``scvjax.actuator`` (its exact response at every RK4 stage), which starts at
     ``actuator.u0`` and follows the saturated command.
+    ``sensors=None``: the controller sees the true state at every plant step (the paper). A
+    ``Sensors`` (``scvjax.sensing``, structure ``sim.sensing``): it sees noisy, biased, delayed
+    measurements (and an estimate of w) every ``control_every`` plant steps, its command held
+    between them. ``fault=None``: the plant is time-invariant; a ``Fault`` (``scvjax.fault``)
+    changes its constants from ``t_fault`` on. The metrics always measure the true state.
     """
     dtype = jnp.asarray(x0).dtype
-    plant, cparams, x0, reference, disturbance, actuator = cast_floats(
-        (plant, cparams, x0, reference, disturbance, actuator), dtype)
+    plant, cparams, x0, reference, disturbance, actuator, sensors, fault = cast_floats(
+        (plant, cparams, x0, reference, disturbance, actuator, sensors, fault), dtype)
     nb = len(batch_shape)
     ones = (1,) * nb
     full = lambda a, natural: jnp.broadcast_to(a, natural + batch_shape)
@@ -137,9 +145,20 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, confi
     T, K = sim.n_steps, sim.record_every
     pm = plant_matrices(plant)
     pc = planing_constants(plant)
-    consts = config.prepare(cparams, reference, dt)
+    sensing = sensors is not None
+    scfg = sim.sensing
+    if sensing:
+        every = jnp.reshape(sensors.control_every, (-1,))[0]   # the same for the whole batch (validated)
+        dt_c = every.astype(dtype) * dt                   # the control period, s
+        est = sen.design(sensors, dt_c) if scfg.estimator == "kalman" else None
+    else:
+        dt_c = dt
+    consts = config.prepare(cparams, reference, dt_c)
+    if fault is not None:
+        plant_f = flt.after(plant, fault)
+        pm_f, pc_f = plant_matrices(plant_f), planing_constants(plant_f)
     dsig = time_constants(disturbance)
-    dist_Dp = disturbance.planing_fraction * pm.Dp
+    dist_Dp0 = disturbance.planing_fraction * pm.Dp
     bound = jnp.asarray(sim.state_bound, dtype).reshape((4,) + ones)
     mc = sim.metric_config
     u_soft = jnp.asarray(mc.u_soft_limit, dtype).reshape((2,) + ones)
@@ -148,20 +167,35 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, confi
     smooth = sim.saturation == "smooth"
     if servo:  # the excess of the command over the physical limit is always measured (a traced value)
         u_soft = jnp.minimum(u_soft, actuator.u_max)
+    w_hint = reference_at(jnp.zeros((), dtype), reference).x_d[2]
 
     def one_step(carry, k):
-        x, cs, delta, diverged, div_step, acc, last_out = carry
+        x, cs, delta, diverged, div_step, acc, last_out, ss, held = carry
         t = k.astype(dtype) * dt
         rp = reference_at(t, reference)
-        cs_new, out = config.step(cs, x, rp.x_d, rp.u_d, cparams, consts, dt)
+        if fault is not None:
+            on = flt.active(t, fault)
+            pm_t, pc_t = _tree_where(on, pm_f, pm), _tree_where(on, pc_f, pc)
+        else:
+            pm_t, pc_t = pm, pc
+        if sensing:
+            j = k // every
+            tick = (k - j * every) == 0
+            ss_new, x_seen = sen.measure(ss, x, j, k == 0, w_hint, sensors, est, scfg, dt_c, batch_shape)
+            cs_new, out = config.step(cs, x_seen, rp.x_d, rp.u_d, cparams, consts, dt_c)
+            cs_new = _tree_where(tick, cs_new, cs)
+            out = _tree_where(tick, out, held)
+        else:
+            cs_new, out = config.step(cs, x, rp.x_d, rp.u_d, cparams, consts, dt)
+        dist_Dp = dist_Dp0 if fault is None else disturbance.planing_fraction * pm_t.Dp
 
         if servo:
             c = act.saturate(out.u, actuator, smooth=smooth)
 
             def f(h, xx):
-                F = planing_force_from(xx[2], pc)
+                F = planing_force_from(xx[2], pc_t)
                 u_h = act.position(delta, c, h, actuator)
-                return plant_rhs(pm, xx, u_h, F) + (dist_Dp * F + time_signal(t + h, dsig))
+                return plant_rhs(pm_t, xx, u_h, F) + (dist_Dp * F + time_signal(t + h, dsig))
 
             x_new = integrate_interval(f, jnp.zeros((), dtype), x, dt, method=sim.integrator,
                                        substeps=sim.substeps)
@@ -169,16 +203,25 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, confi
             u_applied = delta
             rate = act.start_rate(delta, c, actuator, dt)
         else:
+            c = out.u
+
             def f(tt, xx):
-                F = planing_force_from(xx[2], pc)
+                F = planing_force_from(xx[2], pc_t)
                 # eq. (13) + f(t, x) of eq. (14): extra planing fraction + time signal
-                return plant_rhs(pm, xx, out.u, F) + (dist_Dp * F + time_signal(tt, dsig))
+                return plant_rhs(pm_t, xx, out.u, F) + (dist_Dp * F + time_signal(tt, dsig))
 
             x_new = integrate_interval(f, t, x, dt, method=sim.integrator, substeps=sim.substeps)
             delta_new = out.u
             u_applied = out.u
             rate = None
-        ok = all_finite((x_new, cs_new, out, delta_new), nb) & la.lall(jnp.abs(x_new) <= bound)
+        if sensing:
+            ss_new = _tree_where(tick, sen.with_input(ss_new, u_applied), ss)
+            e_true = x - rp.x_d
+            checked = (x_new, cs_new, out, delta_new, ss_new)
+        else:
+            e_true = out.e
+            checked = (x_new, cs_new, out, delta_new)
+        ok = all_finite(checked, nb) & la.lall(jnp.abs(x_new) <= bound)
         failed_now = (~ok) & (~diverged)
         div_new = diverged | (~ok)
         div_step = jnp.where(failed_now, k, div_step).astype(jnp.int32)
@@ -186,12 +229,17 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, confi
         cs_next = _tree_where(div_new, cs, cs_new)
         delta_next = jnp.where(div_new, delta, delta_new)
         rec = _tree_where(div_new, last_out, out._replace(u=u_applied))
-        planing = jnp.abs(x[2]) > pc.w_threshold
-        acc = met.accumulate(acc, k, t, out.e, u_applied, dt, ~div_new, reach_tol=mc.reach_tol,
+        if sensing:
+            ss_next = _tree_where(div_new, ss, ss_new)
+            held_next = _tree_where(div_new, held, out)
+        else:
+            ss_next, held_next = ss, held
+        planing = jnp.abs(x[2]) > pc_t.w_threshold
+        acc = met.accumulate(acc, k, t, e_true, u_applied, dt, ~div_new, reach_tol=mc.reach_tol,
                              settle_time=mc.settle_time, u_soft_limit=u_soft, x=x, x_soft_limit=x_soft,
-                             u_cmd=out.u_raw, rate=rate, planing=planing, inv_V=pc.inv_V)
-        snap = (rec.u, rec.u_raw, config.record(cs, rec))
-        return (x_next, cs_next, delta_next, div_new, div_step, acc, rec), snap
+                             u_cmd=out.u_raw, rate=rate, planing=planing, inv_V=pc_t.inv_V)
+        snap = (rec.u, rec.u_raw, config.record(cs, rec), x_seen if sensing else None)
+        return (x_next, cs_next, delta_next, div_new, div_step, acc, rec, ss_next, held_next), snap
 
     # Reverse mode saves every intermediate of a step for the backward pass (one stacked array,
     # one store per step each) except the outputs of broadcasts (shared, size-1 batch axes
@@ -220,17 +268,18 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, *, confi
     out_shape = jax.eval_shape(lambda: config.step(cs0, x0, full(rp0.x_d, (4,)), rp0.u_d, cparams, consts, dt)[1])
     zero_out = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape[:s.ndim - nb] + batch_shape, s.dtype), out_shape)
     zero_out = zero_out._replace(u=delta0, u_raw=delta0)
+    ss0 = sen.init(sensors, scfg, x0, batch_shape) if sensing else None
     carry0 = (x0, cs0, delta0, jnp.zeros(batch_shape, bool), jnp.full(batch_shape, -1, jnp.int32),
-              met.init(dtype, batch_shape), zero_out)
+              met.init(dtype, batch_shape), zero_out, ss0, zero_out if sensing else None)
     carry, outs = jax.lax.scan(block, carry0, jnp.arange(T // K), unroll=min(sim.unroll, T // K) if K == 1 else 1)
-    _, _, _, diverged, div_step, acc, _ = carry
+    _, _, _, diverged, div_step, acc, _, _, _ = carry
     metrics = met.finalize(acc, T, dt, diverged)
     if not sim.record:
         return Rollout(metrics=metrics, diverged=diverged, diverged_step=div_step)
-    xs_after, (u, u_raw, internals) = outs
+    xs_after, (u, u_raw, internals, x_seen) = outs
     x = jnp.concatenate([x0[None], xs_after], axis=0)
     t = jnp.arange(T // K + 1, dtype=dtype) * (K * dt)
     x_d = jax.vmap(lambda tt: full(reference_at(tt, reference).x_d, (4,)))(t)
     F_p = planing_force_from(x[:, 2], jax.tree_util.tree_map(lambda a: a[None], pc))
-    traj = Trajectory(t=t, x=x, x_d=x_d, F_p=F_p, u=u, u_cmd=u_raw, controller=internals)
+    traj = Trajectory(t=t, x=x, x_d=x_d, F_p=F_p, u=u, u_cmd=u_raw, controller=internals, x_seen=x_seen)
     return Rollout(metrics=metrics, diverged=diverged, diverged_step=div_step, trajectory=traj)

@@ -24,6 +24,11 @@ divergence count (a diverged run is flagged, its metrics cover the valid part).
               eq. (13) holds only for |theta| <= THETA_VALID and |w|/V <= W_OVER_V_VALID
   in_validity: both peaks within those bounds (bool)
   planing_time: fraction of the valid steps with |w| above the immersion threshold (planing)
+  u_rate_sq_int = sum ((u_k - u_(k-1)) / dt)^2 dt (per input, rad^2/s): the servo's mean rate over
+              each plant step, squared and integrated over the run (servo activity: the cost of
+              noise and of servo wear)
+  rate_rms_settled: RMS of that rate over t >= settle_time (per input, rad/s); NaN when undefined
+              (as rms_z_settled)
   x_excess_sq = sum_j sum relu(|x_j| - x_soft_limit_j)^2 / x_soft_limit_j^2 dt (s): a smooth
               barrier on the state approaching the divergence bounds; it counts the valid
               part of a diverging run too, so it gives a gradient away from divergence
@@ -87,6 +92,8 @@ class Metrics(NamedTuple):
     in_validity: jnp.ndarray    # () bool
     planing_time: jnp.ndarray   # () fraction of valid steps, -
     u_dev_sq_int: jnp.ndarray   # (2,) rad^2 s, effort above the starting input
+    u_rate_sq_int: jnp.ndarray  # (2,) rad^2/s, integrated squared servo rate
+    rate_rms_settled: jnp.ndarray  # (2,) rad/s, RMS servo rate in the settling window
 
 
 class MetricAccumulator(NamedTuple):
@@ -110,6 +117,8 @@ class MetricAccumulator(NamedTuple):
     planing_n: jnp.ndarray  # ()
     u_first: jnp.ndarray    # (2,) the first valid input
     u_dev_sq: jnp.ndarray   # (2,)
+    u_rate_sq: jnp.ndarray  # (2,) sum (du)^2 / dt
+    settled_rate_sq: jnp.ndarray  # (2,) the same over the settling window
 
 
 def init(dtype, batch_shape: tuple = ()) -> MetricAccumulator:
@@ -119,7 +128,8 @@ def init(dtype, batch_shape: tuple = ()) -> MetricAccumulator:
     return MetricAccumulator(iae=z2, ise=z2, itae=z2, last_violation=jnp.full(batch_shape, -1, jnp.int32),
                              settled_sq=z0, settled_n=z0, u_max_abs=z2, u_abs=z2, u_sq=z2, u_tv=z2,
                              u_last=z2, u_excess=z2, x_excess=z0, n_valid=jnp.zeros(batch_shape, jnp.int32),
-                             rate_max=z2, theta_max=z0, wv_max=z0, planing_n=z0, u_first=z2, u_dev_sq=z2)
+                             rate_max=z2, theta_max=z0, wv_max=z0, planing_n=z0, u_first=z2, u_dev_sq=z2,
+                             u_rate_sq=z2, settled_rate_sq=z2)
 
 
 def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, settle_time,
@@ -150,6 +160,9 @@ def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, sett
     u_first = jnp.where(valid & first, u, acc.u_first)
     violation = valid & (a[0] >= reach_tol)
     settled = valid & (t >= settle_time - 1e-9 * dt)
+    du = u - acc.u_last
+    moved = valid & ~first
+    du_sq = jnp.where(moved, du * du, 0.0) * (1.0 / dt)
     return MetricAccumulator(
         iae=acc.iae + w * a,
         ise=acc.ise + w * ez**2,
@@ -160,7 +173,7 @@ def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, sett
         u_max_abs=jnp.where(valid, jnp.maximum(acc.u_max_abs, jnp.abs(u)), acc.u_max_abs),
         u_abs=acc.u_abs + w * jnp.abs(u),
         u_sq=acc.u_sq + w * u**2,
-        u_tv=acc.u_tv + jnp.where(valid & ~first, jnp.abs(u - acc.u_last), 0.0),
+        u_tv=acc.u_tv + jnp.where(moved, jnp.abs(du), 0.0),
         u_last=jnp.where(valid, u, acc.u_last),
         u_excess=acc.u_excess + w * jnp.maximum(jnp.abs(u_cmd) - u_soft_limit, 0.0) ** 2,
         x_excess=acc.x_excess + w * x_exc,
@@ -171,6 +184,8 @@ def accumulate(acc: MetricAccumulator, k, t, e, u, dt, valid, *, reach_tol, sett
         planing_n=acc.planing_n + pl,
         u_first=u_first,
         u_dev_sq=acc.u_dev_sq + w * (u - u_first) ** 2,
+        u_rate_sq=acc.u_rate_sq + du_sq,
+        settled_rate_sq=acc.settled_rate_sq + jnp.where(settled, du_sq, 0.0),
     )
 
 
@@ -189,4 +204,7 @@ def finalize(acc: MetricAccumulator, n_steps: int, dt, diverged) -> Metrics:
         in_validity=(acc.theta_max <= THETA_VALID) & (acc.wv_max <= W_OVER_V_VALID),
         planing_time=acc.planing_n / jnp.maximum(acc.n_valid, 1).astype(acc.planing_n.dtype),
         u_dev_sq_int=acc.u_dev_sq,
+        u_rate_sq_int=acc.u_rate_sq,
+        rate_rms_settled=jnp.where(defined, jnp.sqrt(acc.settled_rate_sq / jnp.maximum(acc.settled_n * dt, dt)),
+                                   jnp.nan),
     )

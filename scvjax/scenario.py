@@ -45,6 +45,8 @@ from scvjax.metrics import THETA_VALID, W_OVER_V_VALID, MetricConfig
 from scvjax.plant import PlantParams, cavity_geometry
 from scvjax.reference import (PAPER_X0, Reference, depth_sine, dive, feedforward, paper_reference, reference_at)
 from scvjax.trim import trim
+from scvjax.fault import NO_FAULTS, FaultSpec
+from scvjax.sensing import IDEAL, SensorSpec
 from scvjax.uncertainty import Samples, UncertaintySpec, check_draw, grid_scenarios, sample_scenarios
 
 MANOEUVRES = ("paper", "dive", "depth_sine")
@@ -88,6 +90,8 @@ class Scenario:
     dt: float = 1.0e-3               # s
     settle_time: Optional[float] = None  # s, start of the RMS window; None: end of the dive (2 s for paper)
     tol: float = 0.01                # m, success: RMS e_z in the window <= tol
+    sensing: SensorSpec = IDEAL      # what the controller measures (IDEAL: the true state at the plant rate)
+    faults: FaultSpec = NO_FAULTS    # one fault per sample (NO_FAULTS: none)
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -121,7 +125,22 @@ class Scenario:
                 raise ValueError(f"Scenario.uncertainty: {e}") from None
         if not isinstance(self.uncertainty, UncertaintySpec):
             raise ValueError(f"Scenario.uncertainty: expected UncertaintySpec fields, got {self.uncertainty!r}")
+        for f, typ in (("sensing", SensorSpec), ("faults", FaultSpec)):
+            val = getattr(self, f)
+            if isinstance(val, dict):
+                try:
+                    object.__setattr__(self, f, typ(**val))
+                except TypeError as e:
+                    raise ValueError(f"Scenario.{f}: {e}") from None
+                except ValueError as e:
+                    raise ValueError(f"Scenario.{f}: {e}") from None
+            elif not isinstance(val, typ):
+                raise ValueError(f"Scenario.{f}: expected {typ.__name__} fields, got {val!r}")
         _num("horizon", self.horizon, lo=0.0, lo_open=True)
+        try:
+            self.faults.check_horizon(self.horizon)
+        except ValueError as e:
+            raise ValueError(f"Scenario.faults: {e}") from None
         _num("dt", self.dt, lo=0.0, lo_open=True)
         if self.settle_time is not None:
             _num("settle_time", self.settle_time, lo=0.0)
@@ -158,6 +177,8 @@ class Scenario:
     def sim(self, **overrides) -> SimConfig:
         """The scenario's SimConfig (its dt, horizon and RMS window), with SimConfig ``overrides``."""
         kw = dict(dt=self.dt, horizon=self.horizon, metric_config=MetricConfig(settle_time=self.window_start))
+        if self.sensing.active:
+            kw["sensing"] = self.sensing.config()
         kw.update(overrides)
         return SimConfig(**kw)
 
@@ -177,10 +198,11 @@ class Scenario:
             return None
         return act.actuator(self.u_max, self.rate_max, self.tau, u0)
 
-    def start(self, s: Samples) -> Samples:
+    def start(self, s: Samples, key=None) -> Samples:
         """A batch of samples (plant leaves (n,)) started as this scenario starts: with x0 = 'trim'
         each at its own plant's trim (plus the spread of ``s.x0`` around the nominal x0), and the
-        servos, if any, at that plant's trim inputs."""
+        servos, if any, at that plant's trim inputs; with ``key``, each sample's sensors and fault
+        drawn from ``self.sensing`` and ``self.faults`` (when they are active)."""
         n = int(s.x0.shape[0])
         x0, u0 = self.initial_state(s.plant)
         if self.x0 == "trim":  # trim of each true plant (batch axis last -> first), plus the x0 spread
@@ -191,7 +213,10 @@ class Scenario:
         a = self.actuator()
         if a is not None:
             a = jax.tree_util.tree_map(lambda l: jnp.broadcast_to(l, (n,) + l.shape), a)._replace(u0=u0)
-        return s._replace(x0=x0, actuator=a)
+        key = jax.random.PRNGKey(0) if key is None else key
+        sensors = self.sensing.draw(jax.random.fold_in(key, 101), n) if self.sensing.active else None
+        fault = self.faults.draw(jax.random.fold_in(key, 102), n) if self.faults.active else None
+        return s._replace(x0=x0, actuator=a, sensors=sensors, fault=fault)
 
     def samples(self, key, n: int, spec: Optional[UncertaintySpec] = None) -> Samples:
         """``n`` samples of the uncertainty set; each starts at its own plant's trim (x0 = 'trim')."""
@@ -203,14 +228,16 @@ class Scenario:
 
     def grid(self, cx0_rel, planing_fraction=(0.1,)) -> Samples:
         """The grid c_x0 change x planing fraction (``uncertainty.grid_scenarios``), started as ``samples``."""
-        return self.start(grid_scenarios(cx0_rel, planing_fraction, x0=PAPER_X0 if self.x0 == "trim" else self.x0))
+        return self.start(grid_scenarios(cx0_rel, planing_fraction, x0=PAPER_X0 if self.x0 == "trim" else self.x0),
+                          jax.random.PRNGKey(0))
 
     def nominal(self) -> Samples:
-        """The nominal plant, no disturbance, one sample (batched with n = 1)."""
+        """The nominal plant, no disturbance and no fault, one sample (batched with n = 1); the
+        sensors, if any, are those of the first sample of key 0."""
         nom = dataclasses.replace(self.uncertainty, cx0_rel=(0.0, 0.0), planing_fraction=(0.0, 0.0),
-                                  V_rel=(0.0, 0.0), sigma_rel=(0.0, 0.0), n_rel=(0.0, 0.0),
+                                  V_rel=(0.0, 0.0), sigma_rel=(0.0, 0.0), n_rel=(0.0, 0.0), k_rel=(0.0, 0.0),
                                   x0_halfwidth=(0.0, 0.0, 0.0, 0.0), noise_rms=(0.0, 0.0, 0.0, 0.0))
-        return self.samples(jax.random.PRNGKey(0), 1, nom)
+        return dataclasses.replace(self, faults=NO_FAULTS).samples(jax.random.PRNGKey(0), 1, nom)
 
     # ---- feasibility --------------------------------------------------------------------------
     def feasibility(self, model: PlantParams = PlantParams(), n: int = 2001) -> "Feasibility":
@@ -238,6 +265,15 @@ class Scenario:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["uncertainty"] = dataclasses.asdict(self.uncertainty)
+        # fields at their defaults that older files lack are left out, so that a scenario written
+        # before they existed has the same dict (and run fingerprints) as before
+        if self.uncertainty.k_rel == (0.0, 0.0):
+            d["uncertainty"].pop("k_rel")
+        for f, default in (("sensing", IDEAL), ("faults", NO_FAULTS)):
+            if getattr(self, f) == default:
+                d.pop(f)
+            else:
+                d[f] = dataclasses.asdict(getattr(self, f))
         for k in ("u_max", "rate_max"):
             d[k] = ["inf" if math.isinf(x) else x for x in d[k]]
         return json.loads(json.dumps(d))  # tuples -> lists
@@ -299,7 +335,23 @@ PAPER = Scenario(name="paper", manoeuvre="paper", x0=tuple(PAPER_X0), actuators=
                  u_max=(math.inf, math.inf), rate_max=(math.inf, math.inf), tau=(0.0, 0.0),
                  uncertainty=UncertaintySpec(), horizon=10.0, dt=1.0e-3, settle_time=2.0, tol=0.1)
 ADMISSIBLE = Scenario(name="admissible")
-SCENARIOS = {"paper": PAPER, "admissible": ADMISSIBLE}
+# The documented sensor suite (docs/sensing.md: which real sensor class each figure stands for),
+# at a 500 Hz control rate on the 1 kHz plant step, one control sample (2 ms) of latency, w estimated.
+SENSOR_SUITE = SensorSpec(
+    noise_rms=(0.01, 1.0e-3, 0.0, 2.0e-3),   # pressure depth sensor 1 cm; AHRS pitch 1 mrad; gyro 2 mrad/s
+    bias_sd=(0.01, 1.0e-3, 0.0, 1.0e-3),     # calibration / turn-on bias per run
+    drift_rms=(0.0, 4.4e-5, 0.0, 0.0),       # pitch: the gyro's angle random walk 0.15 deg/sqrt(h)
+    latency=1, control_every=2, estimator="kalman", feed="w")
+# Broadened uncertainty (docs/sensing.md gives each range and whether it has a source or is assumed),
+# with a start disturbed in w (a launch transient of up to 0.5 m/s, 0.4 deg of angle of attack).
+SENSED_UNCERTAINTY = UncertaintySpec(cx0_rel=(-0.1, 0.1), planing_fraction=(0.0, 0.3), V_rel=(-0.05, 0.05),
+                                     sigma_rel=(-0.1, 0.1), n_rel=(-0.1, 0.1), k_rel=(-0.05, 0.05),
+                                     x0_halfwidth=(0.0, 0.0, 0.5, 0.0))
+SENSED_TOL = 0.05  # m: 3 bias_sd + 2 noise RMS of the depth sensor (docs/sensing.md)
+SENSED = Scenario(name="sensed", uncertainty=SENSED_UNCERTAINTY, sensing=SENSOR_SUITE, tol=SENSED_TOL)
+SENSED_FAULTS = dataclasses.replace(SENSED, name="sensed_faults", faults=FaultSpec(
+    t_range=(1.0, 4.0), fin_loss=(0.0, 0.3), V_step=(-0.05, 0.0), sigma_step=(0.0, 0.1)))
+SCENARIOS = {"paper": PAPER, "admissible": ADMISSIBLE, "sensed": SENSED, "sensed_faults": SENSED_FAULTS}
 
 
 def get_scenario(name_or_path) -> Scenario:
@@ -338,7 +390,7 @@ def with_limits(s: Scenario, *, u_max=None, rate_max=None, duration=None, name=N
 
 @functools.partial(jax.jit, static_argnums=(0, 2, 3))
 def _draw(scenario: "Scenario", key, n: int, spec: UncertaintySpec) -> Samples:
-    return scenario.start(sample_scenarios(key, n, spec, x0=PAPER_X0 if scenario.x0 == "trim" else scenario.x0))
+    return scenario.start(sample_scenarios(key, n, spec, x0=PAPER_X0 if scenario.x0 == "trim" else scenario.x0), key)
 
 
 @jax.jit

@@ -8,6 +8,7 @@ import math
 from scvjax import config_checks as cc
 from scvjax.integrators import INTEGRATORS
 from scvjax.metrics import MetricConfig
+from scvjax.sensing import SensingConfig
 
 DT_MAX = 5.0e-3      # s: RK4 resolves the 10 ms planing time scale below this (dt study: docs/model.md)
 MAX_STEPS = 2_000_000  # default limit on horizon / dt
@@ -42,6 +43,8 @@ class SimConfig:
     unroll: int = 1             # lax.scan unroll factor (speed only; results are identical)
     saturation: str = "exact"   # actuator amplitude law: 'exact' clip, or 'smooth' (training surrogate)
     max_steps: int = MAX_STEPS  # refuse longer runs unless raised explicitly
+    sensing: SensingConfig = SensingConfig()  # (or a dict of its fields) estimator and delay line, used
+    #                                           when a rollout is given ``sensors`` (scvjax.sensing)
 
     def __post_init__(self):
         cc.coerce_scalars(self, ("dt", "horizon"))  # accept NumPy / JAX scalars as numbers
@@ -55,6 +58,14 @@ class SimConfig:
         elif not isinstance(self.metric_config, MetricConfig):
             raise ValueError(f"SimConfig.metric_config: must be a MetricConfig or a mapping of its fields, "
                              f"got {self.metric_config!r}")
+        if isinstance(self.sensing, dict):
+            try:
+                object.__setattr__(self, "sensing", SensingConfig(**self.sensing))
+            except TypeError as e:
+                raise ValueError(f"SimConfig.sensing: {e}") from None
+        elif not isinstance(self.sensing, SensingConfig):
+            raise ValueError(f"SimConfig.sensing: must be a SensingConfig or a mapping of its fields, "
+                             f"got {self.sensing!r}")
         cc.check_option("SimConfig.integrator", self.integrator, INTEGRATORS)
         cc.check_option("SimConfig.saturation", self.saturation, SATURATION)
         if self.dt > DT_MAX:

@@ -89,11 +89,11 @@ def _load_chunk(path: Path, fingerprint: str):
 
 
 @functools.partial(jax.jit, static_argnames=("config", "sim"))
-def _sweep_chunk(params, reference, plant, dist, x0, actuator, *, config, sim):
+def _sweep_chunk(params, reference, plant, dist, x0, actuator, sensors=None, fault=None, *, config, sim):
     """One chunk (module level, so that repeated sweeps reuse the compiled program; the
     outputs follow the inputs' sharding along the sample axis)."""
     out = closed_loop.rollout_batch(plant, params, x0, reference=reference, disturbance=dist, actuator=actuator,
-                                    config=config, sim=sim, check=False)
+                                    sensors=sensors, fault=fault, config=config, sim=sim, check=False)
     z = out.x[:, :, 0] if sim.record else jnp.zeros((x0.shape[0], 0), out.metrics.iae_z.dtype)
     return out.metrics, out.diverged, out.diverged_step, z
 
@@ -117,7 +117,7 @@ def sweep(params: ControllerParams, scenarios: Samples, *, config: ControllerCon
         raise ValueError(f"decimate: must be an int >= 1 dividing the {sim.n_steps} steps, got {decimate!r}")
     # every sample is validated (vectorised checks; the message names the first bad sample)
     closed_loop.validate_inputs(scenarios.plant, params, scenarios.x0, reference, scenarios.disturbance, config, sim,
-                                scenarios.actuator, batched=True)
+                                scenarios.actuator, scenarios.sensors, scenarios.fault, batched=True)
     if not isinstance(processes, dist_.ProcessGroup):
         raise ValueError(f"processes: expected a scvjax.distributed.ProcessGroup, got {type(processes).__name__}")
     if processes.distributed and resume_dir is None:
@@ -129,9 +129,10 @@ def sweep(params: ControllerParams, scenarios: Samples, *, config: ControllerCon
     padded = int(math.ceil(chunk / nd) * nd)  # each chunk padded to a multiple of the devices
     run_sim = dataclasses.replace(sim, record=trajectories, record_every=decimate if trajectories else sim.record_every)
 
-    fn = lambda plant, dist, x0, a: _sweep_chunk(params, reference, plant, dist, x0, a, config=config, sim=run_sim)
+    fn = lambda plant, dist, x0, a, sen, flt: _sweep_chunk(params, reference, plant, dist, x0, a, sen, flt,
+                                                           config=config, sim=run_sim)
     host = jax.tree_util.tree_map(np.asarray, (scenarios.plant, scenarios.disturbance, scenarios.x0,
-                                               scenarios.actuator))
+                                               scenarios.actuator, scenarios.sensors, scenarios.fault))
     fp = (_fingerprint(params, config, sim, scenarios, trajectories, decimate, reference, chunk)
           if resume_dir is not None else "")
     rdir = Path(resume_dir) if resume_dir is not None else None

@@ -11,6 +11,8 @@ manoeuvre, actuators, this uncertainty set, horizon.)
   cx0_rel            relative change of the cavitator drag c_x0 (the paper's model uncertainty)
   planing_fraction   extra fraction of F_p acting through D_p (the paper's disturbance)
   V_rel, sigma_rel, n_rel   relative changes of speed, cavitation number, fin effectiveness
+  k_rel              relative change of the vehicle/water density ratio k: mass and pitch inertia
+                     together (m = a k rho pi R^2 L, J = S k rho pi R^2 L, eq. 1)
   x0_halfwidth       (4,) half-width of the uniform perturbation of x0 [m, rad, m/s, rad/s]
   noise_rms          (4,) RMS of band-limited process noise per state channel (units of dx/dt)
   noise_fmax         its bandwidth, Hz
@@ -31,6 +33,8 @@ from scvjax import _validation as v
 from scvjax.actuator import Actuator
 from scvjax.reference import PAPER_X0
 from scvjax.disturbance import Disturbance, band_limited_noise, no_disturbance
+from scvjax.fault import Fault
+from scvjax.sensing import Sensors
 from scvjax.plant import PlantParams
 
 N_NOISE = 8  # sinusoids per band-limited noise realisation
@@ -41,6 +45,8 @@ class Samples(NamedTuple):
     disturbance: Disturbance  # (leaves with a leading (n,) in a batch)
     x0: jnp.ndarray           # (4,) or (n, 4)
     actuator: Optional[Actuator] = None  # servos (leaves with a leading (n,) in a batch), None: none
+    sensors: Optional[Sensors] = None    # what the controller measures (scvjax.sensing), None: the true state
+    fault: Optional[Fault] = None        # a change of the plant at t_fault (scvjax.fault), None: none
 
 
 def _range(name, r):
@@ -56,14 +62,15 @@ class UncertaintySpec:
     V_rel: tuple = (0.0, 0.0)
     sigma_rel: tuple = (0.0, 0.0)
     n_rel: tuple = (0.0, 0.0)
+    k_rel: tuple = (0.0, 0.0)
     x0_halfwidth: tuple = (0.0, 0.0, 0.0, 0.0)
     noise_rms: tuple = (0.0, 0.0, 0.0, 0.0)
     noise_fmax: float = 5.0
 
     def __post_init__(self):
-        for f in ("cx0_rel", "planing_fraction", "V_rel", "sigma_rel", "n_rel"):
+        for f in ("cx0_rel", "planing_fraction", "V_rel", "sigma_rel", "n_rel", "k_rel"):
             _range(f, getattr(self, f))
-        for f in ("cx0_rel", "V_rel", "sigma_rel", "n_rel"):
+        for f in ("cx0_rel", "V_rel", "sigma_rel", "n_rel", "k_rel"):
             if getattr(self, f)[0] <= -1.0:
                 raise ValueError(f"UncertaintySpec.{f}: lower end must be > -1 (the parameter stays positive), "
                                  f"got {getattr(self, f)}")
@@ -112,6 +119,8 @@ def sample_scenarios(key, n: int, spec: UncertaintySpec = PAPER_SPEC, *, nominal
         sigma=nominal.sigma * (1.0 + u(ks[2], spec.sigma_rel)),
         n=nominal.n * (1.0 + u(ks[3], spec.n_rel)),
     )
+    if spec.k_rel != (0.0, 0.0):  # a separate stream: the draws of the other fields stay as they were
+        plant = plant._replace(k=nominal.k * (1.0 + u(jax.random.fold_in(key, 7), spec.k_rel)))
     plant = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(jnp.asarray(a, float), (n,)), plant)
     hw = jnp.asarray(spec.x0_halfwidth, float)
     x0s = jnp.asarray(x0, float) + hw * jax.random.uniform(ks[4], (n, 4), minval=-1.0, maxval=1.0)

@@ -111,10 +111,12 @@ def test_divergence_is_flagged_and_frozen_without_nan():
     assert bool(out.diverged)
     k = int(out.diverged_step)
     assert 0 <= k < 200
-    # no NaN in the trajectory or any defined metric; the RMS after settling of a diverged run is
-    # undefined, and reported as NaN (never 0)
+    # no NaN in the trajectory or any defined metric; the RMS values after settling of a diverged run
+    # are undefined, and reported as NaN (never 0)
     assert np.isnan(float(out.metrics.rms_z_settled))
-    for leaf in jax.tree_util.tree_leaves(out._replace(metrics=out.metrics._replace(rms_z_settled=0.0))):
+    assert np.all(np.isnan(np.asarray(out.metrics.rate_rms_settled)))
+    for leaf in jax.tree_util.tree_leaves(out._replace(metrics=out.metrics._replace(rms_z_settled=0.0,
+                                                                                    rate_rms_settled=0.0))):
         a = np.asarray(leaf)
         if np.issubdtype(a.dtype, np.floating):
             assert np.all(np.isfinite(a))
@@ -201,11 +203,11 @@ def test_record_every_and_no_record_keep_metrics():
     assert dec.x.shape == (11, 4) and dec.u.shape == (10, 2) and none.x is None
     np.testing.assert_allclose(np.asarray(dec.x), np.asarray(full.x[::10]), rtol=1e-13)
     np.testing.assert_allclose(np.asarray(dec.u), np.asarray(full.u[::10]), rtol=1e-13)
-    # under the suite's fast-compile flags the two programs may round one metric differently
-    # (seen: 9e-16 relative, a few ulps, with XLA's older CPU emitters), so the bit-for-bit equality is checked below,
-    # under the compiler settings the library runs with
+    # under the suite's fast-compile flags the two programs may round differently (seen: 1.4e-13 relative
+    # on ise_theta, whose errors are ~1e-4 rad, since the loop accumulates the servo-rate metrics; 9e-16
+    # before), so the bit-for-bit equality is checked below, under the compiler settings the library runs with
     for a, b in zip(full.metrics, none.metrics):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=0)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=0)
     root = Path(__file__).resolve().parents[1]
     test_flags = os.environ["SCVJAX_TEST_XLA_FLAGS"].split()  # the suite's fast-compile flags (conftest.py)
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in test_flags)

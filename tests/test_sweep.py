@@ -58,9 +58,10 @@ def test_diverging_sample_does_not_disturb_the_others():
     for k in res.metrics:
         np.testing.assert_array_equal(res.metrics[k][0], good.metrics[k][0], err_msg=k)  # bitwise
         np.testing.assert_allclose(res.metrics[k][0].astype(float), alone.metrics[k][0].astype(float), rtol=1e-12)
-        if k == "rms_z_settled":  # undefined (NaN) when diverged or the window after settle_time is empty
+        if k in ("rms_z_settled", "rate_rms_settled"):  # undefined (NaN) when diverged or the window after settle_time is empty
             undefined = res.diverged | (SIM.horizon <= SIM.metric_config.settle_time)
-            np.testing.assert_array_equal(np.isnan(res.metrics[k]), undefined)
+            nan = np.isnan(res.metrics[k])
+            np.testing.assert_array_equal(nan, undefined.reshape((-1,) + (1,) * (nan.ndim - 1)) & np.ones_like(nan))
         else:
             assert np.all(np.isfinite(res.metrics[k].astype(float))), k
 

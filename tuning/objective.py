@@ -7,6 +7,10 @@ Per sample i (metrics from ``scvjax.metrics``, accumulated over the horizon H):
                                                                         effort_about_start, of
                                                                         u_j - u_j(0): above trim)
       + w_tv sum_j TV(u_j)                                              (chattering)
+      + w_rate sum_j int (d delta_j/dt)^2 dt                            (servo activity: the
+                                                                        mean servo rate per plant
+                                                                        step; the cost of sensor
+                                                                        noise and of servo wear)
       + w_excess sum_j int relu(|u_j| - u_soft_limit_j)^2 dt            (actuator limits; u_j the
                                                                         command before the clip, and
                                                                         with servos the soft limit is
@@ -49,6 +53,7 @@ class ObjectiveConfig:
     w_iae_z: float = 0.0          # 1/(m s)
     w_effort: float = 1.0         # 1/(rad^2 s)
     w_tv: float = 0.0             # 1/rad
+    w_rate: float = 0.0           # s/rad^2: weight of the integrated squared servo rate
     w_excess: float = 0.0         # 1/(rad^2 s)
     w_state: float = 10.0         # 1/s
     u_soft_limit: tuple = (math.inf, math.inf)  # rad
@@ -61,7 +66,7 @@ class ObjectiveConfig:
     effort_about_start: bool = False  # effort of u - u(0) (above the trim the servos start at), not of u
 
     def __post_init__(self):
-        for f in ("w_ise_z", "w_ise_theta", "w_iae_z", "w_effort", "w_tv", "w_excess", "w_state"):
+        for f in ("w_ise_z", "w_ise_theta", "w_iae_z", "w_effort", "w_tv", "w_rate", "w_excess", "w_state"):
             cc.check_number(f"ObjectiveConfig.{f}", getattr(self, f), strict=False)
         cc.check_number("ObjectiveConfig.divergence_penalty", self.divergence_penalty)
         cc.check_option("ObjectiveConfig.aggregation", self.aggregation, AGGREGATIONS)
@@ -89,6 +94,7 @@ class CostTerms(NamedTuple):
     state: jnp.ndarray       # (n,)
     cost: jnp.ndarray        # (n,) total per sample (penalty for diverged ones)
     diverged: jnp.ndarray    # (n,) bool
+    servo: jnp.ndarray = None  # (n,) servo activity w_rate int rate^2 dt
 
 
 def sample_costs(out: closed_loop.Rollout, obj: ObjectiveConfig, n_steps: int, effort_scale=None) -> CostTerms:
@@ -102,10 +108,13 @@ def sample_costs(out: closed_loop.Rollout, obj: ObjectiveConfig, n_steps: int, e
     excess = obj.w_excess * jnp.sum(m.u_excess_sq, axis=-1)
     state = obj.w_state * m.x_excess_sq
     normal = tracking + effort + chatter + excess
+    servo = obj.w_rate * jnp.sum(m.u_rate_sq_int, axis=-1)
+    if obj.w_rate:  # a Python-level switch: with w_rate = 0 the cost is exactly what it was
+        normal = normal + servo
     remaining = (n_steps - out.diverged_step.astype(normal.dtype)) / n_steps
     penalty = obj.divergence_penalty * (1.0 + remaining)
     cost = jnp.where(out.diverged, penalty, normal) + state
-    return CostTerms(tracking, effort, chatter, excess, state, cost, out.diverged)
+    return CostTerms(tracking, effort, chatter, excess, state, cost, out.diverged, servo)
 
 
 def aggregate(costs, obj: ObjectiveConfig):
@@ -127,7 +136,8 @@ def batch_rollout(params, scenarios: Samples, *, config, sim: closed_loop.SimCon
     reference = paper_reference() if reference is None else reference
     return closed_loop.rollout_batch(scenarios.plant, params, scenarios.x0, reference=reference,
                                      disturbance=scenarios.disturbance, actuator=scenarios.actuator,
-                                     config=config, sim=sim, check=False)
+                                     sensors=scenarios.sensors, fault=scenarios.fault, config=config, sim=sim,
+                                     check=False)
 
 
 def robust_loss(params, scenarios: Samples, *, config, sim: closed_loop.SimConfig, obj: ObjectiveConfig,

@@ -67,10 +67,14 @@ DEFAULT_TUNE_SPEC = dataclasses.asdict(TUNING_SPEC)
 # admissible: depth errors are cm and deflections ~0.13 rad of trim, so the tracking weight is
 # raised to make 1 cm of RMS error cost about as much as the trim effort; the soft limit on the
 # command sits at the actuator limit (the excess is measured before the clip).
+# sensed, sensed_faults: the same, plus the servo activity: w_rate makes a servo rate of 1 rad/s RMS on
+# both inputs over the 6 s cost about as much as 1 cm of RMS depth error (1e3 x 1e-4 m^2 x 6 s = 0.6).
 SCENARIO_OBJECTIVES = {
     "admissible": dict(w_ise_z=1.0e3, w_effort=1.0, w_tv=0.0, w_excess=1.0e2, w_state=10.0,
                        x_soft_limit=(math.inf, 0.3, 10.0, 2.0)),
 }
+SCENARIO_OBJECTIVES["sensed"] = dict(SCENARIO_OBJECTIVES["admissible"], w_rate=0.05)
+SCENARIO_OBJECTIVES["sensed_faults"] = SCENARIO_OBJECTIVES["sensed"]
 
 
 def _tuplify(d):
