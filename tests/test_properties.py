@@ -61,8 +61,9 @@ def test_random_valid_gains_give_finite_or_flagged_rollouts(G_scale, gamma, xi, 
     out = closed_loop._rollout_jit(scvjax.PlantParams(cx0=cx0), p, jnp.asarray(scvjax.PAPER_X0), REF,
                                    scvjax.planing_disturbance(frac), config=PRE.config, sim=SIM)
     for name, leaf in out.metrics._asdict().items():
-        if name == "rms_z_settled":  # undefined (NaN) when diverged or when the window is empty
-            assert np.isnan(float(leaf)) == (bool(out.diverged) or SIM.horizon <= SIM.metric_config.settle_time)
+        if name in ("rms_z_settled", "rate_rms_settled"):  # undefined (NaN) when diverged or the window is empty
+            undefined = bool(out.diverged) or SIM.horizon <= SIM.metric_config.settle_time
+            assert np.all(np.isnan(np.asarray(leaf, float)) == undefined), name
             continue
         assert np.all(np.isfinite(np.asarray(leaf, float))), name
     assert bool(out.diverged) == (int(out.diverged_step) >= 0)

@@ -295,3 +295,23 @@ def test_k_rel_scales_mass_and_inertia_only():
     k = np.asarray(s.plant.k)
     assert np.all((k >= 1.9) & (k <= 2.1)) and np.unique(k).size == 4
     np.testing.assert_array_equal(s.plant.cx0, base.plant.cx0)   # the other draws are unchanged
+
+
+def test_the_estimator_is_tuned_with_the_gains():
+    from tuning.train import ESTIMATOR, TuneConfig, make_problem, split_estimator, with_estimator
+    with pytest.raises(ValueError, match="TuneConfig.tune_estimator: the scenario 'admissible' has no Kalman"):
+        TuneConfig(scenario="admissible", tune_estimator=True)
+    cfg = TuneConfig(scenario="sensed", tune_estimator=True, batch=2, val_batch=2, horizon=0.05, holdout=2)
+    prob = make_problem(cfg)
+    assert ESTIMATOR in prob.raw0
+    np.testing.assert_allclose(np.exp(prob.raw0[ESTIMATOR]["log_kf_q"]), SCENARIOS["sensed"].sensing.kf_q)
+    s = prob.sampler(0)
+    (loss, _), g = prob.loss_fn.value_and_grad(prob.raw0, s, 1.0, 1.0, 0.01)
+    assert np.isfinite(float(loss))
+    gq = np.asarray(g[ESTIMATOR]["log_kf_q"])
+    assert np.all(np.isfinite(gq)) and np.any(gq != 0)   # the filter's design reaches the loss
+    raw_c, est = split_estimator(prob.raw0)
+    assert ESTIMATOR not in raw_c
+    s2 = with_estimator(s, {"log_kf_q": jnp.zeros(4)})
+    np.testing.assert_array_equal(s2.sensors.kf_q, np.ones((2, 4)))
+    assert "tune_estimator" not in TuneConfig().settings()   # the default leaves old fingerprints alone

@@ -39,6 +39,8 @@ def build_config(args, ap):
         if not isinstance(d, dict):
             ap.error(f"--config: {args.config} must hold a JSON object of TuneConfig fields, got a "
                      f"{type(d).__name__}")
+    if args.tune_estimator:
+        d["tune_estimator"] = True
     for k in ("scenario", "preset", "gains", "steps", "batch", "horizon", "seed", "holdout", "precision",
               "limit_schedule"):
         val = getattr(args, k)
@@ -75,7 +77,8 @@ def main(argv=None, host_devices=False):
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results/tuning"), help="output folder")
     ap.add_argument("--scenario", default=None,
-                    help="scenario name (admissible, paper) or JSON file of Scenario fields (default admissible)")
+                    help="scenario name (admissible, paper, sensed, sensed_faults) or JSON file of Scenario fields "
+                         "(default admissible)")
     ap.add_argument("--preset", default=None, help="starting preset (default recommended)")
     ap.add_argument("--gains", type=Path, default=None, help="warm start from this gains file instead of a preset")
     ap.add_argument("--steps", type=int, default=None, help="optimiser steps (default 60)")
@@ -94,6 +97,9 @@ def main(argv=None, host_devices=False):
     ap.add_argument("--precision", choices=PRECISIONS, default=None,
                     help="dtype of the training rollouts and their gradient (default float64); the gains, the "
                          "optimiser, validation and the report stay float64")
+    ap.add_argument("--tune-estimator", action="store_true",
+                    help="tune the Kalman filter's process noise with the gains (a scenario whose sensing uses the "
+                         "'kalman' estimator, e.g. sensed); writes DIR/estimator.json")
     ap.add_argument("--config", type=Path, default=None, help="JSON of TuneConfig fields (flags override it)")
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz (same settings; a larger "
                     "--steps extends a finished run)")
@@ -173,7 +179,11 @@ def _run(args, argv, cfg, group):
                                                tune_wall_s=t_tune))
     plot_history(res.history, args.out / "loss_curve.png")
     print("evaluating start and tuned gains on held-out samples (exact switching law)...", flush=True)
-    rep = compare(res.start, res.params, res.config, cfg, cfg.objective_config)
+    if res.estimator is not None:
+        write_json(args.out / "estimator.json", dict(res.estimator, scenario=cfg.resolved_scenario.name,
+                                                     note="the Kalman filter's process noise kf_q tuned with the "
+                                                          "gains (scvjax.sensing.Sensors.kf_q)"))
+    rep = compare(res.start, res.params, res.config, cfg, cfg.objective_config, estimator=res.estimator)
     rep["tune_wall_s"] = t_tune
     rep["total_wall_s"] = time.perf_counter() - t0
     rep["stopped"] = res.stopped

@@ -81,8 +81,10 @@ def summarize(out, terms, robust, tol=None):
     return d
 
 
-def compare(start, tuned, config, cfg, obj):
-    """report dict: before/after on ``cfg.holdout`` held-out samples of the tuning scenario."""
+def compare(start, tuned, config, cfg, obj, estimator=None):
+    """report dict: before/after on ``cfg.holdout`` held-out samples of the tuning scenario;
+    ``estimator`` ({'kf_q': ...}, from a run with ``tune_estimator``): the tuned gains fly with
+    that filter design, the start with the scenario's."""
     sc = cfg.resolved_scenario
     sim = sc.sim(record=False)
     ref = sc.reference()
@@ -91,12 +93,16 @@ def compare(start, tuned, config, cfg, obj):
     # one process's devices: the report runs on process 0 alone in a multi-process run
     mesh = sharding.sample_mesh(jax.local_devices()) if cfg.data_parallel and len(jax.local_devices()) > 1 else None
     before = summarize(*evaluate(start, config, scen, sim, obj, reference=ref, mesh=mesh), tol=sc.tol)
-    after = summarize(*evaluate(tuned, config, scen, sim, obj, reference=ref, mesh=mesh), tol=sc.tol)
+    scen_after = scen
+    if estimator is not None and scen.sensors is not None:
+        q = jnp.broadcast_to(jnp.asarray(estimator["kf_q"], scen.sensors.kf_q.dtype), scen.sensors.kf_q.shape)
+        scen_after = scen._replace(sensors=scen.sensors._replace(kf_q=q))
+    after = summarize(*evaluate(tuned, config, scen_after, sim, obj, reference=ref, mesh=mesh), tol=sc.tol)
     improvement = before["robust_cost"] / after["robust_cost"] if after["robust_cost"] > 0 else float("inf")
     eff_b, eff_a = before["control_effort_mean"], after["control_effort_mean"]
     return dict(scenario=sc.to_dict(), holdout_samples=cfg.holdout, holdout_seed=seed, switching=getattr(config, "switching", "none"),
                 saturation="exact", horizon_s=sc.horizon, dt_s=sc.dt, rms_window_start_s=sc.window_start,
-                aggregation=obj.aggregation, before=before, after=after, improvement=improvement,
+                aggregation=obj.aggregation, before=before, after=after, improvement=improvement, estimator=estimator,
                 effort_ratio=(eff_a / eff_b) if (eff_a is not None and eff_b) else None)
 
 

@@ -54,7 +54,8 @@ from tuning import checkpoint as ckpt
 from tuning.objective import ObjectiveConfig, robust_loss
 from tuning.optimizer import FIELDS as OPTIMIZER_FIELDS
 from tuning.optimizer import OptimizerConfig
-from tuning.parameterization import DEFAULT_MASK, TUNABLE, from_raw, to_raw, tunable_fields, validate_mask
+from tuning.parameterization import (DEFAULT_MASK, RAW_CLIP, TUNABLE, from_raw, to_raw, tunable_fields,
+                                     validate_mask)
 
 SURROGATES = ("tanh", "sat")
 # TuneConfig.precision: the dtype of the training rollouts and their gradient (mixed precision:
@@ -112,6 +113,8 @@ class TuneConfig:
     data_parallel: bool = True    # split every batch over all devices when there are several (scvjax.sharding)
     precision: str = "float64"    # dtype of the training rollouts and their gradient (PRECISIONS); the
     #                               parameters, optimiser state, validation and evaluation stay float64
+    tune_estimator: bool = False  # tune the Kalman filter's process noise kf_q (log space) with the gains
+    #                               (the scenario's sensing must use estimator 'kalman')
 
     def __post_init__(self):
         for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "val_batch", "val_every"):
@@ -120,7 +123,7 @@ class TuneConfig:
             cc.check_int(f"TuneConfig.{f}", getattr(self, f), 0)
         for f in ("horizon", "dt"):
             cc.check_number(f"TuneConfig.{f}", getattr(self, f), allow_none=True)
-        for f in ("keep_best", "backtrack", "remat", "data_parallel"):
+        for f in ("keep_best", "backtrack", "remat", "data_parallel", "tune_estimator"):
             cc.check_bool(f"TuneConfig.{f}", getattr(self, f))
         cc.check_numbers("TuneConfig.limit_schedule", self.limit_schedule, lo=1.0, strict=False,
                          what="factors (loose -> the scenario's limits)")
@@ -152,6 +155,11 @@ class TuneConfig:
             except TypeError as e:
                 raise ValueError(f"TuneConfig.{f}: {e}") from None
         self.resolved_scenario  # validates the scenario and the horizon / dt overrides
+        if self.tune_estimator and not (self.resolved_scenario.sensing.active
+                                        and self.resolved_scenario.sensing.estimator == "kalman"):
+            raise ValueError(f"TuneConfig.tune_estimator: the scenario {self.resolved_scenario.name!r} has no Kalman "
+                             f"estimator to tune (its sensing.estimator is "
+                             f"{self.resolved_scenario.sensing.estimator!r}; e.g. --scenario sensed)")
 
     @functools.cached_property
     def resolved_scenario(self) -> Scenario:
@@ -226,6 +234,8 @@ class TuneConfig:
             d.pop(k)
         if d["precision"] == "float64":  # the default, which runs before the field existed had too
             d.pop("precision")
+        if not d["tune_estimator"]:
+            d.pop("tune_estimator")
         if self.gains is not None:  # the file's content, not its name
             try:
                 d["gains"] = hashlib.sha256(Path(self.gains).read_bytes()).hexdigest()[:16]
@@ -253,6 +263,7 @@ class TuneResult(NamedTuple):
     stopped: Optional[str]           # reason if the run stopped early, else None
     best_step: Optional[int] = None  # step whose gains are returned (keep_best), None: the last
     validation: Optional[list] = None  # [{step, cost, diverged, accepted}] of every validation
+    estimator: Optional[dict] = None   # {'kf_q': [4 floats]}: the tuned filter design (tune_estimator), else None
 
 
 class Problem(NamedTuple):
@@ -311,12 +322,15 @@ def starting_preset(cfg: TuneConfig) -> scvjax.Preset:
 
 
 def default_tuned_fields(preset: scvjax.Preset) -> tuple:
-    """The fields tuned by default: the RBF controller's, the fixed-gain baseline's, or every
-    tunable field of the LQR and PID families."""
+    """The fields tuned by default: the RBF controller's (with the rate of its leakage and the width
+    of its dead zone when those robust laws are on), the fixed-gain baseline's, or every tunable
+    field of the LQR and PID families."""
     if not isinstance(preset.params, scvjax.ControllerParams):
         return tunable_fields(type(preset.params))
     if preset.config.use_rbf:
-        return tuple(f for f in TUNABLE if DEFAULT_MASK[f])
+        robust = (("leak",) if preset.config.leakage != "none" else ()) + (
+            ("dead_zone_width",) if preset.config.dead_zone else ())
+        return tuple(f for f in TUNABLE if DEFAULT_MASK[f]) + robust
     return ("G", "Gamma", "boundary_layer", "fixed_gamma")
 
 
@@ -326,6 +340,29 @@ def _with_limits(samples, limit_factor, width):
         return samples
     return samples._replace(actuator=a._replace(u_max=a.u_max * limit_factor, rate_max=a.rate_max * limit_factor,
                                                 smooth=jnp.broadcast_to(width, a.smooth.shape)))
+
+
+ESTIMATOR = "estimator"  # the key of the filter's raw parameters in the raw dict (tune_estimator)
+
+
+def split_estimator(raw):
+    """(the controller's raw parameters, the estimator's or None)."""
+    if ESTIMATOR not in raw:
+        return raw, None
+    return {k: v for k, v in raw.items() if k != ESTIMATOR}, raw[ESTIMATOR]
+
+
+def estimator_from_raw(est) -> jnp.ndarray:
+    """kf_q (4,) from its raw value (log space, clipped like every positive tunable)."""
+    return jnp.exp(jnp.clip(est["log_kf_q"], -RAW_CLIP, RAW_CLIP))
+
+
+def with_estimator(samples, est):
+    """``samples`` whose sensors use the filter design of the raw ``est`` (None: unchanged)."""
+    if est is None or samples.sensors is None:
+        return samples
+    q = estimator_from_raw(est)
+    return samples._replace(sensors=samples.sensors._replace(kf_q=jnp.broadcast_to(q, samples.sensors.kf_q.shape)))
 
 
 def training_loss(raw, base_params, samples, reference, scale, limit_factor, width, effort_scale=None, *, config, sim,
@@ -338,6 +375,8 @@ def training_loss(raw, base_params, samples, reference, scale, limit_factor, wid
     if precision is not None:
         (raw, base_params, samples, reference, scale, limit_factor, width, effort_scale) = scvjax.cast_floats(
             (raw, base_params, samples, reference, scale, limit_factor, width, effort_scale), jnp.dtype(precision))
+    raw, est = split_estimator(raw)
+    samples = with_estimator(samples, est)
     p = from_raw(raw, base_params)
     if isinstance(p, scvjax.ControllerParams):  # the annealed width of the switching surrogate
         p = p._replace(boundary_layer=p.boundary_layer * scale)
@@ -352,6 +391,8 @@ _loss_vg = jax.jit(jax.value_and_grad(training_loss, has_aux=True),
 @functools.partial(jax.jit, static_argnames=("config", "sim", "obj", "mesh"))
 def validation_cost(raw, base_params, samples, reference, effort_scale=None, *, config, sim, obj, mesh=None):
     """(robust cost, number diverged) under the exact laws (``config`` and ``sim`` as given)."""
+    raw, est = split_estimator(raw)
+    samples = with_estimator(samples, est)
     robust, terms = robust_loss(from_raw(raw, base_params), samples, config=config, sim=sim, obj=obj,
                                 reference=reference, effort_scale=effort_scale, mesh=mesh)
     return robust, jnp.sum(terms.diverged)
@@ -364,6 +405,8 @@ def make_problem(cfg: TuneConfig) -> Problem:
     validate_mask({f: True for f in tuned}, type(base.params))
     mask = {f: f in tuned for f in allowed}
     raw0 = to_raw(base.params, mask)
+    if cfg.tune_estimator:
+        raw0[ESTIMATOR] = {"log_kf_q": jnp.log(jnp.asarray(cfg.resolved_scenario.sensing.kf_q, float))}
     train_cfg = base.config.for_training(cfg.surrogate)
     sc = cfg.resolved_scenario
     ref = sc.reference()
@@ -557,9 +600,12 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
     final = best["raw"] if use_best else raw
     if prob.mesh is not None:  # host values (replicated on every device, so each process can read them)
         final = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)), final)
+    final, est = split_estimator(final)
     return TuneResult(params=from_raw(final, base.params), start=base.params, config=base.config,
                       history=history, stopped=stopped, best_step=int(best["step"]) if use_best else None,
-                      validation=validation)
+                      validation=validation,
+                      estimator=None if est is None else dict(kf_q=[float(x) for x in np.asarray(
+                          estimator_from_raw(est))]))
 
 
 def never_escaped(res: TuneResult, cfg: TuneConfig) -> bool:
