@@ -3,7 +3,7 @@
     python -m experiments.robustness [--scenario admissible|paper|FILE] [--out results/robustness]
         [--samples 10000] [--gains FILE | --preset NAME] [--spec paper|wide] [--seed 0]
         [--grid CX0_LO CX0_HI N_CX0 D_LO D_HI N_D] [--no-grid] [--horizon S] [--dt S] [--chunk 2048]
-        [--tol M] [--lqr-anchor] [--resume] [--float32]
+        [--tol M] [--lqr-anchor] [--resume] [--overwrite] [--float32]
 
 Monte Carlo over the scenario's uncertainty set (``--spec`` replaces it: ``paper``: c_x0
 +-10 %, planing disturbance 0-10 %; ``wide``: c_x0 +-30 %, disturbance 0-20 %, x0 perturbed
@@ -21,7 +21,17 @@ percentiles of every metric, worst samples with their parameters, wall_s, the gr
 range over which the controller stays stable for every disturbance level of the grid, and for
 each level; with ``--lqr-anchor``, the untuned LQR of ``experiments.lqr_anchor`` on the same
 samples), envelope.png, histograms.png and heatmap.png, and manifest.json (the files this run
-wrote; an old heatmap is removed under ``--no-grid``).
+wrote; an old heatmap is removed under ``--no-grid``). sweep.json is written as soon as the Monte
+Carlo part is done, and again with the grid.
+
+Checked before any work: the flags, the output folder, the scenario, the gains, the level trim
+of the nominal plant and of every Monte Carlo sample against the servo limit ``u_max`` (the
+servos start at the trim, so a run beyond it cannot start: refused in one line naming the field,
+the value needed and the value given), and an earlier sweep in ``--out``: one with other settings
+(scenario, controller and gains, uncertainty set, samples, seed, precision, tolerance) is not
+replaced unless ``--overwrite`` (or ``--resume``). A grid point whose trim lies beyond the limit is
+not flown: it is marked infeasible (``grid.infeasible``; ``diverged`` and RMS null there; grey in
+the heat map) and counts as not stable in the stable c_x0 range.
 
 Run as a command, it gives XLA one host device per CPU core (``XLA_FLAGS=
 --xla_force_host_platform_device_count=<cores>``, unless XLA_FLAGS already sets a device
@@ -39,6 +49,7 @@ if __name__ == "__main__":
 import argparse  # noqa: E402  (after the device count is fixed, before JAX starts)
 import sys  # noqa: E402
 import dataclasses  # noqa: E402
+import json  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -47,7 +58,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments._common import check_grid, check_out_dir, save_figure, write_json  # noqa: E402
+from experiments._common import (check_grid, check_out_dir, check_scenario_trim, save_figure,  # noqa: E402
+                                 to_jsonable, trim_limit_message, trim_within_limits, write_json)
 from scvjax.sweep import stable_range  # noqa: E402
 
 SPECS = {
@@ -102,6 +114,8 @@ def build_parser():
                     help="also run the untuned LQR anchor (experiments.lqr_anchor, needs scipy) on the same samples "
                          "(dive scenarios with actuators only)")
     ap.add_argument("--resume", action="store_true", help="reuse finished chunks in OUT/chunks")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace an earlier sweep of other settings in OUT (refused otherwise)")
     ap.add_argument("--float32", action="store_true", help="run in float32 (faster; default float64)")
     from scvjax import distributed
     distributed.add_arguments(ap)
@@ -150,13 +164,21 @@ def _run(args, ap, group, argv):
         ap.error(str(e))
     if args.lqr_anchor and not (sc.manoeuvre == "dive" and sc.actuators):
         ap.error(f"--lqr-anchor: the anchor flies dives through actuators; scenario {sc.name} has neither")
+    check_scenario_trim(sc, ap)
     tol = sc.tol if args.tol is None else args.tol
     spec = sc.uncertainty if args.spec is None else UncertaintySpec(**SPECS[args.spec])
+    settings = _settings(args, sc, pre, spec, tol)
+    if group.is_writer and not (args.overwrite or args.resume):
+        _refuse_other_sweep(args, ap, settings)
+    t0 = time.perf_counter()
+    scen = sc.samples(jax.random.PRNGKey(args.seed), args.samples, spec)
+    if scen.actuator is not None:
+        msg = trim_limit_message(sc, scen.actuator.u0, "Monte Carlo samples")
+        if msg is not None:
+            ap.error(msg)
     for w in sc.feasibility().warnings():
         print(f"scenario {sc.name}: {w}", flush=True)
     written = []
-    t0 = time.perf_counter()
-    scen = sc.samples(jax.random.PRNGKey(args.seed), args.samples, spec)
     if args.float32:
         scen = scvjax.cast_floats(scen, jnp.float32)
     try:
@@ -168,6 +190,7 @@ def _run(args, ap, group, argv):
             _grid(args, sc, pre, {}, tol, group)
         return 0
     summary = _summary(args, sc, pre, scen, res, tol, spec, mc_wall)
+    summary["gains_sha256"] = settings["gains_sha256"]
     div, poor, ok = classify(res, tol)
     succ = "undefined (empty RMS window)" if summary["success_rate"] is None else f"{ok.mean():.1%}"
     print(f"Monte Carlo: {args.samples} samples in {mc_wall:.1f} s on {res.devices} device(s) in {res.processes} process(es): success "
@@ -178,18 +201,58 @@ def _run(args, ap, group, argv):
         a = summary["lqr_anchor"]
         print(f"LQR anchor on the same samples: success {a['success_rate']:.1%}, stable {a['stable_rate']:.1%}, "
               f"RMS median {a['rms_z_settled_median_m']}", flush=True)
-    written += _figures(args, sc, pre, res, div, decimate)
+    summary["total_wall_s"] = time.perf_counter() - t0
+    write_json(args.out / "sweep.json", summary)  # the Monte Carlo part is kept whatever follows
+    written += ["sweep.json"] + _figures(args, sc, pre, res, div, decimate)
+    rc = 0
     if not args.no_grid:
-        written += _grid(args, sc, pre, summary, tol, group)
+        try:
+            written += _grid(args, sc, pre, summary, tol, group)
+        except ValueError as e:  # one line; the Monte Carlo part is written
+            msg = str(e).splitlines()[0][:300]
+            summary["grid"] = dict(error=msg)
+            print(f"grid: failed ({msg}); sweep.json holds the Monte Carlo part", file=sys.stderr, flush=True)
+            rc = 1
     elif (args.out / "heatmap.png").exists():
         (args.out / "heatmap.png").unlink()
     summary["total_wall_s"] = time.perf_counter() - t0
     write_json(args.out / "sweep.json", summary)
-    written.append("sweep.json")
     write_json(args.out / "manifest.json", dict(command="python -m experiments.robustness " +
                                                 " ".join(sys.argv[1:] if argv is None else argv), files=written))
     print(f"wrote {args.out}: " + ", ".join(written))
-    return 0
+    return rc
+
+
+# the settings that define a sweep's numbers: an earlier sweep.json that differs in one is not replaced silently
+SETTINGS = ("scenario", "controller", "gains_sha256", "spec_ranges", "samples", "seed", "precision", "tolerance_m")
+
+
+def _settings(args, sc, pre, spec, tol) -> dict:
+    from scvjax.outputs import digest_arrays
+    h = digest_arrays(jax.tree_util.tree_leaves(pre.params))
+    h.update(repr(pre.config).encode())
+    return json.loads(json.dumps(to_jsonable(dict(
+        scenario=sc.to_dict(), controller=pre.name, gains_sha256=h.hexdigest(), spec_ranges=dataclasses.asdict(spec),
+        samples=args.samples, seed=args.seed, precision="float32" if args.float32 else "float64", tolerance_m=tol))))
+
+
+def _refuse_other_sweep(args, ap, mine: dict) -> None:
+    """Refuse (one line) when OUT holds a sweep.json of other settings; the same settings give the same
+    numbers, so rerunning them (e.g. with or without the grid) loses nothing."""
+    path = args.out / "sweep.json"
+    if not path.exists():
+        return
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        old = {}
+    differ = [k for k in SETTINGS if k in mine and old.get(k, mine[k] if k == "gains_sha256" else None) != mine[k]]
+    if not differ:
+        return
+    show = ", ".join(f"{k} {old.get(k)} -> {mine[k]}" if k in ("samples", "seed", "precision", "tolerance_m",
+                                                                   "controller") else k for k in differ)
+    ap.error(f"--out: {args.out} holds an earlier sweep with other settings ({show}); pass --overwrite "
+             f"(or --resume) to replace it, or choose another --out")
 
 
 def _fresh_chunks(args, group, name):
@@ -290,6 +353,7 @@ def _figures(args, sc, pre, res, div, decimate):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
     from scvjax.reference import reference_at
     z = res.depth
     fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
@@ -322,8 +386,14 @@ def _figures(args, sc, pre, res, div, decimate):
         v = v.sum(axis=-1) if v.ndim == 2 else v
         v = v[~div]
         v = v[np.isfinite(v)]
+        if v.size == 0:  # e.g. RMS with an empty window: say so, draw no empty axes
+            a.set_axis_off()
+            a.text(0.5, 0.5, f"{k}:\nno finite values", ha="center", va="center", transform=a.transAxes)
+            continue
         a.hist(v, bins=50, color="tab:blue")
         a.set(title=k, xlabel=unit, ylabel="samples", yscale="log")
+        a.xaxis.set_major_locator(MaxNLocator(nbins=4))  # long tick labels of narrow ranges overlapped
+        a.tick_params(axis="both", labelsize=7)
         a.grid(alpha=0.3)
     fig.suptitle(f"{pre.name} on {sc.name}: metric histograms over stable samples ({int(div.sum())} diverged)",
                  fontsize=10)
@@ -342,27 +412,54 @@ def _grid(args, sc, pre, summary, tol, group):
     cx = np.linspace(g[0], g[1], int(g[2]))
     fr = np.linspace(g[3], g[4], int(g[5]))
     gs = sc.grid(cx, fr)
+    n = len(cx) * len(fr)
+    # a point whose level trim lies beyond the servo limit cannot start: not flown, marked infeasible
+    feas = trim_within_limits(sc, gs.actuator.u0) if gs.actuator is not None else np.ones(n, bool)
+    if not feas.all():
+        print(f"grid: {int((~feas).sum())} of {n} points infeasible (level trim beyond Scenario.u_max = "
+              f"{list(sc.u_max)} rad): marked infeasible, not flown", flush=True)
     if args.float32:
         gs = scvjax.cast_floats(gs, jnp.float32)
     t1 = time.perf_counter()
-    gdir = _fresh_chunks(args, group, "grid_chunks") if group.distributed else None
-    gr = sweep(pre.params, gs, config=pre.config, sim=sc.sim(record=False), reference=sc.reference(),
-               chunk_size=args.chunk, resume_dir=gdir, processes=group)
-    if not group.is_writer:
+    div_all = np.zeros(n, bool)
+    rms_all = np.full(n, np.nan)
+    if feas.any():
+        from scvjax.uncertainty import take
+        gdir = _fresh_chunks(args, group, "grid_chunks") if group.distributed else None
+        gr = sweep(pre.params, take(gs, np.nonzero(feas)[0]) if not feas.all() else gs, config=pre.config,
+                   sim=sc.sim(record=False), reference=sc.reference(), chunk_size=args.chunk, resume_dir=gdir,
+                   processes=group)
+        if not group.is_writer:
+            return []
+        div_all[feas] = np.asarray(gr.diverged, bool)
+        rms_all[feas] = np.asarray(gr.metrics["rms_z_settled"], float)
+    elif not group.is_writer:
         return []
-    gdiv = gr.diverged.reshape(len(cx), len(fr))
-    grms = gr.metrics["rms_z_settled"].reshape(len(cx), len(fr))
-    rng = stable_range(cx, fr, gdiv)
-    summary["grid"] = dict(cx0_rel=cx.tolist(), planing_fraction=fr.tolist(), diverged=gdiv.tolist(),
-                           rms_z_settled=np.where(gdiv, np.nan, grms).tolist(), wall_s=time.perf_counter() - t1)
+    gdiv = div_all.reshape(len(cx), len(fr))
+    ginf = ~feas.reshape(len(cx), len(fr))
+    grms = rms_all.reshape(len(cx), len(fr))
+    rng = stable_range(cx, fr, gdiv | ginf)
+    summary["grid"] = dict(cx0_rel=cx.tolist(), planing_fraction=fr.tolist(),
+                           diverged=np.where(ginf, None, gdiv).tolist(), infeasible=ginf.tolist(),
+                           rms_z_settled=np.where(gdiv | ginf, np.nan, grms).tolist(), wall_s=time.perf_counter() - t1,
+                           note="infeasible: level trim beyond Scenario.u_max (not flown; diverged and RMS null; "
+                                "counted as not stable in the stable ranges)")
     summary["stable_cx0_rel_range"] = rng
     summary["stable_cx0_rel_range_by_disturbance"] = {
-        f"{f:g}": stable_range(cx, fr[j:j + 1], gdiv[:, j:j + 1]) for j, f in enumerate(fr)}
-    print(f"grid {len(cx)} x {len(fr)}: stable c_x0 range around nominal {rng}", flush=True)
+        f"{f:g}": stable_range(cx, fr[j:j + 1], (gdiv | ginf)[:, j:j + 1]) for j, f in enumerate(fr)}
+    print(f"grid {len(cx)} x {len(fr)}: stable c_x0 range around nominal "
+          f"{'none (the nominal point is not stable)' if rng is None else rng}", flush=True)
     fig, ax = plt.subplots(figsize=(8, 4.2), layout="constrained")
-    val = np.where(gdiv, np.nan, np.log10(np.maximum(grms, 1e-6)))
-    im = ax.pcolormesh(cx * 100, fr * 100, val.T, shading="nearest", cmap="viridis")
-    fig.colorbar(im, ax=ax, label=f"log10 RMS e_z after {sc.window_start:g} s (m); blank: diverged")
+    val = np.where(gdiv | ginf, np.nan, np.log10(np.maximum(grms, 1e-6)))
+    if np.isfinite(val).any():
+        im = ax.pcolormesh(cx * 100, fr * 100, val.T, shading="nearest", cmap="viridis")
+        fig.colorbar(im, ax=ax, label=f"log10 RMS e_z after {sc.window_start:g} s (m); blank: diverged")
+    if ginf.any():
+        from matplotlib.colors import ListedColormap
+        ax.pcolormesh(cx * 100, fr * 100, np.where(ginf, 1.0, np.nan).T, shading="nearest",
+                      cmap=ListedColormap(["0.6"]), hatch="//", edgecolor="0.4", linewidth=0)
+        ax.fill_between([], [], [], facecolor="0.6", hatch="//", edgecolor="0.4",
+                        label="infeasible: trim beyond u_max (not flown)")
     if gdiv.any() and (~gdiv).any() and len(fr) > 1:
         ax.contour(cx * 100, fr * 100, gdiv.T.astype(float), levels=[0.5], colors="red", linewidths=1.5)
         ax.plot([], [], color="red", label="divergence boundary")
@@ -373,7 +470,7 @@ def _grid(args, sc, pre, summary, tol, group):
     ax.axvline(10, color="white", ls="--", lw=1, label="paper's +-10 %")
     ax.set(xlabel="c_x0 change (%)", ylabel="planing disturbance (% of F_p)",
            title=f"{pre.name} on {sc.name}: stable c_x0 range "
-                 f"{None if rng is None else [round(100 * r, 1) for r in rng]} %")
+                 f"{'none' if rng is None else [round(100 * r, 1) for r in rng]} %")
     ax.legend(fontsize=8, loc="upper right", facecolor="0.8")
     save_figure(fig, args.out / "heatmap.png")
     plt.close(fig)
