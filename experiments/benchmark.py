@@ -149,7 +149,10 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
     ap.add_argument("--only", choices=("sensing",), default=None,
                     help="run one section alone: 'sensing' (the sensing model against the noise-free forward)")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --json file (refused otherwise)")
     args = ap.parse_args(argv)
+    from experiments._common import check_out_file
+    check_out_file(args.json, ap, flag="--json", overwrite=args.overwrite)  # before any measurement
     jax.config.update("jax_enable_x64", True)  # float64 available; each measurement picks its dtype
     import scvjax
     from scvjax.uncertainty import sample_scenarios

@@ -2,6 +2,7 @@
 SciPy re-simulation, vectorised over a batch of uncertainty samples.
 
     python -m experiments.lqr_anchor [--samples 64] [--seed 0] [--duration 3.0] [--out results/lqr_anchor]
+        [--overwrite]
 
 It is the reference point a tuned sliding-mode controller is reported against on the same
 held-out samples (c_x0 and the planing-force disturbance of each sample). Only the public
@@ -76,7 +77,7 @@ import jax
 import numpy as np
 import scipy.linalg
 
-from experiments._common import write_json
+from experiments._common import check_out_dir, refuse_overwrite, write_json
 from scvjax.plant import PlantParams, cavity_geometry, plant_matrices, planing_force
 
 Q_DIAG = (1.0, 100.0, 1.0, 1.0, 1.0, 1.0, 0.25)  # [z, theta, w, q, delta_f, delta_c, int e_z]
@@ -433,6 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="rate-to-position conversion, see the module docstring (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results/lqr_anchor"),
                     help="output directory for lqr_anchor.json (default: %(default)s)")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace an earlier lqr_anchor.json in --out (refused otherwise) (default: %(default)s)")
     return ap
 
 
@@ -441,6 +444,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.samples < 1:
         ap.error("--samples must be >= 1")
+    # the output is checked before the run: a file, an unwritable folder or an earlier result is refused at once
+    if not args.overwrite:
+        refuse_overwrite(args.out / "lqr_anchor.json", ap)
+    check_out_dir(args.out, ap)
     cx0, pf = draw_samples(args.samples, args.seed)
     t0 = time.perf_counter()
     res = simulate_lqr(cx0, pf, height=args.height, duration=args.duration, U=args.umax, R=args.rate,
@@ -460,7 +467,6 @@ def main(argv=None) -> int:
         K=lqr_gain(), samples=dict(cx0=cx0, planing_fraction=pf),
         results=res._asdict(), summary=s, wall_s=wall,
     )
-    args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "lqr_anchor.json", out)
     print(f"wrote {args.out / 'lqr_anchor.json'}")
     return 0

@@ -184,3 +184,67 @@ def test_tuning_seeds_collects_runs_and_refuses_mixed_settings(tmp_path, capsys)
     assert "other settings" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         tuning_seeds.main(["--out", str(out), "--", "--seed", "4"])
+
+
+# ---- outputs checked first, never overwritten silently, nothing left behind (issue 26) ----------------
+
+def _no_run(monkeypatch, module, name):
+    class Started(Exception):
+        pass
+
+    def started(*a, **k):
+        raise Started(name)
+    monkeypatch.setattr(module, name, started)
+    return Started
+
+
+def test_lqr_anchor_checks_its_output_before_running(tmp_path, capsys, monkeypatch):
+    import os
+    from experiments import lqr_anchor as la
+    Started = _no_run(monkeypatch, la, "simulate_lqr")
+    f = tmp_path / "existing.txt"
+    f.write_text("x")
+    with pytest.raises(SystemExit):
+        la.main(["--out", str(f)])
+    assert "exists and is not a folder" in capsys.readouterr().err and f.read_text() == "x"
+    d = tmp_path / "earlier"
+    d.mkdir()
+    (d / "lqr_anchor.json").write_text("{}")
+    with pytest.raises(SystemExit):
+        la.main(["--out", str(d)])
+    assert "--overwrite" in capsys.readouterr().err and (d / "lqr_anchor.json").read_text() == "{}"
+    with pytest.raises(Started):  # --overwrite lets it run
+        la.main(["--out", str(d), "--overwrite"])
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, m, **k: False if str(p) == str(ro) else real(p, m, **k))
+    with pytest.raises(SystemExit):  # a read-only folder (root ignores the mode bits, so os.access says so)
+        la.main(["--out", str(ro / "sub")])
+    err = capsys.readouterr().err
+    assert [ln for ln in err.splitlines() if "error:" in ln] == [f"{la.build_parser().prog}: error: --out: {ro} is "
+                                                                 "not writable"]
+    assert not (ro / "sub").exists()
+
+
+def test_benchmark_refuses_an_existing_json_unless_overwrite(tmp_path, capsys, monkeypatch):
+    from experiments import benchmark
+    Started = _no_run(monkeypatch, benchmark, "cpu_peak")
+    f = tmp_path / "existing.json"
+    f.write_text("{}")
+    with pytest.raises(SystemExit):
+        benchmark.main(["--quick", "--json", str(f)])
+    assert "--json" in capsys.readouterr().err and f.read_text() == "{}"
+    with pytest.raises(Started):
+        benchmark.main(["--quick", "--json", str(f), "--overwrite"])
+    with pytest.raises(Started):
+        benchmark.main(["--quick", "--json", str(tmp_path / "new.json")])
+
+
+def test_a_refusing_cli_leaves_no_empty_out_folder(tmp_path, capsys):
+    from experiments import robustness
+    out = tmp_path / "a" / "b"
+    with pytest.raises(SystemExit):
+        robustness.main(["--scenario", "nope", "--out", str(out), "--samples", "2"])
+    assert "scenario" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
