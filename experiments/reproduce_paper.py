@@ -342,6 +342,25 @@ def runs_table(runs):
     return "\n".join(rows)
 
 
+def _check_admissible_gains(path: Path, ap) -> None:
+    """--admissible-gains, before any work: it exists, loads, and holds RBF sliding-mode gains (the part
+    under admissible actuators flies them against their fixed-gain baseline)."""
+    from scvjax.controller import ControllerConfig
+    from scvjax.gains_io import load_gains
+    if not path.exists():
+        ap.error(f"--admissible-gains: {path} does not exist (run python -m tuning, or pass --no-admissible)")
+    try:
+        pre = load_gains(path)
+    except ValueError as e:
+        ap.error(f"--admissible-gains: {e}")
+    if not isinstance(pre.config, ControllerConfig) or not pre.config.use_rbf:
+        what = (f"of the {pre.config.family!r} family" if not isinstance(pre.config, ControllerConfig)
+                else "of the fixed-gain sliding-mode controller (use_rbf false)")
+        ap.error(f"--admissible-gains: {path} holds gains {what} ({pre.name!r}); the part under admissible "
+                 "actuators compares the RBF sliding-mode controller with its fixed-gain baseline, so it needs RBF "
+                 "sliding-mode gains (e.g. from python -m tuning), or pass --no-admissible")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m experiments.reproduce_paper", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("results/paper"), help="output folder (default results/paper)")
@@ -357,10 +376,9 @@ def main(argv=None):
                          "produced by python -m tuning --out docs/figures/admissible)")
     ap.add_argument("--no-admissible", action="store_true", help="skip the part under admissible actuators")
     args = ap.parse_args(argv)
+    if not args.no_admissible:
+        _check_admissible_gains(args.admissible_gains, ap)
     check_out_dir(args.out, ap)
-    if not args.no_admissible and not args.admissible_gains.exists():
-        ap.error(f"--admissible-gains: {args.admissible_gains} does not exist (run python -m tuning, or pass "
-                 "--no-admissible)")
     if not (math.isfinite(args.horizon) and args.horizon >= 2.5):
         ap.error(f"--horizon: must be a finite number >= 2.5 s (the claims use the last 2 s), got {args.horizon}")
     if not (math.isfinite(args.dt) and 0 < args.dt <= 0.01):

@@ -248,3 +248,17 @@ def test_a_refusing_cli_leaves_no_empty_out_folder(tmp_path, capsys):
         robustness.main(["--scenario", "nope", "--out", str(out), "--samples", "2"])
     assert "scenario" in capsys.readouterr().err
     assert not (tmp_path / "a").exists()
+
+
+def test_admissible_gains_of_another_family_are_refused_before_any_work(tmp_path, capsys, monkeypatch):
+    from pathlib import Path
+    pid = Path(__file__).resolve().parent.parent / "docs" / "figures" / "controllers" / "admissible" / "pid" / "gains.json"
+    Started = _no_run(monkeypatch, reproduce_paper, "run_preset")
+    out = tmp_path / "o"
+    with pytest.raises(SystemExit):
+        reproduce_paper.main(["--out", str(out), "--horizon", "2.5", "--admissible-gains", str(pid)])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error:" in ln]
+    assert len(err) == 1 and "--admissible-gains" in err[0] and "'pid'" in err[0], err
+    assert not out.exists()
+    with pytest.raises(Started):  # sliding-mode gains pass the check
+        reproduce_paper.main(["--out", str(out), "--horizon", "2.5"])
