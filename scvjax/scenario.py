@@ -285,7 +285,10 @@ class Scenario:
         names = [f.name for f in dataclasses.fields(cls)]
         for k in d:
             if k not in names:
-                raise ValueError(f"{source}.{k}: unknown field (expected some of {names})")
+                import difflib
+                close = difflib.get_close_matches(str(k), names, n=1)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                raise ValueError(f"{source}.{k}: unknown field{hint} (expected some of {names})")
         d = dict(d)
         for k in ("u_max", "rate_max"):
             if isinstance(d.get(k), list):

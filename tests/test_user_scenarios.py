@@ -83,3 +83,14 @@ def test_an_earlier_sweep_of_other_settings_is_not_replaced(tmp_path, capsys, mo
     for flag in ("--overwrite", "--resume"):  # either lets the run start
         with pytest.raises(Started):
             robustness.main(argv + [flag])
+
+
+def test_a_misspelt_field_gets_a_did_you_mean():
+    from scvjax.scenario import Scenario
+    with pytest.raises(ValueError, match=r"scenario\.u_maxx: unknown field; did you mean 'u_max'\?"):
+        Scenario.from_dict({"u_maxx": [0.3, 0.3]})
+    with pytest.raises(ValueError, match=r"duraton: unknown field; did you mean 'duration'\?"):
+        Scenario.from_dict({"name": "x", "duraton": 2.0})
+    with pytest.raises(ValueError) as e:  # nothing close: no guess
+        Scenario.from_dict({"zzzzzz": 1})
+    assert "did you mean" not in str(e.value) and "unknown field" in str(e.value)
