@@ -94,3 +94,54 @@ def test_a_misspelt_field_gets_a_did_you_mean():
     with pytest.raises(ValueError) as e:  # nothing close: no guess
         Scenario.from_dict({"zzzzzz": 1})
     assert "did you mean" not in str(e.value) and "unknown field" in str(e.value)
+
+
+def _summary(rng, n=4, diverged=(), robust=1.0):
+    from types import SimpleNamespace
+    import numpy as np
+    from scvjax.metrics import Metrics
+    from tuning.report import summarize
+    two = ("u_max_abs", "u_abs_int", "u_sq_int", "u_tv", "u_excess_sq", "rate_max_abs", "u_dev_sq_int",
+           "u_rate_sq_int", "rate_rms_settled")
+    m = {f: rng.uniform(0.01, 0.2, (n, 2) if f in two else (n,)) / 3.0 for f in Metrics._fields}
+    m["u_max_abs"] = np.stack([np.full(n, 0.3123456789012345), np.full(n, 0.0442)], -1)  # sum 0.3565 > 0.35
+    m["in_validity"] = np.ones(n, bool)
+    m["reached"] = np.ones(n, bool)
+    div = np.zeros(n, bool)
+    div[list(diverged)] = True
+    out = SimpleNamespace(metrics=Metrics(**m), diverged=div)
+    return summarize(out, SimpleNamespace(cost=np.full(n, robust)), robust, tol=0.01)
+
+
+def _rep(before, after):
+    from scvjax.scenario import ADMISSIBLE
+    return dict(before=before, after=after, scenario=ADMISSIBLE.to_dict(), horizon_s=6.0, dt_s=0.001,
+                rms_window_start_s=3.0, holdout_samples=4, holdout_seed=1, switching="tanh", aggregation="cvar",
+                improvement=before["robust_cost"] / after["robust_cost"], effort_ratio=1.0)
+
+
+def test_report_rows_per_input_escaped_short_numbers_and_no_none_rows():
+    import re
+    import numpy as np
+    from tuning.report import report_markdown
+    rng = np.random.default_rng(0)
+    md = report_markdown(_rep(_summary(rng, robust=2.0), _summary(rng, robust=1.0)), "python -m tuning")
+    assert "| u_max_abs (fin) | 0.3123 |" in md and "| u_max_abs (cavitator) | 0.0442 |" in md
+    assert "0.3565" not in md and "| u_max_abs |" not in md  # no row that sums the inputs unnamed
+    assert "None" not in md
+    for num in re.findall(r"\d+\.\d+", md):  # at most 4 significant digits
+        assert len(num.replace(".", "").lstrip("0")) <= 4, num
+    for line in md.splitlines():  # every bar of a table row is a cell border or escaped
+        if line.startswith("|"):
+            assert "\\|u\\|" in line or "|u|" not in line
+            assert "|theta|" not in line and "|rate|" not in line.replace("\\|rate\\|", "")
+    assert "\\|u\\|" in md
+    assert "worse than the start" not in md
+    # every stable sample gone after tuning: no [None, None] peak rows, the verdict leads
+    md = report_markdown(_rep(_summary(rng, robust=1.0), _summary(rng, diverged=range(4), robust=5.0)), "cmd")
+    assert "None" not in md and "[None" not in md
+    first = [ln for ln in md.splitlines()[1:] if ln.strip()][0]
+    assert "tuned gains are worse than the start" in first
+    # more divergences alone also make it worse, even at a lower robust cost
+    md = report_markdown(_rep(_summary(rng, robust=2.0), _summary(rng, diverged=[0], robust=1.0)), "cmd")
+    assert "tuned gains are worse than the start" in [ln for ln in md.splitlines()[1:] if ln.strip()][0]

@@ -71,12 +71,16 @@ def summarize(out, terms, robust, tol=None):
         # undefined (None) when no sample has an RMS window (the horizon ends before it)
         d["success_rate"] = float((ok & np.isfinite(rms) & (rms <= tol)).mean()) if (ok & np.isfinite(rms)).any() \
             or div.all() else None
+    per_input = {}
     for f in m._fields:
         a = np.asarray(getattr(m, f), float)
         if f in ("u_max_abs", "rate_max_abs") and a.ndim == 2:  # per input: peak over the samples
             d[f + "_per_input"] = [_stats(a[ok, j])["max"] if ok.any() else None for j in range(a.shape[1])]
+        if a.ndim == 2:
+            per_input[f] = [_stats(a[ok, j]) for j in range(a.shape[1])]
         a = a.sum(axis=-1) if a.ndim == 2 else a  # per-input metrics summed over the two inputs
         d[f] = _stats(a[ok])
+    d["per_input"] = per_input  # {metric: [fin stats, cavitator stats]}; d[metric] is their sum over the inputs
     d["control_effort_mean"] = d["u_sq_int"]["mean"]
     return d
 
@@ -106,6 +110,12 @@ def compare(start, tuned, config, cfg, obj, estimator=None):
                 effort_ratio=(eff_a / eff_b) if (eff_a is not None and eff_b) else None)
 
 
+INPUTS = ("fin", "cavitator")
+# the per-input metrics (summed over the two inputs in ``summarize``'s flat entries); for reports without "per_input"
+SUMMED = ("u_max_abs", "u_abs_int", "u_sq_int", "u_tv", "u_excess_sq", "rate_max_abs", "u_dev_sq_int", "u_rate_sq_int",
+          "rate_rms_settled")
+
+
 def _pct(x):
     return "undefined (empty RMS window)" if x is None else f"{x:.1%}"
 
@@ -114,30 +124,75 @@ def _fmt(x, spec=".4g"):
     return "n/a" if x is None else format(x, spec)
 
 
+def _cell(text) -> str:
+    """A Markdown table cell: a bare '|' (as in |theta|) would end the cell on GitHub."""
+    return str(text).replace("|", "\\|")
+
+
+def _row(*cells) -> str:
+    return "| " + " | ".join(_cell(c) for c in cells) + " |"
+
+
+def _per_input_text(v):
+    if v is None or all(x is None for x in v):
+        return None
+    return ", ".join(f"{n} {_fmt(x)}" for n, x in zip(INPUTS, v))
+
+
+def worse_than_start(rep) -> bool:
+    """The tuned gains are worse than the start on the held-out set: a higher robust cost or more divergences."""
+    b, a = rep["before"], rep["after"]
+    return bool(rep.get("worse_than_start") or a["robust_cost"] > b["robust_cost"] or a["diverged"] > b["diverged"])
+
+
 def report_markdown(rep, command):
+    """The report as Markdown: the verdict first (worse than the start, if so), then the held-out table
+    (3-4 significant digits; the per-input metrics one row per input; no rows of undefined values)."""
     b, a = rep["before"], rep["after"]
     sc = rep["scenario"]
-    act = (f"actuators |delta| <= {sc['u_max']} rad, |rate| <= {sc['rate_max']} rad/s, lag {sc['tau']} s"
-           if sc["actuators"] else "no actuator model")
-    lines = ["# Tuning report\n", f"Command: `{command}`\n",
-             f"Scenario **{sc['name']}** ({sc['manoeuvre']}; {act}); horizon {rep['horizon_s']} s, dt {rep['dt_s']} s, "
-             f"RMS window from {rep['rms_window_start_s']} s, success = stable and RMS e_z <= {sc['tol']} m.\n",
-             f"Held-out: {rep['holdout_samples']} samples (seed {rep['holdout_seed']}), exact switching law "
-             f"'{rep['switching']}', exact actuator clip, robust aggregation '{rep['aggregation']}'.\n",
-             f"**improvement** (robust cost before / after) = **{rep['improvement']:.3g}**; divergences "
-             f"{b['diverged']} -> {a['diverged']}; success {_pct(b.get('success_rate'))} -> "
-             f"{_pct(a.get('success_rate'))}; in validity {b['validity_rate']:.1%} -> {a['validity_rate']:.1%}; "
-             f"control effort (mean int u^2) ratio after/before = {_fmt(rep['effort_ratio'], '.3g')}.\n",
-             "| metric (stable samples) | before median | before p95 | after median | after p95 |",
-             "|---|---|---|---|---|"]
+    lim = lambda v: "[" + ", ".join(_fmt(x if x != "inf" else float("inf")) for x in v) + "]"
+    act = (f"actuators |delta| <= {lim(sc['u_max'])} rad, |rate| <= {lim(sc['rate_max'])} rad/s, lag "
+           f"{lim(sc['tau'])} s" if sc["actuators"] else "no actuator model")
+    lines = ["# Tuning report\n"]
+    if worse_than_start(rep):
+        lines.append(f"**The tuned gains are worse than the start** on the {rep['holdout_samples']} held-out samples: "
+                     f"robust cost {_fmt(b['robust_cost'])} -> {_fmt(a['robust_cost'])}, divergences {b['diverged']} -> "
+                     f"{a['diverged']}.\n")
+    if rep.get("returned_start"):
+        lines.append("No validation beat the start: the returned gains are the start's.\n")
+    lines += [f"Command: `{command}`\n",
+              f"Scenario **{sc['name']}** ({sc['manoeuvre']}; {act}); horizon {rep['horizon_s']:.4g} s, dt "
+              f"{rep['dt_s']:.4g} s, RMS window from {rep['rms_window_start_s']:.4g} s, success = stable and RMS e_z <= "
+              f"{sc['tol']:.4g} m.\n",
+              f"Held-out: {rep['holdout_samples']} samples (seed {rep['holdout_seed']}), exact switching law "
+              f"'{rep['switching']}', exact actuator clip, robust aggregation '{rep['aggregation']}'.\n",
+              f"**improvement** (robust cost before / after) = **{rep['improvement']:.3g}**; divergences "
+              f"{b['diverged']} -> {a['diverged']}; success {_pct(b.get('success_rate'))} -> "
+              f"{_pct(a.get('success_rate'))}; in validity {b['validity_rate']:.1%} -> {a['validity_rate']:.1%}; "
+              f"control effort (mean int u^2, both inputs) ratio after/before = {_fmt(rep['effort_ratio'], '.3g')}.\n",
+              _row("metric (stable samples)", "before median", "before p95", "after median", "after p95"),
+              "|---|---|---|---|---|"]
+    per_b, per_a = b.get("per_input"), a.get("per_input")
     for k, v in b.items():
-        if isinstance(v, dict) and "median" in v:
-            lines.append(f"| {k} | {_fmt(v['median'])} | {_fmt(v['p95'])} | {_fmt(a[k]['median'])} | "
-                         f"{_fmt(a[k]['p95'])} |")
-    lines += ["", "| | before | after |", "|---|---|---|",
-              f"| robust cost | {b['robust_cost']:.4g} | {a['robust_cost']:.4g} |",
-              f"| mean cost | {b['mean_cost']:.4g} | {a['mean_cost']:.4g} |",
-              f"| diverged | {b['diverged']} / {b['samples']} | {a['diverged']} / {a['samples']} |",
-              f"| peak |u| per input, rad | {b.get('u_max_abs_per_input')} | {a.get('u_max_abs_per_input')} |",
-              f"| peak rate per input, rad/s | {b.get('rate_max_abs_per_input')} | {a.get('rate_max_abs_per_input')} |"]
+        if not (isinstance(v, dict) and "median" in v) or k not in a:
+            continue
+        if per_b is not None and per_a is not None and k in per_b and k in per_a:
+            rows = [(f"{k} ({n})", vb, va) for n, vb, va in zip(INPUTS, per_b[k], per_a[k])]
+        elif k in SUMMED:  # an older report: say that the row sums the inputs
+            rows = [(f"{k} (sum of fin and cavitator)", v, a[k])]
+        else:
+            rows = [(k, v, a[k])]
+        for name, vb, va in rows:
+            if all(x.get(q) is None for x in (vb, va) for q in ("median", "p95")):
+                continue  # undefined on both sides (no stable sample, or an empty window)
+            lines.append(_row(name, _fmt(vb["median"]), _fmt(vb["p95"]), _fmt(va["median"]), _fmt(va["p95"])))
+    lines += ["", _row("", "before", "after"), "|---|---|---|",
+              _row("robust cost", _fmt(b["robust_cost"]), _fmt(a["robust_cost"])),
+              _row("mean cost", _fmt(b["mean_cost"]), _fmt(a["mean_cost"])),
+              _row("diverged", f"{b['diverged']} / {b['samples']}", f"{a['diverged']} / {a['samples']}")]
+    for key, label in (("u_max_abs_per_input", "peak |u| over the stable samples, rad"),
+                       ("rate_max_abs_per_input", "peak |rate| over the stable samples, rad/s")):
+        tb, ta = _per_input_text(b.get(key)), _per_input_text(a.get(key))
+        if tb is not None or ta is not None:
+            lines.append(_row(label, tb or "n/a (no stable sample)", ta or "n/a (no stable sample)"))
     return "\n".join(lines) + "\n"
