@@ -48,7 +48,9 @@ from experiments._common import check_out_dir, save_figure, write_json  # noqa: 
 DEFAULT_U = (3.0, 1.0, 0.5, 0.35, 0.15)   # rad, loose -> tight (the warm-start order)
 DEFAULT_R = (100.0, 30.0, 10.0, 3.0)            # rad/s
 DEFAULT_T = (1.0, 2.0, 4.0, 8.0)                # s
-QUICK = dict(u_max=[1.0, 0.35], rate_max=[10.0], durations=[0.3], steps=2, batch=2, holdout=4, horizon_pad=0.2)
+# the quick cells include the admissible dive itself (U 0.35 rad, R 10 rad/s, T 3 s), so that the smoke run shows
+# flight (a 0.3 s dive needs 18 rad of fin: every cell of a shorter quick run was infeasible and its figures empty)
+QUICK = dict(u_max=[1.0, 0.35], rate_max=[10.0], durations=[3.0], steps=2, batch=2, holdout=4, horizon_pad=1.0)
 FLY_RATE = 0.95
 
 
@@ -62,7 +64,9 @@ def build_parser():
     ap.add_argument("--scenario", default="admissible",
                     help="base scenario (name or JSON file) whose U, rate limit and dive duration the grid replaces "
                          "(default admissible)")
-    ap.add_argument("--quick", action="store_true", help="a smoke run (2 amplitude limits x 1 rate x a 0.3 s dive, both families, tiny batches; for the tests)")
+    ap.add_argument("--quick", action="store_true",
+                    help="a smoke run (U 1 and 0.35 rad x rate 10 rad/s x the admissible 3 s dive, 1 s after it, "
+                         "both families, tiny batches; for the tests)")
     ap.add_argument("--u-max", type=float, nargs="+", default=list(DEFAULT_U),
                     help=f"amplitude limits U, rad, loose to tight (default {' '.join(map(str, DEFAULT_U))})")
     ap.add_argument("--rate-max", type=float, nargs="+", default=list(DEFAULT_R),
@@ -249,9 +253,15 @@ def _finish(results, Us, args, families, t0, n_cells):
     _plots(summary, args.out, Us, args, families)
     print(f"wrote {args.out}/frontier.json and figures ({n_cells} cells in {summary['wall_s']:.0f} s)")
     for T, fr in summary["frontier"].items():
-        print(f"T = {T} s: " + "; ".join(f"{fam}: smallest U {fr[fam]['smallest_u_max']}, smallest rate "
-                                        f"{fr[fam]['smallest_rate_max']}" for fam in families))
+        print(f"T = {T} s: " + "; ".join(_frontier_text(fam, fr[fam]) for fam in families))
     return 0
+
+
+def _frontier_text(fam, f):
+    if f["smallest_u_max"] is None:
+        return f"{fam}: none flies (no cell reaches {FLY_RATE:.0%} success)"
+    return f"{fam}: smallest U {f['smallest_u_max']:g} rad, smallest rate {f['smallest_rate_max']:g} rad/s"
+
 
 
 def _summarise(results, Us, args, families):
@@ -302,6 +312,11 @@ def _plots(summary, out, Us, args, families):
                 if lim is not None:
                     kw = dict(vmin=lim[0], vmax=lim[1] if lim[1] is not None else max(np.nanmax(g), 1e-3)
                               if np.isfinite(g).any() else 1)
+                if not np.isfinite(g).any():  # no axes over empty data: say why the panel is empty
+                    a.set_axis_off()
+                    a.set_title(f"{'RBF' if fam == 'rbf' else 'fixed gain'}, T = {T:g} s", fontsize=9)
+                    a.text(0.5, 0.5, "no data: no cell stable", ha="center", va="center", transform=a.transAxes)
+                    continue
                 im = a.imshow(g, cmap=cmap, aspect="auto", origin="upper", **kw)
                 a.set_xticks(range(len(Rs)), [f"{r:g}" for r in Rs])
                 a.set_yticks(range(len(Us)), [f"{u:g}" for u in Us])
@@ -310,23 +325,32 @@ def _plots(summary, out, Us, args, families):
                 for (ii, jj), v in np.ndenumerate(g):
                     a.text(jj, ii, "-" if not np.isfinite(v) else f"{v:.2g}", ha="center", va="center", fontsize=7,
                            color="w")
-        fig.colorbar(im, ax=axs, label=label, shrink=0.8)
+        if im is not None:
+            fig.colorbar(im, ax=axs, label=label, shrink=0.8)
         fig.suptitle(f"{label}: 20 m dive over T s, tuned per cell, {args.holdout} held-out samples", fontsize=10)
         save_figure(fig, out / fname)
         plt.close(fig)
     fig, axs = plt.subplots(1, 2, figsize=(10, 3.8), layout="constrained")
+    drawn = [False, False]
     for fam, mk in zip(families, ("o-", "s--")):
-        u = [summary["frontier"][f"{T:g}"][fam]["smallest_u_max"] for T in Ts]
-        r = [summary["frontier"][f"{T:g}"][fam]["smallest_rate_max"] for T in Ts]
         lab = "RBF adaptive SMC" if fam == "rbf" else "fixed-gain SMC"
-        axs[0].plot(Ts, [np.nan if x is None else x for x in u], mk, label=lab)
-        axs[1].plot(Ts, [np.nan if x is None else x for x in r], mk, label=lab)
-    axs[0].set(xlabel="dive duration T (s)", ylabel="smallest U that flies (rad)", yscale="log",
+        for k, key in enumerate(("smallest_u_max", "smallest_rate_max")):
+            v = [summary["frontier"][f"{T:g}"][fam][key] for T in Ts]
+            if any(x is not None for x in v):
+                axs[k].plot(Ts, [np.nan if x is None else x for x in v], mk, label=lab)
+                drawn[k] = True
+    axs[0].set(xlabel="dive duration T (s)", ylabel="smallest U that flies (rad)",
                title=f"amplitude frontier (>= {FLY_RATE:.0%} success)")
-    axs[1].set(xlabel="dive duration T (s)", ylabel="smallest rate limit that flies (rad/s)", yscale="log",
+    axs[1].set(xlabel="dive duration T (s)", ylabel="smallest rate limit that flies (rad/s)",
                title="rate frontier (any U)")
-    for a in axs:
-        a.axhline(0.35 if a is axs[0] else 10.0, color="k", lw=0.8, ls=":", label="admissible limit")
+    for a, ok, lim in zip(axs, drawn, (0.35, 10.0)):
+        if not ok:  # no axes over empty data
+            a.set_axis_off()
+            a.text(0.5, 0.5, f"none flies (no cell reaches {FLY_RATE:.0%} success)", ha="center", va="center",
+                   transform=a.transAxes)
+            continue
+        a.set_yscale("log")
+        a.axhline(lim, color="k", lw=0.8, ls=":", label="admissible limit")
         a.grid(alpha=0.3, which="both")
         a.legend(fontsize=8)
     save_figure(fig, out / "frontier.png")

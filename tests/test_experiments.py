@@ -92,7 +92,7 @@ def test_main_job_has_the_admissible_part(paper_run):
     assert "Does the RBF network earn its place?" in (paper_run / "summary.md").read_text()
 
 
-@pytest.mark.slow  # 90 s; the default suite checks the frontier's flag validation (test_frontier_rejects_bad_flags)
+@pytest.mark.slow  # ~2 min; the default suite checks the frontier's flag validation (test_frontier_rejects_bad_flags)
 def test_quick_frontier_writes_its_schema(tmp_path):
     from experiments import frontier
     out = tmp_path / "f"
@@ -105,7 +105,10 @@ def test_quick_frontier_writes_its_schema(tmp_path):
                           "rms_z_settled_median", "planing_time_median", "tune_wall_s", "warm_start"}
         assert 0 <= c["success_rate"] <= 1
     assert [c["warm_start"] is not None for c in s["cells"] if c["family"] == "rbf"] == [False, True]
-    assert set(s["frontier"]["0.3"]) == {"rbf", "fixed"}
+    assert set(s["frontier"]["3"]) == {"rbf", "fixed"}
+    # the quick cells include the admissible dive (U 0.35, R 10, T 3 s): at least one cell flies
+    assert any(c["success_rate"] >= frontier.FLY_RATE for c in s["cells"])
+    assert any(f["smallest_u_max"] is not None for f in s["frontier"]["3"].values())
     for f in ("success.png", "tracking.png", "validity.png", "planing.png", "frontier.png", "rbf_vs_fixed.png"):
         assert (out / f).stat().st_size > 3000, f
     # resume: finished cells are read back, not recomputed
@@ -262,3 +265,24 @@ def test_admissible_gains_of_another_family_are_refused_before_any_work(tmp_path
     assert not out.exists()
     with pytest.raises(Started):  # sliding-mode gains pass the check
         reproduce_paper.main(["--out", str(out), "--horizon", "2.5"])
+
+
+def test_frontier_with_no_flying_cell_says_none_flies_and_draws_no_empty_axes(tmp_path, capsys, monkeypatch):
+    import argparse
+    from experiments import frontier
+    figs = {}
+    monkeypatch.setattr(frontier, "save_figure", lambda fig, path, **k: figs.__setitem__(path.name, fig))
+    args = argparse.Namespace(rate_max=[10.0], durations=[0.3], steps=2, batch=2, holdout=4, seed=0, horizon_pad=0.2,
+                              out=tmp_path)
+    cell = dict(rate_max=10.0, duration=0.3, success_rate=0.0, stable_rate=0.0, validity_rate=0.0,
+                rms_z_settled_median=None, planing_time_median=None)
+    results = {frontier.cell_key(U, 10.0, 0.3, fam): dict(cell, U=U, family=fam)
+               for U in (1.0, 0.35) for fam in ("rbf", "fixed")}
+    assert frontier._finish(results, [1.0, 0.35], args, ("rbf", "fixed"), 0.0, 4) == 0
+    out = capsys.readouterr().out
+    assert "None" not in out and out.count("none flies") == 2
+    for name in ("tracking.png", "planing.png", "frontier.png"):
+        axes = [a for a in figs[name].axes if a.get_label() != "<colorbar>"]
+        assert axes and not any(a.axison for a in axes), name  # every panel of empty data is switched off
+        assert not any(a.get_label() == "<colorbar>" for a in figs[name].axes), name
+    assert any(a.axison for a in figs["success.png"].axes)  # 0 % success is data, drawn
