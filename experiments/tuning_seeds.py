@@ -4,13 +4,14 @@
     # e.g. the continuation over the servo limits:
     python -m experiments.tuning_seeds --out results/seeds_continuation -- --limit-schedule 3 1.5 1
 
-Runs ``python -m tuning --out DIR/seed_K --seed K --restarts 0 EXTRA --no-progress`` for every
+Runs ``python -m tuning --out DIR/seed_K --seed K --restarts 0 --allow-worse EXTRA --no-progress`` for every
 seed, one after the other (each run uses every core; one run per seed unless EXTRA sets
 ``--restarts``), and writes DIR/seeds.json and DIR/seeds.md: per seed
 the held-out report of that run (256 samples, exact laws: diverged, success, share inside the
 model's validity range, peak deflection of each servo against the scenario's limits, robust
-cost, median settled RMS error), the best step and the tuning wall time, and the count of runs with
-no held-out divergence. A seed whose folder already holds a report.json is read, not rerun
+cost, median settled RMS error), the best step, whether and where the run converged (or stopped on
+its budget, or returned its start) and the tuning wall time, and the counts of runs with no held-out
+divergence and of converged runs. A seed whose folder already holds a report.json is read, not rerun
 (an interrupted study resumes), provided its history.json records the same settings.
 """
 from __future__ import annotations
@@ -45,8 +46,9 @@ def main(argv=None):
         if not (run / "report.json").exists():
             cmd_extra = ["--resume"] if (run / "checkpoint.npz").exists() else []  # an interrupted run: continue it
             once = [] if "--restarts" in extra else ["--restarts", "0"]  # one run per seed, unless asked
+            # a run no better than its start is a result of the study (a column), not a failure (exit 3)
             cmd = [sys.executable, "-m", "tuning", "--out", str(run), "--seed", str(s), "--no-progress", *once,
-                   *extra, *cmd_extra]
+                   "--allow-worse", *extra, *cmd_extra]
             print(" ".join(cmd[1:]), flush=True)
             if subprocess.call(cmd) != 0:
                 print(f"error: the run of seed {s} failed (its folder {run} is kept)", file=sys.stderr)
@@ -60,25 +62,36 @@ def main(argv=None):
             print(f"error: {run} was tuned with other settings than the first seed's; use another --out",
                   file=sys.stderr)
             return 2
-        a = json.loads((run / "report.json").read_text())["after"]
+        rep = json.loads((run / "report.json").read_text())
+        a = rep["after"]
         rows.append(dict(seed=s, diverged=a["diverged"], samples=a["samples"], success_rate=a["success_rate"],
                          validity_rate=a["validity_rate"], u_peak_rad=a["u_max_abs_per_input"],
                          robust_cost=a["robust_cost"], rms_z_settled_median_m=a["rms_z_settled"]["median"],
-                         best_step=hist["best_step"], tune_wall_s=hist["tune_wall_s"]))
+                         best_step=hist["best_step"],
+                         # wall time: report.json (history.json held it before it became reproducible)
+                         tune_wall_s=rep.get("tune_wall_s", hist.get("tune_wall_s")),
+                         converged=hist.get("converged"), converged_step=hist.get("converged_step"),
+                         returned_start=hist.get("returned_start")))
     clean = sum(r["diverged"] == 0 for r in rows)
+    converged = sum(bool(r["converged"]) for r in rows)
     res = dict(command="python -m experiments.tuning_seeds " + " ".join(argv), tuning_flags=extra,
-               runs=rows, runs_without_divergence=clean, n_runs=len(rows))
+               runs=rows, runs_without_divergence=clean, runs_converged=converged, n_runs=len(rows))
     write_json(args.out / "seeds.json", res)
-    lines = [f"# {res['command']}", "", f"runs with no held-out divergence: **{clean} / {len(rows)}**", "",
+    lines = [f"# {res['command']}", "", f"runs with no held-out divergence: **{clean} / {len(rows)}**; "
+             f"converged: **{converged} / {len(rows)}**", "",
              "| seed | diverged (held out) | success | in validity | peak abs u fin / cav (rad) | robust cost | "
-             "RMS e_z settled, median (mm) | best step | tuning (s) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "RMS e_z settled, median (mm) | best step | converged at | tuning (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         rms = "n/a" if r["rms_z_settled_median_m"] is None else f"{1e3 * r['rms_z_settled_median_m']:.2f}"
         peak = " / ".join("n/a" if u is None else f"{u:.3f}" for u in r["u_peak_rad"])
+        conv = ("no (budget)" if not r["converged"] else f"step {r['converged_step']}") \
+            if r["converged"] is not None else "n/a"
+        conv += " (the start returned)" if r["returned_start"] else ""
+        wall = "n/a" if r["tune_wall_s"] is None else f"{r['tune_wall_s']:.0f}"
         lines.append(f"| {r['seed']} | {r['diverged']}/{r['samples']} | {r['success_rate']:.1%} | "
                      f"{r['validity_rate']:.1%} | {peak} | {r['robust_cost']:.3g} | {rms} | {r['best_step']} | "
-                     f"{r['tune_wall_s']:.0f} |")
+                     f"{conv} | {wall} |")
     write_atomic(args.out / "seeds.md", "\n".join(lines) + "\n")
     print("\n".join(lines[2:]))
     return 0

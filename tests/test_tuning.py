@@ -256,13 +256,20 @@ def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
     assert main(["--out", str(out), "--config", str(cfgfile), "--no-progress", "--limit-schedule", "2", "1"]) == 0
     # the second step reuses the first step's compiled value-and-grad (no recompilation)
     assert tuning.train._loss_vg._cache_size() <= n_programs + 1
-    for f in ("gains.json", "history.json", "loss_curve.png", "report.json", "report.md", "checkpoint.npz"):
+    for f in ("gains.json", "history.json", "timing.json", "loss_curve.png", "report.json", "report.md",
+              "checkpoint.npz"):
         assert (out / f).exists(), f
     rep = json.loads((out / "report.json").read_text())
     assert set(rep) >= {"before", "after", "improvement", "holdout_samples"}
     assert rep["holdout_samples"] == 4 and rep["switching"] == "sat"
-    hist = json.loads((out / "history.json").read_text())["history"]
-    assert set(hist[0]) >= {"loss", "tracking", "effort", "grad_norm", "step_time_s"}
+    hist_file = json.loads((out / "history.json").read_text())
+    hist = hist_file["history"]
+    assert set(hist[0]) >= {"loss", "tracking", "effort", "grad_norm"}
+    # wall-clock times only in timing.json (and report.json): history.json is reproducible byte for byte
+    assert "step_time_s" not in hist[0] and "tune_wall_s" not in hist_file
+    timing = json.loads((out / "timing.json").read_text())
+    assert len(timing["step_time_s"]) == 2 and timing["tune_wall_s"] > 0 and rep["tune_wall_s"] > 0
+    assert hist_file["converged"] is False and hist_file["converged_step"] is None and rep["converged"] is False
     assert [h["limit_factor"] for h in hist] == [2.0, 1.0]  # --limit-schedule overrides the config file
     from scvjax.gains_io import load_gains
     pre = load_gains(out / "gains.json")

@@ -1,4 +1,5 @@
 """python -m tuning [--out DIR] [--scenario NAME|FILE] [--preset NAME | --gains FILE] [--steps N]
+                 [--patience P] [--homotopy H] [--allow-worse]
                  [--batch B] [--horizon S] [--seed K] [--holdout N] [--limit-schedule F ...]
                  [--restarts K] [--precision P] [--config FILE] [--resume]
                  [--compile-cache DIR|auto|none]
@@ -11,10 +12,19 @@ scenario, exact laws), checkpoint.npz. On a CPU it gives XLA one host device per
 largest count <= cores that divides the batches; not when XLA_FLAGS sets a count) and splits
 every batch over them. A run that never leaves the diverged region (every validation sample
 diverged at every validation) is restarted with the next seed (``--restarts``, default 1).
+
+The run stops on convergence (``--patience``: a plateau of the validation cost, after step-size
+reductions) or on its budget of ``--steps`` steps, and says which. A start that diverges on every
+validation sample is first moved out of the dead region (``--homotopy``). Wall-clock times go to
+timing.json and report.json only, so that the same command gives the same gains.json and
+history.json byte for byte. Exit status: 0 done; 2 bad input; 3 the tuned gains are not better
+than the start (no validation beat it, so the start is returned, or the held-out robust cost is
+worse than the start's), unless ``--allow-worse``; 130 interrupted.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -46,10 +56,33 @@ def build_config(args, ap):
         val = getattr(args, k)
         if val is not None:
             d[k] = str(val) if k == "gains" else tuple(val) if k == "limit_schedule" else val
+    if args.patience is not None:
+        d["plateau_patience"] = args.patience
+    if args.homotopy is not None:
+        d["homotopy"] = args.homotopy
     try:
-        return TuneConfig.from_dict(d, source=str(args.config) if args.config else "config")
+        cfg = TuneConfig.from_dict(d, source=str(args.config) if args.config else "config")
+        if args.patience is None and "plateau_patience" not in d:
+            cfg = dataclasses.replace(cfg, plateau_patience=default_patience(cfg, args))
+        return cfg
     except ValueError as e:
         ap.error(str(e))
+
+
+DEFAULT_PATIENCE = 3  # validations (every val_every = 5 steps: 15 steps) without a 0.1 % improvement
+
+
+def default_patience(cfg, args) -> int:
+    """--patience when neither the flag nor the config file sets it: DEFAULT_PATIENCE when keep-best
+    validation runs and it fits the budget, else 0 (off); on --resume of a checkpoint written without
+    the convergence test, 0, so that the run resumes."""
+    if args.resume:
+        from tuning.checkpoint import peek_settings
+        old = peek_settings(args.out / "checkpoint.npz")
+        if old is not None:
+            return int(old.get("plateau_patience", 0))
+    fits = cfg.keep_best and DEFAULT_PATIENCE * cfg.val_every <= cfg.steps
+    return DEFAULT_PATIENCE if fits else 0
 
 
 def plot_history(history, path):
@@ -81,7 +114,20 @@ def main(argv=None, host_devices=False):
                          "(default admissible)")
     ap.add_argument("--preset", default=None, help="starting preset (default recommended)")
     ap.add_argument("--gains", type=Path, default=None, help="warm start from this gains file instead of a preset")
-    ap.add_argument("--steps", type=int, default=None, help="optimiser steps (default 60)")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="the budget: the most optimiser steps (default 60); the run stops earlier when it converges")
+    ap.add_argument("--patience", type=int, default=None, metavar="P",
+                    help=f"stop on convergence: after P validations (every 5 steps) without a 0.1 %% improvement of the "
+                         f"best validation cost the step size is halved, after 2 such halvings without one the run "
+                         f"is converged and stops; 0: off, run the whole budget (default {DEFAULT_PATIENCE} when it fits "
+                         f"the budget, else 0; at most --steps / 5)")
+    from tuning.train import HOMOTOPIES
+    ap.add_argument("--homotopy", choices=HOMOTOPIES, default=None,
+                    help="a start that diverges on every validation sample is first moved out: fixed_gain_twin raises "
+                         "the RBF's initial weights so that its switching gain starts at the fixed-gain twin's "
+                         "(default fixed_gain_twin; none: tune from the dead start)")
+    ap.add_argument("--allow-worse", action="store_true",
+                    help="exit 0 even when the tuned gains are not better than the start (otherwise exit status 3)")
     ap.add_argument("--batch", type=int, default=None, help="training samples per step (default 16)")
     ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
     ap.add_argument("--seed", type=int, default=None, help="seed of the training samples (default 0)")
@@ -173,10 +219,16 @@ def _run(args, argv, cfg, group):
     start_name = cfg.preset if cfg.gains is None else Path(cfg.gains).stem
     tuned = scvjax.Preset(f"tuned_{start_name}", f"tuned from {start_name} by python -m tuning", res.config, res.params)
     save_gains(args.out / "gains.json", tuned, base_preset=cfg.preset)
-    write_json(args.out / "history.json", dict(config=cfg.to_dict(), history=res.history, stopped=res.stopped,
+    # history.json holds no wall-clock time (the same command writes the same file); timing.json does
+    history = [{k: v for k, v in h.items() if k != "step_time_s"} for h in res.history]
+    write_json(args.out / "history.json", dict(config=cfg.to_dict(), history=history, stopped=res.stopped,
                                                best_step=res.best_step, validation=res.validation,
                                                restart=cfg.seed - first_seed, never_escaped=never_escaped(res, cfg),
-                                               tune_wall_s=t_tune))
+                                               converged=res.converged, converged_step=res.converged_step,
+                                               budget_steps=cfg.steps, returned_start=res.returned_start,
+                                               homotopy=res.homotopy))
+    write_json(args.out / "timing.json", dict(tune_wall_s=t_tune,
+                                              step_time_s=[h.get("step_time_s") for h in res.history]))
     plot_history(res.history, args.out / "loss_curve.png")
     print("evaluating start and tuned gains on held-out samples (exact switching law)...", flush=True)
     if res.estimator is not None:
@@ -187,19 +239,54 @@ def _run(args, argv, cfg, group):
     rep["tune_wall_s"] = t_tune
     rep["total_wall_s"] = time.perf_counter() - t0
     rep["stopped"] = res.stopped
+    rep.update(converged=res.converged, converged_step=res.converged_step, budget_steps=cfg.steps,
+               returned_start=res.returned_start, homotopy=res.homotopy)
+    worse_holdout = rep["after"]["robust_cost"] > rep["before"]["robust_cost"]
+    rep["worse_than_start"] = bool(worse_holdout)
     write_json(args.out / "report.json", rep)
     cmd = "python -m tuning " + " ".join(sys.argv[1:] if argv is None else argv)
-    write_atomic(args.out / "report.md", report_markdown(rep, cmd))
+    lead = ("**The tuned gains are worse than the start on the held-out set** (robust cost "
+            f"{rep['after']['robust_cost']:.4g} against {rep['before']['robust_cost']:.4g}).\n\n" if worse_holdout else "")
+    if res.returned_start:
+        lead += "**No validation beat the start: the returned gains are the start.**\n\n"
+    write_atomic(args.out / "report.md", lead + report_markdown(rep, cmd) + "\n" + convergence_line(res, cfg) + "\n")
     a = rep["after"]
     print(f"improvement {rep['improvement']:.3g}x, divergences {rep['before']['diverged']} -> {a['diverged']}"
           f" of {cfg.holdout}, success {a.get('success_rate') if a.get('success_rate') is None else format(a['success_rate'], '.1%')}, in validity {a['validity_rate']:.1%}, "
           f"best step {res.best_step}; wrote {args.out} in {rep['total_wall_s']:.0f} s")
     if res.stopped:
         print(res.stopped, file=sys.stderr)
+    print(convergence_line(res, cfg), file=sys.stderr if not res.converged else sys.stdout)
+    if res.homotopy is not None and res.homotopy.get("applied"):
+        h = res.homotopy
+        print(f"the start diverged on all {h['val_batch']} validation samples: moved out by the homotopy "
+              f"{h['method']} ({h['moved_diverged']} diverged, cost {h['start_cost']:.4g} -> {h['moved_cost']:.4g})")
     if never_escaped(res, cfg):
         print(f"warning: the run never left the diverged region after {args.restarts} restart(s); try another --seed, "
               f"more --restarts or --limit-schedule 3 1.5 1", file=sys.stderr)
+    worse = []
+    if res.returned_start:
+        worse.append("no validation beat the start, so the returned gains are the start's")
+    if worse_holdout:
+        worse.append(f"the tuned gains are worse than the start on the {cfg.holdout} held-out samples (robust cost "
+                     f"{rep['after']['robust_cost']:.4g} > {rep['before']['robust_cost']:.4g})")
+    if worse:
+        print("warning: " + "; ".join(worse) + ("" if args.allow_worse else
+              "; exit status 3 (pass --allow-worse to accept)"), file=sys.stderr)
+        if not args.allow_worse:
+            return 3
     return 0
+
+
+def convergence_line(res, cfg) -> str:
+    """One plain sentence: converged at which step, or stopped on the budget (or early) unconverged."""
+    if res.converged:
+        return (f"converged at step {res.converged_step} (no {cfg.plateau_rtol:g} relative improvement of the validation "
+                f"cost in {cfg.plateau_patience} validations after {cfg.plateau_reductions} step-size reductions)")
+    if res.stopped:
+        return f"{res.stopped}; NOT converged"
+    off = "" if cfg.plateau_patience else " (the convergence test is off: --patience 0)"
+    return f"stopped on its budget of {cfg.steps} steps, NOT converged{off}"
 
 
 if __name__ == "__main__":

@@ -75,3 +75,14 @@ def peek_step(path) -> int:
             return int(json.loads(str(z["meta"]))["step"])
     except Exception:
         return 0
+
+
+def peek_settings(path) -> dict | None:
+    """The settings a checkpoint was written with (None if it cannot be read or has none): a resumed
+    run can take the defaults of options added since from them (``python -m tuning --resume``)."""
+    try:
+        with np.load(Path(path), allow_pickle=False) as z:
+            s = json.loads(str(z["meta"])).get("settings")
+        return s if isinstance(s, dict) else None
+    except Exception:
+        return None

@@ -24,6 +24,16 @@ horizon), from a preset or a gains file (``cfg.gains``, warm start), with
   * a cliff safeguard (``backtrack``): in the last continuation segment, a validation
     that diverges on more samples than the best one so far restores the best gains and
     optimiser state and halves the step size;
+  * stop on convergence (``plateau_patience`` > 0, ``Plateau``): when the best validation cost has
+    not improved by a relative ``plateau_rtol`` for ``plateau_patience`` validations, the step size
+    is multiplied by ``plateau_factor``; after ``plateau_reductions`` such reductions without an
+    improvement the run is declared converged and stops; ``steps`` stays the maximum budget;
+  * never worse than the start: the start is validated first (step 0) and the returned gains are
+    the best validated ones, the start itself when no later validation beat it
+    (``TuneResult.returned_start``), also when the run stopped early;
+  * no dead starts (``homotopy``): a start that diverges on every validation sample is moved out
+    of the dead region before the first gradient step (``fixed_gain_twin``: the RBF family starts
+    as its fixed-gain twin, ``fixed_gain_twin_start``);
   * ``tune_with_restarts``: a run that never leaves the diverged region its start may sit in
     (``never_escaped``) is run again from the same start with the next training seed.
 """
@@ -61,6 +71,9 @@ SURROGATES = ("tanh", "sat")
 # TuneConfig.precision: the dtype of the training rollouts and their gradient (mixed precision:
 # the raw parameters, the optimiser and every validation and evaluation stay in float64)
 PRECISIONS = ("float64", "float32")
+# TuneConfig.homotopy: how a start that diverges on every validation sample is moved before the first
+# gradient step ('none': not moved; 'fixed_gain_twin': fixed_gain_twin_start)
+HOMOTOPIES = ("none", "fixed_gain_twin")
 # the paper scenario's former tuning set (c_x0 +-10 %, 0-10 % planing, a perturbed start): one definition,
 # scvjax.uncertainty.TUNING_SPEC, as a dict of its fields (JSON configs)
 DEFAULT_TUNE_SPEC = dataclasses.asdict(TUNING_SPEC)
@@ -115,6 +128,12 @@ class TuneConfig:
     #                               parameters, optimiser state, validation and evaluation stay float64
     tune_estimator: bool = False  # tune the Kalman filter's process noise kf_q (log space) with the gains
     #                               (the scenario's sensing must use estimator 'kalman')
+    # stop on convergence (Plateau; needs keep_best): 0 = off, the run uses its whole budget of ``steps``
+    plateau_patience: int = 0     # validations without a relative improvement of plateau_rtol before a reduction
+    plateau_rtol: float = 1e-3    # relative improvement of the best validation cost that counts as one
+    plateau_reductions: int = 2   # step-size reductions without an improvement before the run is converged
+    plateau_factor: float = 0.5   # multiplier of the step size at each reduction, in (0, 1)
+    homotopy: str = "fixed_gain_twin"  # a start diverging on every validation sample is moved (HOMOTOPIES)
 
     def __post_init__(self):
         for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "val_batch", "val_every"):
@@ -138,6 +157,22 @@ class TuneConfig:
             raise ValueError(f"TuneConfig.preset: unknown preset {self.preset!r}; expected one of {tuple(scvjax.PRESETS)}")
         cc.check_option("TuneConfig.surrogate", self.surrogate, SURROGATES)
         cc.check_option("TuneConfig.precision", self.precision, PRECISIONS)
+        cc.check_option("TuneConfig.homotopy", self.homotopy, HOMOTOPIES)
+        cc.check_int("TuneConfig.plateau_patience", self.plateau_patience, 0)
+        cc.check_int("TuneConfig.plateau_reductions", self.plateau_reductions, 0)
+        cc.check_number("TuneConfig.plateau_rtol", self.plateau_rtol, lo=0.0, strict=False)
+        cc.check_number("TuneConfig.plateau_factor", self.plateau_factor)
+        if not self.plateau_factor < 1:
+            raise ValueError(f"TuneConfig.plateau_factor: must be in (0, 1) (a reduction of the step size), "
+                             f"got {self.plateau_factor!r}")
+        if self.plateau_patience:
+            if not self.keep_best:
+                raise ValueError("TuneConfig.plateau_patience (--patience): the convergence test watches the "
+                                 "validation cost, so it needs keep_best=True")
+            if self.plateau_patience * self.val_every > self.steps:
+                raise ValueError(f"TuneConfig.plateau_patience (--patience): {self.plateau_patience} validations "
+                                 f"every {self.val_every} steps ({self.plateau_patience * self.val_every} steps) "
+                                 f"is longer than the budget of steps={self.steps} (--steps)")
         if not isinstance(self.fields, tuple):
             raise ValueError(f"TuneConfig.fields: must be a tuple of field names (empty: the preset's default), "
                              f"got {self.fields!r}")
@@ -236,6 +271,11 @@ class TuneConfig:
             d.pop("precision")
         if not d["tune_estimator"]:
             d.pop("tune_estimator")
+        if not d["plateau_patience"]:  # off (the default): as before the fields existed
+            for k in ("plateau_patience", "plateau_rtol", "plateau_reductions", "plateau_factor"):
+                d.pop(k)
+        if d["homotopy"] == "fixed_gain_twin":  # the default; it acts at step 0 only, never on a resumed run
+            d.pop("homotopy")
         if self.gains is not None:  # the file's content, not its name
             try:
                 d["gains"] = hashlib.sha256(Path(self.gains).read_bytes()).hexdigest()[:16]
@@ -264,6 +304,110 @@ class TuneResult(NamedTuple):
     best_step: Optional[int] = None  # step whose gains are returned (keep_best), None: the last
     validation: Optional[list] = None  # [{step, cost, diverged, accepted}] of every validation
     estimator: Optional[dict] = None   # {'kf_q': [4 floats]}: the tuned filter design (tune_estimator), else None
+    converged: bool = False            # the plateau criterion stopped the run (plateau_patience > 0)
+    converged_step: Optional[int] = None  # the step at which it was declared, None: not converged
+    returned_start: Optional[bool] = None  # the returned gains are the start (no validation beat it); None: no
+    #                                        validation (keep_best off)
+    homotopy: Optional[dict] = None    # what the homotopy did to a dead start (None: the start was not dead)
+
+
+class PlateauState(NamedTuple):
+    """State of the plateau criterion (``Plateau``) after a sequence of validation costs."""
+
+    best: float       # the reference cost: the best validation cost at the last improvement (inf: none yet)
+    count: int        # validations since the last improvement
+    reductions: int   # step-size reductions since the last improvement
+    reduce: bool      # the last update asks for a reduction of the step size
+    converged: bool   # the criterion is met (then it stays met)
+
+
+@dataclasses.dataclass(frozen=True)
+class Plateau:
+    """Stop on convergence: a plateau criterion on the validation cost, with step-size reductions.
+
+    A validation cost c *improves* when c < best - rtol |best| (best: the reference cost, inf at
+    first; any finite cost improves on it); the reference then becomes c and both counters reset.
+    After ``patience`` validations in a row without an improvement the step size is reduced
+    (``reduce``, by ``TuneConfig.plateau_factor``) and the count starts again; once ``max_reductions``
+    reductions have passed without an improvement, the next plateau is *converged*.
+
+    Why not ``optax.contrib.reduce_on_plateau``: it watches the value passed to the optax update,
+    here the training loss (a surrogate law, a batch redrawn every ``resample_every`` steps, an
+    annealed width), and keeps its scale inside the optimiser state; the criterion must watch the
+    validation cost under the exact laws, taken every ``val_every`` steps, compose with the
+    backtrack's halving of the same step size (``lr_scale``), and leave the checkpoint's tree as it
+    was (old checkpoints stay resumable: the state is a pure function of the validation costs, which
+    the checkpoint records, so a resumed run rebuilds it with ``replay``).
+    """
+
+    patience: int
+    rtol: float = 1e-3
+    max_reductions: int = 2
+
+    def __post_init__(self):
+        cc.check_int("Plateau.patience", self.patience, 1)
+        cc.check_int("Plateau.max_reductions", self.max_reductions, 0)
+        cc.check_number("Plateau.rtol", self.rtol, lo=0.0, strict=False)
+
+    def init(self) -> PlateauState:
+        return PlateauState(best=math.inf, count=0, reductions=0, reduce=False, converged=False)
+
+    def update(self, state: PlateauState, cost: float) -> PlateauState:
+        if state.converged:
+            return state._replace(reduce=False)
+        cost = float(cost)
+        improved = (cost < state.best - self.rtol * abs(state.best)) if math.isfinite(state.best) else \
+            math.isfinite(cost)
+        if improved:
+            return PlateauState(best=cost, count=0, reductions=0, reduce=False, converged=False)
+        count = state.count + 1
+        if count < self.patience:
+            return state._replace(count=count, reduce=False)
+        if state.reductions < self.max_reductions:
+            return state._replace(count=0, reductions=state.reductions + 1, reduce=True)
+        return state._replace(count=count, reduce=False, converged=True)
+
+    def replay(self, costs) -> PlateauState:
+        """The state after the validation costs ``costs`` in order (a resumed run's)."""
+        st = self.init()
+        for c in costs:
+            st = self.update(st, c)
+        return st
+
+
+def plateau_of(cfg: "TuneConfig") -> Optional[Plateau]:
+    """The run's plateau criterion, None when ``plateau_patience`` is 0 (off)."""
+    if not cfg.plateau_patience:
+        return None
+    return Plateau(cfg.plateau_patience, cfg.plateau_rtol, cfg.plateau_reductions)
+
+
+def fixed_gain_twin_start(raw: dict, base: scvjax.Preset, x0, reference) -> Optional[dict]:
+    """The homotopy ``fixed_gain_twin``: the RBF sliding-mode start raised to its fixed-gain twin.
+
+    The twin (``scvjax.presets.without_rbf``: same gains, gamma = ``fixed_gamma``) flies where the
+    RBF start may not: ``recommended`` starts with w0 = 0, so its adapted switching gain
+    gamma_hat = w^T phi(v) (eq. 28) stays at 0.02-0.17 where the twin's 5 holds the dive. Here
+    every initial weight is set to one value c so that gamma_hat at the start input v0 equals the
+    twin's gamma:
+
+        w0_i = fixed_gamma / sum_j phi_j(v0),   v0 = input_scale * (x0 or x0 - x_d(0), ``rbf_input``)
+
+    (x0: the mean start of the validation samples), after which the adaptation (eqs. 30, 37) runs
+    from there as usual. Measured on ``admissible``, validation batch 32: ``recommended`` diverges
+    on 32/32 (cost 2688); this start on 0/32 (cost 0.177). Returns None when it does not apply (not
+    the RBF family, or w0 not among the tuned fields).
+    """
+    if not (isinstance(base.params, scvjax.ControllerParams) and base.config.use_rbf and "w0" in raw):
+        return None
+    p = from_raw(split_estimator(raw)[0], base.params)
+    from scvjax import rbf
+    from scvjax.reference import reference_at
+    x0 = jnp.asarray(x0, jnp.result_type(float))
+    v0 = x0 if base.config.rbf_input == "state" else x0 - reference_at(0.0, reference).x_d
+    phi = rbf.features(v0 * p.input_scale, p.centres, p.widths)
+    c = p.fixed_gamma / jnp.sum(phi)
+    return dict(raw, w0=jnp.full_like(raw["w0"], c))
 
 
 class Problem(NamedTuple):
@@ -539,12 +683,16 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
         from tuning.progress import ProgressBar
         bar = ProgressBar(cfg.steps, initial=start)
 
-    def validate(step_done):
-        """Exact laws, target limits, the fixed validation batch: keep the best; back off a cliff."""
-        nonlocal raw, opt_state
+    plateau = plateau_of(cfg)
+    plateau_state = None if plateau is None else plateau.replay(v["cost"] for v in validation)
+
+    def validate(step_done, **tags):
+        """Exact laws, target limits, the fixed validation batch: keep the best; back off a cliff;
+        watch for a plateau (a reduction of the step size, or convergence)."""
+        nonlocal raw, opt_state, plateau_state
         cost, ndiv = (float(x) for x in prob.val_fn(raw))
         cost = cost if math.isfinite(cost) else math.inf
-        entry = dict(step=step_done, cost=cost, diverged=int(ndiv), accepted=True)
+        entry = dict(step=step_done, cost=cost, diverged=int(ndiv), accepted=True, best=False, **tags)
         final_segment = step_done == 0 or limit_factor(cfg, step_done - 1) == 1.0
         if cfg.backtrack and final_segment and int(best["step"]) >= 0 and int(ndiv) > int(best["div"]):
             entry["accepted"] = False  # the cliff: back to the best gains, half the step size
@@ -553,14 +701,30 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
         elif cost < float(best["cost"]) or int(best["step"]) < 0:
             best.update(raw=raw, opt=opt_state, cost=np.asarray(cost), div=np.asarray(int(ndiv)),
                         step=np.asarray(step_done))
+            entry["best"] = True
+        if plateau is not None:
+            plateau_state = plateau.update(plateau_state, cost)
+            if plateau_state.reduce:
+                best["lr_scale"] = np.asarray(float(best["lr_scale"]) * cfg.plateau_factor)
+                entry["plateau"] = "reduce"
+            elif plateau_state.converged:
+                entry["plateau"] = "converged"
         validation.append(entry)
         return entry
 
     if cfg.keep_best and start == 0:
-        validate(0)  # the starting gains are a candidate too
+        v0 = validate(0)  # the starting gains are a candidate too
+        if cfg.homotopy != "none" and v0["diverged"] >= cfg.val_batch:  # a dead start: move it out first
+            moved = fixed_gain_twin_start(raw, base, np.asarray(prob.val_samples.x0).mean(axis=0), prob.reference)
+            if moved is not None:
+                raw = moved if prob.mesh is None else sharding.replicate(moved, prob.mesh)
+                opt_state = opt.init(raw) if prob.mesh is None else sharding.replicate(opt.init(moved), prob.mesh)
+                validate(0, homotopy=cfg.homotopy)
+                raw, opt_state = best["raw"], best["opt"]  # the better of the two starts
 
     stopped = None
-    for step in range(start, cfg.steps):
+    converged_step = next((v["step"] for v in validation if v.get("plateau") == "converged"), None)
+    for step in range(start, cfg.steps if converged_step is None else start):
         t0 = time.perf_counter()
         scen = sampler(step)
         lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
@@ -579,6 +743,10 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
         if cfg.keep_best and (done % cfg.val_every == 0 or done == cfg.steps):
             v = validate(done)
             entry.update(val_cost=v["cost"], val_diverged=v["diverged"], val_accepted=v["accepted"])
+            if "plateau" in v:
+                entry["plateau"] = v["plateau"]
+                if v["plateau"] == "converged":
+                    converged_step = done
         history.append(entry)
         if bar is not None:
             bar(entry)
@@ -586,26 +754,62 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
             on_progress(entry)
         if int(opt_state.notfinite_count) >= cfg.optimizer.max_nonfinite:
             stopped = (f"stopped at step {done}: {cfg.optimizer.max_nonfinite} consecutive non-finite gradients; "
-                       f"the last good gains are kept")
-        if (done % cfg.checkpoint_every == 0 or done == cfg.steps or stopped) and processes.is_writer:
+                       + ("the best validated gains are kept" if cfg.keep_best else "the last good gains are kept"))
+        finished = stopped or converged_step is not None
+        if (done % cfg.checkpoint_every == 0 or done == cfg.steps or finished) and processes.is_writer:
             ckpt.save(ck_path, {"raw": raw, "opt": opt_state, "best": best}, step=done, fingerprint=fp,
                       history=history + [dict(validation=v) for v in validation], settings=settings)
         if on_step is not None:
             on_step(done)
-        if stopped:
+        if finished:
             break
     if bar is not None:
         bar.close()
-    use_best = cfg.keep_best and int(best["step"]) >= 0 and stopped is None
+    # never worse than the start: with keep-best the returned gains are the best validated ones (the
+    # start, validated at step 0, when nothing beat it), also after an early stop
+    use_best = cfg.keep_best and int(best["step"]) >= 0
     final = best["raw"] if use_best else raw
     if prob.mesh is not None:  # host values (replicated on every device, so each process can read them)
         final = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)), final)
     final, est = split_estimator(final)
-    return TuneResult(params=from_raw(final, base.params), start=base.params, config=base.config,
+    back_to_start = returned_start(validation) if use_best else None
+    # the start itself, bit for bit (from_raw(to_raw(p)) rounds in the last ulps)
+    params = base.params if back_to_start else from_raw(final, base.params)
+    return TuneResult(params=params, start=base.params, config=base.config,
                       history=history, stopped=stopped, best_step=int(best["step"]) if use_best else None,
                       validation=validation,
                       estimator=None if est is None else dict(kf_q=[float(x) for x in np.asarray(
-                          estimator_from_raw(est))]))
+                          estimator_from_raw(est))]),
+                      converged=converged_step is not None, converged_step=converged_step,
+                      returned_start=back_to_start,
+                      homotopy=homotopy_record(validation, cfg))
+
+
+def returned_start(validation: list) -> bool:
+    """True when the best validation is the start's (the first; no later one, nor the homotopy's
+    moved start, beat it). Entries of checkpoints before the ``best`` flag: judged by the step."""
+    if not validation:
+        return False
+    if any("best" in v for v in validation):
+        return not any(v.get("best") for v in validation[1:])
+    return min(range(len(validation)), key=lambda i: (validation[i]["cost"], i)) == 0
+
+
+def homotopy_record(validation: list, cfg: TuneConfig) -> Optional[dict]:
+    """What the homotopy did (None: the start did not diverge on every validation sample, or no
+    validation ran): the method, and the start's and the moved start's validation."""
+    if not validation or validation[0]["diverged"] < cfg.val_batch:
+        return None
+    moved = next((v for v in validation[1:] if v.get("homotopy")), None)
+    rec = dict(method=cfg.homotopy, start_cost=validation[0]["cost"], start_diverged=validation[0]["diverged"],
+               val_batch=cfg.val_batch)
+    if cfg.homotopy == "none":
+        return dict(rec, applied=False, note="the start diverges on every validation sample; homotopy 'none'")
+    if moved is None:
+        return dict(rec, applied=False, note=f"{cfg.homotopy!r} does not apply to this start (the RBF "
+                                             "sliding-mode family with w0 tuned only)")
+    return dict(rec, applied=True, moved_cost=moved["cost"], moved_diverged=moved["diverged"],
+                kept="moved" if moved["best"] else "start")
 
 
 def never_escaped(res: TuneResult, cfg: TuneConfig) -> bool:

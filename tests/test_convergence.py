@@ -1,0 +1,288 @@
+"""A tuner to trust: stop on convergence, never worse than the start, no dead starts, reproducible.
+
+Most tests replace the run's loss and validation by synthetic ones (``_scripted``): the bookkeeping
+of ``tuning.train.tune`` is under test, not the closed loop, and a run then takes well under a second.
+"""
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tuning.objective import CostTerms
+from tuning.train import DEFAULT_TUNE_SPEC, Plateau, TuneConfig
+
+# the paper scenario at 0.2 s (as tests/test_tuning.py's TINY), with keep-best validation every step
+TINY = dict(scenario="paper", spec=dict(DEFAULT_TUNE_SPEC), steps=20, batch=2, horizon=0.2, checkpoint_every=100,
+            holdout=4, resample_every=100, optimizer=dict(learning_rate=0.02, warmup=1), remat=False,
+            val_batch=2, val_every=1)
+
+
+def test_plateau_criterion_on_a_synthetic_sequence():
+    pl = Plateau(patience=2, rtol=1e-3, max_reductions=1)
+    costs = [10.0, 5.0, 4.999, 4.998, 3.0, 3.0, 3.0, 3.0, 3.0, 1.0]
+    states = []
+    st = pl.init()
+    for c in costs:
+        st = pl.update(st, c)
+        states.append(st)
+    # 4.999 and 4.998 are within 0.1 % of 5: no improvement; the second is a plateau -> a reduction
+    assert [s.reduce for s in states] == [False, False, False, True, False, False, True, False, False, False]
+    assert [s.converged for s in states].index(True) == 8  # patience 2 after the one reduction allowed
+    assert states[-1].converged and states[3].best == 5.0 and states[4].best == 3.0
+    assert pl.replay(costs) == states[-1]
+    # an infinite cost (every sample diverged) never counts as an improvement, a finite one after it does
+    st = pl.update(pl.update(pl.init(), float("inf")), 7.0)
+    assert st.best == 7.0 and st.count == 0
+    # no reduction allowed: converged at the first plateau
+    st = Plateau(3, 0.0, 0).init()._replace(best=1.0, count=2)
+    assert Plateau(3, 0.0, 0).update(st, 1.0).converged
+
+
+def _scripted(monkeypatch, val_costs, val_div=None):
+    """make_problem with a quadratic training loss and the validation costs ``val_costs`` (one per call;
+    None: the real validation)."""
+    import tuning.train as tr
+    real = tr.make_problem
+    calls = {"n": 0}
+
+    def problem(cfg):
+        prob = real(cfg)
+
+        @jax.jit
+        def vg(raw, samples, scale, lf, width):
+            def f(r):
+                loss = 1e-3 * sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(r))
+                z = jnp.zeros(cfg.batch)
+                return loss, CostTerms(z, z, z, z, z, z, z > 0)
+            return jax.value_and_grad(f, has_aux=True)(raw)
+
+        def loss_fn(*a):
+            return vg(*a)[0]
+        loss_fn.value_and_grad = vg
+
+        def val_fn(raw):
+            i = calls["n"]
+            calls["n"] += 1
+            c = val_costs[min(i, len(val_costs) - 1)]
+            d = 0 if val_div is None else val_div[min(i, len(val_div) - 1)]
+            return jnp.asarray(c), jnp.asarray(d)
+        return prob._replace(loss_fn=loss_fn, val_fn=prob.val_fn if val_costs is None else val_fn)
+    monkeypatch.setattr(tr, "make_problem", problem)
+    return calls
+
+
+def test_a_run_stops_on_a_plateau_at_the_expected_step(tmp_path, monkeypatch):
+    import tuning.train as tr
+    # validations at steps 0..: 5 4 3 3 3 | 3 3 -> a reduction at step 4 (patience 2), converged at step 6
+    _scripted(monkeypatch, [5.0, 4.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0])
+    cfg = TuneConfig(**dict(TINY, plateau_patience=2, plateau_reductions=1))
+    res = tr.tune(cfg, tmp_path, progress=False)
+    assert res.converged and res.converged_step == 6 and len(res.history) == 6 and res.stopped is None
+    assert [v.get("plateau") for v in res.validation] == [None] * 4 + ["reduce", None, "converged"]
+    assert res.best_step == 2 and res.returned_start is False
+    assert (tmp_path / "checkpoint.npz").exists()
+
+
+def test_a_resumed_run_rebuilds_the_plateau_state(tmp_path, monkeypatch):
+    import tuning.train as tr
+    costs = [5.0, 4.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0]
+    cfg = TuneConfig(**dict(TINY, plateau_patience=2, plateau_reductions=1, checkpoint_every=1))
+    _scripted(monkeypatch, costs)
+    full = tr.tune(cfg, tmp_path / "a", progress=False)
+
+    class Stop(Exception):
+        pass
+
+    def interrupt(step):
+        if step == 5:  # after the reduction at step 4, and the checkpoint of step 5
+            raise Stop
+    calls = _scripted(monkeypatch, costs)
+    with pytest.raises(Stop):
+        tr.tune(cfg, tmp_path / "b", progress=False, on_step=interrupt)
+    calls["n"] = 6  # the validations of steps 0-5 are in the checkpoint: the next one is step 6's
+    res = tr.tune(cfg, tmp_path / "b", resume=True, progress=False)
+    assert res.converged_step == full.converged_step == 6
+    assert res.validation == full.validation
+    for a, b in zip(jax.tree_util.tree_leaves(res.params), jax.tree_util.tree_leaves(full.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a converged run resumed again takes no step
+    again = tr.tune(cfg, tmp_path / "b", resume=True, progress=False)
+    assert again.converged_step == 6 and again.history == res.history
+
+
+def test_a_run_that_hits_its_budget_is_not_converged(tmp_path, monkeypatch):
+    import tuning.train as tr
+    _scripted(monkeypatch, list(np.geomspace(10.0, 1.0, 30)))  # improves by > 0.1 % at every validation
+    cfg = TuneConfig(**dict(TINY, steps=8, plateau_patience=2))
+    res = tr.tune(cfg, tmp_path, progress=False)
+    assert not res.converged and res.converged_step is None and len(res.history) == 8
+    assert res.best_step == 8 and res.returned_start is False
+    from tuning.__main__ import convergence_line
+    assert convergence_line(res, cfg) == "stopped on its budget of 8 steps, NOT converged"
+    off = dataclasses.replace(cfg, plateau_patience=0)
+    assert "NOT converged (the convergence test is off: --patience 0)" in convergence_line(res, off)
+
+
+def test_the_start_is_returned_when_no_validation_beats_it(tmp_path, monkeypatch):
+    import tuning.train as tr
+    # every validation after the start is worse, some of them diverging more (the backtrack path)
+    _scripted(monkeypatch, [1.0, 2.0, 3.0, 1.5, 4.0, 1.0], val_div=[0, 0, 1, 0, 2, 0])
+    cfg = TuneConfig(**dict(TINY, steps=5))
+    res = tr.tune(cfg, tmp_path, progress=False)
+    assert res.returned_start is True and res.best_step == 0
+    assert [v["accepted"] for v in res.validation] == [True, True, False, True, False, True]
+    for a, b in zip(jax.tree_util.tree_leaves(res.params), jax.tree_util.tree_leaves(res.start)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_an_early_stop_returns_the_best_validated_gains_not_the_last(tmp_path, monkeypatch):
+    import tuning.train as tr
+    calls = _scripted(monkeypatch, [1.0, 2.0, 3.0])
+    real = tr.make_problem
+
+    def nan_after_two(cfg):
+        prob = real(cfg)
+        vg = prob.loss_fn.value_and_grad
+        n = {"k": 0}
+
+        def bad(*a):
+            n["k"] += 1
+            (loss, terms), g = vg(*a)
+            if n["k"] > 2:
+                g = jax.tree_util.tree_map(lambda x: x * jnp.nan, g)
+            return (loss, terms), g
+        loss_fn = prob.loss_fn
+        loss_fn.value_and_grad = bad
+        return prob._replace(loss_fn=loss_fn)
+    monkeypatch.setattr(tr, "make_problem", nan_after_two)
+    cfg = TuneConfig(**dict(TINY, steps=10, optimizer=dict(TINY["optimizer"], max_nonfinite=2)))
+    res = tr.tune(cfg, tmp_path, progress=False)
+    assert res.stopped is not None and "best validated gains are kept" in res.stopped
+    assert res.returned_start is True and calls["n"] == 5  # start + 4 steps
+    for a, b in zip(jax.tree_util.tree_leaves(res.params), jax.tree_util.tree_leaves(res.start)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(steps=10, val_every=5, plateau_patience=3), r"TuneConfig.plateau_patience \(--patience\): 3 validations "
+                                                      r"every 5 steps \(15 steps\) is longer than the budget of "
+                                                      r"steps=10 \(--steps\)"),
+    (dict(plateau_patience=2, keep_best=False), r"TuneConfig.plateau_patience \(--patience\).*keep_best=True"),
+    (dict(plateau_patience=-1), r"TuneConfig.plateau_patience: must be an int >= 0"),
+    (dict(plateau_factor=1.0), r"TuneConfig.plateau_factor: must be in \(0, 1\)"),
+    (dict(plateau_rtol=-0.1), r"TuneConfig.plateau_rtol"),
+    (dict(plateau_reductions=1.5), r"TuneConfig.plateau_reductions"),
+    (dict(homotopy="ramp"), r"TuneConfig.homotopy"),
+])
+def test_bad_convergence_settings_are_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        TuneConfig(**kw)
+
+
+def test_cli_refuses_a_patience_longer_than_the_budget(tmp_path, capsys):
+    from tuning.__main__ import main
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "x"), "--steps", "10", "--patience", "3"])
+    assert "--patience" in capsys.readouterr().err
+    assert not (tmp_path / "x" / "checkpoint.npz").exists()
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "y"), "--homotopy", "ramp"])
+    assert "--homotopy" in capsys.readouterr().err
+
+
+def test_the_cli_default_patience_and_old_checkpoints():
+    """The convergence test is on by default when it fits the budget; its fields stay out of the
+    fingerprint when off, so a checkpoint written before they existed resumes."""
+    import argparse
+    from tuning.__main__ import DEFAULT_PATIENCE, default_patience
+    args = argparse.Namespace(resume=False, out=None)
+    assert default_patience(TuneConfig(), args) == DEFAULT_PATIENCE
+    assert default_patience(TuneConfig(steps=10), args) == 0
+    assert default_patience(TuneConfig(keep_best=False), args) == 0
+    s = TuneConfig().settings()
+    assert not any(k.startswith("plateau") for k in s) and "homotopy" not in s
+    on = TuneConfig(plateau_patience=3).settings()
+    assert on["plateau_patience"] == 3 and on["plateau_reductions"] == 2
+    assert TuneConfig(homotopy="none").settings()["homotopy"] == "none"
+
+
+def test_a_start_that_diverges_on_every_sample_is_moved_out_by_the_homotopy(tmp_path, monkeypatch):
+    """``recommended`` on ``admissible`` cut at 3 s: its adapted switching gain stays far below the
+    fixed-gain twin's and all 4 validation samples diverge (at 1.6-2.6 s); started as its twin it does
+    not. The training loss is synthetic (the homotopy acts before the first step); the validation is real."""
+    import tuning.train as tr
+    from tuning.train import fixed_gain_twin_start
+    _scripted(monkeypatch, None)
+    base = dict(horizon=3.0, val_batch=4, batch=2, steps=1, val_every=1, remat=False, data_parallel=False,
+                holdout=4, checkpoint_every=100)
+    res = tr.tune(TuneConfig(**base), tmp_path / "twin", progress=False)
+    h = res.homotopy
+    assert h["applied"] and h["method"] == "fixed_gain_twin" and h["start_diverged"] == 4 == h["val_batch"]
+    assert h["moved_diverged"] < 4 and h["moved_cost"] < h["start_cost"] and h["kept"] == "moved"
+    assert [v["diverged"] for v in res.validation[:2]] == [4, h["moved_diverged"]]
+    assert res.validation[1]["homotopy"] == "fixed_gain_twin" and not tr.never_escaped(res, TuneConfig(**base))
+    assert res.returned_start is False  # the moved start beat the dead one
+    # the switching gain at the start input is the twin's fixed gamma
+    prob = tr.make_problem(TuneConfig(**base))
+    moved = fixed_gain_twin_start(prob.raw0, prob.base, np.zeros(4), prob.reference)
+    from scvjax import rbf
+    p = prob.base.params
+    gamma0 = float(jnp.sum(moved["w0"] * rbf.features(jnp.zeros(4) * p.input_scale, p.centres, p.widths)))
+    assert gamma0 == pytest.approx(float(p.fixed_gamma), rel=1e-12)
+    # homotopy 'none': the dead start is kept and the record says so
+    res = tr.tune(TuneConfig(**base, homotopy="none"), tmp_path / "none", progress=False)
+    assert res.homotopy["applied"] is False and [v["diverged"] for v in res.validation] [:1] == [4]
+    assert not any(v.get("homotopy") for v in res.validation)
+    # a start that does not diverge everywhere is left alone
+    res = tr.tune(TuneConfig(**dict(base, horizon=1.0)), tmp_path / "alive", progress=False)
+    assert res.homotopy is None and not any(v.get("homotopy") for v in res.validation)
+
+
+def _cli_config(tmp_path, **kw):
+    f = tmp_path / f"c{len(list(tmp_path.glob('c*.json')))}.json"
+    f.write_text(json.dumps(dict(TINY, steps=3, checkpoint_every=1, **kw)))
+    return f
+
+
+def test_cli_exits_3_when_no_step_beats_the_start(tmp_path, capsys):
+    """A learning rate so large that every step wrecks the gains: the start is returned, said, exit 3."""
+    from tuning.__main__ import main
+    cfg = _cli_config(tmp_path, optimizer=dict(learning_rate=20.0, schedule="constant", clip_norm=1.0))
+    out = tmp_path / "worse"
+    assert main(["--out", str(out), "--config", str(cfg), "--no-progress", "--patience", "0"]) == 3
+    err = capsys.readouterr().err
+    assert "no validation beat the start" in err and "exit status 3 (pass --allow-worse to accept)" in err
+    hist = json.loads((out / "history.json").read_text())
+    assert hist["returned_start"] is True and hist["best_step"] == 0
+    assert all(v["cost"] > hist["validation"][0]["cost"] for v in hist["validation"][1:])
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["returned_start"] is True and rep["improvement"] == 1.0
+    assert "the returned gains are the start" in (out / "report.md").read_text()
+    from scvjax.gains_io import load_gains
+    import scvjax
+    start = scvjax.get_preset("recommended").params
+    for a, b in zip(jax.tree_util.tree_leaves(load_gains(out / "gains.json").params), jax.tree_util.tree_leaves(start)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # asked to accept it: exit 0, the same warning without the exit
+    assert main(["--out", str(tmp_path / "ok"), "--config", str(cfg), "--no-progress", "--patience", "0",
+                 "--allow-worse"]) == 0
+    err = capsys.readouterr().err
+    assert "no validation beat the start" in err and "exit status 3" not in err
+
+
+def test_the_same_command_twice_gives_identical_gains_and_history(tmp_path):
+    from tuning.__main__ import main
+    cfg = _cli_config(tmp_path)
+    outs = [tmp_path / "one", tmp_path / "two"]
+    for out in outs:
+        assert main(["--out", str(out), "--config", str(cfg), "--no-progress", "--patience", "1",
+                     "--allow-worse"]) in (0, 3)
+    for f in ("gains.json", "history.json"):
+        assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes(), f
+    hist = json.loads((outs[0] / "history.json").read_text())
+    assert "tune_wall_s" not in hist and not any("step_time_s" in h for h in hist["history"])
+    assert {"converged", "converged_step", "returned_start", "homotopy", "budget_steps"} <= set(hist)
+    assert (outs[0] / "timing.json").read_bytes() != (outs[1] / "timing.json").read_bytes()
