@@ -145,3 +145,49 @@ def test_report_rows_per_input_escaped_short_numbers_and_no_none_rows():
     # more divergences alone also make it worse, even at a lower robust cost
     md = report_markdown(_rep(_summary(rng, robust=2.0), _summary(rng, diverged=[0], robust=1.0)), "cmd")
     assert "tuned gains are worse than the start" in [ln for ln in md.splitlines()[1:] if ln.strip()][0]
+
+
+# ---- the example scenarios of docs/scenarios/ ----------------------------------------------------------
+from pathlib import Path  # noqa: E402
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "docs" / "scenarios"
+
+
+def test_every_example_scenario_loads_round_trips_and_is_documented():
+    from scvjax.scenario import Scenario, get_scenario
+    files = sorted(EXAMPLES.glob("*.json"))
+    assert {f.stem for f in files} == {"short_dive", "slow_servos", "infeasible_tight_fins"}
+    readme = (EXAMPLES / "README.md").read_text()
+    for f in files:
+        sc = get_scenario(str(f))
+        assert sc.name == f.stem and f"`{f.name}`" in readme
+        assert Scenario.from_dict(sc.to_dict()) == sc
+        feasible = f.stem != "infeasible_tight_fins"
+        assert sc.feasibility().within_amplitude == feasible and sc.feasibility().within_rate
+    from scvjax.scenario import ADMISSIBLE
+    import dataclasses
+    for name in (f.name for f in dataclasses.fields(ADMISSIBLE)):  # every field explained
+        assert f"`{name}`" in readme, name
+
+
+def test_the_infeasible_example_is_refused_by_robustness_in_one_line_within_5_s(tmp_path, capsys):
+    out = tmp_path / "r"
+    t0 = time.perf_counter()
+    with pytest.raises(SystemExit) as e:
+        robustness.main(["--scenario", str(EXAMPLES / "infeasible_tight_fins.json"), "--out", str(out)])
+    assert time.perf_counter() - t0 < 5 and e.value.code == 2
+    line = _error_line(capsys.readouterr().err)
+    assert "Scenario.u_max[0] (fin) is 0.05 rad" in line and "needs up to 0.1324 rad" in line
+    assert not out.exists()
+
+
+@pytest.mark.slow  # ~1.5 min: the default grid (41 x 5) on both feasible examples, short horizons
+def test_robustness_writes_sweep_json_for_the_feasible_examples_with_the_default_grid(tmp_path):
+    for name in ("short_dive", "slow_servos"):
+        out = tmp_path / name
+        assert robustness.main(["--scenario", str(EXAMPLES / f"{name}.json"), "--out", str(out), "--samples", "8",
+                                "--chunk", "256", "--horizon", "0.5"]) == 0
+        s = json.loads((out / "sweep.json").read_text())
+        assert len(s["grid"]["infeasible"]) == 41 and (out / "heatmap.png").exists()
+        if name == "slow_servos":  # c_x0 -50 % needs 0.265 rad of fin to trim, beyond 0.25
+            assert s["grid"]["infeasible"][0] == [True] * 5 and not any(s["grid"]["infeasible"][20])
