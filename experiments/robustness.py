@@ -184,7 +184,7 @@ def _run(args, ap, group, argv):
     try:
         res, decimate, mc_wall = _monte_carlo(args, sc, pre, scen, group)
     except ValueError as e:
-        ap.error(str(e))
+        ap.error(str(e).splitlines()[0][:300])  # one line, never a batch of limits
     if not group.is_writer:  # process 0 merges and writes; the others only share the grid's chunks
         if not args.no_grid:
             _grid(args, sc, pre, {}, tol, group)
@@ -353,7 +353,7 @@ def _figures(args, sc, pre, res, div, decimate):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import MaxNLocator, NullFormatter
     from scvjax.reference import reference_at
     z = res.depth
     fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
@@ -377,23 +377,26 @@ def _figures(args, sc, pre, res, div, decimate):
     save_figure(fig, args.out / "envelope.png")
     plt.close(fig)
 
-    keys = [("ise_z", "m^2 s"), ("rms_z_settled", "m"), ("u_max_abs", "rad, sum of inputs"),
-            ("rate_max_abs", "rad/s, sum of inputs"), ("u_sq_int", "rad^2 s, sum of inputs"),
-            ("u_tv", "rad, sum of inputs"), ("theta_max_abs", "rad"), ("planing_time", "fraction of the run")]
+    keys = [("ise_z", "m^2 s"), ("rms_z_settled", "m"), ("u_max_abs", "rad"), ("rate_max_abs", "rad/s"),
+            ("u_sq_int", "rad^2 s"), ("u_tv", "rad"), ("theta_max_abs", "rad"), ("planing_time", "fraction of the run")]
     fig, axs = plt.subplots(2, 4, figsize=(13, 5.5), layout="constrained")
     for a, (k, unit) in zip(axs.ravel(), keys):
-        v = res.metrics[k].astype(float)
-        v = v.sum(axis=-1) if v.ndim == 2 else v
-        v = v[~div]
-        v = v[np.isfinite(v)]
-        if v.size == 0:  # e.g. RMS with an empty window: say so, draw no empty axes
+        v = res.metrics[k].astype(float)[~div]
+        cols = [(v[:, j], name) for j, name in enumerate(("fin", "cavitator"))] if v.ndim == 2 else [(v, None)]
+        cols = [(c[np.isfinite(c)], name) for c, name in cols]
+        if all(c.size == 0 for c, _ in cols):  # e.g. RMS with an empty window: say so, draw no empty axes
             a.set_axis_off()
             a.text(0.5, 0.5, f"{k}:\nno finite values", ha="center", va="center", transform=a.transAxes)
             continue
-        a.hist(v, bins=50, color="tab:blue")
+        bins = np.histogram_bin_edges(np.concatenate([c for c, _ in cols]), bins=50)
+        for (c, name), color in zip(cols, ("tab:blue", "tab:orange")):  # per input, never summed
+            a.hist(c, bins=bins, color=color, alpha=0.7 if name else 1.0, label=name)
+        if v.ndim == 2:
+            a.legend(fontsize=7)
         a.set(title=k, xlabel=unit, ylabel="samples", yscale="log")
         a.xaxis.set_major_locator(MaxNLocator(nbins=4))  # long tick labels of narrow ranges overlapped
-        a.tick_params(axis="both", labelsize=7)
+        a.yaxis.set_minor_formatter(NullFormatter())
+        a.tick_params(axis="both", which="both", labelsize=7)
         a.grid(alpha=0.3)
     fig.suptitle(f"{pre.name} on {sc.name}: metric histograms over stable samples ({int(div.sum())} diverged)",
                  fontsize=10)
