@@ -43,7 +43,7 @@ from pathlib import Path  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments._common import check_out_dir, save_figure, write_json  # noqa: E402
+from experiments._common import check_out_dir, save_figure, trim_limit_message, write_json  # noqa: E402
 
 DEFAULT_U = (3.0, 1.0, 0.5, 0.35, 0.15)   # rad, loose -> tight (the warm-start order)
 DEFAULT_R = (100.0, 30.0, 10.0, 3.0)            # rad/s
@@ -92,6 +92,18 @@ def build_parser():
 def _cell_scenario(base, U, R, T, pad):
     return dataclasses.replace(base, name=f"admissible_U{U:g}_R{R:g}_T{T:g}", u_max=(U, U), rate_max=(R, R),
                                duration=T, horizon=T + base.t_start + pad)
+
+
+def _check_trim(base, args, ap) -> None:
+    """Before any cell: the servos start at the level trim, so the tightest U must hold the trim of the
+    nominal plant and of the samples (a cell beyond it could not start: refused in one line)."""
+    sc = _cell_scenario(base, min(args.u_max), max(args.rate_max), max(args.durations), args.horizon_pad)
+    msg = trim_limit_message(sc, sc.initial_state()[1], "the nominal plant")
+    if msg is None:
+        s = sc.samples(jax.random.PRNGKey(args.seed), max(args.holdout, 256))
+        msg = trim_limit_message(sc, s.actuator.u0, "samples of the uncertainty set")
+    if msg is not None:
+        ap.error(f"--u-max {min(args.u_max):g}: {msg}")
 
 
 def run_cell(sc, start_gains: Path | None, start_preset: str, args, work: Path):
@@ -160,6 +172,8 @@ def main(argv=None):
     if base.manoeuvre != "dive" or not base.actuators:
         ap.error(f"--scenario: the frontier varies the servo limits and the dive duration; {base.name} has "
                  f"manoeuvre {base.manoeuvre!r} and actuators={base.actuators}")
+    if args.worker_index is None:
+        _check_trim(base, args, ap)
     cells_dir = args.out / "cells"
     cells_dir.mkdir(parents=True, exist_ok=True)
     if not args.resume and args.worker_index is None:

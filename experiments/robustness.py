@@ -97,7 +97,7 @@ def build_parser():
     ap.add_argument("--out", type=Path, default=Path("results/robustness"), help="output folder")
     ap.add_argument("--samples", type=int, default=10_000, help="Monte Carlo samples (default 10000)")
     ap.add_argument("--gains", type=Path, default=None, help="gains file (e.g. from python -m tuning)")
-    ap.add_argument("--preset", default="recommended", help="preset when no --gains (default recommended)")
+    ap.add_argument("--preset", default=None, help="preset when no --gains (default recommended; not with --gains)")
     ap.add_argument("--spec", choices=tuple(SPECS), default=None,
                     help="uncertainty set replacing the scenario's (default: the scenario's)")
     ap.add_argument("--grid", type=float, nargs=6, default=[-0.5, 0.5, 41, 0.0, 0.2, 5],
@@ -131,6 +131,8 @@ def main(argv=None):
         ap.error(f"--chunk: must be >= 1, got {args.chunk}")
     if args.tol is not None and not (math.isfinite(args.tol) and args.tol > 0):
         ap.error(f"--tol: must be > 0, got {args.tol}")
+    if args.gains is not None and args.preset is not None:
+        ap.error(f"--preset: given with --gains, which names its own controller; pass one of them")
     g = args.grid
     check_grid(g, ap)
     check_out_dir(args.out, ap)
@@ -159,7 +161,7 @@ def _run(args, ap, group, argv):
             from scvjax.gains_io import load_gains
             pre = load_gains(args.gains)
         else:
-            pre = scvjax.get_preset(args.preset)
+            pre = scvjax.get_preset(args.preset or "recommended")
     except ValueError as e:
         ap.error(str(e))
     if args.lqr_anchor and not (sc.manoeuvre == "dive" and sc.actuators):

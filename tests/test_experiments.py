@@ -286,3 +286,14 @@ def test_frontier_with_no_flying_cell_says_none_flies_and_draws_no_empty_axes(tm
         assert axes and not any(a.axison for a in axes), name  # every panel of empty data is switched off
         assert not any(a.get_label() == "<colorbar>" for a in figs[name].axes), name
     assert any(a.axison for a in figs["success.png"].axes)  # 0 % success is data, drawn
+
+
+def test_frontier_refuses_a_u_max_below_the_trim_before_any_cell(tmp_path, capsys):
+    from experiments import frontier
+    out = tmp_path / "f"
+    with pytest.raises(SystemExit):
+        frontier.main(["--out", str(out), "--u-max", "0.35", "0.1", "--rate-max", "10", "--durations", "3",
+                       "--no-progress"])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error:" in ln]
+    assert len(err) == 1 and "--u-max 0.1" in err[0] and "Scenario.u_max[0]" in err[0] and len(err[0]) < 300
+    assert not out.exists()

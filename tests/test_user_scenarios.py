@@ -191,3 +191,9 @@ def test_robustness_writes_sweep_json_for_the_feasible_examples_with_the_default
         assert len(s["grid"]["infeasible"]) == 41 and (out / "heatmap.png").exists()
         if name == "slow_servos":  # c_x0 -50 % needs 0.265 rad of fin to trim, beyond 0.25
             assert s["grid"]["infeasible"][0] == [True] * 5 and not any(s["grid"]["infeasible"][20])
+
+
+def test_robustness_refuses_preset_with_gains(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        robustness.main(["--out", str(tmp_path / "r"), "--preset", "lqr", "--gains", "g.json", "--samples", "2"])
+    assert "--preset: given with --gains" in capsys.readouterr().err and not (tmp_path / "r").exists()
