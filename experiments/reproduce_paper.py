@@ -30,6 +30,8 @@ from experiments._common import check_out_dir, save_figure, write_atomic, write_
 from experiments.paper_study import CASES, DISTURBANCE_FRACTION, TRACK_TOL, run_preset
 
 ADMISSIBLE_GAINS = Path(__file__).resolve().parents[1] / "docs" / "figures" / "admissible" / "gains.json"
+# installed without -e, the package lies in site-packages without docs/: the clone's copy, from the working folder
+ADMISSIBLE_GAINS_IN_CLONE = Path("docs") / "figures" / "admissible" / "gains.json"
 CRITERIA = {
     "dive": "first time z >= 19 m (95 % of the 20 m depth) is <= 0.75 s in every case",
     "track": f"|e_z| stays below {TRACK_TOL} m from some time <= 1.5 s on, in every case",
@@ -371,11 +373,15 @@ def main(argv=None):
                                                               f"choices: {', '.join(PRESETS)}")
     ap.add_argument("--docs-dir", type=Path, default=None, help="also write small key figures and the claims "
                                                                  "table here (used for the README)")
-    ap.add_argument("--admissible-gains", type=Path, default=ADMISSIBLE_GAINS,
-                    help=f"tuned gains for the part 'under admissible actuators' (default {ADMISSIBLE_GAINS}; "
+    ap.add_argument("--admissible-gains", type=Path, default=None,
+                    help=f"tuned gains for the part 'under admissible actuators' (default {ADMISSIBLE_GAINS}, or "
+                         f"{ADMISSIBLE_GAINS_IN_CLONE} in the working folder when installed without -e; "
                          "produced by python -m tuning --out docs/figures/admissible)")
     ap.add_argument("--no-admissible", action="store_true", help="skip the part under admissible actuators")
     args = ap.parse_args(argv)
+    if args.admissible_gains is None:
+        args.admissible_gains = next((p for p in (ADMISSIBLE_GAINS, ADMISSIBLE_GAINS_IN_CLONE) if p.exists()),
+                                     ADMISSIBLE_GAINS)
     if not args.no_admissible:
         _check_admissible_gains(args.admissible_gains, ap)
     check_out_dir(args.out, ap)

@@ -297,3 +297,13 @@ def test_frontier_refuses_a_u_max_below_the_trim_before_any_cell(tmp_path, capsy
     err = [ln for ln in capsys.readouterr().err.splitlines() if "error:" in ln]
     assert len(err) == 1 and "--u-max 0.1" in err[0] and "Scenario.u_max[0]" in err[0] and len(err[0]) < 300
     assert not out.exists()
+
+
+def test_main_job_finds_the_admissible_gains_of_the_clone_when_installed_without_e(tmp_path, monkeypatch):
+    from pathlib import Path
+    Started = _no_run(monkeypatch, reproduce_paper, "run_preset")
+    # installed into site-packages: the package-relative docs/ is absent; the clone is the working folder
+    monkeypatch.setattr(reproduce_paper, "ADMISSIBLE_GAINS", tmp_path / "site-packages" / "docs" / "gains.json")
+    monkeypatch.chdir(Path(__file__).resolve().parent.parent)
+    with pytest.raises(Started):
+        reproduce_paper.main(["--out", str(tmp_path / "o"), "--horizon", "2.5"])
