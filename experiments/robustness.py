@@ -145,7 +145,12 @@ def main(argv=None):
         jax.config.update("jax_enable_x64", True)
     from scvjax import distributed
     group = distributed.from_arguments(args, ap)  # before anything starts JAX's backend
-    return distributed.run(group, _run, args, ap, group, argv)
+    try:
+        return distributed.run(group, _run, args, ap, group, argv)
+    except KeyboardInterrupt:  # one line; every finished chunk is saved in OUT/chunks
+        print(f"\ninterrupted: finished chunks are in {args.out / 'chunks'}; rerun with --resume to continue",
+              file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 def _run(args, ap, group, argv):

@@ -197,3 +197,14 @@ def test_robustness_refuses_preset_with_gains(tmp_path, capsys):
     with pytest.raises(SystemExit):
         robustness.main(["--out", str(tmp_path / "r"), "--preset", "lqr", "--gains", "g.json", "--samples", "2"])
     assert "--preset: given with --gains" in capsys.readouterr().err and not (tmp_path / "r").exists()
+
+
+def test_ctrl_c_in_robustness_is_one_line_and_resumable(tmp_path, capsys, monkeypatch):
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(robustness, "_monte_carlo", interrupted)
+    with pytest.raises(SystemExit) as e:
+        robustness.main(["--out", str(tmp_path / "r"), "--samples", "2", "--no-grid"])
+    assert e.value.code == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("interrupted:") and "--resume" in err[-1] and "Traceback" not in "".join(err)
