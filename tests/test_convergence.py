@@ -286,3 +286,47 @@ def test_the_same_command_twice_gives_identical_gains_and_history(tmp_path):
     assert "tune_wall_s" not in hist and not any("step_time_s" in h for h in hist["history"])
     assert {"converged", "converged_step", "returned_start", "homotopy", "budget_steps"} <= set(hist)
     assert (outs[0] / "timing.json").read_bytes() != (outs[1] / "timing.json").read_bytes()
+
+
+def test_a_population_of_k_equals_k_separate_runs(tmp_path):
+    """K members in one vmapped program against K runs of tune, same seeds, same starts: 1e-12."""
+    from tuning.train import member_configs, tune, tune_population
+    cfg = TuneConfig(**dict(TINY, steps=4, val_every=2, data_parallel=False, plateau_patience=1,
+                            plateau_reductions=0, optimizer=dict(learning_rate=0.05, warmup=1)))
+    pop = tune_population(cfg, 3)
+    assert len(pop.members) == 3 and [c.seed for c in pop.configs] == [0, 1, 2]
+    for k, c in enumerate(member_configs(cfg, 3)):
+        one = tune(c, tmp_path / f"m{k}", progress=False)
+        mem = pop.members[k]
+        assert mem.best_step == one.best_step and mem.converged_step == one.converged_step
+        assert len(mem.history) == len(one.history)
+        for a, b in zip(jax.tree_util.tree_leaves(mem.params), jax.tree_util.tree_leaves(one.params)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+        for va, vb in zip(mem.validation, one.validation):
+            assert va["cost"] == pytest.approx(vb["cost"], rel=1e-12) and va["diverged"] == vb["diverged"]
+            assert {k_: v for k_, v in va.items() if k_ != "cost"} == {k_: v for k_, v in vb.items() if k_ != "cost"}
+        for ha, hb in zip(mem.history, one.history):
+            assert ha["loss"] == pytest.approx(hb["loss"], rel=1e-12)
+    costs = [min(v["cost"] for v in m.validation if v["best"]) for m in pop.members]
+    assert pop.best == int(np.argmin(costs)) and pop.spread["best"] == min(costs)
+    assert pop.spread["worst"] == max(costs) and pop.spread["median"] == float(np.median(costs))
+    with pytest.raises(ValueError, match=r"population \(--population\): must be an int >= 1"):
+        tune_population(cfg, 0)
+
+
+def test_cli_population(tmp_path, capsys):
+    from tuning.__main__ import main
+    cfg = _cli_config(tmp_path)
+    out = tmp_path / "pop"
+    assert main(["--out", str(out), "--config", str(cfg), "--no-progress", "--population", "2", "--patience", "0",
+                 "--allow-worse"]) in (0,)
+    hist = json.loads((out / "history.json").read_text())
+    pop = hist["population"]
+    assert pop["size"] == 2 and [m["seed"] for m in pop["members"]] == [0, 1]
+    assert hist["config"]["seed"] == pop["best_seed"] == pop["best_member"] and hist["restart"] == 0
+    assert pop["spread"]["best"] == min(m["best_cost"] for m in pop["members"])
+    assert json.loads((out / "report.json").read_text())["population"] == pop
+    assert "population of 2: best member" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "x"), "--population", "0"])
+    assert "--population: must be an int >= 1" in capsys.readouterr().err

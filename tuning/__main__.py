@@ -1,5 +1,5 @@
 """python -m tuning [--out DIR] [--scenario NAME|FILE] [--preset NAME | --gains FILE] [--steps N]
-                 [--patience P] [--homotopy H] [--allow-worse]
+                 [--patience P] [--homotopy H] [--allow-worse] [--population K]
                  [--batch B] [--horizon S] [--seed K] [--holdout N] [--limit-schedule F ...]
                  [--restarts K] [--precision P] [--config FILE] [--resume]
                  [--compile-cache DIR|auto|none]
@@ -126,6 +126,10 @@ def main(argv=None, host_devices=False):
                     help="a start that diverges on every validation sample is first moved out: fixed_gain_twin raises "
                          "the RBF's initial weights so that its switching gain starts at the fixed-gain twin's "
                          "(default fixed_gain_twin; none: tune from the dead start)")
+    ap.add_argument("--population", type=int, default=1, metavar="K",
+                    help="tune K members at once (training seeds seed, seed + 1, ...; one vmapped program per step, "
+                         "on one device, not checkpointed) and keep the best member by validation; history.json "
+                         "and report.json give the spread; replaces --restarts")
     ap.add_argument("--allow-worse", action="store_true",
                     help="exit 0 even when the tuned gains are not better than the start (otherwise exit status 3)")
     ap.add_argument("--batch", type=int, default=None, help="training samples per step (default 16)")
@@ -157,6 +161,10 @@ def main(argv=None, host_devices=False):
     check_out_dir(args.out, ap)
     if args.restarts < 0:
         ap.error(f"--restarts: must be an int >= 0, got {args.restarts}")
+    if args.population < 1:
+        ap.error(f"--population: must be an int >= 1, got {args.population}")
+    if args.population > 1 and args.resume:
+        ap.error("--population with --resume: a population run writes no checkpoint to resume")
     cfg = build_config(args, ap)
     single = args.coordinator is None and args.num_processes is None and not args.distributed_auto
     if host_devices and single:  # the training and validation batches split over one device per core
@@ -196,11 +204,28 @@ def _run(args, argv, cfg, group):
 
     if show:
         new_bar(args.out)
+    population = None
     try:
         first_seed = cfg.seed
-        res, cfg = tune_with_restarts(cfg, args.out, restarts=args.restarts, resume=args.resume,
-                                      on_restart=on_restart, on_progress=lambda e: bars[0] and bars[0](e),
-                                      processes=group)
+        if args.population > 1:
+            from tuning.train import tune_population
+            if bars[0] is not None:
+                bars[0].close()
+                from tuning.progress import ProgressBar
+                bars[0] = ProgressBar(cfg.steps, desc=f"tuning {args.population} members")
+            pop = tune_population(cfg, args.population,
+                                  on_progress=lambda k, e: bars[0] and k == 0 and bars[0](e))
+            res, cfg = pop.members[pop.best], pop.configs[pop.best]
+            population = dict(size=args.population, best_member=pop.best, best_seed=cfg.seed, spread=pop.spread,
+                              members=[dict(seed=c.seed, best_step=m.best_step, converged_step=m.converged_step,
+                                            returned_start=m.returned_start,
+                                            best_cost=min((v["cost"] for v in m.validation if v.get("best")),
+                                                          default=None))
+                                       for c, m in zip(pop.configs, pop.members)])
+        else:
+            res, cfg = tune_with_restarts(cfg, args.out, restarts=args.restarts, resume=args.resume,
+                                          on_restart=on_restart, on_progress=lambda e: bars[0] and bars[0](e),
+                                          processes=group)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -223,10 +248,10 @@ def _run(args, argv, cfg, group):
     history = [{k: v for k, v in h.items() if k != "step_time_s"} for h in res.history]
     write_json(args.out / "history.json", dict(config=cfg.to_dict(), history=history, stopped=res.stopped,
                                                best_step=res.best_step, validation=res.validation,
-                                               restart=cfg.seed - first_seed, never_escaped=never_escaped(res, cfg),
+                                               restart=0 if population else cfg.seed - first_seed, never_escaped=never_escaped(res, cfg),
                                                converged=res.converged, converged_step=res.converged_step,
                                                budget_steps=cfg.steps, returned_start=res.returned_start,
-                                               homotopy=res.homotopy))
+                                               homotopy=res.homotopy, population=population))
     write_json(args.out / "timing.json", dict(tune_wall_s=t_tune,
                                               step_time_s=[h.get("step_time_s") for h in res.history]))
     plot_history(res.history, args.out / "loss_curve.png")
@@ -240,7 +265,7 @@ def _run(args, argv, cfg, group):
     rep["total_wall_s"] = time.perf_counter() - t0
     rep["stopped"] = res.stopped
     rep.update(converged=res.converged, converged_step=res.converged_step, budget_steps=cfg.steps,
-               returned_start=res.returned_start, homotopy=res.homotopy)
+               returned_start=res.returned_start, homotopy=res.homotopy, population=population)
     worse_holdout = rep["after"]["robust_cost"] > rep["before"]["robust_cost"]
     rep["worse_than_start"] = bool(worse_holdout)
     write_json(args.out / "report.json", rep)
@@ -256,6 +281,11 @@ def _run(args, argv, cfg, group):
           f"best step {res.best_step}; wrote {args.out} in {rep['total_wall_s']:.0f} s")
     if res.stopped:
         print(res.stopped, file=sys.stderr)
+    if population is not None:
+        sp = population["spread"]
+        print(f"population of {population['size']}: best member {population['best_member']} (seed "
+              f"{population['best_seed']}); best validation cost of the members: best {sp['best']:.4g}, median "
+              f"{sp['median']:.4g}, worst {sp['worst']:.4g}")
     print(convergence_line(res, cfg), file=sys.stderr if not res.converged else sys.stdout)
     if res.homotopy is not None and res.homotopy.get("applied"):
         h = res.homotopy

@@ -845,3 +845,169 @@ def tune_with_restarts(cfg: TuneConfig, out_dir: Path, *, restarts: int = 0, res
         if not never_escaped(res, run_cfg):
             break
     return res, run_cfg
+
+
+class PopulationResult(NamedTuple):
+    """A population run (``tune_population``): every member's result, the best member and the spread."""
+
+    members: list      # TuneResult of each member (member k: training seed cfg.seed + k)
+    configs: list      # the TuneConfig of each member
+    best: int          # index of the member with the lowest best validation cost (ties: the first)
+    spread: dict       # {'best', 'median', 'worst'}: the members' best validation costs
+
+
+def member_configs(cfg: TuneConfig, population: int) -> list:
+    """The members of a population of ``population``: ``cfg`` with training seeds cfg.seed + k."""
+    cc.check_int("population (--population)", population, 1)
+    return [dataclasses.replace(cfg, seed=cfg.seed + k) for k in range(population)]
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+def _unstack(tree, n):
+    return [jax.tree_util.tree_map(lambda x: x[k], tree) for k in range(n)]
+
+
+def tune_population(cfg: TuneConfig, population: int, *, on_progress: Callable[[int, dict], None] | None = None
+                    ) -> PopulationResult:
+    """K = ``population`` members (training seeds cfg.seed + k, their own training and validation
+    batches) advanced together: one jitted, vmapped program per step computes every member's
+    loss, gradient and optimiser update, and one vmapped program validates them all. Each member
+    keeps its own keep-best, backtrack, plateau and homotopy bookkeeping exactly as ``tune`` does,
+    so member k's result equals ``tune(member_configs(cfg, K)[k], ...)`` up to rounding; a member
+    that converged or stopped is frozen while the others go on. Returns every member, the best
+    (lowest best validation cost) and the spread. Runs on one device (``data_parallel`` is not used)
+    and writes no checkpoint (a population is not resumable)."""
+    cfgs = member_configs(cfg, population)
+    K = len(cfgs)
+    probs = [make_problem(dataclasses.replace(c, data_parallel=False)) for c in cfgs]
+    p0 = probs[0]
+    base, opt = p0.base, p0.opt
+    statics = dict(config=p0.train_config, sim=p0.train_sim, obj=p0.objective, mesh=None, precision=p0.precision)
+
+    def member_step(raw, samples, opt_state, lr_scale, scale, lf, width):
+        (loss, terms), g = jax.value_and_grad(training_loss, has_aux=True)(
+            raw, base.params, samples, p0.reference, scale, lf, width, **statics)
+        updates, opt_state = opt.update(g, opt_state, raw)
+        updates = jax.tree_util.tree_map(lambda u: u * lr_scale, updates)
+        gnorm = optax.tree.norm(g) if hasattr(optax, "tree") and hasattr(optax.tree, "norm") else optax.global_norm(g)
+        return optax.apply_updates(raw, updates), opt_state, gnorm, loss, terms
+
+    step_all = jax.jit(jax.vmap(member_step, in_axes=(0, 0, 0, 0, None, None, None)))
+    val_all = jax.jit(jax.vmap(lambda raw, samples: validation_cost(
+        raw, base.params, samples, p0.reference, config=base.config, sim=p0.eval_sim, obj=p0.objective)))
+    val_samples = _stack([p.val_samples for p in probs])
+    plateau = plateau_of(cfg)
+
+    raws = [p.raw0 for p in probs]
+    opts = [opt.init(r) for r in raws]
+    bests = [dict(raw=r, opt=o, cost=math.inf, div=np.iinfo(np.int32).max, step=-1, lr_scale=1.0)
+             for r, o in zip(raws, opts)]
+    pstates = [None if plateau is None else plateau.init() for _ in range(K)]
+    validations = [[] for _ in range(K)]
+    histories = [[] for _ in range(K)]
+    active = [True] * K
+    stopped = [None] * K
+    conv_step = [None] * K
+
+    def validate(members, step_done, **tags):
+        out = val_all(_stack(raws), val_samples)
+        costs, divs = np.asarray(out[0]), np.asarray(out[1])
+        for k in members:  # the same rules as tune's validate, per member
+            cost = float(costs[k]) if math.isfinite(float(costs[k])) else math.inf
+            ndiv, b = int(divs[k]), bests[k]
+            entry = dict(step=step_done, cost=cost, diverged=ndiv, accepted=True, best=False, **tags)
+            final_segment = step_done == 0 or limit_factor(cfg, step_done - 1) == 1.0
+            if cfg.backtrack and final_segment and b["step"] >= 0 and ndiv > b["div"]:
+                entry["accepted"] = False
+                raws[k], opts[k] = b["raw"], b["opt"]
+                b["lr_scale"] *= 0.5
+            elif cost < b["cost"] or b["step"] < 0:
+                b.update(raw=raws[k], opt=opts[k], cost=cost, div=ndiv, step=step_done)
+                entry["best"] = True
+            if plateau is not None:
+                pstates[k] = plateau.update(pstates[k], cost)
+                if pstates[k].reduce:
+                    b["lr_scale"] *= cfg.plateau_factor
+                    entry["plateau"] = "reduce"
+                elif pstates[k].converged:
+                    entry["plateau"] = "converged"
+            validations[k].append(entry)
+
+    if cfg.keep_best:
+        validate(range(K), 0)
+        dead = [k for k in range(K) if cfg.homotopy != "none" and validations[k][0]["diverged"] >= cfg.val_batch]
+        moved = {k: fixed_gain_twin_start(raws[k], base, np.asarray(probs[k].val_samples.x0).mean(axis=0),
+                                          p0.reference) for k in dead}
+        moved = {k: m for k, m in moved.items() if m is not None}
+        if moved:
+            for k, m in moved.items():
+                raws[k], opts[k] = m, opt.init(m)
+            validate(sorted(moved), 0, homotopy=cfg.homotopy)
+            for k in moved:
+                raws[k], opts[k] = bests[k]["raw"], bests[k]["opt"]
+
+    for step in range(cfg.steps):
+        if not any(active):
+            break
+        t0 = time.perf_counter()
+        lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
+        new_raw, new_opt, gnorm, loss, terms = step_all(
+            _stack(raws), _stack([p.sampler(step) for p in probs]), _stack(opts),
+            jnp.asarray([b["lr_scale"] for b in bests]), jnp.asarray(anneal_scale(cfg, step)), jnp.asarray(lf),
+            jnp.asarray(width))
+        jax.block_until_ready(new_raw)
+        dt = time.perf_counter() - t0
+        new_raw, new_opt = _unstack(new_raw, K), _unstack(new_opt, K)
+        gnorm, loss = np.asarray(gnorm), np.asarray(loss)
+        done = step + 1
+        members = [k for k in range(K) if active[k]]
+        for k in members:
+            raws[k], opts[k] = new_raw[k], new_opt[k]
+            g, l_ = float(gnorm[k]), float(loss[k])
+            t = jax.tree_util.tree_map(lambda x: x[k], terms)
+            histories[k].append(dict(step=step, loss=l_ if np.isfinite(l_) else None,
+                                     tracking=float(jnp.mean(t.tracking)), effort=float(jnp.mean(t.effort)),
+                                     chattering=float(jnp.mean(t.chattering)), excess=float(jnp.mean(t.excess)),
+                                     state=float(jnp.mean(t.state)), diverged=int(jnp.sum(t.diverged)),
+                                     grad_norm=g if np.isfinite(g) else None,
+                                     skipped=not (np.isfinite(g) and np.isfinite(l_)),
+                                     total_skipped=int(opts[k].total_notfinite), limit_factor=lf, smooth_width=width,
+                                     step_time_s=dt))
+        if cfg.keep_best and (done % cfg.val_every == 0 or done == cfg.steps):
+            validate(members, done)
+            for k in members:
+                v = validations[k][-1]
+                histories[k][-1].update(val_cost=v["cost"], val_diverged=v["diverged"], val_accepted=v["accepted"])
+                if "plateau" in v:
+                    histories[k][-1]["plateau"] = v["plateau"]
+                    if v["plateau"] == "converged":
+                        conv_step[k], active[k] = done, False
+        for k in members:
+            if int(opts[k].notfinite_count) >= cfg.optimizer.max_nonfinite:
+                stopped[k] = (f"stopped at step {done}: {cfg.optimizer.max_nonfinite} consecutive non-finite "
+                              f"gradients; " + ("the best validated gains are kept" if cfg.keep_best
+                                                else "the last good gains are kept"))
+                active[k] = False
+            if on_progress is not None:
+                on_progress(k, histories[k][-1])
+
+    results = []
+    for k in range(K):
+        use_best = cfg.keep_best and bests[k]["step"] >= 0
+        final, est = split_estimator(bests[k]["raw"] if use_best else raws[k])
+        back = returned_start(validations[k]) if use_best else None
+        results.append(TuneResult(
+            params=base.params if back else from_raw(final, base.params), start=base.params, config=base.config,
+            history=histories[k], stopped=stopped[k], best_step=bests[k]["step"] if use_best else None,
+            validation=validations[k],
+            estimator=None if est is None else dict(kf_q=[float(x) for x in np.asarray(estimator_from_raw(est))]),
+            converged=conv_step[k] is not None, converged_step=conv_step[k], returned_start=back,
+            homotopy=homotopy_record(validations[k], cfgs[k])))
+    score = [float(b["cost"]) for b in bests]  # each member's best validation cost (inf: no validation)
+    best = int(np.argmin(score)) if cfg.keep_best else 0
+    return PopulationResult(members=results, configs=cfgs, best=best,
+                            spread=dict(best=float(np.min(score)), median=float(np.median(score)),
+                                        worst=float(np.max(score))))
