@@ -45,7 +45,8 @@ def main(argv=None):
         run = args.out / f"seed_{s}"
         if not (run / "report.json").exists():
             cmd_extra = ["--resume"] if (run / "checkpoint.npz").exists() else []  # an interrupted run: continue it
-            once = [] if "--restarts" in extra else ["--restarts", "0"]  # one run per seed, unless asked
+            # one run per seed, unless asked (a population has no restarts)
+            once = [] if "--restarts" in extra or "--population" in extra else ["--restarts", "0"]
             # a run no better than its start is a result of the study (a column), not a failure (exit 3)
             cmd = [sys.executable, "-m", "tuning", "--out", str(run), "--seed", str(s), "--no-progress", *once,
                    "--allow-worse", *extra, *cmd_extra]

@@ -330,3 +330,6 @@ def test_cli_population(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--out", str(tmp_path / "x"), "--population", "0"])
     assert "--population: must be an int >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "x"), "--population", "2", "--restarts", "1"])
+    assert "--restarts with --population" in capsys.readouterr().err

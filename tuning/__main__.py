@@ -107,6 +107,7 @@ def main(argv=None, host_devices=False):
     """The command; ``host_devices`` (True when run as ``python -m tuning``, never when imported):
     one XLA host device per core before JAX starts (``scvjax.sharding.use_host_cores``)."""
     ap = argparse.ArgumentParser(prog="python -m tuning", description=__doc__.split("\n\n")[1],
+                                 epilog=__doc__.split("\n\n")[2].replace("``", ""),
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results/tuning"), help="output folder")
     ap.add_argument("--scenario", default=None,
@@ -139,10 +140,10 @@ def main(argv=None, host_devices=False):
     ap.add_argument("--limit-schedule", type=float, nargs="+", default=None, metavar="F",
                     help="continuation: factors on the servo limits over equal segments of the run, ending in 1 "
                          "(e.g. 3 1.5 1; default 1: the scenario's limits from the start)")
-    ap.add_argument("--restarts", type=int, default=1,
+    ap.add_argument("--restarts", type=int, default=None,
                     help="if a run never leaves the diverged region (every validation sample diverged at every "
                          "validation), restart it from the same start with seed + 1, ... up to this many times "
-                         "(in DIR/restart_K); 0: never")
+                         "(in DIR/restart_K); 0: never (default 1; not with --population)")
     from tuning.train import PRECISIONS
     ap.add_argument("--precision", choices=PRECISIONS, default=None,
                     help="dtype of the training rollouts and their gradient (default float64); the gains, the "
@@ -159,6 +160,9 @@ def main(argv=None, host_devices=False):
     distributed.add_arguments(ap)
     args = ap.parse_args(argv)
     check_out_dir(args.out, ap)
+    if args.population > 1 and args.restarts is not None:
+        ap.error("--restarts with --population: the population replaces the restarts (its members are the seeds)")
+    args.restarts = 1 if args.restarts is None else args.restarts
     if args.restarts < 0:
         ap.error(f"--restarts: must be an int >= 0, got {args.restarts}")
     if args.population < 1:
