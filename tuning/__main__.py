@@ -56,6 +56,8 @@ def build_config(args, ap):
         val = getattr(args, k)
         if val is not None:
             d[k] = str(val) if k == "gains" else tuple(val) if k == "limit_schedule" else val
+    if args.steps is None and "steps" not in d:  # the budget of this command (TuneConfig's own default is 60)
+        d["steps"] = DEFAULT_BUDGET
     if args.patience is not None:
         d["plateau_patience"] = args.patience
     if args.homotopy is not None:
@@ -70,6 +72,10 @@ def build_config(args, ap):
 
 
 DEFAULT_PATIENCE = 3  # validations (every val_every = 5 steps: 15 steps) without a 0.1 % improvement
+# the budget (--steps) of this command: a guard, the run stops on convergence before it. Measured on
+# admissible (seed 0, 2 cores): the default run converges at step 70 of 200; at the former budget of 60 it
+# stopped unconverged
+DEFAULT_BUDGET = 200
 
 
 def default_patience(cfg, args) -> int:
@@ -116,7 +122,8 @@ def main(argv=None, host_devices=False):
     ap.add_argument("--preset", default=None, help="starting preset (default recommended)")
     ap.add_argument("--gains", type=Path, default=None, help="warm start from this gains file instead of a preset")
     ap.add_argument("--steps", type=int, default=None,
-                    help="the budget: the most optimiser steps (default 60); the run stops earlier when it converges")
+                    help=f"the budget: the most optimiser steps (default {DEFAULT_BUDGET}, also when a --config file sets "
+                         f"none); the run stops earlier when it converges (--patience)")
     ap.add_argument("--patience", type=int, default=None, metavar="P",
                     help=f"stop on convergence: after P validations (every 5 steps) without a 0.1 %% improvement of the "
                          f"best validation cost the step size is halved, after 2 such halvings without one the run "
