@@ -10,7 +10,8 @@ horizon), from a preset or a gains file (``cfg.gains``, warm start), with
     every evaluation (the report) uses the preset's exact law;
   * ``jax.checkpoint`` on blocks of the scan (memory ~ sqrt(T)), gradient clipping by global
     norm, ``optax.apply_if_finite`` (a non-finite step is skipped and counted; ``max_nonfinite``
-    in a row stop the run with its last good gains saved), a warm-up + cosine schedule;
+    in a row stop the run, which returns its best validated gains, its last good ones without
+    keep-best), a warm-up + cosine schedule;
   * training samples redrawn every ``resample_every`` steps from fold_in(seed, step // k), so a
     resumed run sees exactly the samples an uninterrupted one would;
   * an atomic, checksummed checkpoint every ``checkpoint_every`` steps (``tuning.checkpoint``);
@@ -35,7 +36,9 @@ horizon), from a preset or a gains file (``cfg.gains``, warm start), with
     of the dead region before the first gradient step (``fixed_gain_twin``: the RBF family starts
     as its fixed-gain twin, ``fixed_gain_twin_start``);
   * ``tune_with_restarts``: a run that never leaves the diverged region its start may sit in
-    (``never_escaped``) is run again from the same start with the next training seed.
+    (``never_escaped``) is run again from the same start with the next training seed;
+  * ``tune_population``: K runs (training seeds seed + k) advanced by one jitted, vmapped step,
+    each with the rules above; the best member by validation is kept.
 """
 from __future__ import annotations
 
