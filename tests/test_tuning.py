@@ -382,7 +382,9 @@ def test_keep_best_returns_the_best_validation_gains_despite_a_poisoned_step(tmp
     orig_jit = jax.jit
 
     res_clean = tr.tune(cfg, tmp_path / "clean", progress=False)
-    assert res_clean.best_step is not None and len(res_clean.validation) == cfg.steps + 1
+    # one validation per step and the start's (and the homotopy's moved start, where the start is dead)
+    assert res_clean.best_step is not None and len([v for v in res_clean.validation if not v.get("homotopy")]) \
+        == cfg.steps + 1
 
     calls = {"n": 0}
 
