@@ -307,9 +307,13 @@ def test_a_population_of_k_equals_k_separate_runs(tmp_path):
             assert {k_: v for k_, v in va.items() if k_ != "cost"} == {k_: v for k_, v in vb.items() if k_ != "cost"}
         for ha, hb in zip(mem.history, one.history):
             assert ha["loss"] == pytest.approx(hb["loss"], rel=1e-12)
-    costs = [min(v["cost"] for v in m.validation if v["best"]) for m in pop.members]
+    # the members are compared (and the start with them) on one batch, the first member's: there member 0's
+    # selection cost is its own best validation cost
+    costs = pop.selection_costs
+    assert costs[0] == pytest.approx(min(v["cost"] for v in pop.members[0].validation if v["best"]), rel=1e-12)
     assert pop.best == int(np.argmin(costs)) and pop.spread["best"] == min(costs)
     assert pop.spread["worst"] == max(costs) and pop.spread["median"] == float(np.median(costs))
+    assert pop.start_cost == pop.members[0].validation[0]["cost"]
     with pytest.raises(ValueError, match=r"population \(--population\): must be an int >= 1"):
         tune_population(cfg, 0)
 
@@ -324,7 +328,8 @@ def test_cli_population(tmp_path, capsys):
     pop = hist["population"]
     assert pop["size"] == 2 and [m["seed"] for m in pop["members"]] == [0, 1]
     assert hist["config"]["seed"] == pop["best_seed"] == pop["best_member"] and hist["restart"] == 0
-    assert pop["spread"]["best"] == min(m["best_cost"] for m in pop["members"])
+    assert pop["spread"]["best"] == min(m["selection_cost"] for m in pop["members"])
+    assert pop["members"][0]["selection_cost"] == pytest.approx(pop["members"][0]["best_cost"], rel=1e-12)
     assert json.loads((out / "report.json").read_text())["population"] == pop
     assert "population of 2: best member" in capsys.readouterr().out
     with pytest.raises(SystemExit):
@@ -333,3 +338,15 @@ def test_cli_population(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--out", str(tmp_path / "x"), "--population", "2", "--restarts", "1"])
     assert "--restarts with --population" in capsys.readouterr().err
+
+
+def test_a_population_never_returns_worse_than_the_start(tmp_path, monkeypatch):
+    """Steps so large that every member ends worse than the start on the common batch: the best
+    member's result is the start, bit for bit."""
+    import tuning.train as tr
+    cfg = TuneConfig(**dict(TINY, steps=2, data_parallel=False, optimizer=dict(learning_rate=20.0, schedule="constant")))
+    pop = tr.tune_population(cfg, 2)
+    assert all(v["cost"] > pop.start_cost for m in pop.members for v in m.validation[1:])
+    assert min(pop.selection_costs) >= pop.start_cost
+    best = pop.members[pop.best]
+    assert best.returned_start is True and best.best_step == 0 and best.params is best.start

@@ -227,12 +227,17 @@ def _run(args, argv, cfg, group):
             pop = tune_population(cfg, args.population,
                                   on_progress=lambda k, e: bars[0] and k == 0 and bars[0](e))
             res, cfg = pop.members[pop.best], pop.configs[pop.best]
+            # spread and selection: each member's returned gains on one common validation batch (the first
+            # member's); best_cost: on the member's own validation batch
             population = dict(size=args.population, best_member=pop.best, best_seed=cfg.seed, spread=pop.spread,
+                              start_cost=pop.start_cost,
                               members=[dict(seed=c.seed, best_step=m.best_step, converged_step=m.converged_step,
                                             returned_start=m.returned_start,
+                                            selection_cost=None if pop.selection_costs is None
+                                            else pop.selection_costs[k],
                                             best_cost=min((v["cost"] for v in m.validation if v.get("best")),
                                                           default=None))
-                                       for c, m in zip(pop.configs, pop.members)])
+                                       for k, (c, m) in enumerate(zip(pop.configs, pop.members))])
         else:
             res, cfg = tune_with_restarts(cfg, args.out, restarts=args.restarts, resume=args.resume,
                                           on_restart=on_restart, on_progress=lambda e: bars[0] and bars[0](e),
@@ -292,10 +297,10 @@ def _run(args, argv, cfg, group):
           f"best step {res.best_step}; wrote {args.out} in {rep['total_wall_s']:.0f} s")
     if res.stopped:
         print(res.stopped, file=sys.stderr)
-    if population is not None:
+    if population is not None and population["spread"] is not None:
         sp = population["spread"]
         print(f"population of {population['size']}: best member {population['best_member']} (seed "
-              f"{population['best_seed']}); best validation cost of the members: best {sp['best']:.4g}, median "
+              f"{population['best_seed']}); validation cost of the members' gains on one batch: best {sp['best']:.4g}, median "
               f"{sp['median']:.4g}, worst {sp['worst']:.4g}")
     print(convergence_line(res, cfg), file=sys.stderr if not res.converged else sys.stdout)
     if res.homotopy is not None and res.homotopy.get("applied"):

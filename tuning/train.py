@@ -855,8 +855,12 @@ class PopulationResult(NamedTuple):
 
     members: list      # TuneResult of each member (member k: training seed cfg.seed + k)
     configs: list      # the TuneConfig of each member
-    best: int          # index of the member with the lowest best validation cost (ties: the first)
-    spread: dict       # {'best', 'median', 'worst'}: the members' best validation costs
+    best: int          # index of the best member: the lowest selection cost (ties: the first)
+    spread: Optional[dict]  # {'best', 'median', 'worst'} of the selection costs (None without keep_best)
+    selection_costs: Optional[list] = None  # (K,) each member's returned gains validated on one common batch
+    #                                         (the first member's), exact laws
+    start_cost: Optional[float] = None  # the start on that batch; when no member beats it, the best member's
+    #                                     result is the start (returned_start)
 
 
 def member_configs(cfg: TuneConfig, population: int) -> list:
@@ -880,8 +884,10 @@ def tune_population(cfg: TuneConfig, population: int, *, on_progress: Callable[[
     loss, gradient and optimiser update, and one vmapped program validates them all. Each member
     keeps its own keep-best, backtrack, plateau and homotopy bookkeeping exactly as ``tune`` does,
     so member k's result equals ``tune(member_configs(cfg, K)[k], ...)`` up to rounding; a member
-    that converged or stopped is frozen while the others go on. Returns every member, the best
-    (lowest best validation cost) and the spread. Runs on one device (``data_parallel`` is not used)
+    that converged or stopped is frozen while the others go on. The members' validation batches
+    differ, so their returned gains are compared on one batch, the first member's (``selection_costs``),
+    and so is the start: never worse than the start, when no member beats it there the best member's
+    result is the start. Returns every member, the best and the spread of the selection costs. Runs on one device (``data_parallel`` is not used)
     and writes no checkpoint (a population is not resumable)."""
     cfgs = member_configs(cfg, population)
     K = len(cfgs)
@@ -1009,8 +1015,20 @@ def tune_population(cfg: TuneConfig, population: int, *, on_progress: Callable[[
             estimator=None if est is None else dict(kf_q=[float(x) for x in np.asarray(estimator_from_raw(est))]),
             converged=conv_step[k] is not None, converged_step=conv_step[k], returned_start=back,
             homotopy=homotopy_record(validations[k], cfgs[k])))
-    score = [float(b["cost"]) for b in bests]  # each member's best validation cost (inf: no validation)
-    best = int(np.argmin(score)) if cfg.keep_best else 0
+    if not cfg.keep_best:
+        return PopulationResult(members=results, configs=cfgs, best=0, spread=None, selection_costs=None,
+                                start_cost=None)
+    # the members' validation batches differ (val_seed + their seed): they are compared, and the start with
+    # them, on one batch, the first member's (the base seed's), under the exact laws
+    common = _stack([p0.val_samples] * K)
+    costs = np.asarray(val_all(_stack([b["raw"] for b in bests]), common)[0])
+    score = [float(c) if math.isfinite(float(c)) else math.inf for c in costs]
+    best = int(np.argmin(score))
+    start_cost = validations[0][0]["cost"]  # the start on that batch: the first member's step-0 validation
+    if not score[best] < start_cost:  # never worse than the start: no member beat it
+        r = results[best]
+        results[best] = r._replace(params=base.params, returned_start=True, best_step=0)
     return PopulationResult(members=results, configs=cfgs, best=best,
                             spread=dict(best=float(np.min(score)), median=float(np.median(score)),
-                                        worst=float(np.max(score))))
+                                        worst=float(np.max(score))),
+                            selection_costs=score, start_cost=start_cost)
