@@ -73,6 +73,14 @@ def validate_inputs(plant, controller, x0, reference, disturbance, config, sim, 
         if v.is_concrete(sensors.control_every) and np.unique(np.asarray(sensors.control_every)).size > 1:
             raise ValueError(f"sensors.control_every: must be the same for every sample of a batch (one control "
                              f"period per compiled loop), got {np.unique(np.asarray(sensors.control_every)).tolist()}")
+        if sim.sensing.estimator == "kalman" and batched:  # one filter design per batch (scvjax.sensing)
+            for f, a in [("kf_q", sensors.kf_q), ("kf_r", sensors.kf_r)] + [
+                    (f"model.{k}", getattr(sensors.model, k)) for k in PlantParams._fields]:
+                a = np.asarray(a) if v.is_concrete(a) else None
+                nat = 1 if f in ("kf_q", "kf_r") else 0
+                if a is not None and a.ndim == nat + 1 and np.any(a != a[:1]):
+                    raise ValueError(f"sensors.{f}: the Kalman filter is designed once per batch, so it must be the "
+                                     f"same for every sample (a per-sample design: one rollout_batch call per design)")
     if fault is not None:
         validate_fault(fault, "fault", batched=batched, horizon=sim.n_steps * sim.dt)
     if batched:  # ranks and a common batch size before the per-field checks, which assume them

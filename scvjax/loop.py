@@ -150,7 +150,7 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
     if sensing:
         every = jnp.reshape(sensors.control_every, (-1,))[0]   # the same for the whole batch (validated)
         dt_c = every.astype(dtype) * dt                   # the control period, s
-        est = sen.design(sensors, dt_c) if scfg.estimator == "kalman" else None
+        est = sen.design(sen.shared_design(sensors), dt_c) if scfg.estimator == "kalman" else None
     else:
         dt_c = dt
     consts = config.prepare(cparams, reference, dt_c)
@@ -170,7 +170,7 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
     w_hint = reference_at(jnp.zeros((), dtype), reference).x_d[2]
 
     def one_step(carry, k):
-        x, cs, delta, diverged, div_step, acc, last_out, ss, held = carry
+        x, cs, delta, diverged, div_step, acc, last_out, ss, seen = carry
         t = k.astype(dtype) * dt
         rp = reference_at(t, reference)
         if fault is not None:
@@ -179,12 +179,20 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
         else:
             pm_t, pc_t = pm, pc
         if sensing:
+            # The measurement and the controller run at the control instants only, each in a lax.cond
+            # on the batch's shared tick: the command is held in between (zero-order hold), the
+            # controller's work is done once per control period, and the conditionals' outputs are
+            # materialised, so XLA does not fuse the measurement chain (noise, delay line, filter)
+            # into each of the controller's consumers and recompute it there.
+            x_held, held = seen
             j = k // every
             tick = (k - j * every) == 0
-            ss_new, x_seen = sen.measure(ss, x, j, k == 0, w_hint, sensors, est, scfg, dt_c, batch_shape)
-            cs_new, out = config.step(cs, x_seen, rp.x_d, rp.u_d, cparams, consts, dt_c)
-            cs_new = _tree_where(tick, cs_new, cs)
-            out = _tree_where(tick, out, held)
+            ss_new, x_seen = jax.lax.cond(
+                tick, lambda ss_, x_: sen.measure(ss_, x_, j, k == 0, w_hint, sensors, est, scfg, dt_c, batch_shape),
+                lambda ss_, x_: (ss_, x_held), ss, x)
+            cs_new, out = jax.lax.cond(
+                tick, lambda cs_, xs_: config.step(cs_, xs_, rp.x_d, rp.u_d, cparams, consts, dt_c),
+                lambda cs_, xs_: (cs_, held), cs, x_seen)
         else:
             cs_new, out = config.step(cs, x, rp.x_d, rp.u_d, cparams, consts, dt)
         dist_Dp = dist_Dp0 if fault is None else disturbance.planing_fraction * pm_t.Dp
@@ -215,9 +223,9 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
             u_applied = out.u
             rate = None
         if sensing:
-            ss_new = _tree_where(tick, sen.with_input(ss_new, u_applied), ss)
+            ss_new = ss_new._replace(u_prev=jnp.where(tick, u_applied, ss_new.u_prev))
             e_true = x - rp.x_d
-            checked = (x_new, cs_new, out, delta_new, ss_new)
+            checked = (x_new, cs_new, out, delta_new, ss_new._replace(noise=None))  # the draws are finite
         else:
             e_true = out.e
             checked = (x_new, cs_new, out, delta_new)
@@ -231,15 +239,15 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
         rec = _tree_where(div_new, last_out, out._replace(u=u_applied))
         if sensing:
             ss_next = _tree_where(div_new, ss, ss_new)
-            held_next = _tree_where(div_new, held, out)
+            seen_next = _tree_where(div_new, seen, (x_seen, out))
         else:
-            ss_next, held_next = ss, held
+            ss_next, seen_next = ss, seen
         planing = jnp.abs(x[2]) > pc_t.w_threshold
         acc = met.accumulate(acc, k, t, e_true, u_applied, dt, ~div_new, reach_tol=mc.reach_tol,
                              settle_time=mc.settle_time, u_soft_limit=u_soft, x=x, x_soft_limit=x_soft,
                              u_cmd=out.u_raw, rate=rate, planing=planing, inv_V=pc_t.inv_V)
         snap = (rec.u, rec.u_raw, config.record(cs, rec), x_seen if sensing else None)
-        return (x_next, cs_next, delta_next, div_new, div_step, acc, rec, ss_next, held_next), snap
+        return (x_next, cs_next, delta_next, div_new, div_step, acc, rec, ss_next, seen_next), snap
 
     # Reverse mode saves every intermediate of a step for the backward pass (one stacked array,
     # one store per step each) except the outputs of broadcasts (shared, size-1 batch axes
@@ -270,7 +278,7 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
     zero_out = zero_out._replace(u=delta0, u_raw=delta0)
     ss0 = sen.init(sensors, scfg, x0, batch_shape) if sensing else None
     carry0 = (x0, cs0, delta0, jnp.zeros(batch_shape, bool), jnp.full(batch_shape, -1, jnp.int32),
-              met.init(dtype, batch_shape), zero_out, ss0, zero_out if sensing else None)
+              met.init(dtype, batch_shape), zero_out, ss0, (x0, zero_out) if sensing else None)
     carry, outs = jax.lax.scan(block, carry0, jnp.arange(T // K), unroll=min(sim.unroll, T // K) if K == 1 else 1)
     _, _, _, diverged, div_step, acc, _, _, _ = carry
     metrics = met.finalize(acc, T, dt, diverged)

@@ -9,9 +9,9 @@ i of x = [z, theta, w, q]:
     d_j   = d_(j-1) + drift_rms_i sqrt(dt_c) m_j,  d_0 = drift_rms_i sqrt(dt_c) m_0   (random walk)
     seen_j = y_(j - latency)  (y_0 before the first ``latency`` samples)   (transport delay)
 
-with n_j, m_j independent standard normals drawn from ``fold_in(key, j)``: one realisation per
-sample key, the same whatever the batch, the block size or the step of a tuning run it is used in
-(common random numbers). ``noise_rms`` is the RMS of the white noise *at the control rate*
+with n_j, m_j independent standard normals drawn from a counter-based generator keyed by the
+sample's key and j (``draws``): one realisation per sample key, the same whatever the batch, the
+block size or the step of a tuning run it is used in (common random numbers). ``noise_rms`` is the RMS of the white noise *at the control rate*
 (sensor class figures: docs/sensing.md); ``drift_rms`` is a random-walk intensity in units/sqrt(s).
 
 Estimator (``SensingConfig.estimator``):
@@ -202,6 +202,7 @@ def validate_sensors(s: Sensors, name: str = "sensors", *, batched: bool = False
 
 
 class SensorState(NamedTuple):
+    noise: jnp.ndarray    # (8,) the draws of the next control sample (``draws``), computed one sample ahead
     buffer: jnp.ndarray   # (L+1, 4) the last measurements, newest first
     drift: jnp.ndarray    # (4,) random-walk value d_j, units of x
     x_hat: jnp.ndarray    # (4,) the estimator's state
@@ -228,6 +229,17 @@ def _lead(a, nm):
 def _trail(a):
     """(..., n, m) -> (n, m, ...)."""
     return jnp.moveaxis(jnp.moveaxis(a, -1, 0), -1, 0)
+
+
+def shared_design(s: Sensors) -> Sensors:
+    """``s`` whose filter design (kf_q, kf_r, model) is that of the first sample of the batch.
+
+    The filter is part of the controller: one design per batch (validated on concrete inputs),
+    computed once rather than once per sample (a batched matrix exponential and Riccati doubling:
+    53 ms at batch 256, half a 1000-step forward)."""
+    first = lambda a, nat: a if jnp.ndim(a) == nat else a[..., :1]
+    return s._replace(kf_q=first(s.kf_q, 1), kf_r=first(s.kf_r, 1),
+                      model=jax.tree_util.tree_map(lambda a: first(a, 0), s.model))
 
 
 def design(s: Sensors, dt_c) -> EstimatorConstants:
@@ -260,24 +272,45 @@ def design(s: Sensors, dt_c) -> EstimatorConstants:
 
 
 def init(s: Sensors, cfg: SensingConfig, x0, batch_shape: tuple = ()) -> SensorState:
-    """A zero state of the right shapes: the first control sample fills the delay line and the estimate."""
+    """The draws of control sample 0, and zeros of the right shapes: the first control sample fills
+    the delay line and the estimate."""
     dtype = jnp.asarray(x0).dtype
-    return SensorState(buffer=jnp.zeros((cfg.max_latency + 1, 4) + batch_shape, dtype),
+    return SensorState(noise=draws(s.key, 0, batch_shape, dtype), buffer=jnp.zeros((cfg.max_latency + 1, 4) + batch_shape, dtype),
                        drift=jnp.zeros((4,) + batch_shape, dtype), x_hat=jnp.zeros((4,) + batch_shape, dtype),
                        u_prev=jnp.zeros((2,) + batch_shape, dtype))
+
+
+def _fmix32(h):
+    """MurmurHash3's 32-bit finaliser (an invertible avalanche mix of a uint32)."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
 
 
 def draws(key, j, batch_shape: tuple, dtype):
     """(8, ...) standard normals of control sample ``j``: white noise (0:4) and drift increments (4:8).
 
-    ``key`` (2, ...) per sample (or shared, size-1 batch axes): fold_in(key, j), one draw each."""
+    ``key`` (2, ...) uint32 per sample (or shared, size-1 batch axes). A counter-based generator:
+    the uniform of channel c at sample j is a hash of (key, 8 j + c) (MurmurHash3's finaliser, three
+    times), and the normal quantile sqrt(2) erfinv(2u - 1) turns it into a normal (as
+    ``jax.random.normal`` does). Every operation is element-wise,
+    so XLA fuses the draw into the loop's step. ``jax.random`` is not used here because its
+    Threefry runs as rolled loops on CPU, about 30 extra kernels per step inside the scan (the
+    sensed loop took 6.6x the forward with it, docs/BENCHMARKS.md). Not cryptographic; its
+    statistics (mean, RMS, correlation across lags and channels) are tested.
+    """
     nb = len(batch_shape)
-    draw = lambda k: jax.random.normal(jax.random.fold_in(k, j), (8,), dtype)
-    for _ in range(nb):
-        draw = jax.vmap(draw, in_axes=-1, out_axes=-1)
-    if nb and key.shape[1:] != batch_shape:
-        key = jnp.broadcast_to(key, (2,) + batch_shape)
-    return draw(key)
+    u32 = jnp.uint32
+    seed = _fmix32(key[0] ^ _fmix32(key[1] ^ u32(0x9E3779B9)))              # (...) per sample
+    ctr = jnp.asarray(j).astype(u32) * u32(8) + jnp.arange(8, dtype=u32).reshape((8,) + (1,) * nb)
+    h = _fmix32(_fmix32(ctr ^ seed) + seed)
+    # float32 whatever the loop's dtype (a noise sample needs no more; float64 erf_inv costs 9x more),
+    # so a realisation is the same in float32 and float64 runs up to the final cast
+    uni = ((h >> 8).astype(jnp.float32) + 0.5) * (2.0 ** -24)                   # in (0, 1)
+    out = (math.sqrt(2.0) * jax.lax.erf_inv(2.0 * uni - 1.0)).astype(dtype)     # the normal quantile
+    return jnp.broadcast_to(out, (8,) + jnp.broadcast_shapes(out.shape[1:], batch_shape)) if nb else out
 
 
 def select_delayed(buffer, latency):
@@ -293,11 +326,16 @@ def measure(state: SensorState, x, j, first, w_hint, s: Sensors, consts: Estimat
     """One control sample: (new state, what the controller sees (4,)).
 
     ``j`` the control sample's index, ``first`` True at j = 0, ``w_hint`` the estimator's starting
-    w (the reference's w_d(0)); ``dt_c`` the control period, s."""
-    n = draws(s.key, j, batch_shape, x.dtype)
-    step = s.drift_rms * jnp.sqrt(dt_c) * n[4:]
-    drift = jnp.where(first, step, state.drift + step)
+    w (the reference's w_d(0)); ``dt_c`` the control period, s.
+
+    The draws of sample j were made at sample j - 1 (``init`` for j = 0) and are read from the
+    state: a value in the loop's carry is computed once per step, where XLA would otherwise fuse
+    the generator into each consumer of the measurement and compute it there again (measured: the
+    loop ran 15-50x slower). The draws of sample j + 1 are made here for the next one."""
+    n = state.noise
+    drift = state.drift + s.drift_rms * jnp.sqrt(dt_c) * n[4:]     # d_(-1) = 0: d_0 = drift_rms sqrt(dt_c) m_0
     y = x + s.noise_rms * n[:4] + s.bias + drift
+    nxt = draws(s.key, j + 1, batch_shape, x.dtype)
     if cfg.max_latency > 0:
         prev = jnp.where(first, jnp.broadcast_to(y, state.buffer.shape[1:])[None], state.buffer)
         buffer = jnp.concatenate([y[None], prev[:-1]], axis=0)
@@ -306,7 +344,7 @@ def measure(state: SensorState, x, j, first, w_hint, s: Sensors, consts: Estimat
         buffer = y[None]
         seen = y
     if cfg.estimator == "none":
-        return SensorState(buffer=buffer, drift=drift, x_hat=state.x_hat, u_prev=state.u_prev), seen
+        return SensorState(noise=nxt, buffer=buffer, drift=drift, x_hat=state.x_hat, u_prev=state.u_prev), seen
     w_hat = state.x_hat[2]
     F = planing_force_from(w_hat, consts.planing)
     pred = la.mv(consts.Phi, state.x_hat) + la.mv(consts.Gam, state.u_prev) + la.mv(consts.Gam_c,
@@ -316,7 +354,7 @@ def measure(state: SensorState, x, j, first, w_hint, s: Sensors, consts: Estimat
     innov = jnp.stack([seen[i] - pred[i] for i in MEASURED])
     x_hat = pred + la.mv(consts.K, innov)
     out = jnp.stack([seen[0], seen[1], x_hat[2], seen[3]]) if cfg.feed == "w" else x_hat
-    return SensorState(buffer=buffer, drift=drift, x_hat=x_hat, u_prev=state.u_prev), out
+    return SensorState(noise=nxt, buffer=buffer, drift=drift, x_hat=x_hat, u_prev=state.u_prev), out
 
 
 def with_input(state: SensorState, u) -> SensorState:

@@ -93,8 +93,16 @@ def test_control_rate_holds_the_command():
 def test_noise_statistics_and_common_random_numbers():
     key = jax.random.PRNGKey(7)
     n = jax.vmap(lambda j: sensing.draws(key, j, (), jnp.float64))(jnp.arange(20000))
-    n = np.asarray(n)
+    n = np.asarray(n)                                          # (20000, 8)
     assert abs(n.mean()) < 0.02 and abs(n.std() - 1.0) < 0.02
+    # the counter-based generator: no correlation across channels or with the next sample, normal tails
+    c = np.corrcoef(n.T)
+    assert np.abs(c - np.eye(8)).max() < 0.03
+    lag = [np.corrcoef(n[:-1, i], n[1:, i])[0, 1] for i in range(8)]
+    assert np.abs(lag).max() < 0.03
+    assert 0.002 < np.mean(np.abs(n) > 3.0) < 0.004            # P(|N| > 3) = 0.0027
+    other = np.asarray(sensing.draws(jax.random.PRNGKey(8), 5, (), jnp.float64))
+    assert np.abs(other - n[5]).min() > 0                     # another key, another realisation
     # in the loop: white noise of the given RMS on the channel, per-sample keys
     rms = (0.01, 1e-3, 0.02, 2e-3)
     keys = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])
@@ -267,6 +275,9 @@ def test_rollout_refuses_bad_sensing_before_compiling():
     sen = sensing.sensors()._replace(control_every=jnp.asarray([1, 2], jnp.int32))
     with pytest.raises(ValueError, match="sensors.control_every: must be the same for every sample"):
         _run(S2, sen)
+    sen = sensing.sensors()._replace(kf_q=jnp.asarray([[1.0, 1, 1, 1], [2.0, 1, 1, 1]]))
+    with pytest.raises(ValueError, match="sensors.kf_q: the Kalman filter is designed once per batch"):
+        _run(S2, sen, sensing_cfg=sensing.SensingConfig(estimator="kalman"))
     assert sensing.control_every_for(500.0, 1e-3) == 2 and sensing.latency_samples(4e-3, 2e-3) == 2
 
 
