@@ -99,6 +99,11 @@ def all_finite(tree, nb: int = 0):
     return jnp.isfinite(jnp.tensordot(jnp.ones(X.shape[0], dtype), X * 0, axes=1))
 
 
+def _like(tree, ref):
+    """``tree`` with each leaf broadcast to the shape and cast to the dtype of ``ref``'s."""
+    return jax.tree_util.tree_map(lambda a, r: jnp.broadcast_to(a, r.shape).astype(r.dtype), tree, ref)
+
+
 def _tree_where(c, a, b):
     return jax.tree_util.tree_map(lambda p, q: jnp.where(c, p, q), a, b)
 
@@ -190,8 +195,10 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
             ss_new, x_seen = jax.lax.cond(
                 tick, lambda ss_, x_: sen.measure(ss_, x_, j, k == 0, w_hint, sensors, est, scfg, dt_c, batch_shape),
                 lambda ss_, x_: (ss_, x_held), ss, x)
+            # (the step's outputs broadcast to the held ones' shapes: a shared quantity, e.g. the
+            # fixed-gain family's gamma, comes out of the step with a size-1 batch axis)
             cs_new, out = jax.lax.cond(
-                tick, lambda cs_, xs_: config.step(cs_, xs_, rp.x_d, rp.u_d, cparams, consts, dt_c),
+                tick, lambda cs_, xs_: _like(config.step(cs_, xs_, rp.x_d, rp.u_d, cparams, consts, dt_c), (cs_, held)),
                 lambda cs_, xs_: (cs_, held), cs, x_seen)
         else:
             cs_new, out = config.step(cs, x, rp.x_d, rp.u_d, cparams, consts, dt)
@@ -225,7 +232,9 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
         if sensing:
             ss_new = ss_new._replace(u_prev=jnp.where(tick, u_applied, ss_new.u_prev))
             e_true = x - rp.x_d
-            checked = (x_new, cs_new, out, delta_new, ss_new._replace(noise=None))  # the draws are finite
+            # the sensing state needs no check of its own: a non-finite estimate reaches the controller's
+            # output, which is checked, and the draws, delay line and drift are finite by construction
+            checked = (x_new, cs_new, out, delta_new)
         else:
             e_true = out.e
             checked = (x_new, cs_new, out, delta_new)

@@ -326,3 +326,19 @@ def test_the_estimator_is_tuned_with_the_gains():
     s2 = with_estimator(s, {"log_kf_q": jnp.zeros(4)})
     np.testing.assert_array_equal(s2.sensors.kf_q, np.ones((2, 4)))
     assert "tune_estimator" not in TuneConfig().settings()   # the default leaves old fingerprints alone
+
+
+@pytest.mark.parametrize("family", ["fixed", "rbf", "lqr", "pid"])
+def test_every_family_flies_with_sensors(family):
+    # each family's committed gains through the sensed loop (500 Hz, latency, Kalman w), a short run:
+    # shared quantities (e.g. the fixed gain's gamma) broadcast in the held control output
+    from scvjax.gains_io import load_gains
+    from pathlib import Path
+    pre = load_gains(Path(__file__).resolve().parents[1] / f"docs/figures/controllers/admissible/{family}/gains.json")
+    sc = get_scenario("sensed")
+    s = sc.samples(jax.random.PRNGKey(0), 2)
+    out = scvjax.rollout_batch(s.plant, pre.params, s.x0, reference=sc.reference(), disturbance=s.disturbance,
+                               actuator=s.actuator, sensors=s.sensors, config=pre.config, sim=sc.sim(horizon=0.05))
+    u = np.asarray(out.u_cmd)
+    np.testing.assert_array_equal(u[:, 1::2], u[:, 0::2])     # held over each 2-step control period
+    assert np.all(np.isfinite(u))
