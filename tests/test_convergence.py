@@ -86,6 +86,28 @@ def test_a_run_stops_on_a_plateau_at_the_expected_step(tmp_path, monkeypatch):
     assert (tmp_path / "checkpoint.npz").exists()
 
 
+def test_a_plateau_halves_the_step_size(tmp_path, monkeypatch):
+    """The step-size multiplier passed to the optimiser's update: 1 until the reduction at step 4, 0.5 after."""
+    import tuning.train as tr
+    _scripted(monkeypatch, [5.0, 4.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0])
+    seen = []
+    orig_jit = jax.jit
+
+    def recording_jit(fn, *a, **k):
+        f = orig_jit(fn, *a, **k)
+        if getattr(fn, "__name__", "") != "update":
+            return f
+
+        def g(grad, opt_state, raw, lr_scale):
+            seen.append(float(lr_scale))
+            return f(grad, opt_state, raw, lr_scale)
+        return g
+    monkeypatch.setattr(tr.jax, "jit", recording_jit)
+    tr.tune(TuneConfig(**dict(TINY, plateau_patience=2, plateau_reductions=1, plateau_factor=0.5)), tmp_path,
+            progress=False)
+    assert seen == [1.0] * 4 + [0.5] * 2  # steps 0-3, then 4-5 after the reduction at the validation of step 4
+
+
 def test_a_resumed_run_rebuilds_the_plateau_state(tmp_path, monkeypatch):
     import tuning.train as tr
     costs = [5.0, 4.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0]
