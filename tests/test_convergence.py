@@ -7,6 +7,7 @@ import dataclasses
 import json
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -315,9 +316,11 @@ def test_a_population_of_k_equals_k_separate_runs(tmp_path):
     from tuning.train import member_configs, tune, tune_population
     cfg = TuneConfig(**dict(TINY, steps=4, val_every=2, data_parallel=False, plateau_patience=1,
                             plateau_reductions=0, optimizer=dict(learning_rate=0.05, warmup=1)))
-    pop = tune_population(cfg, 3)
+    pop = tune_population(cfg, 3, start_jitter=0.05)  # members 1 and 2 from jittered starts
     assert len(pop.members) == 3 and [c.seed for c in pop.configs] == [0, 1, 2]
-    for k, c in enumerate(member_configs(cfg, 3)):
+    assert [c.start_jitter for c in pop.configs] == [0.0, 0.05, 0.05]
+    assert any(m.homotopy is not None and m.homotopy["applied"] for m in pop.members)  # member 1 starts dead
+    for k, c in enumerate(member_configs(cfg, 3, 0.05)):
         one = tune(c, tmp_path / f"m{k}", progress=False)
         mem = pop.members[k]
         assert mem.best_step == one.best_step and mem.converged_step == one.converged_step
@@ -338,6 +341,8 @@ def test_a_population_of_k_equals_k_separate_runs(tmp_path):
     assert pop.start_cost == pop.members[0].validation[0]["cost"]
     with pytest.raises(ValueError, match=r"population \(--population\): must be an int >= 1"):
         tune_population(cfg, 0)
+    with pytest.raises(ValueError, match=r"start_jitter \(--start-jitter\)"):
+        tune_population(cfg, 2, start_jitter=-1.0)
 
 
 def test_cli_population(tmp_path, capsys):
@@ -360,6 +365,9 @@ def test_cli_population(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--out", str(tmp_path / "x"), "--population", "2", "--restarts", "1"])
     assert "--restarts with --population" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "x"), "--start-jitter", "0.1"])
+    assert "--start-jitter: jitters the members 1..K-1 of a population" in capsys.readouterr().err
 
 
 def test_a_population_never_returns_worse_than_the_start(tmp_path, monkeypatch):
@@ -372,3 +380,27 @@ def test_a_population_never_returns_worse_than_the_start(tmp_path, monkeypatch):
     assert min(pop.selection_costs) >= pop.start_cost
     best = pop.members[pop.best]
     assert best.returned_start is True and best.best_step == 0 and best.params is best.start
+
+
+def test_a_jittered_start_is_drawn_from_the_seed_and_returned_as_the_start(tmp_path, monkeypatch):
+    import tuning.train as tr
+    from tuning.train import make_problem
+    base = make_problem(TuneConfig(**TINY)).raw0
+    a, b = (make_problem(TuneConfig(**dict(TINY, start_jitter=0.1, seed=s))).raw0 for s in (3, 3))
+    c = make_problem(TuneConfig(**dict(TINY, start_jitter=0.1, seed=4))).raw0
+    la, lb, lc, l0 = (jax.flatten_util.ravel_pytree(r)[0] for r in (a, b, c, base))
+    assert np.array_equal(la, lb) and not np.array_equal(la, lc)  # from the seed, deterministic
+    d = np.asarray(la - l0)
+    assert 0.05 < d.std() < 0.2 and abs(d.mean()) < 0.05
+    assert TuneConfig(**dict(TINY, start_jitter=0.1)).settings()["start_jitter"] == 0.1
+    assert "start_jitter" not in TuneConfig(**TINY).settings()
+    with pytest.raises(ValueError, match="TuneConfig.start_jitter"):
+        TuneConfig(**dict(TINY, start_jitter=-0.1))
+    # no validation beats the jittered start: the returned gains are that start (not the unjittered one)
+    _scripted(monkeypatch, [1.0, 2.0, 3.0])
+    cfg = TuneConfig(**dict(TINY, steps=2, start_jitter=0.1, seed=3))
+    res = tr.tune(cfg, tmp_path, progress=False)
+    assert res.returned_start is True
+    want = tr.from_raw(a, res.start)
+    for x, y in zip(jax.tree_util.tree_leaves(res.params), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

@@ -1,5 +1,5 @@
 """python -m tuning [--out DIR] [--scenario NAME|FILE] [--preset NAME | --gains FILE] [--steps N]
-                 [--patience P] [--homotopy H] [--allow-worse] [--population K]
+                 [--patience P] [--homotopy H] [--allow-worse] [--population K [--start-jitter S]]
                  [--batch B] [--horizon S] [--seed K] [--holdout N] [--limit-schedule F ...]
                  [--restarts K] [--precision P] [--config FILE] [--resume]
                  [--compile-cache DIR|auto|none]
@@ -138,6 +138,9 @@ def main(argv=None, host_devices=False):
                     help="tune K members at once (training seeds seed, seed + 1, ...; one vmapped program per step, "
                          "on one device, not checkpointed) and keep the best member by validation; history.json "
                          "and report.json give the spread; replaces --restarts")
+    ap.add_argument("--start-jitter", type=float, default=0.0, metavar="S",
+                    help="with --population: members 1..K-1 start from the start perturbed by S N(0, 1) on every tuned "
+                         "raw parameter (log-gains, ...), drawn from their seed; member 0 from the start itself")
     ap.add_argument("--allow-worse", action="store_true",
                     help="exit 0 even when the tuned gains are not better than the start (otherwise exit status 3)")
     ap.add_argument("--batch", type=int, default=None, help="training samples per step (default 16)")
@@ -174,6 +177,10 @@ def main(argv=None, host_devices=False):
         ap.error(f"--restarts: must be an int >= 0, got {args.restarts}")
     if args.population < 1:
         ap.error(f"--population: must be an int >= 1, got {args.population}")
+    if args.start_jitter and args.population == 1:
+        ap.error("--start-jitter: jitters the members 1..K-1 of a population; pass --population K with K >= 2")
+    if not (args.start_jitter >= 0 and args.start_jitter < float("inf")):
+        ap.error(f"--start-jitter: must be a finite number >= 0, got {args.start_jitter}")
     if args.population > 1 and args.resume:
         ap.error("--population with --resume: a population run writes no checkpoint to resume")
     cfg = build_config(args, ap)
@@ -224,13 +231,13 @@ def _run(args, argv, cfg, group):
                 bars[0].close()
                 from tuning.progress import ProgressBar
                 bars[0] = ProgressBar(cfg.steps, desc=f"tuning {args.population} members")
-            pop = tune_population(cfg, args.population,
+            pop = tune_population(cfg, args.population, start_jitter=args.start_jitter,
                                   on_progress=lambda k, e: bars[0] and k == 0 and bars[0](e))
             res, cfg = pop.members[pop.best], pop.configs[pop.best]
             # spread and selection: each member's returned gains on one common validation batch (the first
             # member's); best_cost: on the member's own validation batch
             population = dict(size=args.population, best_member=pop.best, best_seed=cfg.seed, spread=pop.spread,
-                              start_cost=pop.start_cost,
+                              start_cost=pop.start_cost, start_jitter=args.start_jitter,
                               members=[dict(seed=c.seed, best_step=m.best_step, converged_step=m.converged_step,
                                             returned_start=m.returned_start,
                                             selection_cost=None if pop.selection_costs is None

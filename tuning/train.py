@@ -137,6 +137,8 @@ class TuneConfig:
     plateau_reductions: int = 2   # step-size reductions without an improvement before the run is converged
     plateau_factor: float = 0.5   # multiplier of the step size at each reduction, in (0, 1)
     homotopy: str = "fixed_gain_twin"  # a start diverging on every validation sample is moved (HOMOTOPIES)
+    start_jitter: float = 0.0     # std of a Gaussian perturbation of every tuned raw parameter of the start
+    #                               (raw units: log-gains, ...), drawn from the seed; 0: the start as given
 
     def __post_init__(self):
         for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "val_batch", "val_every"):
@@ -161,6 +163,7 @@ class TuneConfig:
         cc.check_option("TuneConfig.surrogate", self.surrogate, SURROGATES)
         cc.check_option("TuneConfig.precision", self.precision, PRECISIONS)
         cc.check_option("TuneConfig.homotopy", self.homotopy, HOMOTOPIES)
+        cc.check_number("TuneConfig.start_jitter", self.start_jitter, lo=0.0, strict=False)
         cc.check_int("TuneConfig.plateau_patience", self.plateau_patience, 0)
         cc.check_int("TuneConfig.plateau_reductions", self.plateau_reductions, 0)
         cc.check_number("TuneConfig.plateau_rtol", self.plateau_rtol, lo=0.0, strict=False)
@@ -277,6 +280,8 @@ class TuneConfig:
         if not d["plateau_patience"]:  # off (the default): as before the fields existed
             for k in ("plateau_patience", "plateau_rtol", "plateau_reductions", "plateau_factor"):
                 d.pop(k)
+        if not d["start_jitter"]:
+            d.pop("start_jitter")
         if d["homotopy"] == "fixed_gain_twin":  # the default; it acts at step 0 only, never on a resumed run
             d.pop("homotopy")
         if self.gains is not None:  # the file's content, not its name
@@ -383,6 +388,16 @@ def plateau_of(cfg: "TuneConfig") -> Optional[Plateau]:
     if not cfg.plateau_patience:
         return None
     return Plateau(cfg.plateau_patience, cfg.plateau_rtol, cfg.plateau_reductions)
+
+
+def jittered(raw: dict, std: float, seed: int) -> dict:
+    """``raw`` + std N(0, 1) on every leaf (``TuneConfig.start_jitter``), from fold_in(PRNGKey(seed),
+    2**31 - 1): the training batches use fold_in(PRNGKey(seed), step // resample_every), which never
+    reaches that index."""
+    leaves, tree = jax.tree_util.tree_flatten(raw)
+    keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 2**31 - 1), len(leaves))
+    return jax.tree_util.tree_unflatten(tree, [x + std * jax.random.normal(k, jnp.shape(x), jnp.result_type(x))
+                                               for x, k in zip(leaves, keys)])
 
 
 def fixed_gain_twin_start(raw: dict, base: scvjax.Preset, x0, reference) -> Optional[dict]:
@@ -554,6 +569,8 @@ def make_problem(cfg: TuneConfig) -> Problem:
     raw0 = to_raw(base.params, mask)
     if cfg.tune_estimator:
         raw0[ESTIMATOR] = {"log_kf_q": jnp.log(jnp.asarray(cfg.resolved_scenario.sensing.kf_q, float))}
+    if cfg.start_jitter:
+        raw0 = jittered(raw0, cfg.start_jitter, cfg.seed)
     train_cfg = base.config.for_training(cfg.surrogate)
     sc = cfg.resolved_scenario
     ref = sc.reference()
@@ -687,7 +704,8 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
         bar = ProgressBar(cfg.steps, initial=start)
 
     plateau = plateau_of(cfg)
-    plateau_state = None if plateau is None else plateau.replay(v["cost"] for v in validation)
+    # the homotopy's validation of its moved start is no step of the run: the plateau criterion skips it
+    plateau_state = None if plateau is None else plateau.replay(v["cost"] for v in validation if not v.get("homotopy"))
 
     def validate(step_done, **tags):
         """Exact laws, target limits, the fixed validation batch: keep the best; back off a cliff;
@@ -705,7 +723,7 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
             best.update(raw=raw, opt=opt_state, cost=np.asarray(cost), div=np.asarray(int(ndiv)),
                         step=np.asarray(step_done))
             entry["best"] = True
-        if plateau is not None:
+        if plateau is not None and not tags:
             plateau_state = plateau.update(plateau_state, cost)
             if plateau_state.reduce:
                 best["lr_scale"] = np.asarray(float(best["lr_scale"]) * cfg.plateau_factor)
@@ -777,7 +795,7 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
     final, est = split_estimator(final)
     back_to_start = returned_start(validation) if use_best else None
     # the start itself, bit for bit (from_raw(to_raw(p)) rounds in the last ulps)
-    params = base.params if back_to_start else from_raw(final, base.params)
+    params = base.params if back_to_start and not cfg.start_jitter else from_raw(final, base.params)
     return TuneResult(params=params, start=base.params, config=base.config,
                       history=history, stopped=stopped, best_step=int(best["step"]) if use_best else None,
                       validation=validation,
@@ -863,10 +881,14 @@ class PopulationResult(NamedTuple):
     #                                     result is the start (returned_start)
 
 
-def member_configs(cfg: TuneConfig, population: int) -> list:
-    """The members of a population of ``population``: ``cfg`` with training seeds cfg.seed + k."""
+def member_configs(cfg: TuneConfig, population: int, start_jitter: float = 0.0) -> list:
+    """The members of a population of ``population``: ``cfg`` with training seeds cfg.seed + k; members
+    k >= 1 start jittered by ``start_jitter`` (``TuneConfig.start_jitter``, drawn from their seed) when
+    it is > 0, member 0 from ``cfg``'s own start."""
     cc.check_int("population (--population)", population, 1)
-    return [dataclasses.replace(cfg, seed=cfg.seed + k) for k in range(population)]
+    cc.check_number("start_jitter (--start-jitter)", start_jitter, lo=0.0, strict=False)
+    return [dataclasses.replace(cfg, seed=cfg.seed + k, **({"start_jitter": start_jitter} if k and start_jitter else {}))
+            for k in range(population)]
 
 
 def _stack(trees):
@@ -877,8 +899,8 @@ def _unstack(tree, n):
     return [jax.tree_util.tree_map(lambda x: x[k], tree) for k in range(n)]
 
 
-def tune_population(cfg: TuneConfig, population: int, *, on_progress: Callable[[int, dict], None] | None = None
-                    ) -> PopulationResult:
+def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0.0,
+                    on_progress: Callable[[int, dict], None] | None = None) -> PopulationResult:
     """K = ``population`` members (training seeds cfg.seed + k, their own training and validation
     batches) advanced together: one jitted, vmapped program per step computes every member's
     loss, gradient and optimiser update, and one vmapped program validates them all. Each member
@@ -889,7 +911,7 @@ def tune_population(cfg: TuneConfig, population: int, *, on_progress: Callable[[
     and so is the start: never worse than the start, when no member beats it there the best member's
     result is the start. Returns every member, the best and the spread of the selection costs. Runs on one device (``data_parallel`` is not used)
     and writes no checkpoint (a population is not resumable)."""
-    cfgs = member_configs(cfg, population)
+    cfgs = member_configs(cfg, population, start_jitter)
     K = len(cfgs)
     probs = [make_problem(dataclasses.replace(c, data_parallel=False)) for c in cfgs]
     p0 = probs[0]
@@ -936,7 +958,7 @@ def tune_population(cfg: TuneConfig, population: int, *, on_progress: Callable[[
             elif cost < b["cost"] or b["step"] < 0:
                 b.update(raw=raws[k], opt=opts[k], cost=cost, div=ndiv, step=step_done)
                 entry["best"] = True
-            if plateau is not None:
+            if plateau is not None and not tags:
                 pstates[k] = plateau.update(pstates[k], cost)
                 if pstates[k].reduce:
                     b["lr_scale"] *= cfg.plateau_factor
@@ -957,6 +979,9 @@ def tune_population(cfg: TuneConfig, population: int, *, on_progress: Callable[[
             validate(sorted(moved), 0, homotopy=cfg.homotopy)
             for k in moved:
                 raws[k], opts[k] = bests[k]["raw"], bests[k]["opt"]
+        for k in range(K):  # converged at the start already (a plateau of patience 1 on an infinite cost)
+            if any(v.get("plateau") == "converged" for v in validations[k]):
+                conv_step[k], active[k] = 0, False
 
     for step in range(cfg.steps):
         if not any(active):
@@ -1009,7 +1034,8 @@ def tune_population(cfg: TuneConfig, population: int, *, on_progress: Callable[[
         final, est = split_estimator(bests[k]["raw"] if use_best else raws[k])
         back = returned_start(validations[k]) if use_best else None
         results.append(TuneResult(
-            params=base.params if back else from_raw(final, base.params), start=base.params, config=base.config,
+            params=base.params if back and not cfgs[k].start_jitter else from_raw(final, base.params),
+            start=base.params, config=base.config,
             history=histories[k], stopped=stopped[k], best_step=bests[k]["step"] if use_best else None,
             validation=validations[k],
             estimator=None if est is None else dict(kf_q=[float(x) for x in np.asarray(estimator_from_raw(est))]),
@@ -1027,7 +1053,8 @@ def tune_population(cfg: TuneConfig, population: int, *, on_progress: Callable[[
     start_cost = validations[0][0]["cost"]  # the start on that batch: the first member's step-0 validation
     if not score[best] < start_cost:  # never worse than the start: no member beat it
         r = results[best]
-        results[best] = r._replace(params=base.params, returned_start=True, best_step=0)
+        first = base.params if not cfgs[0].start_jitter else from_raw(split_estimator(probs[0].raw0)[0], base.params)
+        results[best] = r._replace(params=first, returned_start=True, best_step=0)
     return PopulationResult(members=results, configs=cfgs, best=best,
                             spread=dict(best=float(np.min(score)), median=float(np.median(score)),
                                         worst=float(np.max(score))),
