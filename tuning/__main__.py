@@ -18,8 +18,8 @@ reductions) or on its budget of ``--steps`` steps, and says which. A start that 
 validation sample is first moved out of the dead region (``--homotopy``). Wall-clock times go to
 timing.json and report.json only, so that the same command gives the same gains.json and
 history.json byte for byte. Exit status: 0 done; 2 bad input; 3 the tuned gains are not better
-than the start (no validation beat it, so the start is returned, or the held-out robust cost is
-worse than the start's), unless ``--allow-worse``; 130 interrupted.
+than the start (no validation beat it, so the start is returned, or the held-out robust cost or
+divergences are worse than the start's), unless ``--allow-worse``; 130 interrupted.
 """
 from __future__ import annotations
 
@@ -197,7 +197,7 @@ def main(argv=None, host_devices=False):
 
 def _run(args, argv, cfg, group):
     from scvjax.gains_io import save_gains
-    from tuning.report import compare, report_markdown
+    from tuning.report import compare, report_markdown, worse_than_start
     from tuning.train import never_escaped, tune_with_restarts
     t0 = time.perf_counter()
     sc = cfg.resolved_scenario
@@ -289,15 +289,12 @@ def _run(args, argv, cfg, group):
     rep["stopped"] = res.stopped
     rep.update(converged=res.converged, converged_step=res.converged_step, budget_steps=cfg.steps,
                returned_start=res.returned_start, homotopy=res.homotopy, population=population)
-    worse_holdout = rep["after"]["robust_cost"] > rep["before"]["robust_cost"]
+    worse_holdout = worse_than_start(rep)  # a higher held-out robust cost or more divergences than the start
     rep["worse_than_start"] = bool(worse_holdout)
     write_json(args.out / "report.json", rep)
     cmd = "python -m tuning " + " ".join(sys.argv[1:] if argv is None else argv)
-    lead = ("**The tuned gains are worse than the start on the held-out set** (robust cost "
-            f"{rep['after']['robust_cost']:.4g} against {rep['before']['robust_cost']:.4g}).\n\n" if worse_holdout else "")
-    if res.returned_start:
-        lead += "**No validation beat the start: the returned gains are the start.**\n\n"
-    write_atomic(args.out / "report.md", lead + report_markdown(rep, cmd) + "\n" + convergence_line(res, cfg) + "\n")
+    # report_markdown leads with the verdicts worse_than_start and returned_start; the convergence after the table
+    write_atomic(args.out / "report.md", report_markdown(rep, cmd) + "\n" + convergence_line(res, cfg) + "\n")
     a = rep["after"]
     print(f"improvement {rep['improvement']:.3g}x, divergences {rep['before']['diverged']} -> {a['diverged']}"
           f" of {cfg.holdout}, success {a.get('success_rate') if a.get('success_rate') is None else format(a['success_rate'], '.1%')}, in validity {a['validity_rate']:.1%}, "
@@ -322,7 +319,8 @@ def _run(args, argv, cfg, group):
         worse.append("no validation beat the start, so the returned gains are the start's")
     if worse_holdout:
         worse.append(f"the tuned gains are worse than the start on the {cfg.holdout} held-out samples (robust cost "
-                     f"{rep['after']['robust_cost']:.4g} > {rep['before']['robust_cost']:.4g})")
+                     f"{rep['before']['robust_cost']:.4g} -> {rep['after']['robust_cost']:.4g}, divergences "
+                     f"{rep['before']['diverged']} -> {rep['after']['diverged']})")
     if worse:
         print("warning: " + "; ".join(worse) + ("" if args.allow_worse else
               "; exit status 3 (pass --allow-worse to accept)"), file=sys.stderr)
