@@ -342,3 +342,15 @@ def test_every_family_flies_with_sensors(family):
     u = np.asarray(out.u_cmd)
     np.testing.assert_array_equal(u[:, 1::2], u[:, 0::2])     # held over each 2-step control period
     assert np.all(np.isfinite(u))
+
+
+def test_a_robust_adaptive_law_is_switched_on_in_the_start():
+    from tuning.train import TuneConfig, default_tuned_fields, starting_preset
+    with pytest.raises(ValueError, match="TuneConfig.adaptive_law: unknown option 'lasso'"):
+        TuneConfig(adaptive_law="lasso")
+    with pytest.raises(ValueError, match="TuneConfig.adaptive_law: the preset 'lqr' is not a sliding-mode"):
+        TuneConfig(preset="lqr", adaptive_law="sigma")
+    pre = starting_preset(TuneConfig(adaptive_law="dead_zone"))
+    assert pre.config.dead_zone and float(pre.params.dead_zone_width) > 0
+    assert "dead_zone_width" in default_tuned_fields(pre)
+    assert "adaptive_law" not in TuneConfig().settings()

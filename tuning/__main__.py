@@ -51,6 +51,8 @@ def build_config(args, ap):
                      f"{type(d).__name__}")
     if args.tune_estimator:
         d["tune_estimator"] = True
+    if args.adaptive_law is not None:
+        d["adaptive_law"] = args.adaptive_law
     for k in ("scenario", "preset", "gains", "steps", "batch", "horizon", "seed", "holdout", "precision",
               "limit_schedule"):
         val = getattr(args, k)
@@ -158,6 +160,10 @@ def main(argv=None, host_devices=False):
     ap.add_argument("--precision", choices=PRECISIONS, default=None,
                     help="dtype of the training rollouts and their gradient (default float64); the gains, the "
                          "optimiser, validation and the report stay float64")
+    from scvjax.presets import ADAPTIVE_LAWS
+    ap.add_argument("--adaptive-law", choices=tuple(ADAPTIVE_LAWS), default=None,
+                    help="switch a robust adaptive law on in the start (RBF SMC only; its parameter, e.g. the leakage "
+                         "rate or dead-zone width, is tuned with the gains)")
     ap.add_argument("--tune-estimator", action="store_true",
                     help="tune the Kalman filter's process noise with the gains (a scenario whose sensing uses the "
                          "'kalman' estimator, e.g. sensed); writes DIR/estimator.json")

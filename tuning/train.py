@@ -129,6 +129,7 @@ class TuneConfig:
     data_parallel: bool = True    # split every batch over all devices when there are several (scvjax.sharding)
     precision: str = "float64"    # dtype of the training rollouts and their gradient (PRECISIONS); the
     #                               parameters, optimiser state, validation and evaluation stay float64
+    adaptive_law: Optional[str] = None  # a robust adaptive law switched on in the start (scvjax.presets.ADAPTIVE_LAWS)
     tune_estimator: bool = False  # tune the Kalman filter's process noise kf_q (log space) with the gains
     #                               (the scenario's sensing must use estimator 'kalman')
     # stop on convergence (Plateau; needs keep_best): 0 = off, the run uses its whole budget of ``steps``
@@ -196,6 +197,12 @@ class TuneConfig:
             except TypeError as e:
                 raise ValueError(f"TuneConfig.{f}: {e}") from None
         self.resolved_scenario  # validates the scenario and the horizon / dt overrides
+        if self.adaptive_law is not None:
+            from scvjax.presets import ADAPTIVE_LAWS
+            cc.check_option("TuneConfig.adaptive_law", self.adaptive_law, tuple(ADAPTIVE_LAWS))
+            if self.gains is None and not isinstance(scvjax.get_preset(self.preset).config, scvjax.ControllerConfig):
+                raise ValueError(f"TuneConfig.adaptive_law: the preset {self.preset!r} is not a sliding-mode "
+                                 f"controller (robust adaptive laws are options of the RBF SMC)")
         if self.tune_estimator and not (self.resolved_scenario.sensing.active
                                         and self.resolved_scenario.sensing.estimator == "kalman"):
             raise ValueError(f"TuneConfig.tune_estimator: the scenario {self.resolved_scenario.name!r} has no Kalman "
@@ -277,6 +284,8 @@ class TuneConfig:
             d.pop("precision")
         if not d["tune_estimator"]:
             d.pop("tune_estimator")
+        if d["adaptive_law"] is None:
+            d.pop("adaptive_law")
         if not d["plateau_patience"]:  # off (the default): as before the fields existed
             for k in ("plateau_patience", "plateau_rtol", "plateau_reductions", "plateau_factor"):
                 d.pop(k)
@@ -477,6 +486,12 @@ def starting_preset(cfg: TuneConfig) -> scvjax.Preset:
     else:
         from scvjax.gains_io import load_gains
         pre = load_gains(cfg.gains)
+    if cfg.adaptive_law is not None:
+        from scvjax.presets import with_adaptive_law
+        try:
+            pre = with_adaptive_law(pre, cfg.adaptive_law)
+        except ValueError as e:
+            raise ValueError(f"TuneConfig.adaptive_law: {e}") from None
     f = jnp.result_type(float)
     params = pre.params._replace(**{k: jnp.asarray(np.asarray(getattr(pre.params, k)), dtype=f)
                                     for k in pre.params._fields if k != "model"})
