@@ -50,6 +50,7 @@ from scvjax.sensing import IDEAL, SensorSpec
 from scvjax.uncertainty import Samples, UncertaintySpec, check_draw, grid_scenarios, sample_scenarios
 
 MANOEUVRES = ("paper", "dive", "depth_sine")
+INPUTS = ("fin", "cavitator")
 
 
 def _num(name, val, *, lo=None, lo_open=False, allow_inf=False):
@@ -401,3 +402,42 @@ def _path_curves(ts, ref, model):
     """The nominal feedforward (n, 2) and the desired state (n, 4) at the times ``ts``: one compiled
     program (evaluated eagerly, its few dozen operations were each compiled on first use)."""
     return (jax.vmap(lambda t: feedforward(t, ref, model))(ts), jax.vmap(lambda t: reference_at(t, ref).x_d)(ts))
+
+
+# ---- trim against the servo limits: every CLI refuses such a run before any work ----------------
+
+def _ceil_sig(x: float, digits: int = 3) -> float:
+    """``x`` rounded up to ``digits`` significant digits (a limit quoted as "at least" must suffice)."""
+    if x <= 0 or not math.isfinite(x):
+        return x
+    e = math.floor(math.log10(x)) - digits + 1
+    return math.ceil(x / 10.0 ** e - 1e-9) * 10.0 ** e
+
+
+def trim_within_limits(sc, u0) -> np.ndarray:
+    """(n,) bool: whether each start's trim inputs ``u0`` (..., 2) lie within the scenario's servo limits."""
+    a = np.abs(np.asarray(u0, float)).reshape(-1, 2)
+    if not sc.actuators:
+        return np.ones(a.shape[0], bool)
+    return np.all(a <= np.asarray(sc.u_max, float) * (1 + 1e-12), axis=-1)
+
+
+def trim_limit_message(sc, u0, what: str) -> str | None:
+    """One line naming the Scenario field, the value needed and the value given, when the level trim
+    ``u0`` (..., 2) of ``what`` (e.g. "the nominal plant", "the Monte Carlo samples") lies beyond the
+    servo amplitude limit ``Scenario.u_max`` (the servos start at the trim: such a run cannot start);
+    None when it lies within (or the scenario has no actuators)."""
+    if not sc.actuators:
+        return None
+    a = np.abs(np.asarray(u0, float)).reshape(-1, 2)
+    U = np.asarray(sc.u_max, float)
+    bad = a > U * (1 + 1e-12)
+    if not bad.any():
+        return None
+    i = int(np.argmax(bad.any(axis=0)))  # the first input over its limit
+    need = float(a[:, i].max())
+    n_bad = int(bad[:, i].sum())
+    where = what if a.shape[0] == 1 else f"{n_bad} of {a.shape[0]} {what}"
+    return (f"scenario {sc.name}: Scenario.u_max[{i}] ({INPUTS[i]}) is {U[i]:.4g} rad, but the level trim of {where} "
+            f"needs up to {need:.4g} rad; give u_max[{i}] >= {_ceil_sig(need):.3g} rad"
+            + ("" if a.shape[0] == 1 else " (or narrow the uncertainty)"))

@@ -6,7 +6,12 @@ import time
 
 import pytest
 
+from pathlib import Path
+
 from experiments import robustness
+
+ROOT = Path(__file__).resolve().parents[1]
+SCEN = ROOT / "docs" / "scenarios"
 
 
 def _scenario(tmp_path, name="user", **kw):
@@ -208,3 +213,28 @@ def test_ctrl_c_in_robustness_is_one_line_and_resumable(tmp_path, capsys, monkey
     assert e.value.code == 130
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("interrupted:") and "--resume" in err[-1] and "Traceback" not in "".join(err)
+
+
+def test_tuning_refuses_an_infeasible_scenario_in_one_line_and_leaves_nothing(tmp_path, capsys):
+    # the tuner checks the level trim against the servo limits before any tuning (it ran 147 s to
+    # 256/256 diverged before)
+    from tuning.__main__ import main
+    out = tmp_path / "t"
+    t0 = time.perf_counter()
+    rc = main(["--scenario", str(SCEN / "infeasible_tight_fins.json"), "--out", str(out), "--no-progress"])
+    assert rc == 2 and time.perf_counter() - t0 < 30
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and "Scenario.u_max[0] (fin) is 0.05 rad" in err[0] and "give u_max[0] >=" in err[0]
+    assert not out.exists()
+
+
+def test_tuning_help_states_each_default_once_and_refuses_preset_with_gains(capsys):
+    from tuning.__main__ import main
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    assert "(default: None)" not in text and "``" not in text
+    assert "(default 200" in text or "default 200" in text
+    with pytest.raises(SystemExit):
+        main(["--preset", "lqr", "--gains", str(ROOT / "docs/figures/admissible/gains.json"), "--out", "/tmp/x"])
+    assert "--preset: conflicts with --gains" in capsys.readouterr().err

@@ -36,8 +36,21 @@ from scvjax.outputs import write_atomic
 from scvjax.outputs import check_out_dir, save_figure, write_json
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults appended to a flag's help only where its text does not state one already (and never
+    'None' or 'False')."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if "default" in h or action.default is None or action.default is False or action.default == argparse.SUPPRESS:
+            return h
+        return super()._get_help_string(action)
+
+
 def build_config(args, ap):
     from tuning.train import TuneConfig
+    if args.preset is not None and args.gains is not None:
+        ap.error("--preset: conflicts with --gains (the gains file gives the start and its family); give one of them")
     d = {}
     if args.config is not None:
         try:
@@ -114,9 +127,9 @@ def plot_history(history, path):
 def main(argv=None, host_devices=False):
     """The command; ``host_devices`` (True when run as ``python -m tuning``, never when imported):
     one XLA host device per core before JAX starts (``scvjax.sharding.use_host_cores``)."""
-    ap = argparse.ArgumentParser(prog="python -m tuning", description=__doc__.split("\n\n")[1],
+    ap = argparse.ArgumentParser(prog="python -m tuning", description=__doc__.split("\n\n")[1].replace("``", ""),
                                  epilog=__doc__.split("\n\n")[2].replace("``", ""),
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                 formatter_class=_HelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results/tuning"), help="output folder")
     ap.add_argument("--scenario", default=None,
                     help="scenario name (admissible, paper, sensed, sensed_faults) or JSON file of Scenario fields "
@@ -175,6 +188,7 @@ def main(argv=None, host_devices=False):
     compile_cache.add_argument(ap)
     distributed.add_arguments(ap)
     args = ap.parse_args(argv)
+    args.out_created = not args.out.exists()  # removed again if the run is refused before any work
     check_out_dir(args.out, ap)
     if args.population > 1 and args.restarts is not None:
         ap.error("--restarts with --population: the population replaces the restarts (its members are the seeds)")
@@ -209,6 +223,17 @@ def _run(args, argv, cfg, group):
     sc = cfg.resolved_scenario
     for w in sc.feasibility().warnings():
         print(f"scenario {sc.name}: {w}", file=sys.stderr)
+    # a start whose level trim lies beyond the servo limits cannot fly: refused before any tuning
+    from scvjax.scenario import trim_limit_message
+    msg = trim_limit_message(sc, sc.initial_state()[1], "the nominal plant")
+    if msg is None and sc.actuators:
+        held = sc.samples(jax.random.PRNGKey(cfg.holdout_seed + cfg.seed), cfg.holdout, cfg.uncertainty)
+        msg = trim_limit_message(sc, held.actuator.u0, "held-out samples")
+    if msg is not None:
+        print(f"error: {msg}", file=sys.stderr)
+        if getattr(args, "out_created", False) and args.out.is_dir() and not any(args.out.iterdir()):
+            args.out.rmdir()  # nothing left behind by a refusal
+        return 2
     bars = [None]
     show = not args.no_progress and group.is_writer
 
