@@ -54,12 +54,12 @@ def class_samples(sc, name, value, n, key):
     plant_fields = dict(cx0_rel="cx0", V_rel="V", sigma_rel="sigma", n_rel="n", k_rel="k")
     spec = UncertaintySpec(cx0_rel=(0.0, 0.0), planing_fraction=(0.0, 0.0))
     s = sc.samples(key, n, spec)
-    plant, dist, x0 = s.plant, s.disturbance, s.x0
+    true_plant, dist, x0 = s.plant, s.disturbance, s.x0
     if name in plant_fields:
         f = plant_fields[name]
-        plant = plant._replace(**{f: getattr(plant, f) * (1.0 + value)})
+        true_plant = true_plant._replace(**{f: getattr(true_plant, f) * (1.0 + value)})
         # started again at the changed plant's own trim (x0 = 'trim'), the same sensors
-        s = sc.start(s._replace(plant=plant, x0=jnp.broadcast_to(_paper_x0(), x0.shape)), key)
+        s = sc.start(s._replace(plant=true_plant, x0=jnp.broadcast_to(_paper_x0(), x0.shape)), key)
     elif name == "planing_fraction":
         s = s._replace(disturbance=dist._replace(planing_fraction=jnp.full_like(dist.planing_fraction, value)))
     elif name == "w0":

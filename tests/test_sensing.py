@@ -354,3 +354,54 @@ def test_a_robust_adaptive_law_is_switched_on_in_the_start():
     assert pre.config.dead_zone and float(pre.params.dead_zone_width) > 0
     assert "dead_zone_width" in default_tuned_fields(pre)
     assert "adaptive_law" not in TuneConfig().settings()
+
+
+BEFORE_SENSING = r"""
+import hashlib, json, numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+import scvjax
+from scvjax.scenario import get_scenario
+from scvjax.gains_io import load_gains
+out = {}
+for scn, g in [("admissible", "docs/figures/admissible/gains.json"), ("paper", None)]:
+    sc = get_scenario(scn)
+    pre = load_gains(g) if g else scvjax.get_preset("recommended")
+    s = sc.samples(jax.random.PRNGKey(3), 4)
+    o = scvjax.rollout_batch(s.plant, pre.params, s.x0, reference=sc.reference(), disturbance=s.disturbance,
+                             actuator=s.actuator, config=pre.config, sim=sc.sim(horizon=2.0))
+    for k, a in (("x", o.x), ("u", o.u), ("ise", o.metrics.ise_z)):
+        out[f"{scn}_{k}"] = hashlib.sha256(np.ascontiguousarray(np.asarray(a)).tobytes()).hexdigest()[:16]
+print(json.dumps(out))
+"""
+
+
+BEFORE_SENSING_CPU = "AMD EPYC"
+
+
+def test_without_sensors_the_rollouts_are_those_before_sensing_existed():
+    # digests of 2 s rollouts (4 samples, admissible with its tuned gains and paper with recommended),
+    # computed by the code before sensing, faults and the servo-rate metrics were added (commit 27eb51c),
+    # under the library's compiler settings (a subprocess without the suite's fast-compile flags)
+    # XLA's code, and so the last bits, depend on the processor: the digests hold for the processor
+    # they were recorded on (``BEFORE_SENSING_CPU``); elsewhere the test says so and skips
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    try:
+        model = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                     if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        model = None
+    if model != BEFORE_SENSING_CPU:
+        pytest.skip(f"digests recorded on {BEFORE_SENSING_CPU!r}, this processor is {model!r}")
+    root = Path(__file__).resolve().parents[1]
+    test_flags = os.environ["SCVJAX_TEST_XLA_FLAGS"].split()
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in test_flags)
+    r = subprocess.run([sys.executable, "-c", BEFORE_SENSING], cwd=root, capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(root)))
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got == {"admissible_ise": "81e36971f1852032", "admissible_u": "df1e68114f15ff30",
+                   "admissible_x": "ec9583b77f416c20", "paper_ise": "61d1a5082677a36e",
+                   "paper_u": "5dc0701e9c769534", "paper_x": "a8f714129ae5ea9d"}
