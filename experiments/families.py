@@ -4,14 +4,20 @@
   fixed  the same sliding-mode controller with a fixed gamma (Fig. 11), from ``recommended_no_rbf``
   lqr    LQR with integral action on depth (``scvjax.lqr``), from Bryson's rule (preset ``lqr``)
   pid    cascade PID with anti-windup (``scvjax.pid``), from loop separation (preset ``pid``)
+  rbf_<law>  the RBF SMC with a robust adaptive law (``scvjax.presets.with_adaptive_law``: sigma, e,
+         dead_zone, projection, freeze), from ``recommended_<law>``
 
 Used by ``experiments.compare_controllers`` and ``experiments.pareto``.
 """
 from __future__ import annotations
 
-FAMILY_STARTS = {"rbf": "recommended", "fixed": "recommended_no_rbf", "lqr": "lqr", "pid": "pid"}
-LABELS = {"rbf": "RBF adaptive SMC", "fixed": "fixed-gain SMC", "lqr": "LQR + integral", "pid": "cascade PID"}
-COLORS = {"rbf": "C0", "fixed": "C1", "lqr": "C2", "pid": "C3"}
+LAWS = ("sigma", "e", "dead_zone", "projection", "freeze")
+FAMILY_STARTS = {"rbf": "recommended", "fixed": "recommended_no_rbf", "lqr": "lqr", "pid": "pid",
+                 **{f"rbf_{law}": f"recommended_{law}" for law in LAWS}}
+LABELS = {"rbf": "RBF adaptive SMC", "fixed": "fixed-gain SMC", "lqr": "LQR + integral", "pid": "cascade PID",
+          **{f"rbf_{law}": f"RBF SMC + {law.replace('_', ' ')}" for law in LAWS}}
+COLORS = {"rbf": "C0", "fixed": "C1", "lqr": "C2", "pid": "C3",
+          **{f"rbf_{law}": f"C{4 + i}" for i, law in enumerate(LAWS)}}
 
 
 def start_preset(family: str, sc):

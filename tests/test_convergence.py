@@ -270,6 +270,7 @@ def _cli_config(tmp_path, **kw):
     return f
 
 
+@pytest.mark.slow  # 22 s: two CLI runs (the default suite stays within 5 min on 2 cores)
 def test_cli_exits_3_when_no_step_beats_the_start(tmp_path, capsys):
     """A learning rate so large that every step wrecks the gains: the start is returned, said, exit 3."""
     from tuning.__main__ import main
@@ -345,6 +346,7 @@ def test_a_population_of_k_equals_k_separate_runs(tmp_path):
         tune_population(cfg, 2, start_jitter=-1.0)
 
 
+@pytest.mark.slow  # 15 s: a CLI population run (the default suite stays within 5 min on 2 cores)
 def test_cli_population(tmp_path, capsys):
     from tuning.__main__ import main
     cfg = _cli_config(tmp_path)

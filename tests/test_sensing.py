@@ -308,6 +308,7 @@ def test_k_rel_scales_mass_and_inertia_only():
     np.testing.assert_array_equal(s.plant.cx0, base.plant.cx0)   # the other draws are unchanged
 
 
+@pytest.mark.slow  # 17 s: compiles the tuner's value-and-grad of the sensed loop
 def test_the_estimator_is_tuned_with_the_gains():
     from tuning.train import ESTIMATOR, TuneConfig, make_problem, split_estimator, with_estimator
     with pytest.raises(ValueError, match="TuneConfig.tune_estimator: the scenario 'admissible' has no Kalman"):
