@@ -40,7 +40,8 @@ explicit Euler at dt. In the linear region e = xa - xa_d obeys de/dt = Aa e + Ba
 exactly, the dive included.
 
 Rate-to-position conversion (a choice, documented here because the actuator model takes a
-position command): ``command="increment"`` (default, as specified) sends c = delta_k + v dt,
+position command): ``command="increment"`` (as specified, and the default of ``simulate_lqr``; the
+command line defaults to "integrated", the variant that flies) sends c = delta_k + v dt,
 clipped to +-U, where delta_k is the actual actuator position, so the actuator's own rate limit
 and lag apply to the commanded increment. With tau = 0 and |v| <= R this ends the interval at
 exactly delta_k + v dt (the same end points as a per-step rate clip); with tau > 0 the lag only
@@ -430,8 +431,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rate", type=float, default=10.0, help="actuator rate limit in rad/s (default: %(default)s)")
     ap.add_argument("--umax", type=float, default=0.35, help="actuator amplitude limit in rad (default: %(default)s)")
     ap.add_argument("--dt", type=float, default=1e-3, help="control and RK4 step in s (default: %(default)s)")
-    ap.add_argument("--command", choices=("increment", "integrated"), default="increment",
-                    help="rate-to-position conversion, see the module docstring (default: %(default)s)")
+    ap.add_argument("--command", choices=("increment", "integrated"), default="integrated",
+                    help="rate-to-position conversion, see the module docstring: 'integrated' flies, 'increment' (the "
+                         "variant as specified) diverges with the default dt and tau (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results/lqr_anchor"),
                     help="output directory for lqr_anchor.json (default: %(default)s)")
     ap.add_argument("--overwrite", action="store_true",

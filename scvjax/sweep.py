@@ -26,6 +26,7 @@ import functools
 import io
 import math
 import time
+import warnings
 from pathlib import Path
 from typing import Callable, NamedTuple, Optional
 
@@ -142,6 +143,10 @@ def sweep(params: ControllerParams, scenarios: Samples, *, config: ControllerCon
     parts, loaded = {}, 0
     n_chunks = int(math.ceil(n / chunk))
     mine = [c for c in range(n_chunks) if c % processes.count == processes.index]
+    idle = idle_processes(n_chunks, processes.count)
+    if idle and processes.index == 0:
+        warnings.warn(f"sweep: {n_chunks} chunk(s) of {chunk} samples for {processes.count} processes: process(es) "
+                      f"{idle} have no work; pass a smaller chunk_size (--chunk) to split the samples", stacklevel=2)
     t0 = time.perf_counter()
     for i, c in enumerate(mine):
         lo, hi = c * chunk, min((c + 1) * chunk, n)
@@ -177,6 +182,11 @@ def sweep(params: ControllerParams, scenarios: Samples, *, config: ControllerCon
     return SweepResult(metrics=metrics, diverged=cat["diverged"], diverged_step=cat["diverged_step"],
                        depth=cat["depth"] if trajectories else None, t=t, devices=nd * processes.count, chunks=n_chunks,
                        chunks_loaded=loaded, wall_s=time.perf_counter() - t0, processes=processes.count)
+
+
+def idle_processes(n_chunks: int, count: int) -> list:
+    """The processes that get no chunk when ``n_chunks`` chunks go round-robin to ``count`` processes."""
+    return list(range(min(n_chunks, count), count))
 
 
 def stable_range(cx0_rel, fractions, diverged_grid):

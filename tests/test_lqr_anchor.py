@@ -169,3 +169,8 @@ def test_samples_follow_the_uncertainty_set():
     cx0, pf = la.draw_samples(1000, 3)
     assert np.all(np.abs(cx0 / 0.82 - 1.0) <= 0.1) and np.all((pf >= 0) & (pf <= 0.1))
     np.testing.assert_array_equal(la.draw_samples(5, 3)[0], la.draw_samples(5, 3)[0])
+
+
+def test_the_command_line_defaults_to_the_variant_that_flies():
+    # the 'increment' variant (as specified) diverges with the default dt and tau (see above)
+    assert la.build_parser().parse_args([]).command == "integrated"

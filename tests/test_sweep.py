@@ -192,3 +192,8 @@ def test_numpy_baseline_matches_jax_rollout():
     ref = scvjax.rollout(scvjax.PlantParams(), PRE.params, config=PRE.config, sim=scvjax.SimConfig(horizon=0.05),
                          disturbance=scvjax.planing_disturbance(0.1))
     np.testing.assert_allclose(xs, np.asarray(ref.x[-1]), rtol=1e-4, atol=1e-5)
+
+
+def test_processes_without_a_chunk_are_named():
+    from scvjax.sweep import idle_processes
+    assert idle_processes(1, 2) == [1] and idle_processes(5, 2) == [] and idle_processes(2, 4) == [2, 3]
