@@ -223,8 +223,9 @@ def test_tuning_refuses_an_infeasible_scenario_in_one_line_and_leaves_nothing(tm
     t0 = time.perf_counter()
     rc = main(["--scenario", str(SCEN / "infeasible_tight_fins.json"), "--out", str(out), "--no-progress"])
     assert rc == 2 and time.perf_counter() - t0 < 30
-    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
-    assert len(err) == 1 and "Scenario.u_max[0] (fin) is 0.05 rad" in err[0] and "give u_max[0] >=" in err[0]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "Scenario.u_max[0] (fin) is 0.05 rad" in err[0]
+    assert "give u_max[0] >=" in err[0]
     assert not out.exists()
 
 

@@ -221,8 +221,6 @@ def _run(args, argv, cfg, group):
     from tuning.train import never_escaped, tune_with_restarts
     t0 = time.perf_counter()
     sc = cfg.resolved_scenario
-    for w in sc.feasibility().warnings():
-        print(f"scenario {sc.name}: {w}", file=sys.stderr)
     # a start whose level trim lies beyond the servo limits cannot fly: refused before any tuning
     from scvjax.scenario import trim_limit_message
     msg = trim_limit_message(sc, sc.initial_state()[1], "the nominal plant")
@@ -234,6 +232,8 @@ def _run(args, argv, cfg, group):
         if getattr(args, "out_created", False) and args.out.is_dir() and not any(args.out.iterdir()):
             args.out.rmdir()  # nothing left behind by a refusal
         return 2
+    for w in sc.feasibility().warnings():
+        print(f"scenario {sc.name}: {w}", file=sys.stderr)
     bars = [None]
     show = not args.no_progress and group.is_writer
 
