@@ -43,6 +43,7 @@ import numpy as np
 
 from experiments._common import check_grid, read_json
 from experiments.families import COLORS, FAMILY_STARTS, LABELS, parse_families, start_preset
+from experiments._common import check_scenario_trim
 from scvjax.outputs import check_out_dir, save_figure, write_json
 
 PROBE_STEPS = 11
@@ -302,6 +303,7 @@ def main(argv=None):
             sc = dataclasses.replace(sc, horizon=sc.window_start + 0.5)
     except ValueError as e:
         ap.error(str(e))
+    check_scenario_trim(sc, ap)  # a scenario whose trim lies beyond the servo limits: one line, before any work
     from tuning.train import TuneConfig
     obj = TuneConfig(scenario=sc.to_dict(), holdout=1).objective_config
     tol = sc.tol

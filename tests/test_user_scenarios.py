@@ -239,3 +239,28 @@ def test_tuning_help_states_each_default_once_and_refuses_preset_with_gains(caps
     with pytest.raises(SystemExit):
         main(["--preset", "lqr", "--gains", str(ROOT / "docs/figures/admissible/gains.json"), "--out", "/tmp/x"])
     assert "--preset: conflicts with --gains" in capsys.readouterr().err
+
+
+def test_compare_controllers_refuses_an_infeasible_scenario_before_any_work(tmp_path, capsys):
+    from experiments import compare_controllers
+    with pytest.raises(SystemExit):
+        compare_controllers.main(["--scenario", str(SCEN / "infeasible_tight_fins.json"), "--out",
+                                  str(tmp_path / "c"), "--quick"])
+    assert "Scenario.u_max[0] (fin) is 0.05 rad" in _error_line(capsys.readouterr().err)
+    assert not (tmp_path / "c").exists()
+
+
+@pytest.mark.slow  # 40 s: a tuning run's compilation
+def test_ctrl_c_during_the_held_out_evaluation_of_tuning_is_one_line(tmp_path, capsys, monkeypatch):
+    import tuning.report as rp
+    from tuning.__main__ import main
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(rp, "compare", interrupt)
+    out = tmp_path / "t"
+    rc = main(["--out", str(out), "--steps", "2", "--batch", "2", "--horizon", "0.05", "--holdout", "2",
+               "--patience", "0", "--no-progress"])
+    assert rc == 130 and (out / "gains.json").exists()
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "interrupted during the held-out evaluation" in err

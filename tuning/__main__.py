@@ -314,7 +314,12 @@ def _run(args, argv, cfg, group):
         write_json(args.out / "estimator.json", dict(res.estimator, scenario=cfg.resolved_scenario.name,
                                                      note="the Kalman filter's process noise kf_q tuned with the "
                                                           "gains (scvjax.sensing.Sensors.kf_q)"))
-    rep = compare(res.start, res.params, res.config, cfg, cfg.objective_config, estimator=res.estimator)
+    try:
+        rep = compare(res.start, res.params, res.config, cfg, cfg.objective_config, estimator=res.estimator)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted during the held-out evaluation: the tuned gains are saved in {args.out / 'gains.json'} "
+              f"(with history.json); the report was not written", file=sys.stderr)
+        return 130
     rep["tune_wall_s"] = t_tune
     rep["total_wall_s"] = time.perf_counter() - t0
     rep["stopped"] = res.stopped
