@@ -357,12 +357,6 @@ def measure(state: SensorState, x, j, first, w_hint, s: Sensors, consts: Estimat
     return SensorState(noise=nxt, buffer=buffer, drift=drift, x_hat=x_hat, u_prev=state.u_prev), out
 
 
-def with_input(state: SensorState, u) -> SensorState:
-    """The input measured at this control sample (the servo position, or the command without servos),
-    for the estimator's next prediction."""
-    return state._replace(u_prev=u)
-
-
 # ---- the documented suite (docs/sensing.md): plain numbers for scenarios ------------------------
 
 @dataclasses.dataclass(frozen=True)
