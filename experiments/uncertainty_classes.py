@@ -33,6 +33,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments._common import check_out_dir, save_figure, write_atomic, write_json  # noqa: E402
+from scvjax.sweep import interval_around_zero  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_GAINS = ROOT / "docs" / "figures" / "controllers" / "admissible" / "rbf" / "gains.json"
@@ -74,20 +75,6 @@ def class_samples(sc, name, value, n, key):
 def _paper_x0():
     from scvjax.reference import PAPER_X0
     return jnp.asarray(PAPER_X0, float)
-
-
-def interval(values, ok):
-    """The widest interval around the grid value nearest 0 on which ``ok`` holds; None if not there."""
-    values, ok = np.asarray(values), np.asarray(ok, bool)
-    i0 = int(np.argmin(np.abs(values)))
-    if not ok[i0]:
-        return None
-    lo = hi = i0
-    while lo - 1 >= 0 and ok[lo - 1]:
-        lo -= 1
-    while hi + 1 < len(ok) and ok[hi + 1]:
-        hi += 1
-    return [float(values[lo]), float(values[hi])]
 
 
 def main(argv=None):
@@ -147,8 +134,8 @@ def main(argv=None):
                              success_rate=d.get("success_rate"), rms_z_median_m=d["rms_z_settled"]["median"]))
             print(f"[{time.perf_counter() - t0:.0f} s] {name} = {value:+.3g}: stable {d['stable_rate']:.0%}, success "
                   f"{(d.get('success_rate') or 0):.0%}", flush=True)
-        ranges[name] = dict(unit=unit, stable=interval(grid, np.asarray(stable) >= 1.0),
-                            success=interval(grid, np.asarray(success) >= 1.0))
+        ranges[name] = dict(unit=unit, stable=interval_around_zero(grid, np.asarray(stable) >= 1.0),
+                            success=interval_around_zero(grid, np.asarray(success) >= 1.0))
     cmd = "python -m experiments.uncertainty_classes " + " ".join(sys.argv[1:] if argv is None else argv)
     g = args.gains.resolve()
     res = dict(command=cmd.strip(), scenario=sc.to_dict(),

@@ -25,7 +25,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from scvjax import _validation as v
-from scvjax import config_checks as cc
 from scvjax.plant import PlantParams
 
 
@@ -81,7 +80,8 @@ def validate_fault(f: Fault, name: str = "fault", *, batched: bool = False, hori
 def _range(name, r, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False):
     if isinstance(r, list):
         r = tuple(r)
-    ok = (isinstance(r, tuple) and len(r) == 2 and all(cc._num(x) and math.isfinite(x) for x in r) and r[0] <= r[1]
+    num = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    ok = (isinstance(r, tuple) and len(r) == 2 and all(num(x) for x in r) and r[0] <= r[1]
           and (r[0] > lo if lo_open else r[0] >= lo) and (r[1] < hi if hi_open else r[1] <= hi))
     if not ok:
         raise ValueError(f"FaultSpec.{name}: must be a (lo, hi) pair of finite numbers with lo <= hi within "

@@ -218,8 +218,6 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
             u_applied = delta
             rate = act.start_rate(delta, c, actuator, dt)
         else:
-            c = out.u
-
             def f(tt, xx):
                 F = planing_force_from(xx[2], pc_t)
                 # eq. (13) + f(t, x) of eq. (14): extra planing fraction + time signal
@@ -229,16 +227,12 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
             delta_new = out.u
             u_applied = out.u
             rate = None
-        if sensing:
+        if sensing:  # the estimator's next input: the servo position (or the command) at the tick
             ss_new = ss_new._replace(u_prev=jnp.where(tick, u_applied, ss_new.u_prev))
-            e_true = x - rp.x_d
-            # the sensing state needs no check of its own: a non-finite estimate reaches the controller's
-            # output, which is checked, and the draws, delay line and drift are finite by construction
-            checked = (x_new, cs_new, out, delta_new)
-        else:
-            e_true = out.e
-            checked = (x_new, cs_new, out, delta_new)
-        ok = all_finite(checked, nb) & la.lall(jnp.abs(x_new) <= bound)
+        e_true = x - rp.x_d if sensing else out.e  # the metrics measure the true state
+        # the sensing state needs no check of its own: a non-finite estimate reaches the controller's
+        # output, which is checked, and the draws, delay line and drift are finite by construction
+        ok = all_finite((x_new, cs_new, out, delta_new), nb) & la.lall(jnp.abs(x_new) <= bound)
         failed_now = (~ok) & (~diverged)
         div_new = diverged | (~ok)
         div_step = jnp.where(failed_now, k, div_step).astype(jnp.int32)

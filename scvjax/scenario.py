@@ -131,9 +131,7 @@ class Scenario:
             if isinstance(val, dict):
                 try:
                     object.__setattr__(self, f, typ(**val))
-                except TypeError as e:
-                    raise ValueError(f"Scenario.{f}: {e}") from None
-                except ValueError as e:
+                except (TypeError, ValueError) as e:
                     raise ValueError(f"Scenario.{f}: {e}") from None
             elif not isinstance(val, typ):
                 raise ValueError(f"Scenario.{f}: expected {typ.__name__} fields, got {val!r}")

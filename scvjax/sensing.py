@@ -298,7 +298,7 @@ def draws(key, j, batch_shape: tuple, dtype):
     ``jax.random.normal`` does). Every operation is element-wise,
     so XLA fuses the draw into the loop's step. ``jax.random`` is not used here because its
     Threefry runs as rolled loops on CPU, about 30 extra kernels per step inside the scan (the
-    sensed loop took 6.6x the forward with it, docs/BENCHMARKS.md). Not cryptographic; its
+    sensed loop took 6.6x the forward with it, docs/sensing.md). Not cryptographic; its
     statistics (mean, RMS, correlation across lags and channels) are tested.
     """
     nb = len(batch_shape)

@@ -50,22 +50,15 @@ class SimConfig:
         cc.coerce_scalars(self, ("dt", "horizon"))  # accept NumPy / JAX scalars as numbers
         for f in ("dt", "horizon"):
             cc.check_number(f"SimConfig.{f}", getattr(self, f))
-        if isinstance(self.metric_config, dict):
-            try:
-                object.__setattr__(self, "metric_config", MetricConfig(**self.metric_config))
-            except TypeError as e:
-                raise ValueError(f"SimConfig.metric_config: {e}") from None
-        elif not isinstance(self.metric_config, MetricConfig):
-            raise ValueError(f"SimConfig.metric_config: must be a MetricConfig or a mapping of its fields, "
-                             f"got {self.metric_config!r}")
-        if isinstance(self.sensing, dict):
-            try:
-                object.__setattr__(self, "sensing", SensingConfig(**self.sensing))
-            except TypeError as e:
-                raise ValueError(f"SimConfig.sensing: {e}") from None
-        elif not isinstance(self.sensing, SensingConfig):
-            raise ValueError(f"SimConfig.sensing: must be a SensingConfig or a mapping of its fields, "
-                             f"got {self.sensing!r}")
+        for f, typ in (("metric_config", MetricConfig), ("sensing", SensingConfig)):
+            val = getattr(self, f)
+            if isinstance(val, dict):
+                try:
+                    object.__setattr__(self, f, typ(**val))
+                except TypeError as e:
+                    raise ValueError(f"SimConfig.{f}: {e}") from None
+            elif not isinstance(val, typ):
+                raise ValueError(f"SimConfig.{f}: must be a {typ.__name__} or a mapping of its fields, got {val!r}")
         cc.check_option("SimConfig.integrator", self.integrator, INTEGRATORS)
         cc.check_option("SimConfig.saturation", self.saturation, SATURATION)
         if self.dt > DT_MAX:

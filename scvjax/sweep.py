@@ -189,11 +189,11 @@ def idle_processes(n_chunks: int, count: int) -> list:
     return list(range(min(n_chunks, count), count))
 
 
-def stable_range(cx0_rel, fractions, diverged_grid):
-    """Largest interval of c_x0 (relative change) around 0 on which no disturbance level of the
-    (len(cx0_rel), len(fractions)) grid diverges; None if the nominal column diverges."""
-    ok = ~np.asarray(diverged_grid, bool).any(axis=1)
-    i0 = int(np.argmin(np.abs(cx0_rel)))
+def interval_around_zero(values, ok):
+    """[lo, hi]: the widest run of consecutive grid ``values`` around the one nearest 0 on which ``ok``
+    holds; None if it fails there."""
+    values, ok = np.asarray(values, float), np.asarray(ok, bool)
+    i0 = int(np.argmin(np.abs(values)))
     if not ok[i0]:
         return None
     lo = hi = i0
@@ -201,4 +201,11 @@ def stable_range(cx0_rel, fractions, diverged_grid):
         lo -= 1
     while hi + 1 < len(ok) and ok[hi + 1]:
         hi += 1
-    return [round(float(cx0_rel[lo]), 6), round(float(cx0_rel[hi]), 6)]
+    return [float(values[lo]), float(values[hi])]
+
+
+def stable_range(cx0_rel, fractions, diverged_grid):
+    """Largest interval of c_x0 (relative change) around 0 on which no disturbance level of the
+    (len(cx0_rel), len(fractions)) grid diverges; None if the nominal column diverges."""
+    r = interval_around_zero(cx0_rel, ~np.asarray(diverged_grid, bool).any(axis=1))
+    return None if r is None else [round(x, 6) for x in r]

@@ -189,7 +189,7 @@ def test_tuning_seeds_collects_runs_and_refuses_mixed_settings(tmp_path, capsys)
         tuning_seeds.main(["--out", str(out), "--", "--seed", "4"])
 
 
-# ---- outputs checked first, never overwritten silently, nothing left behind (issue 26) ----------------
+# ---- outputs checked first, never overwritten silently, nothing left behind ------------------------
 
 def _no_run(monkeypatch, module, name):
     class Started(Exception):

@@ -204,8 +204,8 @@ def test_record_every_and_no_record_keep_metrics():
     np.testing.assert_allclose(np.asarray(dec.x), np.asarray(full.x[::10]), rtol=1e-13)
     np.testing.assert_allclose(np.asarray(dec.u), np.asarray(full.u[::10]), rtol=1e-13)
     # under the suite's fast-compile flags the two programs may round differently (seen: 1.4e-13 relative
-    # on ise_theta, whose errors are ~1e-4 rad, since the loop accumulates the servo-rate metrics; 9e-16
-    # before), so the bit-for-bit equality is checked below, under the compiler settings the library runs with
+    # on ise_theta, whose errors are ~1e-4 rad), so the bit-for-bit equality is checked below, under the
+    # compiler settings the library runs with
     for a, b in zip(full.metrics, none.metrics):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=0)
     root = Path(__file__).resolve().parents[1]

@@ -63,6 +63,6 @@ def test_uncertainty_classes_schema_and_ranges(short, tmp_path, capsys):
 
 
 def test_interval_around_nominal():
-    from experiments.uncertainty_classes import interval
+    from scvjax.sweep import interval_around_zero as interval
     assert interval([-1, -0.5, 0, 0.5, 1], [False, True, True, True, False]) == [-0.5, 0.5]
     assert interval([-1, 0, 1], [True, False, True]) is None

@@ -1,4 +1,4 @@
-"""A user's own scenario, end to end (issue 26): refused in one line before any work when it cannot
+"""A user's own scenario, end to end: refused in one line before any work when it cannot
 start, grid points beyond the servo limit marked infeasible (never a crash), earlier results never
 replaced silently, nothing left behind on refusal, the example files of docs/scenarios/ load."""
 import json
