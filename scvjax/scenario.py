@@ -45,7 +45,9 @@ from scvjax.metrics import THETA_VALID, W_OVER_V_VALID, MetricConfig
 from scvjax.plant import PlantParams, cavity_geometry
 from scvjax.reference import (PAPER_X0, Reference, depth_sine, dive, feedforward, paper_reference, reference_at)
 from scvjax.trim import trim
-from scvjax.fault import NO_FAULTS, FaultSpec
+from scvjax.fault import NO_FAULTS, FaultSpec, after, fault as _fault
+
+NO_FAULTS_FAULT = _fault()  # no fault: t_fault = inf
 from scvjax.sensing import IDEAL, SensorSpec
 from scvjax.uncertainty import Samples, UncertaintySpec, check_draw, grid_scenarios, sample_scenarios
 
@@ -260,6 +262,36 @@ class Scenario:
             theta_d_peak=theta_peak, in_validity=bool(theta_peak <= THETA_VALID and w_peak / model.V <= W_OVER_V_VALID),
             window_empty=self.window_empty)
 
+    def authority(self, samples: Samples, n: int = 601) -> "Authority":
+        """Whether each sample's true plant can fly the path within the servo limits at all.
+
+        The feedforward that tracks the scenario's path exactly (eqs. 30-31 inverted on the sample's
+        true plant, and on its faulted plant from ``t_fault`` on) is evaluated at ``n`` times over
+        the horizon; a sample whose peak |feedforward| exceeds ``u_max`` on some input lies beyond the
+        servos' authority: no controller can track that path on that plant. Its rate is checked
+        against ``rate_max`` away from the fault instant (where the feedforward jumps). Sensors,
+        the disturbance and the start offset are not part of the check."""
+        if not (isinstance(n, int) and n >= 3):
+            raise ValueError(f"Scenario.authority: n must be an int >= 3, got {n!r}")
+        ts = jnp.linspace(0.0, self.horizon, n)
+        fault = samples.fault
+        if fault is None:
+            m = int(jnp.shape(samples.plant.V)[0]) if jnp.ndim(samples.plant.V) else 1
+            fault = jax.tree_util.tree_map(lambda a: jnp.full((m,), a), NO_FAULTS_FAULT)
+        plant = samples.plant
+        if jnp.ndim(plant.V) == 0:
+            plant = jax.tree_util.tree_map(lambda a: jnp.reshape(a, (1,)), plant)
+            fault = jax.tree_util.tree_map(lambda a: jnp.reshape(a, (1,)), fault)
+        uff, jump = _authority_curves(ts, self.reference(), plant, fault)
+        uff, jump = np.asarray(uff), np.asarray(jump)                                  # (m, n, 2), (m, n - 1)
+        rate = np.abs(np.diff(uff, axis=1)) / float(ts[1] - ts[0])
+        rate = np.where(jump[..., None], 0.0, rate)
+        peak, rate_peak = np.abs(uff).max(axis=1), rate.max(axis=1)
+        U = np.asarray(self.u_max, float) if self.actuators else np.full(2, np.inf)
+        R = np.asarray(self.rate_max, float) if self.actuators else np.full(2, np.inf)
+        within = np.all(peak <= U * (1 + 1e-12), axis=-1) & np.all(rate_peak <= R * (1 + 1e-12), axis=-1)
+        return Authority(u_ff_peak=peak, u_ff_rate_peak=rate_peak, within=within)
+
     # ---- JSON ---------------------------------------------------------------------------------
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -300,6 +332,13 @@ class Scenario:
     def save(self, path) -> None:
         from scvjax._io import write_atomic
         write_atomic(path, json.dumps(self.to_dict(), indent=2) + "\n")
+
+
+class Authority(NamedTuple):
+    """Per sample of a batch (``Scenario.authority``): can its true plant fly the path in the servos' limits?"""
+    u_ff_peak: np.ndarray       # (n, 2) peak |exact-tracking feedforward| on the sample's true plant, rad
+    u_ff_rate_peak: np.ndarray  # (n, 2) its peak rate away from a fault instant, rad/s
+    within: np.ndarray          # (n,) bool: both within u_max and rate_max on both inputs
 
 
 class Feasibility(NamedTuple):
@@ -400,6 +439,17 @@ def _path_curves(ts, ref, model):
     """The nominal feedforward (n, 2) and the desired state (n, 4) at the times ``ts``: one compiled
     program (evaluated eagerly, its few dozen operations were each compiled on first use)."""
     return (jax.vmap(lambda t: feedforward(t, ref, model))(ts), jax.vmap(lambda t: reference_at(t, ref).x_d)(ts))
+
+
+@jax.jit
+def _authority_curves(ts, ref, plants, faults):
+    """The exact-tracking feedforward (m, n, 2) of each true plant (its faulted plant from t_fault
+    on) at the times ``ts``, and (m, n - 1) whether the interval [ts[i], ts[i+1]] contains the fault."""
+    def one(p, f):
+        pf = after(p, f)
+        u = jax.vmap(lambda t: jnp.where(t >= f.t_fault, feedforward(t, ref, pf), feedforward(t, ref, p)))(ts)
+        return u, (ts[:-1] < f.t_fault) & (ts[1:] >= f.t_fault)
+    return jax.vmap(one)(plants, faults)
 
 
 # ---- trim against the servo limits: every CLI refuses such a run before any work ----------------
