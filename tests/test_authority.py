@@ -42,3 +42,37 @@ def test_n_is_checked_before_any_work():
     sc = get_scenario("sensed")
     with pytest.raises(ValueError, match="Scenario.authority: n must be an int >= 3"):
         sc.authority(None, n=2)
+
+
+def test_within_authority_training_samples_are_within_in_draw_order_and_a_hopeless_set_is_refused():
+    from tuning.train import TuneConfig, within_authority_samples
+    sc = get_scenario("sensed")
+    key = jax.random.PRNGKey(3)
+    got = within_authority_samples(sc, key, 4, sc.uncertainty)
+    cand = sc.samples(key, 16, sc.uncertainty)
+    ok = sc.authority(cand).within
+    np.testing.assert_array_equal(np.asarray(got.plant.V), np.asarray(cand.plant.V)[np.flatnonzero(ok)[:4]])
+    tight = dataclasses.replace(sc, u_max=(0.2, 0.35))  # below the level trim's fin: nothing is within
+    with pytest.raises(ValueError, match="TuneConfig.within_authority: only 0 of 16"):
+        within_authority_samples(tight, key, 4, sc.uncertainty)
+    assert "within_authority" not in TuneConfig().to_dict()  # the default leaves old fingerprints unchanged
+    assert TuneConfig(within_authority=True).to_dict()["within_authority"] is True
+
+
+def test_the_report_gives_rates_within_authority_only_when_some_sample_lies_beyond():
+    from collections import namedtuple
+    from types import SimpleNamespace
+    from tuning.report import report_markdown, summarize
+    M = namedtuple("M", "rms_z_settled in_validity u_sq_int")
+    out = SimpleNamespace(diverged=np.array([False, False, True, False]),
+                          metrics=M(np.array([0.01, 0.2, np.nan, 0.01]), np.array([True, True, False, True]),
+                                   np.ones((4, 2))))
+    terms = SimpleNamespace(cost=np.ones(4))
+    assert "authority_rate" not in summarize(out, terms, 1.0, tol=0.05, within=np.ones(4, bool))
+    d = summarize(out, terms, 1.0, tol=0.05, within=np.array([True, True, False, False]))
+    assert d["authority_rate"] == 0.5 and d["stable_rate_within_authority"] == 1.0
+    assert d["success_rate_within_authority"] == 0.5 and d["validity_rate_within_authority"] == 1.0
+    sc = get_scenario("sensed").to_dict()
+    rep = dict(before=d, after=d, scenario=sc, horizon_s=6, dt_s=1e-3, rms_window_start_s=3, holdout_samples=4,
+               holdout_seed=1, switching="sat", aggregation="cvar", improvement=1.0, effort_ratio=None)
+    assert "50.0% of the held-out samples lie beyond the servos' authority" in report_markdown(rep, "cmd")

@@ -66,6 +66,8 @@ def build_config(args, ap):
         d["tune_estimator"] = True
     if args.adaptive_law is not None:
         d["adaptive_law"] = args.adaptive_law
+    if args.within_authority:
+        d["within_authority"] = True
     for k in ("scenario", "preset", "gains", "steps", "batch", "horizon", "seed", "holdout", "precision",
               "limit_schedule"):
         val = getattr(args, k)
@@ -180,6 +182,10 @@ def main(argv=None, host_devices=False):
     ap.add_argument("--tune-estimator", action="store_true",
                     help="tune the Kalman filter's process noise with the gains (a scenario whose sensing uses the "
                          "'kalman' estimator, e.g. sensed); writes DIR/estimator.json")
+    ap.add_argument("--within-authority", action="store_true",
+                    help="train and validate only on samples whose true plant can fly the path within the servo "
+                         "limits (Scenario.authority; drawn from 4x as many candidates); the held-out report still "
+                         "covers every sample and gives the rates within authority beside them")
     ap.add_argument("--config", type=Path, default=None, help="JSON of TuneConfig fields (flags override it)")
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz (same settings; a larger "
                     "--steps extends a finished run)")

@@ -55,8 +55,10 @@ def _stats(a):
                 max=float(np.max(a)), n=int(a.size))
 
 
-def summarize(out, terms, robust, tol=None):
-    """Rates and statistics of one evaluation (metrics over the stable samples)."""
+def summarize(out, terms, robust, tol=None, within=None):
+    """Rates and statistics of one evaluation (metrics over the stable samples); ``within`` ((n,) bool,
+    ``Scenario.authority``): when some sample lies beyond the servos' authority, the share within and
+    the stable, success and validity rates over the samples within (left out when every sample is)."""
     m = out.metrics
     div = np.asarray(out.diverged, bool)
     ok = ~div
@@ -71,6 +73,14 @@ def summarize(out, terms, robust, tol=None):
         # undefined (None) when no sample has an RMS window (the horizon ends before it)
         d["success_rate"] = float((ok & np.isfinite(rms) & (rms <= tol)).mean()) if (ok & np.isfinite(rms)).any() \
             or div.all() else None
+    within = None if within is None else np.asarray(within, bool)
+    if within is not None and not within.all():
+        d["authority_rate"] = float(within.mean())
+        inside = lambda mask: float(mask[within].mean()) if within.any() else None  # undefined: none within
+        d["stable_rate_within_authority"] = inside(ok)
+        d["validity_rate_within_authority"] = inside(valid)
+        if tol is not None:
+            d["success_rate_within_authority"] = inside(ok & np.isfinite(rms) & (rms <= tol))
     per_input = {}
     for f in m._fields:
         a = np.asarray(getattr(m, f), float)
@@ -96,12 +106,14 @@ def compare(start, tuned, config, cfg, obj, estimator=None):
     scen = sc.samples(jax.random.PRNGKey(seed), cfg.holdout, cfg.uncertainty)
     # one process's devices: the report runs on process 0 alone in a multi-process run
     mesh = sharding.sample_mesh(jax.local_devices()) if cfg.data_parallel and len(jax.local_devices()) > 1 else None
-    before = summarize(*evaluate(start, config, scen, sim, obj, reference=ref, mesh=mesh), tol=sc.tol)
+    within = sc.authority(scen).within  # whether each sample's plant can fly the path in the servo limits
+    before = summarize(*evaluate(start, config, scen, sim, obj, reference=ref, mesh=mesh), tol=sc.tol, within=within)
     scen_after = scen
     if estimator is not None and scen.sensors is not None:
         q = jnp.broadcast_to(jnp.asarray(estimator["kf_q"], scen.sensors.kf_q.dtype), scen.sensors.kf_q.shape)
         scen_after = scen._replace(sensors=scen.sensors._replace(kf_q=q))
-    after = summarize(*evaluate(tuned, config, scen_after, sim, obj, reference=ref, mesh=mesh), tol=sc.tol)
+    after = summarize(*evaluate(tuned, config, scen_after, sim, obj, reference=ref, mesh=mesh), tol=sc.tol,
+                      within=within)
     improvement = before["robust_cost"] / after["robust_cost"] if after["robust_cost"] > 0 else float("inf")
     eff_b, eff_a = before["control_effort_mean"], after["control_effort_mean"]
     return dict(scenario=sc.to_dict(), holdout_samples=cfg.holdout, holdout_seed=seed, switching=getattr(config, "switching", "none"),
@@ -145,6 +157,18 @@ def worse_than_start(rep) -> bool:
     return bool(rep.get("worse_than_start") or a["robust_cost"] > b["robust_cost"] or a["diverged"] > b["diverged"])
 
 
+def _authority_lines(b, a) -> list:
+    """The rates over the samples within the servos' authority, when some held-out sample lies beyond it."""
+    if "authority_rate" not in a:
+        return []
+    return [f"**{1 - a['authority_rate']:.1%} of the held-out samples lie beyond the servos' authority** (their true "
+            f"plant needs more than the servo limits to fly the path exactly: `Scenario.authority`); over the "
+            f"{a['authority_rate']:.1%} within it: stable {_pct(b['stable_rate_within_authority'])} -> "
+            f"{_pct(a['stable_rate_within_authority'])}, success {_pct(b.get('success_rate_within_authority'))} -> "
+            f"{_pct(a.get('success_rate_within_authority'))}, in validity "
+            f"{_pct(b['validity_rate_within_authority'])} -> {_pct(a['validity_rate_within_authority'])}.\n"]
+
+
 def report_markdown(rep, command):
     """The report as Markdown: the verdict first (worse than the start, if so), then the held-out table
     (3-4 significant digits; the per-input metrics one row per input; no rows of undefined values)."""
@@ -170,6 +194,7 @@ def report_markdown(rep, command):
               f"{b['diverged']} -> {a['diverged']}; success {_pct(b.get('success_rate'))} -> "
               f"{_pct(a.get('success_rate'))}; in validity {b['validity_rate']:.1%} -> {a['validity_rate']:.1%}; "
               f"control effort (mean int u^2, both inputs) ratio after/before = {_fmt(rep['effort_ratio'], '.3g')}.\n",
+              *_authority_lines(b, a),
               _row("metric (stable samples)", "before median", "before p95", "after median", "after p95"),
               "|---|---|---|---|---|"]
     per_b, per_a = b.get("per_input"), a.get("per_input")

@@ -62,7 +62,7 @@ from scvjax import config_checks as cc
 from scvjax import distributed as dist_
 from scvjax import sharding
 from scvjax.scenario import Scenario, get_scenario
-from scvjax.uncertainty import TUNING_SPEC, UncertaintySpec
+from scvjax.uncertainty import TUNING_SPEC, Samples, UncertaintySpec, take
 from tuning import checkpoint as ckpt
 from tuning.objective import ObjectiveConfig, robust_loss
 from tuning.optimizer import FIELDS as OPTIMIZER_FIELDS
@@ -140,6 +140,8 @@ class TuneConfig:
     homotopy: str = "fixed_gain_twin"  # a start diverging on every validation sample is moved (HOMOTOPIES)
     start_jitter: float = 0.0     # std of a Gaussian perturbation of every tuned raw parameter of the start
     #                               (raw units: log-gains, ...), drawn from the seed; 0: the start as given
+    within_authority: bool = False  # train and validate on samples whose true plant can fly the path within
+    #                                 the servo limits (Scenario.authority); the held-out report covers all
 
     def __post_init__(self):
         for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "val_batch", "val_every"):
@@ -148,7 +150,7 @@ class TuneConfig:
             cc.check_int(f"TuneConfig.{f}", getattr(self, f), 0)
         for f in ("horizon", "dt"):
             cc.check_number(f"TuneConfig.{f}", getattr(self, f), allow_none=True)
-        for f in ("keep_best", "backtrack", "remat", "data_parallel", "tune_estimator"):
+        for f in ("keep_best", "backtrack", "remat", "data_parallel", "tune_estimator", "within_authority"):
             cc.check_bool(f"TuneConfig.{f}", getattr(self, f))
         cc.check_numbers("TuneConfig.limit_schedule", self.limit_schedule, lo=1.0, strict=False,
                          what="factors (loose -> the scenario's limits)")
@@ -245,6 +247,8 @@ class TuneConfig:
                 d[k] = dataclasses.asdict(d[k])
         for k in ("fields", "anneal", "limit_schedule", "smooth_width"):
             d[k] = list(getattr(self, k))
+        if not d["within_authority"]:  # the default: the dict (and fingerprint) of runs before the field existed
+            d.pop("within_authority")
         return json.loads(json.dumps(d, default=str))
 
     @classmethod
@@ -575,6 +579,23 @@ def validation_cost(raw, base_params, samples, reference, effort_scale=None, *, 
     return robust, jnp.sum(terms.diverged)
 
 
+AUTHORITY_OVERDRAW = 4  # candidates drawn per sample kept by within_authority_samples
+
+
+def within_authority_samples(sc: Scenario, key, n: int, spec: UncertaintySpec) -> Samples:
+    """``n`` samples of ``spec`` conditioned on lying within the servos' authority (``Scenario.authority``):
+    of ``AUTHORITY_OVERDRAW * n`` candidates drawn from ``key``, the first ``n`` within, in draw order
+    (reproducible). Raises ValueError when fewer than ``n`` of them are within (the set lies mostly
+    beyond what the servos can fly: narrow it, or train on all samples)."""
+    cand = sc.samples(key, AUTHORITY_OVERDRAW * n, spec)
+    ok = sc.authority(cand).within
+    if int(ok.sum()) < n:
+        raise ValueError(f"TuneConfig.within_authority: only {int(ok.sum())} of {ok.size} samples drawn from the "
+                         f"uncertainty set of scenario {sc.name!r} lie within the servos' authority, fewer than the "
+                         f"{n} needed; narrow the set or train on all samples")
+    return take(cand, np.flatnonzero(ok)[:n])
+
+
 def make_problem(cfg: TuneConfig) -> Problem:
     base = starting_preset(cfg)
     tuned = cfg.fields or default_tuned_fields(base)
@@ -614,14 +635,17 @@ def make_problem(cfg: TuneConfig) -> Problem:
 
     drawn = {}  # the batch of the current resampling block, drawn and placed once for its steps
 
+    draw = (lambda k, n: within_authority_samples(sc, k, n, spec)) if cfg.within_authority else \
+        (lambda k, n: sc.samples(k, n, spec))
+
     def sampler(step):
         block = step // cfg.resample_every
         if block not in drawn:
             drawn.clear()
-            drawn[block] = place(sc.samples(jax.random.fold_in(key, block), cfg.batch, spec))
+            drawn[block] = place(draw(jax.random.fold_in(key, block), cfg.batch))
         return drawn[block]
 
-    val_samples = sc.samples(jax.random.PRNGKey(cfg.val_seed + cfg.seed), cfg.val_batch, spec)
+    val_samples = draw(jax.random.PRNGKey(cfg.val_seed + cfg.seed), cfg.val_batch)
     val_mesh = data_mesh(cfg, cfg.val_batch, "val_batch")
     if val_mesh is not None:
         val_samples = sharding.shard_batch(val_samples, val_mesh)
