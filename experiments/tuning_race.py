@@ -1,14 +1,24 @@
-"""Gradient tuning (optax) against CMA-ES on the same objective, start and budget.
+"""Gradient tuning (optax) against two CMA-ES implementations on the same objective, start and budget.
 
-    python -m experiments.tuning_race [--out results/tuning_race] [--budget 120] [--horizon 3]
-                                      [--batch 32] [--preset recommended] [--learning-rate 0.3]
+    python -m experiments.tuning_race [--out results/tuning_race] [--budget 120] [--scenario paper]
+                                      [--horizon 3] [--batch 32] [--preset recommended] [--seed 0]
+                                      [--learning-rate 0.3] [--population 1] [--jitter 0.1]
 
-Both optimise the full tunable set (``tuning.parameterization.FULL_MASK``) from the preset's
+All three optimise the full tunable set (``tuning.parameterization.FULL_MASK``) from the preset's
 gains, on one fixed batch of training samples, with the training surrogate law. Each gets
 ``--budget`` seconds of wall time after compilation (remat off: the horizon is short).
-CMA-ES uses the ``cma`` defaults (population 4 + 3 ln n, sigma0 = 0.3 in raw space). Writes ``race.json`` (both traces, the
-best loss CMA-ES reaches, the time each method needs to reach it and their ratio) and
-``race.png`` (loss against wall time and against rollouts).
+
+  * gradient: a population of ``--population`` adam members (member 0 at the start, the others
+    at the start plus N(0, ``--jitter``^2) in raw space) advanced by one jitted, vmapped step;
+    its trace is the best member's best loss;
+  * pycma (``tuning.cmaes.run_cmaes``) and evosax (``tuning.cmaes_jax.run_cmaes_jax``): CMA-ES with
+    population 4 + floor(3 ln n) and sigma0 = 0.3 in raw space, each population one vmapped call.
+
+The target is the better (lower) of the two CMA-ES best losses; writes ``race.json`` (the three
+traces, each method's time and rollouts to the target, the gradient's wall-time speed-up over
+each CMA-ES; a CMA-ES that never reaches the target counts its whole run, so its speed-up is a
+lower bound, flagged; the fields against pycma's own best are kept) and ``race.png`` (loss
+against wall time and against rollouts). Needs the ``bench`` extra (cma, evosax).
 """
 from __future__ import annotations
 
@@ -35,20 +45,34 @@ def main(argv=None):
     ap.add_argument("--horizon", type=float, default=3.0, help="simulated time, s (default 3)")
     ap.add_argument("--batch", type=int, default=32, help="training samples (default 32)")
     ap.add_argument("--preset", default="recommended", help="starting preset (default recommended)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the training batch (default 0)")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="seed of the training batch, both CMA-ES runs and the members' jitter (default 0)")
     ap.add_argument("--learning-rate", type=float, default=0.3, help="adam step size (default 0.3)")
+    ap.add_argument("--population", type=int, default=1, metavar="K",
+                    help="adam members advanced as one vmapped step (default 1: the start alone)")
+    ap.add_argument("--jitter", type=float, default=0.1,
+                    help="std of the members' start offsets in raw space, member 0 unjittered (default 0.1)")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.budget) and args.budget > 0):
         ap.error("--budget: must be > 0")
     if args.batch < 1:
         ap.error("--batch: must be >= 1")
+    if args.population < 1:
+        ap.error("--population: must be >= 1")
+    if not (math.isfinite(args.jitter) and args.jitter >= 0):
+        ap.error("--jitter: must be >= 0")
     check_out_dir(args.out, ap)
     try:
         import cma  # noqa: F401  (checked before the gradient half runs)
     except ImportError:
         ap.error("the CMA-ES half needs the cma package: pip install -e '.[bench]'")
+    try:
+        import evosax  # noqa: F401
+    except ImportError:
+        ap.error("the evosax CMA-ES needs the evosax package: pip install -e '.[bench]'")
     jax.config.update("jax_enable_x64", True)
     from tuning.cmaes import run_cmaes
+    from tuning.cmaes_jax import run_cmaes_jax
     from tuning.parameterization import TUNABLE
     from tuning.optimizer import OptimizerConfig
     from tuning.train import DEFAULT_TUNE_SPEC, TuneConfig, make_problem
@@ -66,68 +90,133 @@ def main(argv=None):
     scale = jnp.asarray(1.0)
     flat0, unravel = jax.flatten_util.ravel_pytree(raw0)
     loss_flat = lambda x: loss_fn(unravel(x), scen, scale)[0]
-    print(f"{flat0.size} raw parameters, batch {args.batch}, horizon {args.horizon} s", flush=True)
+    print(f"{flat0.size} raw parameters, batch {args.batch}, horizon {args.horizon} s, "
+          f"gradient population {args.population}", flush=True)
 
-    # --- gradient (adam, clipped) ---
+    # --- gradient: K adam members (clipped), one jitted vmapped step ---
+    K = args.population
+    rng = np.random.default_rng(args.seed)
+    X0 = np.tile(np.asarray(flat0), (K, 1))
+    X0[1:] += args.jitter * rng.standard_normal((K - 1, flat0.size))
+    X0 = jnp.asarray(X0, flat0.dtype)
     opt = optax.chain(optax.clip_by_global_norm(cfg.optimizer.clip_norm), optax.adam(args.learning_rate))
-    vg = jax.jit(jax.value_and_grad(loss_flat))
+
+    def member_step(x, s):
+        val, g = jax.value_and_grad(loss_flat)(x)
+        u, s = opt.update(g, s, x)
+        return val, optax.apply_updates(x, u), s
+
+    step = jax.jit(jax.vmap(member_step))
+    st0 = jax.vmap(opt.init)(X0)
     t0 = time.perf_counter()
-    jax.block_until_ready(vg(flat0))
+    jax.block_until_ready(step(X0, st0))
     grad_compile = time.perf_counter() - t0
-    x, st = flat0, opt.init(flat0)
-    upd = jax.jit(lambda g, s, x: (lambda u_s: (optax.apply_updates(x, u_s[0]), u_s[1]))(opt.update(g, s, x)))
+    X, st = X0, st0
     g_trace, best = [], np.inf
     start = time.perf_counter()
     it = 0
     while True:
-        val, g = vg(x)
-        x, st = upd(g, st, x)
-        jax.block_until_ready(x)
+        vals, X, st = step(X, st)
+        vals = np.asarray(vals, float)  # the members' losses at the point before the step
         it += 1
-        best = min(best, float(val))
-        g_trace.append(dict(step=it, wall_s=time.perf_counter() - start, rollouts=it * args.batch, loss=float(val),
+        finite = vals[np.isfinite(vals)]
+        cur = float(finite.min()) if finite.size else float("nan")
+        if finite.size:
+            best = min(best, cur)
+        g_trace.append(dict(step=it, wall_s=time.perf_counter() - start, rollouts=it * K * args.batch, loss=cur,
                             best_loss=best))
         if it % 20 == 0:
-            print(f"  gradient step {it}: loss {float(val):.4g} ({g_trace[-1]['wall_s']:.0f} s)", flush=True)
+            print(f"  gradient step {it}: best member {cur:.4g} ({g_trace[-1]['wall_s']:.0f} s)", flush=True)
         if g_trace[-1]["wall_s"] >= args.budget:
             break
-    # --- CMA-ES ---
-    def prog(e):
-        if e["generation"] % 10 == 0:
-            print(f"  CMA-ES generation {e['generation']}: best {e['best_loss']:.4g} ({e['wall_s']:.0f} s)", flush=True)
+
+    # --- CMA-ES, pycma and evosax ---
+    def prog(name):
+        def f(e):
+            if e["generation"] % 10 == 0:
+                print(f"  {name} generation {e['generation']}: best {e['best_loss']:.4g} ({e['wall_s']:.0f} s)",
+                      flush=True)
+        return f
     res = run_cmaes(loss_flat, np.asarray(flat0), budget_s=args.budget, samples_per_eval=args.batch, seed=args.seed,
-                    progress=prog, sigma0=0.3)
-    target = res.best_loss
-    t_cma = next(e["wall_s"] for e in res.trace if e["best_loss"] <= target)
-    g_hit = next((e for e in g_trace if e["best_loss"] <= target), None)
+                    progress=prog("pycma"), sigma0=0.3)
+    res_jax = run_cmaes_jax(loss_flat, np.asarray(flat0), budget_s=args.budget, samples_per_eval=args.batch,
+                            seed=args.seed, progress=prog("evosax"), sigma0=0.3)
+    traces = {"gradient": g_trace, "pycma": res.trace, "evosax": res_jax.trace}
+
+    def first_hit(trace, target):
+        return next((e for e in trace if e["best_loss"] <= target), None)
+
+    # against pycma's own best (the fields of the two-way race)
+    cma_hit, g_hit = first_hit(res.trace, res.best_loss), first_hit(g_trace, res.best_loss)
+    t_cma = cma_hit["wall_s"]
     t_grad = g_hit["wall_s"] if g_hit else None
     ratio = (t_cma / t_grad) if t_grad else None
+    # against the better CMA-ES
+    target = min(res.best_loss, res_jax.best_loss)
+    target_from = "pycma" if res.best_loss <= res_jax.best_loss else "evosax"
+    to_target = {}
+    for name, tr in traces.items():
+        hit = first_hit(tr, target)
+        to_target[name] = dict(reached=hit is not None, time_s=hit["wall_s"] if hit else None,
+                               rollouts=hit["rollouts"] if hit else None, run_s=tr[-1]["wall_s"],
+                               run_rollouts=tr[-1]["rollouts"], best_loss=tr[-1]["best_loss"])
+    g_t = to_target["gradient"]
+    speedups = {}
+    for name in ("pycma", "evosax"):
+        c = to_target[name]
+        # a CMA-ES that never reached the target counts its whole run: the speed-up is then a lower bound
+        t_c, r_c = (c["time_s"], c["rollouts"]) if c["reached"] else (c["run_s"], c["run_rollouts"])
+        speedups[name] = dict(wall=(t_c / g_t["time_s"]) if g_t["reached"] else None,
+                              rollouts=(r_c / g_t["rollouts"]) if g_t["reached"] else None,
+                              lower_bound=not c["reached"])
     summary = dict(parameters=int(flat0.size), batch=args.batch, horizon_s=args.horizon, budget_s=args.budget,
-                   start_loss=float(loss_flat(flat0)), cma_best_loss=target, grad_best_loss=g_trace[-1]["best_loss"],
+                   scenario=args.scenario, population=K, jitter=args.jitter, learning_rate=args.learning_rate,
+                   start_loss=float(loss_flat(flat0)), cma_best_loss=res.best_loss,
+                   grad_best_loss=g_trace[-1]["best_loss"],
                    cma_time_to_best_s=t_cma, grad_time_to_cma_best_s=t_grad, speedup_wall=ratio,
-                   cma_rollouts_to_best=next(e["rollouts"] for e in res.trace if e["best_loss"] <= target),
+                   cma_rollouts_to_best=cma_hit["rollouts"],
                    grad_rollouts_to_cma_best=g_hit["rollouts"] if g_hit else None,
-                   grad_compile_s=grad_compile, cma_compile_s=res.trace[0]["compile_s"], cma_popsize=None,
-                   gradient=g_trace, cmaes=res.trace)
+                   grad_compile_s=grad_compile, cma_compile_s=res.trace[0]["compile_s"],
+                   cma_popsize=res.trace[0]["rollouts"] // args.batch,
+                   evosax_best_loss=res_jax.best_loss, evosax_compile_s=res_jax.trace[0]["compile_s"],
+                   evosax_popsize=res_jax.trace[0]["rollouts"] // args.batch,
+                   target_loss=target, target_from=target_from, to_target=to_target,
+                   speedup_wall_vs_pycma=speedups["pycma"]["wall"], speedup_wall_vs_evosax=speedups["evosax"]["wall"],
+                   speedup_rollouts_vs_pycma=speedups["pycma"]["rollouts"],
+                   speedup_rollouts_vs_evosax=speedups["evosax"]["rollouts"],
+                   speedup_vs_pycma_lower_bound=speedups["pycma"]["lower_bound"],
+                   speedup_vs_evosax_lower_bound=speedups["evosax"]["lower_bound"],
+                   gradient=g_trace, cmaes=res.trace, evosax=res_jax.trace)
     write_json(args.out / "race.json", summary)
 
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    labels = {"gradient": f"gradient (adam, population {K})", "pycma": "CMA-ES (pycma)", "evosax": "CMA-ES (evosax)"}
     fig, ax = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
     for key, a, lab in (("wall_s", ax[0], "wall time (s, after compilation)"), ("rollouts", ax[1], "closed-loop rollouts")):
-        a.semilogy([e[key] for e in g_trace], [e["best_loss"] for e in g_trace], label="gradient (adam)")
-        a.semilogy([e[key] for e in res.trace], [e["best_loss"] for e in res.trace], label="CMA-ES")
-        a.axhline(target, color="gray", ls=":", lw=1, label="CMA-ES best")
+        for name, tr in traces.items():
+            a.semilogy([e[key] for e in tr], [e["best_loss"] for e in tr], label=labels[name])
+        a.axhline(target, color="gray", ls=":", lw=1, label=f"target: best CMA-ES ({target_from})")
         a.set(xlabel=lab, ylabel="best training loss")
         a.grid(alpha=0.3, which="both")
         a.legend(fontsize=8)
-    fig.suptitle(f"{flat0.size} parameters, batch {args.batch}, horizon {args.horizon} s: "
-                 f"gradient reaches CMA-ES's best {ratio:.3g}x faster" if ratio else "gradient did not reach CMA-ES's best",
-                 fontsize=10)
+
+    def fmt(name):
+        sp = speedups[name]
+        return f"{'>=' if sp['lower_bound'] else ''}{sp['wall']:.3g}x vs {name}" if sp["wall"] else f"- vs {name}"
+    fig.suptitle(f"{flat0.size} parameters, batch {args.batch}, horizon {args.horizon} s: gradient reaches the better "
+                 f"CMA-ES's best {fmt('pycma')}, {fmt('evosax')} sooner" if g_t["reached"]
+                 else "gradient did not reach the better CMA-ES's best", fontsize=10)
     save_figure(fig, args.out / "race.png")
-    print(f"CMA-ES best {target:.4g} at {t_cma:.1f} s; gradient reached it at "
-          f"{t_grad if t_grad is None else round(t_grad, 1)} s -> speed-up {ratio}")
+    print(f"target {target:.4g} (best of {target_from}); time / rollouts to it:")
+    for name, t in to_target.items():
+        tt = f"{t['time_s']:.1f} s / {t['rollouts']}" if t["reached"] else f"not reached in {t['run_s']:.1f} s"
+        print(f"  {name:8s} best {t['best_loss']:.4g}: {tt}")
+    for name in ("pycma", "evosax"):
+        sp, ge = speedups[name], "at least " if speedups[name]["lower_bound"] else ""
+        print(f"  gradient vs {name}: " + (f"{ge}{sp['wall']:.3g}x sooner in wall time, {ge}{sp['rollouts']:.3g}x fewer "
+                                           "rollouts" if g_t["reached"] else "no ratio (the gradient missed the target)"))
     return 0
 
 
