@@ -299,10 +299,11 @@ def test_cmaes_baseline_minimises_a_quadratic():
 @pytest.mark.slow
 def test_tuning_race_runs(tmp_path):
     pytest.importorskip("cma")
+    pytest.importorskip("evosax")  # the race's second CMA-ES (the bench extra)
     from experiments.tuning_race import main
     assert main(["--out", str(tmp_path), "--budget", "2", "--horizon", "0.1", "--batch", "2"]) == 0
     d = json.loads((tmp_path / "race.json").read_text())
-    assert set(d) >= {"cma_best_loss", "grad_best_loss", "speedup_wall", "gradient", "cmaes"}
+    assert set(d) >= {"cma_best_loss", "grad_best_loss", "speedup_wall", "gradient", "cmaes", "evosax", "to_target"}
     assert (tmp_path / "race.png").exists()
 
 
