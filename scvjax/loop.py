@@ -85,7 +85,7 @@ def all_finite(tree, nb: int = 0):
     # NaN iff one entry is inf or NaN. A dot is one library kernel that reads the matrix once.
     # The earlier form (unrolled element-wise sums of every leaf's slices) was one XLA fusion of
     # about 450 ops that XLA also duplicated for ``diverged_step``: two thirds of the forward's
-    # time per step at batch 256 (docs/BENCHMARKS.md, issue 15).
+    # time per step at batch 256 (docs/BENCHMARKS.md).
     rows = []
     for l in jax.tree_util.tree_leaves(tree):
         l = jnp.asarray(l)
