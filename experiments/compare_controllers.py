@@ -1,5 +1,6 @@
-"""python -m experiments.compare_controllers --out DIR [--scenario admissible] [--budget-s 60]
-                                          [--families rbf,fixed,lqr,pid] [--holdout 1000] [--quick]
+"""python -m experiments.compare_controllers --out DIR [--scenario admissible] [--families rbf,fixed,lqr,pid]
+                                          [--max-steps 300] [--patience 3] [--holdout 1000] [--quick]
+                                          [--budget-mode equal [--budget-s 60 | --steps-from FILE]]
 
 Does the RBF network earn its place? Every controller family is tuned the same way and
 evaluated on the same samples:
@@ -12,17 +13,28 @@ evaluated on the same samples:
 Fairness (the same for every family):
   * the tuner (``tuning.train.tune``): the same objective (the scenario's), training samples
     (seed), batch, optimiser, learning-rate schedule, validation batch and keep-best rule;
-  * the same wall-clock budget of tuning steps: each family first runs a short probe (11 steps,
-    one validation), and gets ``floor(budget / its time per step)`` steps. Compilation is not
-    counted (it is shared by the probe and the run); the steps each family got, its time per
-    step and the measured wall time of its run are reported. Fixing the steps (not a timer) keeps
-    the run deterministic: rerun with ``--steps-from DIR/compare.json`` to repeat it exactly;
+  * the budget (``--budget-mode``):
+      converged (the default): every family is tuned until the tuner's plateau criterion declares
+        convergence (``--patience P``: P validations, every 5 steps, without a 0.1 % improvement of
+        the validation cost halve the step size; after 2 halvings without one the run is
+        converged), with ``--max-steps`` (default 300) as a guard. Each family's converged flag,
+        step, steps used and wall time are reported; a family that reaches the guard unconverged
+        is marked "budget, not converged" in the table and named under it. The run is
+        deterministic (the steps follow from the validation costs, not from a timer);
+      equal: the same wall-clock budget of tuning steps, the convergence test off: each family
+        first runs a short probe (11 steps, one validation), and gets ``floor(--budget-s / its time
+        per step)`` steps. Compilation is not counted (it is shared by the probe and the run); the
+        steps each family got, its time per step and the measured wall time of its run are
+        reported. Fixing the steps (not a timer) keeps the run deterministic: rerun with
+        ``--budget-mode equal --steps-from DIR/compare.json`` to repeat it exactly;
   * under actuator limits the anti-windup thresholds of the LQR and the PID are the scenario's
     amplitude limits (written into their start gains files, DIR/<family>/start.json);
   * evaluation under the exact laws on the same ``--holdout`` held-out samples (a seed training and
     validation never use) and on the same c_x0 x planing-disturbance grid (``--grid``).
 
-Writes DIR/compare.json (everything), DIR/compare.md (the table), DIR/<family>/{start,gains}.json
+Writes DIR/compare.json (everything; per family: budget_mode, converged, converged_step,
+steps_used, tune_wall_s; ``unconverged``: the families that reached the guard unconverged),
+DIR/compare.md (the table, with the columns budget, converged and steps), DIR/<family>/{start,gains}.json
 and history.json, and the figures DIR/tradeoff.png (RMS depth error against control effort,
 every held-out sample), DIR/stability.png (the grid, one panel per family) and DIR/nominal.png
 (the nominal manoeuvre flown by each tuned family).
@@ -42,7 +54,8 @@ import jax
 import numpy as np
 
 from experiments._common import check_grid, read_json
-from experiments.families import COLORS, FAMILY_STARTS, LABELS, parse_families, start_preset
+from experiments.families import (COLORS, FAMILY_STARTS, LABELS, add_budget_arguments, check_budget_arguments,
+                                  convergence_record, parse_families, start_preset, unconverged)
 from experiments._common import check_scenario_trim
 from scvjax.outputs import check_out_dir, save_figure, write_json
 
@@ -51,17 +64,23 @@ PROBE_STEPS = 11
 
 def build_parser():
     ap = argparse.ArgumentParser(prog="python -m experiments.compare_controllers",
-                                 description="Tune every controller family with the same budget and compare them on "
-                                             "the same held-out samples and robustness grid.")
+                                 description="Tune every controller family the same way (by default to convergence, "
+                                             "with a step budget as a guard; --budget-mode equal: the same wall-clock "
+                                             "budget) and compare them on the same held-out samples and robustness "
+                                             "grid.")
     ap.add_argument("--out", type=Path, default=Path("results/compare"), help="output folder (default results/compare)")
     ap.add_argument("--scenario", default="admissible",
                     help="scenario name (admissible, paper) or JSON file (default admissible)")
     ap.add_argument("--families", default="rbf,fixed,lqr,pid",
                     help=f"comma-separated families among {','.join(FAMILY_STARTS)} (default all)")
-    ap.add_argument("--budget-s", type=float, default=60.0,
-                    help="tuning budget per family, s of tuning steps after compilation (default 60)")
+    add_budget_arguments(ap, equal_budget="the same --budget-s seconds of tuning steps for every family (after "
+                                          "compilation)")
+    ap.add_argument("--budget-s", type=float, default=None,
+                    help="with --budget-mode equal: the tuning budget per family, s of tuning steps after compilation "
+                         "(default 60)")
     ap.add_argument("--steps-from", type=Path, default=None,
-                    help="take each family's number of steps from an earlier compare.json (exact rerun)")
+                    help="with --budget-mode equal: take each family's number of steps from an earlier compare.json "
+                         "of the equal mode (exact rerun)")
     ap.add_argument("--batch", type=int, default=16, help="training samples per step (default 16)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the training samples (default 0)")
     ap.add_argument("--holdout", type=int, default=1000, help="held-out evaluation samples (default 1000)")
@@ -73,8 +92,8 @@ def build_parser():
     ap.add_argument("--replot", action="store_true",
                     help="only redraw OUT/stability.png from OUT/compare.json (no tuning)")
     ap.add_argument("--quick", action="store_true",
-                    help="a smoke run: 3 s budget, a horizon 0.5 s past the start of the RMS window, 32 held-out "
-                         "samples, a 5 x 2 grid")
+                    help="a smoke run: a guard of 10 steps and patience 1 (equal mode: a 3 s budget), a horizon 0.5 s "
+                         "past the start of the RMS window, 32 held-out samples, a 5 x 2 grid")
     return ap
 
 
@@ -86,41 +105,53 @@ def _scenario(args):
     return sc
 
 
-def _tune_cfg(args, sc, gains_path, steps):
+def _tune_cfg(args, sc, gains_path, steps, patience=0):
     from tuning.train import TuneConfig
     return TuneConfig(scenario=sc.to_dict(), gains=str(gains_path), steps=steps, batch=args.batch, seed=args.seed,
-                      holdout=1)
+                      holdout=1, plateau_patience=patience)
 
 
 def tune_family(family, args, sc, fam_dir: Path, steps_given=None) -> dict:
-    """Probe the time per step, then tune with the budget's number of steps."""
+    """Tune one family from its documented start: to convergence (``--budget-mode converged``: the plateau
+    criterion, ``--max-steps`` as the guard), or with the equal budget's number of steps (a probe measures the
+    time per step first; the convergence test off)."""
     from scvjax.gains_io import save_gains
     from tuning.train import tune
     fam_dir.mkdir(parents=True, exist_ok=True)
     start = start_preset(family, sc)
     save_gains(fam_dir / "start.json", start, base_preset=FAMILY_STARTS[family])
-    stamps = []
-    t_c = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
-        probe_cfg = _tune_cfg(args, sc, fam_dir / "start.json", PROBE_STEPS)
-        tune(probe_cfg, Path(tmp), progress=False, on_progress=lambda e: stamps.append(time.perf_counter()))
-    probe_wall = time.perf_counter() - t_c
-    v = probe_cfg.val_every  # steps (v - 1, 2v - 1]: v steps and one validation, all compiled
-    per_step = (stamps[2 * v - 1] - stamps[v - 1]) / v
-    steps = steps_given if steps_given is not None else max(v, int(args.budget_s // per_step))
-    cfg = _tune_cfg(args, sc, fam_dir / "start.json", steps)
+    probe_wall, per_step = None, None
+    if args.budget_mode == "converged":
+        steps = args.max_steps
+        cfg = _tune_cfg(args, sc, fam_dir / "start.json", steps, args.patience)
+    else:
+        stamps = []
+        t_c = time.perf_counter()
+        with tempfile.TemporaryDirectory() as tmp:
+            probe_cfg = _tune_cfg(args, sc, fam_dir / "start.json", PROBE_STEPS)
+            tune(probe_cfg, Path(tmp), progress=False, on_progress=lambda e: stamps.append(time.perf_counter()))
+        probe_wall = time.perf_counter() - t_c
+        v = probe_cfg.val_every  # steps (v - 1, 2v - 1]: v steps and one validation, all compiled
+        per_step = (stamps[2 * v - 1] - stamps[v - 1]) / v
+        steps = steps_given if steps_given is not None else max(v, int(args.budget_s // per_step))
+        cfg = _tune_cfg(args, sc, fam_dir / "start.json", steps)
     ck = fam_dir / "checkpoint.npz"
     if ck.exists():
         ck.unlink()
     t0 = time.perf_counter()
     res = tune(cfg, fam_dir, progress=True)
     wall = time.perf_counter() - t0
+    conv = convergence_record(res, cfg, wall)
+    if per_step is None:  # converged mode (no probe): the median step of the run (the first one compiles)
+        times = [h["step_time_s"] for h in res.history[1:]] or [h["step_time_s"] for h in res.history]
+        per_step = float(np.median(times)) if times else None
     tuned = start._replace(name=f"{family}_tuned", params=res.params, description=f"tuned on {sc.name}")
     save_gains(fam_dir / "gains.json", tuned, base_preset=FAMILY_STARTS[family])
-    write_json(fam_dir / "history.json", dict(history=res.history, validation=res.validation))
-    print(f"{family}: {steps} steps ({per_step:.3f} s/step) in {wall:.1f} s; best step {res.best_step}", flush=True)
-    return dict(start=start, tuned=tuned, steps=steps, per_step_s=per_step, tune_wall_s=wall,
-                probe_wall_s=probe_wall, best_step=res.best_step, stopped=res.stopped, config=cfg)
+    write_json(fam_dir / "history.json", dict(history=res.history, validation=res.validation, **conv))
+    print(f"{family}: {conv['steps_used']} of {steps} steps ({_fmt(per_step, '.3f')} s/step) in {wall:.1f} s; "
+          f"best step {res.best_step}; {conv['status']}", flush=True)
+    return dict(start=start, tuned=tuned, steps=conv["steps_used"], budget_steps=steps, per_step_s=per_step,
+                probe_wall_s=probe_wall, best_step=res.best_step, config=cfg, **conv)
 
 
 def evaluate_family(pre, sc, obj, scen, grid, tol) -> dict:
@@ -167,11 +198,46 @@ def _rate(x):
     return "undefined" if x is None else f"{x:.1%}"
 
 
+def budget_text(result) -> str:
+    """The budget of a run, one phrase (compare.json files before the converged mode are equal-budget)."""
+    if result.get("budget_mode", "equal") == "converged":
+        return (f"Each family tuned until the tuner's plateau criterion declares convergence (patience "
+                f"{result['patience']} validations every 5 steps without a 0.1 % improvement of the validation cost "
+                f"halve the step size; converged after 2 halvings without one), guard {result['max_steps']} steps")
+    return (f"Equal budget: {result['budget_s']} s of tuning steps per family (after compilation), the convergence "
+            f"test off")
+
+
+def _budget_cell(result) -> str:
+    if result.get("budget_mode", "equal") == "converged":
+        return f"to convergence (guard {result['max_steps']})"
+    return f"equal {result['budget_s']:g} s"
+
+
+def _converged_cell(r) -> str:
+    status = r.get("status", "not tested (equal budget)")
+    return f"**{status}**" if status == "budget, not converged" else status
+
+
+def convergence_note(result) -> str:
+    """The sentence under the table: which families reached the guard unconverged (converged mode), or that
+    the results are equal-budget ones."""
+    if result.get("budget_mode", "equal") != "converged":
+        return ("Equal budget, the convergence test off: these are equal-budget results, not converged ones "
+                "(`--budget-mode converged`, the default, tunes to convergence).")
+    bad = result.get("unconverged", [])
+    if not bad:
+        return f"Every family converged before the guard of {result['max_steps']} steps."
+    return (f"**Not converged: {', '.join(LABELS.get(f, f) for f in bad)} reached the guard of {result['max_steps']} "
+            f"steps (or stopped early) without converging (budget, not converged): their numbers are budget-limited.**")
+
+
 def markdown(result, command) -> str:
     sc = result["scenario"]
-    lines = [f"# Controller families on `{sc['name']}`, each tuned with the same budget\n",
+    mode = "tuned to convergence" if result.get("budget_mode", "equal") == "converged" else "tuned with the same budget"
+    lines = [f"# Controller families on `{sc['name']}`, each {mode}\n",
              f"Command: `{command}`\n",
-             f"Budget {result['budget_s']} s of tuning steps per family (after compilation), batch "
+             f"{budget_text(result)}; batch "
              f"{result['batch']}, seed {result['seed']}; held-out {result['holdout']} samples (seed "
              f"{result['holdout_seed']}), exact laws; success = stable and RMS e_z after "
              f"{result['rms_window_start_s']} s <= {sc['tol']} m; grid c_x0 {result['grid']['cx0_rel'][0]:+.0%} .. "
@@ -181,8 +247,9 @@ def markdown(result, command) -> str:
              "TV: total variation of the applied deflections (rad), median.\n",
              "| family | start/tuned | success | stable | RMS e_z median (mm) | RMS p95 (mm) | ISE_z median (m^2 s) "
              "| effort (rad^2 s) | effort above trim (rad^2 s) | TV (rad) | peak abs u (rad) | peak rate (rad/s) "
-             "| stable c_x0 range | planing fraction median / p95 | in validity | tuning steps | tuning time (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| stable c_x0 range | planing fraction median / p95 | in validity | budget | converged | steps "
+             "| tuning time (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for fam, r in result["families"].items():
         for which in ("start", "tuned"):
             s = r[which]
@@ -192,13 +259,16 @@ def markdown(result, command) -> str:
             pl = f"{_fmt(s['planing_fraction_median'])} / {_fmt(s['planing_fraction_p95'])}"
             steps = r["steps"] if which == "tuned" else ""
             wall = _fmt(r["tune_wall_s"], ".1f") if which == "tuned" else ""
+            budget = _budget_cell(result) if which == "tuned" else ""
+            conv = _converged_cell(r) if which == "tuned" else ""
             rms = None if s["rms_z_settled_median"] is None else 1e3 * s["rms_z_settled_median"]
             rms95 = None if s["rms_z_settled_p95"] is None else 1e3 * s["rms_z_settled_p95"]
             lines.append(f"| {LABELS[fam]} | {which} | {_rate(s['success_rate'])} | {s['stable_rate']:.1%} | "
                          f"{_fmt(rms)} | {_fmt(rms95)} | {_fmt(s['ise_z_median'])} | {_fmt(s['effort_mean'])} | "
                          f"{_fmt(s['effort_above_start_mean'])} | {_fmt(s['tv_median'])} | "
-                         f"{_fmt(peak_u)} | {_fmt(peak_r)} | {rng} | {pl} | {s['validity_rate']:.1%} | {steps} | {wall} |")
-    return "\n".join(lines) + "\n"
+                         f"{_fmt(peak_u)} | {_fmt(peak_r)} | {rng} | {pl} | {s['validity_rate']:.1%} | {budget} | "
+                         f"{conv} | {steps} | {wall} |")
+    return "\n".join(lines) + "\n\n" + convergence_note(result) + "\n"
 
 
 def stability_figure(out_dir, result):
@@ -279,9 +349,17 @@ def main(argv=None):
         return 0
     fams = parse_families(args.families, ap)
     if args.quick:
-        args.budget_s, args.holdout, args.grid = 3.0, 32, (-0.2, 0.2, 5, 0.0, 0.1, 2)
-    if not (math.isfinite(args.budget_s) and args.budget_s > 0):
-        ap.error(f"--budget-s: must be > 0, got {args.budget_s}")
+        args.holdout, args.grid = 32, (-0.2, 0.2, 5, 0.0, 0.1, 2)
+        if args.budget_mode == "equal":
+            args.budget_s = 3.0
+        else:
+            args.max_steps = 10 if args.max_steps is None else args.max_steps
+            args.patience = 1 if args.patience is None else args.patience
+    check_budget_arguments(args, ap, {"budget_s": "--budget-s", "steps_from": "--steps-from"})
+    if args.budget_mode == "equal":
+        args.budget_s = 60.0 if args.budget_s is None else args.budget_s
+        if not (math.isfinite(args.budget_s) and args.budget_s > 0):
+            ap.error(f"--budget-s: must be > 0, got {args.budget_s}")
     for f in ("batch", "holdout"):
         if getattr(args, f) < 1:
             ap.error(f"--{f}: must be >= 1, got {getattr(args, f)}")
@@ -291,9 +369,12 @@ def main(argv=None):
     if args.steps_from is not None:
         try:
             prev = json.loads(args.steps_from.read_text())
-            steps_given = {f: int(r["steps"]) for f, r in prev["families"].items()}
-        except (OSError, ValueError, KeyError, TypeError) as e:
+            steps_given = {f: int(r.get("budget_steps", r["steps"])) for f, r in prev["families"].items()}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
             ap.error(f"--steps-from: cannot read the steps of {args.steps_from} ({e})")
+        if prev.get("budget_mode", "equal") != "equal":
+            ap.error(f"--steps-from: {args.steps_from} is a converged-mode run (its steps followed from the "
+                     f"convergence test); rerun that with its own command instead")
     check_out_dir(args.out, ap)
     jax.config.update("jax_enable_x64", True)
     import scvjax
@@ -312,22 +393,31 @@ def main(argv=None):
     fr = np.linspace(g[3], g[4], int(g[5]))
     grid = (cx, fr, sc.grid(cx, fr))
     command = "python -m experiments.compare_controllers " + " ".join(sys.argv[1:] if argv is None else argv)
-    result = dict(command=command, scenario=sc.to_dict(), budget_s=args.budget_s, batch=args.batch, seed=args.seed,
+    budget = (dict(budget_mode="converged", max_steps=args.max_steps, patience=args.patience, unconverged=[])
+              if args.budget_mode == "converged" else dict(budget_mode="equal", budget_s=args.budget_s))
+    result = dict(command=command, scenario=sc.to_dict(), **budget, batch=args.batch, seed=args.seed,
                   holdout=args.holdout, holdout_seed=args.holdout_seed, rms_window_start_s=sc.window_start,
                   objective=dataclasses.asdict(obj), grid=dict(cx0_rel=cx.tolist(), planing_fraction=fr.tolist()),
                   families={})
     per_sample, nominal = {}, {}
     t_all = time.perf_counter()
     for fam in fams:
-        print(f"== {fam} ({LABELS[fam]}): probe, tune, evaluate", flush=True)
+        print(f"== {fam} ({LABELS[fam]}): " + ("tune to convergence, evaluate" if args.budget_mode == "converged"
+                                                else "probe, tune, evaluate"), flush=True)
         tr = tune_family(fam, args, sc, args.out / fam, steps_given.get(fam))
         ev_start = evaluate_family(tr["start"], sc, obj, scen, grid, tol)
         ev = evaluate_family(tr["tuned"], sc, obj, scen, grid, tol)
         per_sample[fam] = ev["per_sample"]
-        result["families"][fam] = dict(start_preset=FAMILY_STARTS[fam], steps=tr["steps"], per_step_s=tr["per_step_s"],
-                                       tune_wall_s=tr["tune_wall_s"], probe_wall_s=tr["probe_wall_s"],
-                                       best_step=tr["best_step"], stopped=tr["stopped"],
-                                       start=ev_start["summary"], tuned=ev["summary"])
+        result["families"][fam] = dict(start_preset=FAMILY_STARTS[fam], budget_mode=args.budget_mode,
+                                       steps=tr["steps"], budget_steps=tr["budget_steps"],
+                                       steps_used=tr["steps_used"], converged=tr["converged"],
+                                       converged_step=tr["converged_step"], max_steps=tr["max_steps"],
+                                       plateau_patience=tr["plateau_patience"], status=tr["status"],
+                                       per_step_s=tr["per_step_s"], tune_wall_s=tr["tune_wall_s"],
+                                       probe_wall_s=tr["probe_wall_s"], best_step=tr["best_step"],
+                                       stopped=tr["stopped"], start=ev_start["summary"], tuned=ev["summary"])
+        if args.budget_mode == "converged":
+            result["unconverged"] = unconverged(result["families"])
         s = ev["summary"]
         print(f"   tuned: success {_rate(s['success_rate'])}, stable {s['stable_rate']:.1%}, RMS median "
               f"{_fmt(s['rms_z_settled_median'])} m, effort {_fmt(s['effort_mean'])}, stable c_x0 "
@@ -345,6 +435,7 @@ def main(argv=None):
     write_json(args.out / "manifest.json", dict(command=command, files=[
         "compare.json", "compare.md", "tradeoff.png", "stability.png", "nominal.png"] +
         [f"{f}/{n}" for f in fams for n in ("start.json", "gains.json", "history.json", "checkpoint.npz")]))
+    print(convergence_note(result).replace("**", "").replace("`", ""))
     print(f"wrote {args.out} in {result['total_wall_s']:.0f} s")
     return 0
 

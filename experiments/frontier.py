@@ -1,7 +1,8 @@
 """Admissible-flight frontier: which actuator limits and manoeuvres can a tuned controller fly?
 
     python -m experiments.frontier [--out results/frontier] [--quick] [--u-max ...] [--rate-max ...]
-        [--durations ...] [--steps 12] [--batch 8] [--holdout 64] [--seed 0] [--no-baseline] [--resume]
+        [--durations ...] [--max-steps 300] [--patience 3] [--batch 8] [--holdout 64] [--seed 0]
+        [--no-baseline] [--resume] [--budget-mode equal [--steps 12]]
 
 A grid over the amplitude limit U (rad, both inputs), the rate limit R (rad/s) and the
 manoeuvre (a 20 m quintic dive over T s, flown at zero angle of attack from level trim, 20 ms
@@ -14,13 +15,23 @@ samples from a seed the tuning never saw, under the exact laws; the same is done
 fixed-gain baseline (``use_rbf=False``, tuned the same way from the same start) unless
 ``--no-baseline``.
 
+The budget of a cell (``--budget-mode``): by default (converged) it is tuned until the tuner's
+plateau criterion declares convergence (``--patience P``: P validations, every 5 steps, without a
+0.1 % improvement of the validation cost halve the step size; after 2 halvings without one the
+run is converged), with ``--max-steps`` (default 300) as a guard; a cell that reaches the guard
+unconverged is reported as "budget, not converged". ``--budget-mode equal`` is the former mode:
+the same ``--steps`` (default 12) for every cell, the convergence test off.
+
 A cell *flies* when at least 95 % of the held-out samples succeed (stable, RMS e_z after the
 dive <= the scenario's 1 cm, inside the small-angle validity range). The frontier is, per
 T, the smallest U (at any R) and the smallest R (at any U) at which a cell flies.
 
 Writes, in OUT: cells/<key>.json (one per finished cell: the resume unit; a rerun skips
-finished cells), cells/<key>.gains.json, frontier.json (every cell, the frontier per T, the
-settings), heat maps success.png, tracking.png, validity.png, planing.png (one panel per T,
+finished cells; each records converged, converged_step, steps_used and tune_wall_s),
+cells/<key>.gains.json, frontier.json (every cell, the frontier per T, the settings, and
+``convergence``: the cells that reached the guard unconverged), frontier.md (one row per cell,
+with the columns converged and steps; the cells cut by the guard named under it), heat maps
+success.png, tracking.png, validity.png, planing.png (one panel per T,
 U x R), frontier.png (the smallest flying U and R per T, RBF vs baseline) and rbf_vs_fixed.png
 (success of the RBF controller minus its baseline's, per cell).
 
@@ -44,13 +55,17 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments._common import check_out_dir, save_figure, trim_limit_message, write_json  # noqa: E402
+from experiments.families import (add_budget_arguments, check_budget_arguments, convergence_record,  # noqa: E402
+                                  status_text)
 
 DEFAULT_U = (3.0, 1.0, 0.5, 0.35, 0.15)   # rad, loose -> tight (the warm-start order)
 DEFAULT_R = (100.0, 30.0, 10.0, 3.0)            # rad/s
 DEFAULT_T = (1.0, 2.0, 4.0, 8.0)                # s
 # the quick cells include the admissible dive itself (U 0.35 rad, R 10 rad/s, T 3 s), so that the smoke run shows
 # flight (a 0.3 s dive needs 18 rad of fin: every cell of a shorter quick run was infeasible and its figures empty)
-QUICK = dict(u_max=[1.0, 0.35], rate_max=[10.0], durations=[3.0], steps=2, batch=2, holdout=4, horizon_pad=1.0)
+QUICK = dict(u_max=[1.0, 0.35], rate_max=[10.0], durations=[3.0], batch=2, holdout=4, horizon_pad=1.0)
+QUICK_EQUAL_STEPS = 2                          # --quick --budget-mode equal
+QUICK_MAX_STEPS, QUICK_PATIENCE = 3, 1         # --quick, converged mode: a validation every step
 FLY_RATE = 0.95
 
 
@@ -59,21 +74,25 @@ def cell_key(U, R, T, family):
 
 
 def build_parser():
-    ap = argparse.ArgumentParser(prog="python -m experiments.frontier", description=__doc__.split("\n\n")[1])
+    doc = __doc__.replace("``", "").split("\n\n")
+    ap = argparse.ArgumentParser(prog="python -m experiments.frontier", description=doc[0] + " " + doc[3])
     ap.add_argument("--out", type=Path, default=Path("results/frontier"), help="output folder")
     ap.add_argument("--scenario", default="admissible",
                     help="base scenario (name or JSON file) whose U, rate limit and dive duration the grid replaces "
                          "(default admissible)")
     ap.add_argument("--quick", action="store_true",
                     help="a smoke run (U 1 and 0.35 rad x rate 10 rad/s x the admissible 3 s dive, 1 s after it, "
-                         "both families, tiny batches; for the tests)")
+                         "both families, tiny batches, a guard of 3 steps with a validation every step and patience 1, "
+                         "or 2 steps with --budget-mode equal; for the tests)")
     ap.add_argument("--u-max", type=float, nargs="+", default=list(DEFAULT_U),
                     help=f"amplitude limits U, rad, loose to tight (default {' '.join(map(str, DEFAULT_U))})")
     ap.add_argument("--rate-max", type=float, nargs="+", default=list(DEFAULT_R),
                     help=f"rate limits, rad/s (default {' '.join(map(str, DEFAULT_R))})")
     ap.add_argument("--durations", type=float, nargs="+", default=list(DEFAULT_T),
                     help=f"dive durations T, s (default {' '.join(map(str, DEFAULT_T))})")
-    ap.add_argument("--steps", type=int, default=12, help="tuning steps per cell (default 12)")
+    add_budget_arguments(ap, equal_budget="the same --steps steps for every cell")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="with --budget-mode equal: tuning steps per cell (default 12)")
     ap.add_argument("--batch", type=int, default=8, help="training samples per step (default 8)")
     ap.add_argument("--holdout", type=int, default=64, help="held-out samples per cell (default 64)")
     ap.add_argument("--horizon-pad", type=float, default=3.0,
@@ -115,11 +134,19 @@ def run_cell(sc, start_gains: Path | None, start_preset: str, args, work: Path):
     from tuning.train import TuneConfig, tune
     # objective={}: ObjectiveConfig's defaults, stated explicitly (the cells are renamed scenarios, so the
     # per-name SCENARIO_OBJECTIVES of the admissible scenario do not apply to them)
+    if getattr(args, "budget_mode", "equal") == "converged":
+        # the tuner's defaults (a validation every 5 steps, samples redrawn every 10, 5 warm-up steps) but a smaller
+        # validation batch; the quick run validates every step so that its 3 steps can see a plateau
+        quick = bool(getattr(args, "quick", False))
+        budget = dict(steps=args.max_steps, plateau_patience=args.patience, val_every=1 if quick else 5,
+                      checkpoint_every=args.max_steps, resample_every=4 if quick else 10,
+                      optimizer=OptimizerConfig(warmup=min(2, args.max_steps - 1)) if quick else OptimizerConfig())
+    else:  # the former fixed budget (12 steps): 3 validations, samples redrawn every 4 steps, 2 warm-up steps
+        budget = dict(steps=args.steps, val_every=max(1, args.steps // 3), checkpoint_every=max(args.steps, 1),
+                      resample_every=4, optimizer=OptimizerConfig(warmup=min(2, args.steps - 1)))
     cfg = TuneConfig(scenario=sc.to_dict(), objective={}, preset=start_preset, gains=None if start_gains is None else str(start_gains),
-                     steps=args.steps, batch=args.batch, holdout=args.holdout, seed=args.seed,
-                     val_batch=max(4, min(16, args.holdout)), val_every=max(1, args.steps // 3),
-                     checkpoint_every=max(args.steps, 1), resample_every=4,
-                     optimizer=OptimizerConfig(warmup=min(2, args.steps - 1)))
+                     batch=args.batch, holdout=args.holdout, seed=args.seed,
+                     val_batch=max(4, min(16, args.holdout)), **budget)
     t0 = time.perf_counter()
     if work.exists():
         for f in work.glob("*"):
@@ -143,8 +170,30 @@ def run_cell(sc, start_gains: Path | None, start_preset: str, args, work: Path):
         rms_z_settled_median=s["rms_z_settled"]["median"], rms_z_settled_p95=s["rms_z_settled"]["p95"],
         planing_time_median=float(np.median(np.asarray(m.planing_time)[stable])) if stable.any() else None,
         max_abs_u=s.get("u_max_abs_per_input"), max_abs_rate=s.get("rate_max_abs_per_input"),
-        tune_wall_s=t_tune, best_step=res.best_step, stopped=res.stopped,
-        feasibility=sc.feasibility()._asdict(), holdout=args.holdout)
+        best_step=res.best_step, feasibility=sc.feasibility()._asdict(), holdout=args.holdout,
+        budget=_budget(args), **convergence_record(res, cfg, t_tune))
+
+
+def _budget(args) -> dict:
+    """The budget of the run's cells (recorded in each cell; a --resume keeps only cells of the same budget)."""
+    if getattr(args, "budget_mode", "equal") == "converged":
+        return dict(budget_mode="converged", max_steps=args.max_steps, patience=args.patience)
+    return dict(budget_mode="equal", steps=args.steps)
+
+
+def _check_resume(cells_dir: Path, args, ap) -> None:
+    """--resume: refuse, before any cell, finished cells tuned with another budget (never mixed silently)."""
+    want = _budget(args)
+    for f in sorted(cells_dir.glob("*.json")):
+        if f.name.endswith(".gains.json"):
+            continue
+        try:
+            got = json.loads(f.read_text()).get("budget") or dict(budget_mode="equal")
+        except (OSError, ValueError):
+            continue  # an unreadable cell is rerun by the worker that owns it
+        if got.get("budget_mode") != want["budget_mode"] or (len(got) > 1 and got != want):
+            ap.error(f"--resume: {f} was tuned with another budget ({got}; this run: {want}); pass the same "
+                     f"--budget-mode / --max-steps / --patience / --steps as that run, or drop --resume")
 
 
 def main(argv=None):
@@ -153,11 +202,19 @@ def main(argv=None):
     if args.quick:
         for k, v in QUICK.items():
             setattr(args, k, v)
+        if args.budget_mode == "equal":
+            args.steps = QUICK_EQUAL_STEPS
+        else:
+            args.max_steps = QUICK_MAX_STEPS if args.max_steps is None else args.max_steps
+            args.patience = QUICK_PATIENCE if args.patience is None else args.patience
+    check_budget_arguments(args, ap, {"steps": "--steps"}, val_every=1 if args.quick else 5)
+    if args.budget_mode == "equal" and args.steps is None:
+        args.steps = 12
     for name in ("u_max", "rate_max", "durations"):
         vals = getattr(args, name)
         if not vals or not all(math.isfinite(x) and x > 0 for x in vals):
             ap.error(f"--{name.replace('_', '-')}: must be numbers > 0, got {vals}")
-    for name in ("steps", "batch", "holdout"):
+    for name in (("steps",) if args.budget_mode == "equal" else ()) + ("batch", "holdout"):
         if getattr(args, name) < 1:
             ap.error(f"--{name}: must be >= 1, got {getattr(args, name)}")
     if not (math.isfinite(args.horizon_pad) and args.horizon_pad > 0):
@@ -179,6 +236,8 @@ def main(argv=None):
     if not args.resume and args.worker_index is None:
         for f in cells_dir.glob("*.json"):
             f.unlink()
+    elif args.worker_index is None:
+        _check_resume(cells_dir, args, ap)
     families = ("rbf",) if args.no_baseline else ("rbf", "fixed")
     presets = dict(rbf="recommended", fixed="recommended_no_rbf")
     Us = sorted(args.u_max, reverse=True)
@@ -264,11 +323,47 @@ def _finish(results, Us, args, families, t0, n_cells):
     summary["wall_s"] = time.perf_counter() - t0
     summary["devices"] = jax.device_count()
     write_json(args.out / "frontier.json", summary)
+    (args.out / "frontier.md").write_text(_markdown(summary))
     _plots(summary, args.out, Us, args, families)
-    print(f"wrote {args.out}/frontier.json and figures ({n_cells} cells in {summary['wall_s']:.0f} s)")
+    print(f"wrote {args.out}/frontier.json, frontier.md and figures ({n_cells} cells in {summary['wall_s']:.0f} s)")
     for T, fr in summary["frontier"].items():
         print(f"T = {T} s: " + "; ".join(_frontier_text(fam, fr[fam]) for fam in families))
+    print(_convergence_note(summary).replace("**", ""))
     return 0
+
+
+def _convergence_note(summary) -> str:
+    c = summary["convergence"]
+    if c["budget_mode"] != "converged":
+        return (f"Equal budget ({summary['settings'].get('steps')} steps per cell), the convergence test off: "
+                f"these cells are equal-budget results, not converged ones.")
+    if not c["unconverged_cells"]:
+        return f"Every cell converged before the guard of {c['max_steps']} steps."
+    return (f"**Not converged (budget, not converged): {len(c['unconverged_cells'])} of {c['cells']} cells reached the "
+            f"guard of {c['max_steps']} steps without converging: {', '.join(c['unconverged_cells'])}.**")
+
+
+def _markdown(summary) -> str:
+    """OUT/frontier.md: one row per cell (success, convergence, steps), the unconverged cells named under it."""
+    s = summary["settings"]
+    c = summary["convergence"]
+    budget = (f"each cell tuned until the tuner's plateau criterion declares convergence (patience {c['patience']}), "
+              f"guard {c['max_steps']} steps" if c["budget_mode"] == "converged"
+              else f"equal budget: {s.get('steps')} steps per cell, the convergence test off")
+    lines = ["# Admissible-flight frontier: every cell\n",
+             f"Budget: {budget}; batch {s['batch']}, {s['holdout']} held-out samples per cell; a cell flies at "
+             f"{summary['fly_threshold']:.0%} success.\n",
+             "| family | T (s) | rate limit (rad/s) | U (rad) | success | stable | converged | steps "
+             "| tuning time (s) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for cell in sorted(summary["cells"], key=lambda x: (x["family"], x["duration"], -x["rate_max"], -x["U"])):
+        status = cell.get("status") or status_text(cell)
+        wall = cell.get("tune_wall_s")
+        lines.append(f"| {cell['family']} | {cell['duration']:g} | {cell['rate_max']:g} | {cell['U']:g} | "
+                     f"{cell['success_rate']:.1%} | {cell['stable_rate']:.1%} | "
+                     f"{f'**{status}**' if status == 'budget, not converged' else status} | "
+                     f"{cell.get('steps_used', s.get('steps'))} | {'n/a' if wall is None else f'{wall:.1f}'} |")
+    return "\n".join(lines) + "\n\n" + _convergence_note(summary) + "\n"
 
 
 def _frontier_text(fam, f):
@@ -288,10 +383,16 @@ def _summarise(results, Us, args, families):
             frontier[f"{T:g}"][fam] = dict(smallest_u_max=min((u for u, _ in fly), default=None),
                                            smallest_rate_max=min((r for _, r in fly), default=None),
                                            flying_cells=len(fly))
-    return dict(cells=list(results.values()), frontier=frontier, fly_threshold=FLY_RATE,
+    budget = _budget(args)
+    cells = list(results.values())
+    bad = [cell_key(c["U"], c["rate_max"], c["duration"], c["family"]) for c in cells
+           if c.get("plateau_patience") and not c.get("converged")]
+    convergence = dict(budget, cells=len(cells), unconverged_cells=bad if budget["budget_mode"] == "converged" else [],
+                       converged_cells=sum(bool(c.get("converged")) for c in cells))
+    return dict(cells=cells, frontier=frontier, fly_threshold=FLY_RATE, convergence=convergence,
                 settings=dict(u_max=Us, rate_max=list(args.rate_max), durations=list(args.durations),
-                              steps=args.steps, batch=args.batch, holdout=args.holdout, seed=args.seed,
-                              horizon_pad_s=args.horizon_pad, height_m=20.0, tau_s=0.02,
+                              **{k: v for k, v in budget.items()}, batch=args.batch, holdout=args.holdout,
+                              seed=args.seed, horizon_pad_s=args.horizon_pad, height_m=20.0, tau_s=0.02,
                               families=list(families)))
 
 

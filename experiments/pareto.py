@@ -1,23 +1,34 @@
 """python -m experiments.pareto --out DIR [--scenario admissible] [--families rbf,fixed,lqr,pid]
-                               [--factors 0.1 100 5] [--steps 30] [--holdout 256] [--quick]
+                               [--factors 0.1 100 5] [--max-steps 300] [--patience 3] [--holdout 256] [--quick]
+                               [--budget-mode equal [--steps 30]]
 
 The trade-off between tracking and control effort of every controller family, each traced in
 one run (``tuning.pareto``): K weightings of the effort term (multipliers of the scenario's
 w_effort, geometric from FACTOR_LO to FACTOR_HI) tuned at once, one tuner state per weighting
 advanced in a single jitted step. Every family starts from its documented start
 (``experiments.families.start_preset``), or with ``--start-from DIR`` from DIR/<family>/gains.json
-(the gains ``experiments.compare_controllers`` tuned with the same budget for every family: a
+(the gains ``experiments.compare_controllers`` tuned the same way for every family: a
 family that does not fly yet, such as the RBF controller from ``recommended`` under the
 admissible limits, diverges on every training sample, and all its weightings then follow the
-same gradient, that of the divergence barrier), and gets the same steps, batch, samples and
-weightings. Each weighting's best validated gains are then evaluated under the exact laws on
-the same held-out samples: RMS depth error after settling (median over stable samples) against
+same gradient, that of the divergence barrier), and gets the same budget, batch, samples and
+weightings. The budget (``--budget-mode``): by default (converged) every weighting is tuned until
+the tuner's plateau criterion declares it converged (``--patience P``: P validations, every 5
+steps, without a 0.1 % improvement of its validation cost halve its step size; after 2 halvings
+without one it is converged and frozen while the others go on), with ``--max-steps`` (default
+300) as the guard of the run; a weighting that reaches the guard unconverged is reported as
+"budget, not converged". ``--budget-mode equal`` is the former mode: every family and weighting
+gets the same ``--steps`` (default 30), the convergence test off. Each weighting's best validated
+gains are then evaluated under the exact laws on the same held-out samples: RMS depth error
+after settling (median over stable samples) against
 control effort above trim (mean int (u - u(0))^2 dt over stable samples). The objective is the
 scenario's with ``effort_about_start`` on: under gravity int u^2 dt is dominated by the trim
 deflection every controller must hold, so its weight would trade tracking against a constant.
 
-Writes DIR/pareto.json, DIR/pareto.png (the fronts overlaid) and DIR/pareto_by_family.png
-(one panel per family, points labelled by their factor; dominated points hollow).
+Writes DIR/pareto.json (per point: converged, converged_step; per family: steps_used, tune wall
+time; ``unconverged``: the families with a weighting that reached the guard unconverged),
+DIR/pareto.md (one row per point, with the columns converged and steps), DIR/pareto.png (the
+fronts overlaid) and DIR/pareto_by_family.png (one panel per family, points labelled by their
+factor; dominated points hollow).
 """
 from __future__ import annotations
 
@@ -32,21 +43,25 @@ import jax
 import numpy as np
 
 from experiments._common import read_json
-from experiments.families import COLORS, FAMILY_STARTS, LABELS, parse_families, start_preset
+from experiments.families import (COLORS, FAMILY_STARTS, LABELS, add_budget_arguments, check_budget_arguments,
+                                  parse_families, start_preset, status_text)
 from scvjax.outputs import check_out_dir, save_figure, write_json
 
 
 def build_parser():
     ap = argparse.ArgumentParser(prog="python -m experiments.pareto",
                                  description="Tracking-effort Pareto fronts of the controller families, each traced "
-                                             "by tuning K weightings at once.")
+                                             "by tuning K weightings at once (by default each to convergence, with a "
+                                             "step budget as a guard; --budget-mode equal: the same steps for all).")
     ap.add_argument("--out", type=Path, default=Path("results/pareto"), help="output folder (default results/pareto)")
     ap.add_argument("--scenario", default="admissible", help="scenario name or JSON file (default admissible)")
     ap.add_argument("--families", default="rbf,fixed,lqr,pid",
                     help=f"comma-separated families among {','.join(FAMILY_STARTS)} (default all)")
     ap.add_argument("--factors", type=float, nargs=3, default=(0.1, 100.0, 5), metavar=("LO", "HI", "K"),
                     help="K multipliers of the effort weight, geometric from LO to HI (default 0.1 100 5)")
-    ap.add_argument("--steps", type=int, default=30, help="tuning steps of every weighting (default 30)")
+    add_budget_arguments(ap, equal_budget="the same --steps steps for every family and weighting")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="with --budget-mode equal: tuning steps of every weighting (default 30)")
     ap.add_argument("--start-from", type=Path, default=None,
                     help="start each family from DIR/<family>/gains.json (e.g. the tuned gains of "
                          "experiments.compare_controllers) instead of its documented start")
@@ -59,8 +74,8 @@ def build_parser():
                     help="only evaluate the saved gains of every point again (OUT/<family>/gains_factor_<k>.json) on "
                          "the held-out samples of OUT/pareto.json, and redraw (no tuning)")
     ap.add_argument("--quick", action="store_true",
-                    help="a smoke run: 3 steps, 3 weightings, 16 held-out samples, a horizon 0.5 s past the RMS "
-                         "window's start")
+                    help="a smoke run: a guard of 5 steps and patience 1 (equal mode: 3 steps), 3 weightings, 16 "
+                         "held-out samples, a horizon 0.5 s past the RMS window's start")
     return ap
 
 
@@ -77,11 +92,19 @@ def main(argv=None):
         return 0
     fams = parse_families(args.families, ap)
     if args.quick:
-        args.steps, args.holdout, args.factors = 3, 16, (0.1, 10.0, 3)
+        args.holdout, args.factors = 16, (0.1, 10.0, 3)
+        if args.budget_mode == "equal":
+            args.steps = 3
+        else:
+            args.max_steps = 5 if args.max_steps is None else args.max_steps
+            args.patience = 1 if args.patience is None else args.patience
+    check_budget_arguments(args, ap, {"steps": "--steps"})
+    if args.budget_mode == "equal" and args.steps is None:
+        args.steps = 30
     lo, hi, k = args.factors
     if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi and float(k).is_integer() and k >= 1):
         ap.error(f"--factors: need 0 < LO <= HI and an integer K >= 1, got {args.factors}")
-    for f in ("steps", "batch", "holdout"):
+    for f in (("steps",) if args.budget_mode == "equal" else ()) + ("batch", "holdout"):
         if getattr(args, f) < 1:
             ap.error(f"--{f}: must be >= 1, got {getattr(args, f)}")
     check_out_dir(args.out, ap)
@@ -104,7 +127,11 @@ def main(argv=None):
     obj_dict = {k_: (list(v) if isinstance(v, tuple) else v) for k_, v in dataclasses.asdict(obj).items()}
     scen = sc.samples(jax.random.PRNGKey(args.holdout_seed), args.holdout, sc.uncertainty)
     command = "python -m experiments.pareto " + " ".join(sys.argv[1:] if argv is None else argv)
-    result = dict(command=command, scenario=sc.to_dict(), factors=factors, steps=args.steps, batch=args.batch,
+    converged_mode = args.budget_mode == "converged"
+    budget = (dict(budget_mode="converged", max_steps=args.max_steps, patience=args.patience, unconverged=[])
+              if converged_mode else dict(budget_mode="equal", steps=args.steps))
+    steps = args.max_steps if converged_mode else args.steps
+    result = dict(command=command, scenario=sc.to_dict(), factors=factors, **budget, batch=args.batch,
                   start_from=None if args.start_from is None else str(args.start_from),
                   seed=args.seed, holdout=args.holdout, holdout_seed=args.holdout_seed,
                   objective=dataclasses.asdict(obj), families={})
@@ -121,23 +148,80 @@ def main(argv=None):
             except ValueError as e:
                 ap.error(f"--start-from: {e}")
         save_gains(fam_dir / "start.json", start, base_preset=FAMILY_STARTS[fam])
-        cfg = TuneConfig(scenario=sc.to_dict(), gains=str(fam_dir / "start.json"), steps=args.steps,
-                         batch=args.batch, seed=args.seed, holdout=1, objective=obj_dict)
-        print(f"== {fam}: {len(factors)} weightings x {args.steps} steps in one jitted step", flush=True)
+        cfg = TuneConfig(scenario=sc.to_dict(), gains=str(fam_dir / "start.json"), steps=steps,
+                         batch=args.batch, seed=args.seed, holdout=1, objective=obj_dict,
+                         plateau_patience=args.patience if converged_mode else 0)
+        print(f"== {fam}: {len(factors)} weightings x " + (f"up to {steps} steps (to convergence)" if converged_mode
+                                                            else f"{steps} steps") + " in one jitted step", flush=True)
         res = pareto_front(cfg, factors)
         for j, p in enumerate(res.params):
             save_gains(fam_dir / f"gains_factor_{j}.json", start._replace(name=f"{fam}_pareto_{j}", params=p),
                        base_preset=FAMILY_STARTS[fam])
         points = evaluate_points(res.params, res.config, factors, res.best_step, sc, scen, obj)
-        result["families"][fam] = dict(points=points, wall_s=res.wall_s, history=res.history)
-        print("   " + "; ".join(f"x{q['factor']:.3g}: RMS {q['rms_z_settled_median']} m, effort {q['effort_mean']}"
-                                for q in points), flush=True)
+        for q, c, cs in zip(points, res.converged, res.converged_step):
+            q.update(converged=bool(c), converged_step=cs, plateau_patience=cfg.plateau_patience,
+                     steps_used=cs if c else res.steps_used)  # a converged weighting is frozen from its step on
+            q["status"] = status_text(q)
+        bad = [q["factor"] for q in points if cfg.plateau_patience and not q["converged"]]
+        result["families"][fam] = dict(points=points, wall_s=res.wall_s, tune_wall_s=res.wall_s,
+                                       steps_used=res.steps_used, max_steps=steps, budget_mode=args.budget_mode,
+                                       converged=bool(cfg.plateau_patience) and not bad, unconverged_factors=bad,
+                                       history=res.history)
+        if converged_mode:
+            result["unconverged"] = [f for f, r in result["families"].items() if r["unconverged_factors"]]
+        print("   " + "; ".join(f"x{q['factor']:.3g}: RMS {q['rms_z_settled_median']} m, effort {q['effort_mean']}, "
+                                f"{q['status']}" for q in points) + f" ({res.steps_used} steps, {res.wall_s:.0f} s)",
+              flush=True)
         write_json(args.out / "pareto.json", result)
     result["total_wall_s"] = time.perf_counter() - t_all
     write_json(args.out / "pareto.json", result)
     _figures(args.out, result)
+    (args.out / "pareto.md").write_text(markdown(result))
+    print(convergence_note(result).replace("**", "").replace("`", ""))
     print(f"wrote {args.out} in {result['total_wall_s']:.0f} s")
     return 0
+
+
+def convergence_note(result) -> str:
+    """Under the table: which families had a weighting that reached the guard unconverged (converged mode),
+    or that the points are equal-budget ones."""
+    if result.get("budget_mode", "equal") != "converged":
+        return (f"Equal budget ({result['steps']} steps for every weighting), the convergence test off: equal-budget "
+                f"points, not converged ones (`--budget-mode converged`, the default, tunes to convergence).")
+    bad = {f: r["unconverged_factors"] for f, r in result["families"].items() if r.get("unconverged_factors")}
+    if not bad:
+        return f"Every weighting of every family converged before the guard of {result['max_steps']} steps."
+    return ("**Not converged (budget, not converged): " + "; ".join(
+        f"{LABELS.get(f, f)} at effort factors {', '.join(f'x{x:.3g}' for x in xs)}" for f, xs in bad.items())
+        + f" reached the guard of {result['max_steps']} steps without converging: those points are budget-limited.**")
+
+
+def markdown(result) -> str:
+    """DIR/pareto.md: one row per point, with the convergence of its weighting."""
+    sc = result["scenario"]
+    if result.get("budget_mode", "equal") == "converged":
+        budget = (f"each weighting tuned until the tuner's plateau criterion declares convergence (patience "
+                  f"{result['patience']} validations every 5 steps; 2 halvings of the step size), guard "
+                  f"{result['max_steps']} steps")
+    else:
+        budget = f"equal budget: {result['steps']} steps for every weighting, the convergence test off"
+    lines = [f"# Tracking-effort fronts on `{sc['name']}`\n", f"Command: `{result['command']}`\n",
+             f"Budget: {budget}; batch {result['batch']}, seed {result['seed']}; held-out {result['holdout']} samples "
+             f"(seed {result['holdout_seed']}), exact laws. RMS: median RMS e_z after settling over stable samples; "
+             f"effort: mean int (u - u(0))^2 dt over stable samples.\n",
+             "| family | effort factor | RMS e_z median (mm) | effort above trim (rad^2 s) | stable | dominated "
+             "| converged | steps | tuning time (s) |", "|---|---|---|---|---|---|---|---|---|"]
+    for fam, r in result["families"].items():
+        for q in r["points"]:
+            rms = q["rms_z_settled_median"]
+            status = q.get("status", "not tested (equal budget)")
+            rms = "n/a" if rms is None else f"{1e3 * rms:.3g}"
+            lines.append(f"| {LABELS.get(fam, fam)} | x{q['factor']:.3g} | {rms} "
+                         f"| {'n/a' if q['effort_mean'] is None else format(q['effort_mean'], '.3g')} "
+                         f"| {q['stable_rate']:.1%} | {'yes' if q['dominated'] else 'no'} "
+                         f"| {f'**{status}**' if status == 'budget, not converged' else status} "
+                         f"| {q.get('steps_used', result.get('steps'))} | {r['wall_s']:.1f} |")
+    return "\n".join(lines) + "\n\n" + convergence_note(result) + "\n"
 
 
 def evaluate_points(params, config, factors, best_steps, sc, scen, obj) -> list:
@@ -184,12 +268,17 @@ def _reevaluate(args, ap):
             pres = [load_gains(args.out / fam / f"gains_factor_{j}.json") for j in range(len(result["factors"]))]
         except ValueError as e:
             ap.error(f"--reevaluate: {e}")
-        r["points"] = evaluate_points([q.params for q in pres], pres[0].config, result["factors"],
-                                      [q["best_step"] for q in r["points"]], sc, scen, obj)
+        new = evaluate_points([q.params for q in pres], pres[0].config, result["factors"],
+                              [q["best_step"] for q in r["points"]], sc, scen, obj)
+        for old, q in zip(r["points"], new):  # the tuning's record (convergence) stays
+            q.update({k: old[k] for k in ("converged", "converged_step", "plateau_patience", "status", "steps_used")
+                      if k in old})
+        r["points"] = new
         print(f"{fam}: re-evaluated {len(pres)} points", flush=True)
     write_json(args.out / "pareto.json", result)
     _figures(args.out, result)
-    print(f"wrote {args.out / 'pareto.json'} and the figures")
+    (args.out / "pareto.md").write_text(markdown(result))
+    print(f"wrote {args.out / 'pareto.json'}, pareto.md and the figures")
     return 0
 
 

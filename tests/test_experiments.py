@@ -120,8 +120,8 @@ def test_quick_frontier_writes_its_schema(tmp_path):
 
 def test_frontier_rejects_bad_flags(tmp_path, capsys):
     from experiments import frontier
-    for argv, msg in ((["--u-max", "-1"], "--u-max"), (["--steps", "0"], "--steps"), (["--horizon-pad", "0"],
-                                                                                      "--horizon-pad")):
+    for argv, msg in ((["--u-max", "-1"], "--u-max"), (["--budget-mode", "equal", "--steps", "0"], "--steps"),
+                      (["--max-steps", "0"], "--max-steps"), (["--horizon-pad", "0"], "--horizon-pad")):
         with pytest.raises(SystemExit):
             frontier.main(["--out", str(tmp_path / "f")] + argv)
         assert msg in capsys.readouterr().err
@@ -131,10 +131,11 @@ def test_frontier_rejects_bad_flags(tmp_path, capsys):
 def test_compare_and_pareto_reject_bad_flags_before_any_work(tmp_path, capsys):
     from experiments import compare_controllers, pareto
     for mod, argv, msg in ((compare_controllers, ["--families", "rbf,bogus"], "--families"),
-                           (compare_controllers, ["--budget-s", "0"], "--budget-s"),
-                           (compare_controllers, ["--steps-from", str(tmp_path / "none.json")], "--steps-from"),
+                           (compare_controllers, ["--budget-mode", "equal", "--budget-s", "0"], "--budget-s"),
+                           (compare_controllers, ["--budget-mode", "equal", "--steps-from",
+                                                  str(tmp_path / "none.json")], "--steps-from"),
                            (pareto, ["--factors", "1", "0.1", "3"], "--factors"),
-                           (pareto, ["--steps", "0"], "--steps")):
+                           (pareto, ["--budget-mode", "equal", "--steps", "0"], "--steps")):
         with pytest.raises(SystemExit):
             mod.main(["--out", str(tmp_path / "o")] + argv)
         assert msg in capsys.readouterr().err

@@ -13,8 +13,16 @@ annealing and the same limit continuation.
 Keep-best per weighting (``cfg.keep_best``): every ``cfg.val_every`` steps each weighting is
 evaluated under the exact laws on the fixed validation batch with its own weighting; each
 returns its best (without keep-best: its last). The
-cliff back-off of ``tuning.train`` is not used here (one state per weighting would need one
-learning-rate scale each; the keep-best rule already returns the best validated gains).
+cliff back-off of ``tuning.train`` is not used here (the keep-best rule already returns the best
+validated gains).
+
+Stop on convergence per weighting (``cfg.plateau_patience`` > 0): the plateau criterion of
+``tuning.train`` (``train.plateau_of``: the same ``Plateau``, on each weighting's own validation
+cost) halves that weighting's step size (its own learning-rate scale, ``cfg.plateau_factor``) after
+a plateau, and declares it converged after ``cfg.plateau_reductions`` reductions without an
+improvement; a converged weighting is frozen (its gains and optimiser state no longer move) while
+the others go on, and the run stops when every weighting has converged or after ``cfg.steps``
+steps (the guard). ``converged`` / ``converged_step`` per weighting say which.
 """
 from __future__ import annotations
 
@@ -37,6 +45,9 @@ class ParetoResult(NamedTuple):
     history: list              # per step: {step, loss (K,), tracking (K,), effort (K,), diverged (K,)}
     config: object             # the exact structure of the family (evaluation)
     wall_s: float              # wall time of the steps (compilation included)
+    converged: Optional[list] = None       # K bools: the plateau criterion declared the weighting converged
+    converged_step: Optional[list] = None  # K steps at which it was (None: not converged)
+    steps_used: Optional[int] = None       # steps the run took (every weighting converged, or cfg.steps)
 
 
 def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callable[[dict], None]] = None
@@ -53,25 +64,42 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
     raws = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (K,) + jnp.shape(a)), prob.raw0)
     states = jax.vmap(prob.opt.init)(raws)
 
-    def one(raw, state, samples, scale, lf, width, lam_k):
+    def one(raw, state, samples, scale, lf, width, lam_k, lr_k, active_k):
         (loss, terms), g = jax.value_and_grad(train.training_loss, has_aux=True)(
             raw, base, samples, prob.reference, scale, lf, width, lam_k, **statics)
-        upd, state = prob.opt.update(g, state, raw)
-        return (optax.apply_updates(raw, upd), state, loss, jnp.mean(terms.tracking), jnp.mean(terms.effort),
-                jnp.sum(terms.diverged))
+        upd, new_state = prob.opt.update(g, state, raw)
+        upd = jax.tree_util.tree_map(lambda u: u * lr_k, upd)
+        new_raw = optax.apply_updates(raw, upd)
+        # a converged weighting is frozen: its gains and optimiser state stay as they were
+        keep = lambda new, old: jnp.where(active_k, new, old)
+        return (jax.tree_util.tree_map(keep, new_raw, raw), jax.tree_util.tree_map(keep, new_state, state), loss,
+                jnp.mean(terms.tracking), jnp.mean(terms.effort), jnp.sum(terms.diverged))
 
-    step_fn = jax.jit(jax.vmap(one, in_axes=(0, 0, None, None, None, None, 0)))
+    step_fn = jax.jit(jax.vmap(one, in_axes=(0, 0, None, None, None, None, 0, 0, 0)))
     val_fn = jax.jit(jax.vmap(lambda raw, lam_k: train.validation_cost(
         raw, base, prob.val_samples, prob.reference, lam_k, config=prob.base.config, sim=prob.eval_sim,
         obj=prob.objective), in_axes=(0, 0)))
 
     best = dict(raw=raws, cost=np.full(K, np.inf), step=np.zeros(K, int))
+    plateau = train.plateau_of(cfg) if cfg.keep_best else None  # TuneConfig refuses a plateau without keep-best
+    pstates = [None if plateau is None else plateau.init() for _ in range(K)]
+    lr_scale = np.ones(K)
+    conv_step = [None] * K
 
     def validate(done):
         if not cfg.keep_best:
             return
         cost, _ = (np.asarray(x) for x in val_fn(raws, lam))
         cost = np.where(np.isfinite(cost), cost, np.inf)
+        if plateau is not None:  # tune's rule per weighting, on its own validation cost
+            for k in range(K):
+                if conv_step[k] is not None:
+                    continue
+                pstates[k] = plateau.update(pstates[k], float(cost[k]))
+                if pstates[k].reduce:
+                    lr_scale[k] *= cfg.plateau_factor
+                elif pstates[k].converged:
+                    conv_step[k] = done
         better = cost < best["cost"]
         if better.any():
             sel = jnp.asarray(better)
@@ -84,15 +112,20 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
     t0 = time.perf_counter()
     validate(0)
     for step in range(cfg.steps):
+        if all(c is not None for c in conv_step):
+            break
         samples = prob.sampler(step)
         lf, width = train.limit_factor(cfg, step), train.smooth_width(cfg, step)
+        active = np.asarray([c is None for c in conv_step])
         raws, states, loss, track, eff, ndiv = step_fn(raws, states, samples, jnp.asarray(train.anneal_scale(cfg, step)),
-                                                       jnp.asarray(lf), jnp.asarray(width), lam)
+                                                       jnp.asarray(lf), jnp.asarray(width), lam,
+                                                       jnp.asarray(lr_scale), jnp.asarray(active))
         done = step + 1
         if done % cfg.val_every == 0 or done == cfg.steps:
             validate(done)
         entry = dict(step=step, loss=np.asarray(loss).tolist(), tracking=np.asarray(track).tolist(),
-                     effort=np.asarray(eff).tolist(), diverged=np.asarray(ndiv).tolist())
+                     effort=np.asarray(eff).tolist(), diverged=np.asarray(ndiv).tolist(),
+                     active=active.tolist(), lr_scale=lr_scale.tolist())
         history.append(entry)
         if on_progress is not None:
             on_progress(entry)
@@ -101,7 +134,8 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
     steps = best["step"].tolist() if cfg.keep_best else [cfg.steps] * K
     params = [from_raw(jax.tree_util.tree_map(lambda a: a[k], final), base) for k in range(K)]
     return ParetoResult(factors=factors, params=params, best_step=steps, history=history,
-                        config=prob.base.config, wall_s=wall)
+                        config=prob.base.config, wall_s=wall, converged=[c is not None for c in conv_step],
+                        converged_step=conv_step, steps_used=len(history))
 
 
 def dominated(points) -> np.ndarray:
