@@ -10,8 +10,8 @@ import numpy as np
 from scvjax.outputs import (check_out_dir, check_out_file, refuse_overwrite, save_figure, to_jsonable,  # noqa: F401
                             write_atomic, write_json)
 
-# the trim checks live in scvjax.scenario, where tuning uses them too
-from scvjax.scenario import INPUTS, trim_limit_message, trim_within_limits  # noqa: E402,F401
+# the trim checks live in scvjax.study.scenario, where tuning uses them too
+from scvjax.study.scenario import INPUTS, trim_limit_message, trim_within_limits  # noqa: E402,F401
 
 
 def check_grid(g, parser) -> None:

@@ -12,7 +12,7 @@ import functools
 import numpy as np
 
 import scvjax
-from scvjax.plant import cavity_geometry, plant_matrices
+from scvjax.model.plant import cavity_geometry, plant_matrices
 
 
 def _consts(p):

@@ -1,6 +1,6 @@
 """The paper's claims measured again under admissible actuators (part of the main job).
 
-The `admissible` scenario (``scvjax.scenario``): a 20 m quintic dive over T = 3 s, flown at
+The `admissible` scenario (``scvjax.study.scenario``): a 20 m quintic dive over T = 3 s, flown at
 zero angle of attack from level trim, through servos |delta| <= 0.35 rad, 10 rad/s, 20 ms
 lag; c_x0 nominal / +10 % / -10 % with an extra 10 % of F_p through D_p, as in the paper's
 study. The controller is the tuned admissible gains (``docs/figures/admissible/gains.json``,
@@ -19,8 +19,8 @@ import jax
 import numpy as np
 
 import scvjax
-from scvjax.presets import without_rbf
-from scvjax.scenario import get_scenario
+from scvjax.control.presets import without_rbf
+from scvjax.study.scenario import get_scenario
 
 CASES = (("nominal", 1.0), ("+10%", 1.1), ("-10%", 0.9))
 DISTURBANCE_FRACTION = 0.1
@@ -137,7 +137,7 @@ def figure(rbf, fixed, sc, path):
 
 def run(gains_path: Path, out_dir: Path, *, dt: float | None = None):
     """Claims under admissible actuators; writes out_dir/{admissible_fig.png}. Returns (claims, runs)."""
-    from scvjax.gains_io import load_gains
+    from scvjax.control.gains_io import load_gains
     sc = get_scenario("admissible")
     if dt is not None:
         sc = dataclasses.replace(sc, dt=dt)

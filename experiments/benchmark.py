@@ -13,7 +13,7 @@ Measures in one run (medians of several timed calls after compilation):
      and one SciPy ``solve_ivp`` per sample per control interval (``experiments._numpy_loop``);
   6. FLOPs per sample-step from XLA's cost analysis and the fraction of this CPU's peak rate
      (cores x clock x SIMD lanes x FMA units x 2);
-  7. the cost of the sensing model (``scvjax.sensing``: the ``sensed`` scenario's suite, Kalman
+  7. the cost of the sensing model (``scvjax.model.sensing``: the ``sensed`` scenario's suite, Kalman
      estimate of w, latency, 500 Hz control) against the noise-free forward on the same samples,
      batch and dtype, the two timed alternately in one run (``--only sensing`` runs this alone).
 ``--quick`` shrinks every size (for the test suite); its numbers are not meaningful.
@@ -62,7 +62,7 @@ os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=%(nd)d"
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 import scvjax
-from scvjax.uncertainty import sample_scenarios
+from scvjax.study.uncertainty import sample_scenarios
 from tuning.objective import batch_rollout
 pre = scvjax.get_preset("recommended")
 cast = lambda t: scvjax.cast_floats(t, jnp.float32)
@@ -114,7 +114,7 @@ def sensing_cost(batches, steps, repeats, dtypes=("float32", "float64")):
     """{dtype: {batch: {forward_s, sensing_s, ratio}}}: the sensed scenario's samples flown with and without
     their sensors (the same jitted path, ``tuning.objective.batch_rollout``), timed alternately, medians."""
     import scvjax
-    from scvjax.scenario import get_scenario
+    from scvjax.study.scenario import get_scenario
     from tuning.objective import batch_rollout
     sc = get_scenario("sensed")
     pre = scvjax.get_preset("recommended")
@@ -155,7 +155,7 @@ def main(argv=None):
     check_out_file(args.json, ap, flag="--json", overwrite=args.overwrite)  # before any measurement
     jax.config.update("jax_enable_x64", True)  # float64 available; each measurement picks its dtype
     import scvjax
-    from scvjax.uncertainty import sample_scenarios
+    from scvjax.study.uncertainty import sample_scenarios
     from tuning.objective import ObjectiveConfig, batch_rollout, robust_loss
     from tuning.parameterization import DEFAULT_MASK, from_raw, to_raw
     from experiments._common import write_json

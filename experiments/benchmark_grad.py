@@ -42,7 +42,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import scvjax
-    from scvjax.uncertainty import sample_scenarios
+    from scvjax.study.uncertainty import sample_scenarios
     from tuning.objective import ObjectiveConfig, batch_rollout, robust_loss
     from tuning.parameterization import DEFAULT_MASK, from_raw, to_raw
     import importlib.util

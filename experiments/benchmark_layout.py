@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import scvjax
-from scvjax.plant import plant_matrices, planing_constants, planing_force_from
+from scvjax.model.plant import plant_matrices, planing_constants, planing_force_from
 p = scvjax.PlantParams(); m = plant_matrices(p); pc = planing_constants(p)
 A = jnp.asarray(m.A, jnp.float32); B = jnp.asarray(m.B, jnp.float32); Dp = jnp.asarray(m.Dp, jnp.float32)
 pc = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), pc)

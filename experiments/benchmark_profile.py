@@ -76,7 +76,7 @@ def main(argv=None):
         ap.error("--batch >= 1 and --steps >= 2")
     import scvjax
     from experiments._common import write_json
-    from scvjax.uncertainty import sample_scenarios
+    from scvjax.study.uncertainty import sample_scenarios
     from tuning.objective import ObjectiveConfig, batch_rollout, robust_loss
     from tuning.parameterization import DEFAULT_MASK, from_raw, to_raw
 

@@ -4,7 +4,7 @@
         [--batch 16] [--steps 6] [--quick]
 
 1. Sweep of ``--samples`` admissible-scenario closed loops (exact laws, float64): one process
-   with one CPU device; two processes (``python -m scvjax.launch 2``) with one device each; one
+   with one CPU device; two processes (``python -m scvjax.study.launch 2``) with one device each; one
    process with two forced host devices. Each run first compiles on a warm-up sweep (same chunk
    shape), then times the sweep itself; the per-sample metrics of every run are compared with
    the one-process run (largest relative difference).
@@ -39,12 +39,12 @@ def _env(devices):
 def _worker_sweep(args):
     import jax
     jax.config.update("jax_enable_x64", True)
-    from scvjax import distributed
+    from scvjax.study import distributed
     group = distributed.from_arguments(args, argparse.ArgumentParser())
     import numpy as np
     import scvjax
-    from scvjax.scenario import get_scenario
-    from scvjax.sweep import sweep
+    from scvjax.study.scenario import get_scenario
+    from scvjax.study.sweep import sweep
     sc = get_scenario("admissible")
     if args.horizon:
         import dataclasses
@@ -54,7 +54,7 @@ def _worker_sweep(args):
     kw = dict(config=pre.config, sim=sc.sim(record=False), reference=sc.reference(), chunk_size=args.chunk,
               processes=group)
     with distributed.session(group):
-        from scvjax.uncertainty import take
+        from scvjax.study.uncertainty import take
         warm = take(scen, np.arange(min(args.chunk * group.count, args.samples)))
         sweep(pre.params, warm, resume_dir=Path(args.work) / "warm", **kw)  # compiles the chunk program
         t0 = time.perf_counter()
@@ -114,7 +114,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
     ap.add_argument("--worker", choices=("sweep", "tune"), default=None, help=argparse.SUPPRESS)
     ap.add_argument("--work", default=None, help=argparse.SUPPRESS)
-    from scvjax import distributed
+    from scvjax.study import distributed
     distributed.add_arguments(ap)
     args = ap.parse_args(argv)
     if args.worker == "sweep":
@@ -139,7 +139,7 @@ def main(argv=None):
             work.mkdir()
             cmd = me + ["--worker", "sweep", "--work", str(work)]
             if procs > 1:
-                cmd = [sys.executable, "-m", "scvjax.launch", str(procs), "--devices-per-process", str(devs), "--"] + cmd
+                cmd = [sys.executable, "-m", "scvjax.study.launch", str(procs), "--devices-per-process", str(devs), "--"] + cmd
             total = _run(cmd, _env(devs), f"sweep, {label}")
             t = json.loads((work / "timing.json").read_text())
             got = np.load(work / "result.npz")

@@ -25,8 +25,8 @@ os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=%(nd)d %(extra
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 import scvjax
-from scvjax.sweep import sweep
-from scvjax.uncertainty import sample_scenarios
+from scvjax.study.sweep import sweep
+from scvjax.study.uncertainty import sample_scenarios
 pre = scvjax.get_preset("recommended")
 sc = sample_scenarios(jax.random.PRNGKey(0), %(n)d)
 sim = scvjax.SimConfig(horizon=%(h)r, record=False)

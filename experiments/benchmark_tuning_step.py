@@ -17,7 +17,7 @@ the rest. A loop's count is per iteration; the loops nest (blocks of steps). It 
 """
 from __future__ import annotations
 
-from scvjax.sharding import use_host_cores  # imports JAX, whose backend starts later
+from scvjax.study.sharding import use_host_cores  # imports JAX, whose backend starts later
 
 if __name__ == "__main__":
     use_host_cores()
@@ -122,7 +122,7 @@ def measure(batches=(16, 32, 64), calls: int = 9, horizon: float | None = None) 
         raise ValueError(f"--calls: must be >= 1, got {calls}")
     if horizon is not None and not horizon > 0:
         raise ValueError(f"--horizon: must be > 0, got {horizon}")
-    from scvjax import sharding
+    from scvjax.study import sharding
     from tuning import train as tr
 
     base = tr.TuneConfig() if horizon is None else tr.TuneConfig(horizon=horizon)

@@ -7,8 +7,8 @@ evaluated on the same samples:
 
   rbf    the RBF adaptive sliding-mode controller (eqs. 17-37), from the ``recommended`` preset
   fixed  the same sliding-mode controller with a fixed gamma (Fig. 11), from ``recommended_no_rbf``
-  lqr    LQR with integral action on depth (``scvjax.lqr``; Q and R tuned), from Bryson's rule
-  pid    cascade PID depth -> pitch -> fins with anti-windup (``scvjax.pid``), from loop separation
+  lqr    LQR with integral action on depth (``scvjax.control.lqr``; Q and R tuned), from Bryson's rule
+  pid    cascade PID depth -> pitch -> fins with anti-windup (``scvjax.control.pid``), from loop separation
 
 Fairness (the same for every family):
   * the tuner (``tuning.train.tune``): the same objective (the scenario's), training samples
@@ -98,7 +98,7 @@ def build_parser():
 
 
 def _scenario(args):
-    from scvjax.scenario import get_scenario
+    from scvjax.study.scenario import get_scenario
     sc = get_scenario(args.scenario)
     if args.horizon is not None:
         sc = dataclasses.replace(sc, horizon=args.horizon)
@@ -115,7 +115,7 @@ def tune_family(family, args, sc, fam_dir: Path, steps_given=None) -> dict:
     """Tune one family from its documented start: to convergence (``--budget-mode converged``: the plateau
     criterion, ``--max-steps`` as the guard), or with the equal budget's number of steps (a probe measures the
     time per step first; the convergence test off)."""
-    from scvjax.gains_io import save_gains
+    from scvjax.control.gains_io import save_gains
     from tuning.train import tune
     fam_dir.mkdir(parents=True, exist_ok=True)
     start = start_preset(family, sc)
@@ -156,7 +156,7 @@ def tune_family(family, args, sc, fam_dir: Path, steps_given=None) -> dict:
 
 def evaluate_family(pre, sc, obj, scen, grid, tol) -> dict:
     """Held-out summary and grid stability of one controller (exact laws)."""
-    from scvjax.sweep import stable_range, sweep
+    from scvjax.study.sweep import stable_range, sweep
     from tuning.report import evaluate, summarize
     sim = sc.sim(record=False)
     ref = sc.reference()

@@ -23,7 +23,7 @@ import scvjax
 from experiments._common import save_figure, write_json
 
 DTS = (4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4)
-STUDY_CONFIG = scvjax.ControllerConfig(integral=False, feedforward=True, switching="sat", use_rbf=False,
+STUDY_CONFIG = scvjax.SMCConfig(integral=False, feedforward=True, switching="sat", use_rbf=False,
                                        adapt_M=False)
 
 

@@ -2,9 +2,9 @@
 
   rbf    the RBF adaptive sliding-mode controller (eqs. 17-37), from the ``recommended`` preset
   fixed  the same sliding-mode controller with a fixed gamma (Fig. 11), from ``recommended_no_rbf``
-  lqr    LQR with integral action on depth (``scvjax.lqr``), from Bryson's rule (preset ``lqr``)
-  pid    cascade PID with anti-windup (``scvjax.pid``), from loop separation (preset ``pid``)
-  rbf_<law>  the RBF SMC with a robust adaptive law (``scvjax.presets.with_adaptive_law``: sigma, e,
+  lqr    LQR with integral action on depth (``scvjax.control.lqr``), from Bryson's rule (preset ``lqr``)
+  pid    cascade PID with anti-windup (``scvjax.control.pid``), from loop separation (preset ``pid``)
+  rbf_<law>  the RBF SMC with a robust adaptive law (``scvjax.control.presets.with_adaptive_law``: sigma, e,
          dead_zone, projection, freeze), from ``recommended_<law>``
 
 Used by ``experiments.compare_controllers`` and ``experiments.pareto``; the budget modes and the

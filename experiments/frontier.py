@@ -128,7 +128,7 @@ def _check_trim(base, args, ap) -> None:
 def run_cell(sc, start_gains: Path | None, start_preset: str, args, work: Path):
     """Tune one cell from ``start_gains`` (or the preset) and evaluate it on held-out samples."""
     import scvjax
-    from scvjax.gains_io import save_gains
+    from scvjax.control.gains_io import save_gains
     from tuning.report import evaluate, summarize
     from tuning.optimizer import OptimizerConfig
     from tuning.train import TuneConfig, tune
@@ -221,7 +221,7 @@ def main(argv=None):
         ap.error(f"--horizon-pad: must be > 0, got {args.horizon_pad}")
     check_out_dir(args.out, ap)
     jax.config.update("jax_enable_x64", True)
-    from scvjax.scenario import get_scenario
+    from scvjax.study.scenario import get_scenario
     try:
         base = get_scenario(args.scenario)
     except ValueError as e:

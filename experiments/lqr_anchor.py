@@ -6,7 +6,7 @@ SciPy re-simulation, vectorised over a batch of uncertainty samples.
 
 It is the reference point a tuned sliding-mode controller is reported against on the same
 held-out samples (c_x0 and the planing-force disturbance of each sample). Only the public
-functions of ``scvjax.plant`` are used (``PlantParams``, ``plant_matrices``, ``planing_force``,
+functions of ``scvjax.model.plant`` are used (``PlantParams``, ``plant_matrices``, ``planing_force``,
 ``cavity_geometry``); their values are converted to NumPy float64 and the loop runs in NumPy.
 
 Manoeuvre (``dive``): z_d(t) = height S((t - t_start)/duration), S(r) = 10 r^3 - 15 r^4 + 6 r^5
@@ -79,7 +79,7 @@ import numpy as np
 import scipy.linalg
 
 from experiments._common import check_out_dir, refuse_overwrite, write_json
-from scvjax.plant import PlantParams, cavity_geometry, plant_matrices, planing_force
+from scvjax.model.plant import PlantParams, cavity_geometry, plant_matrices, planing_force
 
 Q_DIAG = (1.0, 100.0, 1.0, 1.0, 1.0, 1.0, 0.25)  # [z, theta, w, q, delta_f, delta_c, int e_z]
 R_DIAG = (1.0, 1.0)

@@ -5,7 +5,7 @@
         [--no-default-entries] [--overwrite]
 
 Every entry (a gains file, or a gains file with a robust adaptive law of
-``scvjax.presets.with_adaptive_law`` switched on) flies the same held-out samples of the
+``scvjax.control.presets.with_adaptive_law`` switched on) flies the same held-out samples of the
 scenario (seed ``--seed``, never a tuning, validation or report seed) with the scenario's
 sensor suite scaled by each factor of ``--scales`` (noise, bias and drift together; latency,
 control rate and estimator unchanged, so 0x is the sensed loop without noise). Everything runs
@@ -22,7 +22,7 @@ entry) and manifest.json. An existing frontier.json in ``--out`` is kept unless 
 """
 from __future__ import annotations
 
-from scvjax.sharding import use_host_cores  # imports JAX, whose backend starts later
+from scvjax.study.sharding import use_host_cores  # imports JAX, whose backend starts later
 
 if __name__ == "__main__":
     use_host_cores()
@@ -67,8 +67,8 @@ def parse_entry(text, parser):
 
 
 def load_entry(path, law):
-    from scvjax.gains_io import load_gains
-    from scvjax.presets import with_adaptive_law
+    from scvjax.control.gains_io import load_gains
+    from scvjax.control.presets import with_adaptive_law
     pre = load_gains(path)
     return with_adaptive_law(pre, law) if law else pre
 
@@ -101,7 +101,7 @@ def main(argv=None):
     if len(set(names)) != len(names):
         ap.error(f"--entry: names must be unique, got {names}")
     jax.config.update("jax_enable_x64", True)
-    from scvjax.scenario import get_scenario
+    from scvjax.study.scenario import get_scenario
     try:
         sc = get_scenario(args.scenario)
         if not sc.sensing.active:

@@ -21,7 +21,7 @@ def run_preset(preset, sim, x0, dist):
     """Run a preset on the three cases in one vmapped call; returns numpy trajectories."""
     nominal = scvjax.PlantParams()
     cx0s = jnp.asarray([nominal.cx0 * m for _, m in CASES])
-    scvjax.closed_loop.validate_inputs(nominal, preset.params, x0, scvjax.paper_reference(), dist, preset.config, sim)
+    scvjax.sim.closed_loop.validate_inputs(nominal, preset.params, x0, scvjax.paper_reference(), dist, preset.config, sim)
 
     def one(cx0):  # validated once above; the values are tracers here
         return scvjax.rollout(nominal._replace(cx0=cx0), preset.params, x0, reference=scvjax.paper_reference(),

@@ -109,8 +109,8 @@ def main(argv=None):
             ap.error(f"--{f}: must be >= 1, got {getattr(args, f)}")
     check_out_dir(args.out, ap)
     jax.config.update("jax_enable_x64", True)
-    from scvjax.gains_io import save_gains
-    from scvjax.scenario import get_scenario
+    from scvjax.control.gains_io import save_gains
+    from scvjax.study.scenario import get_scenario
     from tuning.pareto import geometric_factors, pareto_front
     from tuning.train import TuneConfig
     try:
@@ -142,7 +142,7 @@ def main(argv=None):
         if args.start_from is None:
             start = start_preset(fam, sc)
         else:
-            from scvjax.gains_io import load_gains
+            from scvjax.control.gains_io import load_gains
             try:
                 start = load_gains(args.start_from / fam / "gains.json")
             except ValueError as e:
@@ -254,8 +254,8 @@ def evaluate_points(params, config, factors, best_steps, sc, scen, obj) -> list:
 
 def _reevaluate(args, ap):
     """--reevaluate: the points of OUT/pareto.json again, from OUT/<family>/gains_factor_<k>.json."""
-    from scvjax.gains_io import load_gains
-    from scvjax.scenario import Scenario
+    from scvjax.control.gains_io import load_gains
+    from scvjax.study.scenario import Scenario
     result = read_json(args.out / "pareto.json", ap, "--reevaluate")
     sc = Scenario.from_dict(result["scenario"], source="pareto.json.scenario")
     from tuning.objective import ObjectiveConfig

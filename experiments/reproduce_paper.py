@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import scvjax
-from scvjax.presets import PRESETS, without_rbf
+from scvjax.control.presets import PRESETS, without_rbf
 from experiments._common import check_out_dir, save_figure, write_atomic, write_json
 from experiments.paper_study import CASES, DISTURBANCE_FRACTION, TRACK_TOL, run_preset
 
@@ -347,16 +347,16 @@ def runs_table(runs):
 def _check_admissible_gains(path: Path, ap) -> None:
     """--admissible-gains, before any work: it exists, loads, and holds RBF sliding-mode gains (the part
     under admissible actuators flies them against their fixed-gain baseline)."""
-    from scvjax.controller import ControllerConfig
-    from scvjax.gains_io import load_gains
+    from scvjax.control.smc import SMCConfig
+    from scvjax.control.gains_io import load_gains
     if not path.exists():
         ap.error(f"--admissible-gains: {path} does not exist (run python -m tuning, or pass --no-admissible)")
     try:
         pre = load_gains(path)
     except ValueError as e:
         ap.error(f"--admissible-gains: {e}")
-    if not isinstance(pre.config, ControllerConfig) or not pre.config.use_rbf:
-        what = (f"of the {pre.config.family!r} family" if not isinstance(pre.config, ControllerConfig)
+    if not isinstance(pre.config, SMCConfig) or not pre.config.use_rbf:
+        what = (f"of the {pre.config.family!r} family" if not isinstance(pre.config, SMCConfig)
                 else "of the fixed-gain sliding-mode controller (use_rbf false)")
         ap.error(f"--admissible-gains: {path} holds gains {what} ({pre.name!r}); the part under admissible "
                  "actuators compares the RBF sliding-mode controller with its fixed-gain baseline, so it needs RBF "
@@ -396,7 +396,7 @@ def main(argv=None):
         if n.endswith("_no_rbf"):
             ap.error(f"--preset: {n!r} is a baseline; name its base preset, the baseline is run with it")
     presets = [scvjax.get_preset(n) for n in names]
-    from scvjax.gains_io import load_gains
+    from scvjax.control.gains_io import load_gains
     for g in args.gains:
         try:
             presets.append(load_gains(g))

@@ -41,7 +41,7 @@ one core, and two devices give 1.96x the throughput of one on this 2-core machin
 """
 from __future__ import annotations
 
-from scvjax.sharding import use_host_cores  # imports JAX, whose backend starts later
+from scvjax.study.sharding import use_host_cores  # imports JAX, whose backend starts later
 
 if __name__ == "__main__":
     use_host_cores()
@@ -60,7 +60,7 @@ import numpy as np  # noqa: E402
 
 from experiments._common import (check_grid, check_out_dir, check_scenario_trim, save_figure,  # noqa: E402
                                  to_jsonable, trim_limit_message, trim_within_limits, write_json)
-from scvjax.sweep import stable_range  # noqa: E402
+from scvjax.study.sweep import stable_range  # noqa: E402
 
 SPECS = {
     "paper": dict(cx0_rel=(-0.1, 0.1), planing_fraction=(0.0, 0.1)),
@@ -117,7 +117,7 @@ def build_parser():
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an earlier sweep of other settings in OUT (refused otherwise)")
     ap.add_argument("--float32", action="store_true", help="run in float32 (faster; default float64)")
-    from scvjax import distributed
+    from scvjax.study import distributed
     distributed.add_arguments(ap)
     return ap
 
@@ -143,7 +143,7 @@ def main(argv=None):
             ap.error("--lqr-anchor: needs scipy (pip install -e '.[bench]')")
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
-    from scvjax import distributed
+    from scvjax.study import distributed
     group = distributed.from_arguments(args, ap)  # before anything starts JAX's backend
     try:
         return distributed.run(group, _run, args, ap, group, argv)
@@ -155,15 +155,15 @@ def main(argv=None):
 
 def _run(args, ap, group, argv):
     import scvjax
-    from scvjax.scenario import get_scenario
-    from scvjax.uncertainty import UncertaintySpec
+    from scvjax.study.scenario import get_scenario
+    from scvjax.study.uncertainty import UncertaintySpec
     try:
         sc = get_scenario(args.scenario)
         kw = {k: getattr(args, k) for k in ("horizon", "dt") if getattr(args, k) is not None}
         if kw:
             sc = dataclasses.replace(sc, **kw)
         if args.gains is not None:
-            from scvjax.gains_io import load_gains
+            from scvjax.control.gains_io import load_gains
             pre = load_gains(args.gains)
         else:
             pre = scvjax.get_preset(args.preset or "recommended")
@@ -264,7 +264,7 @@ def _refuse_other_sweep(args, ap, mine: dict) -> None:
 
 def _fresh_chunks(args, group, name):
     """OUT/<name>: emptied by process 0 unless --resume, then a barrier (no process starts early)."""
-    from scvjax import distributed
+    from scvjax.study import distributed
     d = args.out / name
     if group.is_writer and not args.resume and d.exists():
         for f in d.glob("chunk_*.npz"):
@@ -275,7 +275,7 @@ def _fresh_chunks(args, group, name):
 
 def _monte_carlo(args, sc, pre, scen, group):
     from tqdm.auto import tqdm
-    from scvjax.sweep import sweep
+    from scvjax.study.sweep import sweep
     sim = sc.sim()
     decimate = 50 if sim.n_steps % 50 == 0 else 1
     who = f"process {group.index}/{group.count}: " if group.distributed else ""
@@ -361,7 +361,7 @@ def _figures(args, sc, pre, res, div, decimate):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator, NullFormatter
-    from scvjax.reference import reference_at
+    from scvjax.model.reference import reference_at
     z = res.depth
     fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
     if (~div).any():
@@ -417,7 +417,7 @@ def _grid(args, sc, pre, summary, tol, group):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from scvjax.sweep import sweep
+    from scvjax.study.sweep import sweep
     g = args.grid
     cx = np.linspace(g[0], g[1], int(g[2]))
     fr = np.linspace(g[3], g[4], int(g[5]))
@@ -434,7 +434,7 @@ def _grid(args, sc, pre, summary, tol, group):
     div_all = np.zeros(n, bool)
     rms_all = np.full(n, np.nan)
     if feas.any():
-        from scvjax.uncertainty import take
+        from scvjax.study.uncertainty import take
         gdir = _fresh_chunks(args, group, "grid_chunks") if group.distributed else None
         gr = sweep(pre.params, take(gs, np.nonzero(feas)[0]) if not feas.all() else gs, config=pre.config,
                    sim=sc.sim(record=False), reference=sc.reference(), chunk_size=args.chunk, resume_dir=gdir,

@@ -17,7 +17,7 @@ manifest.json. An existing classes.json in ``--out`` is kept unless ``--overwrit
 """
 from __future__ import annotations
 
-from scvjax.sharding import use_host_cores  # imports JAX, whose backend starts later
+from scvjax.study.sharding import use_host_cores  # imports JAX, whose backend starts later
 
 if __name__ == "__main__":
     use_host_cores()
@@ -33,7 +33,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments._common import check_out_dir, save_figure, write_atomic, write_json  # noqa: E402
-from scvjax.sweep import interval_around_zero  # noqa: E402
+from scvjax.study.sweep import interval_around_zero  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_GAINS = ROOT / "docs" / "figures" / "controllers" / "admissible" / "rbf" / "gains.json"
@@ -50,8 +50,8 @@ T_FAULT = 2.0  # s, onset of the fault classes (the middle of the dive)
 
 def class_samples(sc, name, value, n, key):
     """``n`` samples of ``sc``'s start at nominal with class ``name`` set to ``value``; its sensors drawn."""
-    from scvjax.fault import Fault
-    from scvjax.uncertainty import UncertaintySpec
+    from scvjax.model.fault import Fault
+    from scvjax.study.uncertainty import UncertaintySpec
     plant_fields = dict(cx0_rel="cx0", V_rel="V", sigma_rel="sigma", n_rel="n", k_rel="k")
     spec = UncertaintySpec(cx0_rel=(0.0, 0.0), planing_fraction=(0.0, 0.0))
     s = sc.samples(key, n, spec)
@@ -73,7 +73,7 @@ def class_samples(sc, name, value, n, key):
 
 
 def _paper_x0():
-    from scvjax.reference import PAPER_X0
+    from scvjax.model.reference import PAPER_X0
     return jnp.asarray(PAPER_X0, float)
 
 
@@ -98,9 +98,9 @@ def main(argv=None):
     if not args.gains.is_file():
         ap.error(f"--gains: {args.gains} is not a file")
     jax.config.update("jax_enable_x64", True)
-    from scvjax.gains_io import load_gains
-    from scvjax.scenario import get_scenario
-    from scvjax.fault import NO_FAULTS
+    from scvjax.control.gains_io import load_gains
+    from scvjax.study.scenario import get_scenario
+    from scvjax.model.fault import NO_FAULTS
     try:
         sc = dataclasses.replace(get_scenario(args.scenario), faults=NO_FAULTS)  # faults are classes of their own
         pre = load_gains(args.gains)

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 
 import scvjax
 
-SMOOTH_CONFIG = scvjax.ControllerConfig(integral=False, feedforward=True, switching="tanh")
+SMOOTH_CONFIG = scvjax.SMCConfig(integral=False, feedforward=True, switching="tanh")
 
 
 def smooth_params():

@@ -1,6 +1,6 @@
 """A small sweep run by every process of a multi-process test (tests/test_distributed.py).
 
-    python -m scvjax.launch 2 -- python tests/mp_sweep_worker.py --out DIR [--samples N] [--chunk C]
+    python -m scvjax.study.launch 2 -- python tests/mp_sweep_worker.py --out DIR [--samples N] [--chunk C]
         [--die PROCESS CHUNKS]
 
 Process 0 writes DIR/result.npz (every per-sample metric, diverged, diverged_step) and
@@ -18,7 +18,7 @@ from pathlib import Path
 import jax
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from scvjax import distributed  # noqa: E402
+from scvjax.study import distributed  # noqa: E402
 
 
 def main():
@@ -35,8 +35,8 @@ def main():
     group = distributed.from_arguments(args, ap)
     import numpy as np
     import scvjax
-    from scvjax.sweep import sweep
-    from scvjax.uncertainty import sample_scenarios
+    from scvjax.study.sweep import sweep
+    from scvjax.study.uncertainty import sample_scenarios
 
     def progress(done, total):
         if args.die is not None and args.die[0] == group.index and done >= args.die[1]:

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 import scvjax
-from scvjax import actuator as act
-from scvjax.plant import PlantParams, cavity_geometry, plant_matrices
-from scvjax.reference import depth_sine, dive, feedforward, reference_at, validate_reference
-from scvjax.scenario import ADMISSIBLE, PAPER, Scenario, get_scenario, with_limits
-from scvjax.trim import residual, trim
+from scvjax.model import actuator as act
+from scvjax.model.plant import PlantParams, cavity_geometry, plant_matrices
+from scvjax.model.reference import depth_sine, dive, feedforward, reference_at, validate_reference
+from scvjax.study.scenario import ADMISSIBLE, PAPER, Scenario, get_scenario, with_limits
+from scvjax.model.trim import residual, trim
 
 
 @pytest.mark.parametrize("w", [0.0, 1.0, 2.5])  # 2.5 m/s is inside the planing range (threshold 1.64)
@@ -182,8 +182,8 @@ def test_scenario_samples_start_at_each_plants_trim():
 
 
 def test_scenario_samples_are_one_compiled_draw_equal_to_the_eager_one_and_compose_with_jit():
-    from scvjax.reference import PAPER_X0
-    from scvjax.uncertainty import sample_scenarios
+    from scvjax.model.reference import PAPER_X0
+    from scvjax.study.uncertainty import sample_scenarios
     for sc in (ADMISSIBLE, PAPER):
         key = jax.random.PRNGKey(5)
         got = sc.samples(key, 3)

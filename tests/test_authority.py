@@ -5,8 +5,8 @@ import jax
 import numpy as np
 import pytest
 
-from scvjax.fault import fault
-from scvjax.scenario import get_scenario
+from scvjax.model.fault import fault
+from scvjax.study.scenario import get_scenario
 
 
 def _batch(sc, plants, faults=None):

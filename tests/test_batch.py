@@ -9,10 +9,10 @@ import pytest
 
 import scvjax
 from scvjax import _linalg as la
-from scvjax import closed_loop
-from scvjax.disturbance import _signal, band_limited_noise, sinusoidal_disturbance, time_constants, time_signal
-from scvjax.plant import plant_matrices, rhs
-from scvjax.uncertainty import UncertaintySpec, sample_scenarios
+from scvjax.sim import closed_loop
+from scvjax.model.disturbance import _signal, band_limited_noise, sinusoidal_disturbance, time_constants, time_signal
+from scvjax.model.plant import plant_matrices, rhs
+from scvjax.study.uncertainty import UncertaintySpec, sample_scenarios
 
 PRE = scvjax.get_preset("recommended")
 SPEC = UncertaintySpec(noise_rms=(0.1, 0.0, 0.5, 0.1), x0_halfwidth=(1.0, 0.0, 0.5, 0.0), V_rel=(-0.05, 0.05))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import scvjax
-from scvjax.scenario import ADMISSIBLE
+from scvjax.study.scenario import ADMISSIBLE
 
 PRE = scvjax.get_preset("recommended")
 P = PRE.params

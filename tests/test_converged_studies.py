@@ -30,7 +30,7 @@ def _fake_tune(converge_at, calls, sleep=0.0, family=_by_folder):
     """A stand-in for tuning.train.tune: ``converge_at[family(cfg)]`` is the step at which the plateau
     criterion would declare convergence (None: never, the run uses its whole budget)."""
     def tune(cfg, out_dir, progress=False, on_progress=None, **kw):
-        from scvjax.gains_io import load_gains
+        from scvjax.control.gains_io import load_gains
         start = load_gains(cfg.gains) if cfg.gains is not None else scvjax.get_preset(cfg.preset)
         fam = family(cfg)
         calls.append(dict(family=fam, steps=cfg.steps, patience=cfg.plateau_patience, val_every=cfg.val_every))
@@ -213,7 +213,7 @@ def test_pareto_front_converges_each_weighting_on_its_own_and_freezes_it(monkeyp
 def _fake_pareto_front(converge):
     """tuning.pareto.pareto_front's stand-in: weighting k converges at converge[k] (None: never)."""
     def front(cfg, factors, **kw):
-        from scvjax.gains_io import load_gains
+        from scvjax.control.gains_io import load_gains
         from tuning.pareto import ParetoResult
         start = load_gains(cfg.gains)
         conv = [bool(cfg.plateau_patience) and c is not None for c in converge[:len(factors)]]

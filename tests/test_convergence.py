@@ -251,7 +251,7 @@ def test_a_start_that_diverges_on_every_sample_is_moved_out_by_the_homotopy(tmp_
     # the switching gain at the start input is the twin's fixed gamma
     prob = tr.make_problem(TuneConfig(**base))
     moved = fixed_gain_twin_start(prob.raw0, prob.base, np.zeros(4), prob.reference)
-    from scvjax import rbf
+    from scvjax.control import rbf
     p = prob.base.params
     gamma0 = float(jnp.sum(moved["w0"] * rbf.features(jnp.zeros(4) * p.input_scale, p.centres, p.widths)))
     assert gamma0 == pytest.approx(float(p.fixed_gamma), rel=1e-12)
@@ -285,7 +285,7 @@ def test_cli_exits_3_when_no_step_beats_the_start(tmp_path, capsys):
     rep = json.loads((out / "report.json").read_text())
     assert rep["returned_start"] is True and rep["improvement"] == 1.0
     assert "the returned gains are the start" in (out / "report.md").read_text()
-    from scvjax.gains_io import load_gains
+    from scvjax.control.gains_io import load_gains
     import scvjax
     start = scvjax.get_preset("recommended").params
     for a, b in zip(jax.tree_util.tree_leaves(load_gains(out / "gains.json").params), jax.tree_util.tree_leaves(start)):

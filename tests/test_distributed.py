@@ -1,4 +1,4 @@
-"""Several processes on jax.distributed: real processes on 127.0.0.1 (python -m scvjax.launch).
+"""Several processes on jax.distributed: real processes on 127.0.0.1 (python -m scvjax.study.launch).
 
 The sweep of two processes (one CPU device each) equals the one-process sweep; a process killed
 with SIGKILL is named by the survivor within its heartbeat timeout, and the rerun resumes from
@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 import scvjax
-from scvjax import distributed
-from scvjax.sweep import sweep
-from scvjax.uncertainty import sample_scenarios
+from scvjax.study import distributed
+from scvjax.study.sweep import sweep
+from scvjax.study.uncertainty import sample_scenarios
 
 ROOT = Path(__file__).resolve().parents[1]
 WORKER = [sys.executable, "tests/mp_sweep_worker.py"]
@@ -27,7 +27,7 @@ HEARTBEAT = 3.0  # s
 
 
 def _launch(n, out, *extra, heartbeat=HEARTBEAT, timeout=300):
-    cmd = [sys.executable, "-m", "scvjax.launch", str(n), "--heartbeat-timeout", str(heartbeat), "--",
+    cmd = [sys.executable, "-m", "scvjax.study.launch", str(n), "--heartbeat-timeout", str(heartbeat), "--",
            *WORKER, "--out", str(out), *extra]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
@@ -112,14 +112,14 @@ def test_initialize_refuses_bad_arguments_before_starting(kw, match):
 def test_launcher_and_sweep_refuse_bad_arguments():
     for args, match in ((["2"], "give the command after --"), (["0", "--", "true"], "processes: must be >= 1"),
                         (["2", "--devices-per-process", "0", "--", "true"], "--devices-per-process: must be >= 1")):
-        r = subprocess.run([sys.executable, "-m", "scvjax.launch", *args], cwd=ROOT, capture_output=True, text=True,
+        r = subprocess.run([sys.executable, "-m", "scvjax.study.launch", *args], cwd=ROOT, capture_output=True, text=True,
                            timeout=60)
         assert r.returncode == 2 and match in r.stderr, r.stderr
     pre = scvjax.get_preset("recommended")
     sc = sample_scenarios(jax.random.PRNGKey(3), 2)
     with pytest.raises(ValueError, match="resume_dir: a multi-process sweep needs a folder"):
         sweep(pre.params, sc, config=pre.config, processes=distributed.ProcessGroup(index=0, count=2))
-    with pytest.raises(ValueError, match="processes: expected a scvjax.distributed.ProcessGroup"):
+    with pytest.raises(ValueError, match="processes: expected a scvjax.study.distributed.ProcessGroup"):
         sweep(pre.params, sc, config=pre.config, processes=2)
 
 
@@ -214,7 +214,7 @@ def test_two_process_data_parallel_tuning_equals_one_process(tmp_path):
     r = subprocess.run(tune_cmd + [str(tmp_path / "one")], cwd=ROOT, capture_output=True, text=True, timeout=600,
                        env=env)
     assert r.returncode == 0, r.stderr[-3000:]
-    r = subprocess.run([sys.executable, "-m", "scvjax.launch", "2", "--", *tune_cmd, str(tmp_path / "two")], cwd=ROOT,
+    r = subprocess.run([sys.executable, "-m", "scvjax.study.launch", "2", "--", *tune_cmd, str(tmp_path / "two")], cwd=ROOT,
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     one, two = (json.loads((tmp_path / d / "gains.json").read_text())["params"] for d in ("one", "two"))
@@ -226,7 +226,7 @@ def test_two_process_data_parallel_tuning_equals_one_process(tmp_path):
 
 
 def test_use_host_cores_sets_one_device_per_core_unless_a_count_is_set(monkeypatch):
-    from scvjax import sharding
+    from scvjax.study import sharding
     monkeypatch.setattr(sharding, "host_cores", lambda: 8)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
     assert sharding.use_host_cores(divides=12) == 6  # the largest count <= 8 that divides the batch

@@ -3,7 +3,7 @@ import doctest
 import re
 from pathlib import Path
 
-from scvjax import closed_loop
+from scvjax.sim import closed_loop
 
 ROOT = Path(__file__).resolve().parents[1]
 

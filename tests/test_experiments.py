@@ -67,7 +67,7 @@ def test_cli_rejects_bad_flags(tmp_path, capsys):
 @pytest.mark.slow  # 35 s; the main job itself runs in the paper_run fixture
 def test_gains_file_runs_as_extra_preset(tmp_path):
     import scvjax
-    from scvjax.gains_io import save_gains
+    from scvjax.control.gains_io import save_gains
     g = tmp_path / "g.json"
     save_gains(g, scvjax.get_preset("recommended")._replace(name="mine"))
     rc = reproduce_paper.main(["--out", str(tmp_path / "o"), "--horizon", "2.5", "--dt", "0.005", "--preset",

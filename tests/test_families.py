@@ -1,4 +1,4 @@
-"""Controller families behind one interface (scvjax.control_law): LQR (JAX Riccati), cascade PID."""
+"""Controller families behind one interface (scvjax.control.control_law): LQR (JAX Riccati), cascade PID."""
 import dataclasses
 from typing import NamedTuple
 
@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 import scvjax
-from scvjax import control_law, lqr, pid, riccati
-from scvjax.scenario import ADMISSIBLE
+from scvjax import riccati
+from scvjax.control import control_law, lqr, pid
+from scvjax.study.scenario import ADMISSIBLE
 
 SC = dataclasses.replace(ADMISSIBLE, horizon=0.3)
 SIM = SC.sim(record=True)
@@ -134,23 +135,23 @@ class _HoldConfig:
 
 def test_a_new_family_needs_no_change_to_the_loop(monkeypatch):
     monkeypatch.setitem(control_law.FAMILIES, "hold", (_HoldConfig, _HoldParams))
-    from scvjax.trim import trim
+    from scvjax.model.trim import trim
     u0 = trim(scvjax.PlantParams()).u
     p = _HoldParams(u=jnp.asarray(u0), model=scvjax.PlantParams())
     sim = scvjax.SimConfig(horizon=0.05)
     out = scvjax.rollout(scvjax.PlantParams(), p, jnp.zeros(4), config=_HoldConfig(),
-                         reference=scvjax.reference.dive(20.0, 3.0), sim=sim)
+                         reference=scvjax.model.reference.dive(20.0, 3.0), sim=sim)
     # held at trim, level flight stays level: the state does not move
     np.testing.assert_allclose(np.asarray(out.x), 0.0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(out.trajectory.controller)[-1], 0.049, rtol=1e-9)
     batch = scvjax.rollout_batch(scvjax.PlantParams(cx0=jnp.array([0.8, 0.82])), p, jnp.zeros(4), config=_HoldConfig(),
-                                 reference=scvjax.reference.dive(20.0, 3.0), sim=sim)
+                                 reference=scvjax.model.reference.dive(20.0, 3.0), sim=sim)
     assert batch.x.shape == (2, 51, 4)
 
 
 @pytest.mark.parametrize("name", ["lqr", "pid"])
 def test_gains_file_and_parameterisation_round_trip(name, tmp_path):
-    from scvjax.gains_io import load_gains, save_gains
+    from scvjax.control.gains_io import load_gains, save_gains
     from tuning.parameterization import from_raw, to_raw, tunable_fields
     pre = scvjax.get_preset(name)
     pre = pre._replace(params=pre.params._replace(u_max=jnp.asarray([0.35, 0.3])))
@@ -166,9 +167,9 @@ def test_gains_file_and_parameterisation_round_trip(name, tmp_path):
 
 
 def test_version_1_gains_file_still_loads():
-    from scvjax.gains_io import load_gains
+    from scvjax.control.gains_io import load_gains
     pre = load_gains("docs/figures/admissible/gains.json")
-    assert isinstance(pre.config, scvjax.ControllerConfig)
+    assert isinstance(pre.config, scvjax.SMCConfig)
 
 
 def test_pareto_dominance_and_factors():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import scvjax
-from scvjax.gains_io import gains_from_dict, gains_to_dict, load_gains, save_gains
+from scvjax.control.gains_io import gains_from_dict, gains_to_dict, load_gains, save_gains
 
 
 @pytest.mark.parametrize("name", ["paper", "recommended", "recommended_no_rbf"])
@@ -25,7 +25,7 @@ def _dict():
 
 def _resign(d):
     import hashlib
-    from scvjax.gains_io import _canonical
+    from scvjax.control.gains_io import _canonical
     d = dict(d)
     d.pop("sha256", None)
     d["sha256"] = hashlib.sha256(_canonical(d).encode()).hexdigest()
@@ -40,7 +40,7 @@ def _resign(d):
     (lambda d: d["params"].update(widths=[5.0] * 8), r"gains.params.widths: expected shape \(9,\)"),
     (lambda d: d["params"]["model"].update(cx0="a"), r"gains.params.model.cx0: expected a number"),
     (lambda d: d["params"]["model"].pop("V"), r"gains.params.model.V: missing key"),
-    (lambda d: d["config"].update(switching="bang"), r"ControllerConfig.switching"),
+    (lambda d: d["config"].update(switching="bang"), r"SMCConfig.switching"),
     (lambda d: d["config"].update(colour=1), r"gains.config.colour: unknown key"),
     (lambda d: d["params"].update(Gamma=[[1.0, 0.0], [0.0, -1.0]]), r"Gamma: must be symmetric positive definite"),
 ])

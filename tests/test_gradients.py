@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import scvjax
-from scvjax import closed_loop
+from scvjax.sim import closed_loop
 from helpers import SMOOTH_CONFIG, short_sim, smooth_params
 
 SIM = short_sim(0.15)

@@ -27,7 +27,7 @@ def test_tuning_imports_nothing_from_experiments_and_scvjax_nothing_above():
 
 
 def test_no_private_scvjax_names_outside_scvjax():
-    scv_modules = {p.stem for p in (ROOT / "scvjax").glob("*.py")}
+    scv_modules = {p.stem for p in (ROOT / "scvjax").rglob("*.py")} | {p.name for p in (ROOT / "scvjax").iterdir() if p.is_dir()}
     for pkg in ("tuning", "experiments"):
         for f in (ROOT / pkg).rglob("*.py"):
             for mod, name in _imports(f):
@@ -44,3 +44,20 @@ def test_experiments_do_not_import_private_names_of_other_experiments():
         for mod, name in _imports(f):
             if mod.startswith("experiments.") and mod != "experiments._common":
                 assert name is None or not name.startswith("_"), f"{f}: imports {mod}.{name}"
+
+
+def test_scvjax_subpackages_import_downward_only():
+    """model <- control <- sim <- study: a subpackage imports only those to its left (and the top-level helpers)."""
+    order = ["model", "control", "sim", "study"]
+    for i, pkg in enumerate(order):
+        for f in (ROOT / "scvjax" / pkg).rglob("*.py"):
+            for mod, _ in _imports(f):
+                for j, other in enumerate(order):
+                    if j > i:
+                        assert not (mod == f"scvjax.{other}" or mod.startswith(f"scvjax.{other}.")), \
+                            f"{f}: imports {mod} (scvjax.{other} lies above scvjax.{pkg})"
+
+
+def test_the_former_smc_names_are_aliases():
+    import scvjax
+    assert scvjax.ControllerConfig is scvjax.SMCConfig and scvjax.ControllerParams is scvjax.SMCParams

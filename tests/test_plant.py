@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import scvjax
-from scvjax.plant import PlantParams, cavity_geometry, plant_matrices, planing_force
+from scvjax.model.plant import PlantParams, cavity_geometry, plant_matrices, planing_force
 
 
 def closed_forms(cx0=0.82, fin_arm=0.75):

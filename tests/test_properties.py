@@ -5,8 +5,9 @@ import numpy as np
 from hypothesis import assume, given, settings, strategies as st
 
 import scvjax
-from scvjax import closed_loop, controller as ctl
-from scvjax.plant import planing_force
+from scvjax.sim import closed_loop
+from scvjax.control import smc as ctl
+from scvjax.model.plant import planing_force
 
 fl = lambda lo, hi: st.floats(lo, hi, allow_nan=False, allow_infinity=False)
 state = st.tuples(fl(-1e3, 1e3), fl(-1.57, 1.57), fl(-1e3, 1e3), fl(-1e3, 1e3))
@@ -21,7 +22,7 @@ DYN = jax.jit(scvjax.dynamics)
 @given(state, inputs, plants)
 def test_dynamics_finite(x, u, p):
     try:
-        scvjax.plant.validate_plant_params(p)
+        scvjax.model.plant.validate_plant_params(p)
     except ValueError:
         assume(False)  # only valid plants (e.g. the cavity must be wider than the body)
     dx = DYN(0.0, jnp.asarray(x), jnp.asarray(u), p)

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from jax.scipy.linalg import expm
 
-from scvjax.integrators import integrate_interval
-from scvjax.reference import paper_reference, reference_at, sine_reference, smooth_step_reference
+from scvjax.sim.integrators import integrate_interval
+from scvjax.model.reference import paper_reference, reference_at, sine_reference, smooth_step_reference
 
 
 def test_paper_reference_values():

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 import scvjax
-from scvjax import controller as ctl
-from scvjax import rbf
-from scvjax.gains_io import gains_from_dict, gains_to_dict, load_gains, save_gains
-from scvjax.presets import ADAPTIVE_LAWS, with_adaptive_law
+from scvjax.control import smc as ctl
+from scvjax.control import rbf
+from scvjax.control.gains_io import gains_from_dict, gains_to_dict, load_gains, save_gains
+from scvjax.control.presets import ADAPTIVE_LAWS, with_adaptive_law
 
 REF = scvjax.paper_reference()
 DT = 1e-3
-BASE_CONFIG = scvjax.ControllerConfig(integral=False, switching="sat")   # no feedforward: a short hand computation
+BASE_CONFIG = scvjax.SMCConfig(integral=False, switching="sat")   # no feedforward: a short hand computation
 LAWS = {  # law -> config options, parameter values used by the hand computations
     "sigma": (dict(leakage="sigma"), dict(leak=0.7)),
     "e": (dict(leakage="e"), dict(leak=0.3)),
@@ -184,7 +184,7 @@ def test_dead_zone_gradient_is_finite_at_s_zero():
 
 
 def test_gradient_of_a_short_rollout_wrt_leak_and_dead_zone_width():
-    cfg = dataclasses.replace(scvjax.ControllerConfig(integral=False, feedforward=True, switching="tanh"),
+    cfg = dataclasses.replace(scvjax.SMCConfig(integral=False, feedforward=True, switching="tanh"),
                               leakage="sigma", dead_zone=True)
     base = _params()._replace(Gamma=1e-6 * jnp.eye(2), xi=jnp.asarray(0.3))
     sim = scvjax.SimConfig(horizon=0.05, record=False)
@@ -295,27 +295,27 @@ def test_all_options_off_is_the_paper_step_bit_for_bit(name):
 
 def test_fourteen_field_construction_gets_neutral_defaults_and_batches():
     p = scvjax.get_preset("recommended").params
-    q = ctl.ControllerParams(*p[:14])
+    q = ctl.SMCParams(*p[:14])
     assert q.leak == 0.0 and q.dead_zone_width == 0.0 and q.w_max == np.inf and q.m_radius == np.inf
     np.testing.assert_array_equal(q.adapt_limit, [np.inf, np.inf])
-    nat = scvjax.control_law.natural_ndims(scvjax.ControllerConfig(), q)
+    nat = scvjax.control.control_law.natural_ndims(scvjax.SMCConfig(), q)
     assert (nat.leak, nat.dead_zone_width, nat.w_max, nat.m_radius, nat.adapt_limit) == (0, 0, 0, 0, 1)
-    from scvjax import layout
+    from scvjax.sim import layout
     qb = q._replace(leak=jnp.asarray([0.0, 0.1]), adapt_limit=jnp.full((2, 2), 0.35))
     B = layout.batch_size_of(scvjax.PlantParams(), qb, jnp.zeros(4), REF, scvjax.planing_disturbance(0.0),
-                             config=ctl.ControllerConfig())
+                             config=ctl.SMCConfig())
     assert B == 2
 
 
 @pytest.mark.parametrize("kw,match", [
-    (dict(leakage="ioannou"), r"ControllerConfig.leakage: unknown option 'ioannou'"),
-    (dict(dead_zone=1), r"ControllerConfig.dead_zone: must be a bool"),
-    (dict(projection="yes"), r"ControllerConfig.projection: must be a bool"),
-    (dict(freeze_on_saturation=None), r"ControllerConfig.freeze_on_saturation: must be a bool"),
+    (dict(leakage="ioannou"), r"SMCConfig.leakage: unknown option 'ioannou'"),
+    (dict(dead_zone=1), r"SMCConfig.dead_zone: must be a bool"),
+    (dict(projection="yes"), r"SMCConfig.projection: must be a bool"),
+    (dict(freeze_on_saturation=None), r"SMCConfig.freeze_on_saturation: must be a bool"),
 ])
 def test_bad_options_are_named(kw, match):
     with pytest.raises(ValueError, match=match):
-        scvjax.ControllerConfig(**kw)
+        scvjax.SMCConfig(**kw)
 
 
 @pytest.mark.parametrize("field,value,match", [
@@ -395,7 +395,7 @@ def test_with_adaptive_law_checks_its_arguments():
 
 def test_parameterisation_of_the_robust_fields():
     from tuning.parameterization import DEFAULT_MASK, ROBUST_TUNABLE, from_raw, to_raw, tunable_fields
-    assert set(ROBUST_TUNABLE) <= set(tunable_fields(ctl.ControllerParams))
+    assert set(ROBUST_TUNABLE) <= set(tunable_fields(ctl.SMCParams))
     assert not any(DEFAULT_MASK.get(f, False) for f in ROBUST_TUNABLE)
     p = _params(leak=jnp.asarray(0.01), dead_zone_width=jnp.asarray(0.05), w_max=jnp.asarray(10.0),
                 m_radius=jnp.asarray(1.0), adapt_limit=jnp.asarray([0.35, 0.3]))

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import scvjax
-from scvjax import closed_loop as rollout_mod
+from scvjax.sim import closed_loop as rollout_mod
 from helpers import SMOOTH_CONFIG, short_sim, smooth_params
 
 
@@ -143,7 +143,7 @@ def test_an_overflowing_rbf_shape_adaptation_is_flagged_and_nothing_non_finite_l
 
 @pytest.mark.parametrize("batch", [(), (3,)])
 def test_the_divergence_check_sees_every_entry_of_every_leaf(batch):
-    from scvjax.loop import all_finite
+    from scvjax.sim.loop import all_finite
     nb = len(batch)
     tree = dict(x=jnp.ones((4,) + batch), c=jnp.ones((4, 9) + batch), shared=jnp.ones((2,) + (1,) * nb),
                 k=jnp.zeros(batch, jnp.int32), w=jnp.ones(batch))
@@ -278,7 +278,7 @@ def test_disturbance_models_enter_the_plant():
 
 
 def test_noise_is_band_limited_with_unit_rms():
-    from scvjax.disturbance import disturbance_at
+    from scvjax.model.disturbance import disturbance_at
     d = scvjax.band_limited_noise(jax.random.PRNGKey(0), [0, 0, 2.0, 0], f_max=3.0, n_components=32)
     t = jnp.arange(0, 200.0, 0.01)
     f = jax.vmap(lambda tt: disturbance_at(tt, 0.0, d, jnp.zeros(4)))(t)[:, 2]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from scvjax.scenario import get_scenario
+from scvjax.study.scenario import get_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 RBF = ROOT / "docs/figures/controllers/admissible/rbf/gains.json"
@@ -63,6 +63,6 @@ def test_uncertainty_classes_schema_and_ranges(short, tmp_path, capsys):
 
 
 def test_interval_around_nominal():
-    from scvjax.sweep import interval_around_zero as interval
+    from scvjax.study.sweep import interval_around_zero as interval
     assert interval([-1, -0.5, 0, 0.5, 1], [False, True, True, True, False]) == [-0.5, 0.5]
     assert interval([-1, 0, 1], [True, False, True]) is None

@@ -1,4 +1,4 @@
-"""Sensing in the loop (scvjax.sensing), faults (scvjax.fault), the servo-rate metrics and the
+"""Sensing in the loop (scvjax.model.sensing), faults (scvjax.model.fault), the servo-rate metrics and the
 sensed scenarios: the acceptance tests of sensors, latency, control rate, estimator and faults."""
 import dataclasses
 import json
@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 import scvjax
-from scvjax import closed_loop, fault as flt, sensing
-from scvjax.scenario import SCENARIOS, Scenario, get_scenario
-from scvjax.uncertainty import UncertaintySpec, sample_scenarios
+from scvjax.sim import closed_loop
+from scvjax.model import fault as flt, sensing
+from scvjax.study.scenario import SCENARIOS, Scenario, get_scenario
+from scvjax.study.uncertainty import UncertaintySpec, sample_scenarios
 
 SC = get_scenario("admissible")
 PRE = scvjax.get_preset("recommended")
@@ -333,7 +334,7 @@ def test_the_estimator_is_tuned_with_the_gains():
 def test_every_family_flies_with_sensors(family):
     # each family's committed gains through the sensed loop (500 Hz, latency, Kalman w), a short run:
     # shared quantities (e.g. the fixed gain's gamma) broadcast in the held control output
-    from scvjax.gains_io import load_gains
+    from scvjax.control.gains_io import load_gains
     from pathlib import Path
     pre = load_gains(Path(__file__).resolve().parents[1] / f"docs/figures/controllers/admissible/{family}/gains.json")
     sc = get_scenario("sensed")
@@ -361,8 +362,8 @@ BEFORE_SENSING = r"""
 import hashlib, json, numpy as np, jax
 jax.config.update("jax_enable_x64", True)
 import scvjax
-from scvjax.scenario import get_scenario
-from scvjax.gains_io import load_gains
+from scvjax.study.scenario import get_scenario
+from scvjax.control.gains_io import load_gains
 out = {}
 for scn, g in [("admissible", "docs/figures/admissible/gains.json"), ("paper", None)]:
     sc = get_scenario(scn)

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import scvjax
-from scvjax.sweep import sweep
-from scvjax.uncertainty import UncertaintySpec, grid_scenarios, sample_scenarios, take
+from scvjax.study.sweep import sweep
+from scvjax.study.uncertainty import UncertaintySpec, grid_scenarios, sample_scenarios, take
 
 PRE = scvjax.get_preset("recommended")
 SIM = scvjax.SimConfig(horizon=0.3)
@@ -96,8 +96,8 @@ SHARDED = textwrap.dedent("""
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np, scvjax
-    from scvjax.sweep import sweep
-    from scvjax.uncertainty import sample_scenarios
+    from scvjax.study.sweep import sweep
+    from scvjax.study.uncertainty import sample_scenarios
     assert len(jax.devices()) == 2
     pre = scvjax.get_preset("recommended")
     sc = sample_scenarios(jax.random.PRNGKey(2), 5)   # 5 samples on 2 devices
@@ -157,7 +157,7 @@ def test_robustness_cli_admissible_scenario_file(tmp_path):
     """A scenario from a JSON file flows through the CLI: actuators, trim start, dive reference."""
     import dataclasses
     from experiments.robustness import main
-    from scvjax.scenario import ADMISSIBLE
+    from scvjax.study.scenario import ADMISSIBLE
     sc = dataclasses.replace(ADMISSIBLE, name="short", duration=0.2, horizon=0.4)
     f = tmp_path / "short.json"
     sc.save(f)
@@ -195,5 +195,5 @@ def test_numpy_baseline_matches_jax_rollout():
 
 
 def test_processes_without_a_chunk_are_named():
-    from scvjax.sweep import idle_processes
+    from scvjax.study.sweep import idle_processes
     assert idle_processes(1, 2) == [1] and idle_processes(5, 2) == [] and idle_processes(2, 4) == [2, 3]

@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import scvjax
-from scvjax.controller import validate_controller_params
-from scvjax.uncertainty import UncertaintySpec, sample_scenarios
+from scvjax.control.smc import validate_controller_params
+from scvjax.study.uncertainty import UncertaintySpec, sample_scenarios
 from tuning.objective import ObjectiveConfig, batch_rollout, robust_loss
 from tuning.parameterization import FULL_MASK, KAPPA_MAX, TUNABLE, from_raw, to_raw
 from tuning.train import DEFAULT_TUNE_SPEC, TuneConfig, tune
@@ -95,7 +95,7 @@ def test_parameter_recovery():
     cfg = SMOOTH
     x0 = jnp.asarray(scvjax.PAPER_X0)
     true = BASE.params._replace(xi=jnp.asarray(0.3), boundary_layer=jnp.asarray(1.5))
-    run = lambda p: scvjax.closed_loop._rollout_jit(scvjax.PlantParams(), p, x0, scvjax.paper_reference(),
+    run = lambda p: scvjax.sim.closed_loop._rollout_jit(scvjax.PlantParams(), p, x0, scvjax.paper_reference(),
                                                    scvjax.planing_disturbance(0.1), config=cfg, sim=sim)
     target = run(true)
     mask = {"xi": True, "boundary_layer": True}
@@ -271,7 +271,7 @@ def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
     assert len(timing["step_time_s"]) == 2 and timing["tune_wall_s"] > 0 and rep["tune_wall_s"] > 0
     assert hist_file["converged"] is False and hist_file["converged_step"] is None and rep["converged"] is False
     assert [h["limit_factor"] for h in hist] == [2.0, 1.0]  # --limit-schedule overrides the config file
-    from scvjax.gains_io import load_gains
+    from scvjax.control.gains_io import load_gains
     pre = load_gains(out / "gains.json")
     assert pre.config == BASE.config
     # a second run into the same folder without --resume refuses and overwrites nothing
@@ -332,7 +332,7 @@ def test_non_finite_gradients_are_skipped_counted_and_stop_the_run(tmp_path, mon
 
 @pytest.mark.slow  # 60 s; the default suite checks the forward isolation (test_sweep.py::test_diverging_sample_does_not_disturb_the_others)
 def test_gradients_of_the_others_unaffected_by_a_diverging_sample():
-    from scvjax.uncertainty import grid_scenarios, take
+    from scvjax.study.uncertainty import grid_scenarios, take
     from tuning.objective import sample_costs, sim_for
     sc = grid_scenarios([0.0, 0.05], [0.1])
     x0 = np.asarray(sc.x0).copy()
@@ -367,7 +367,7 @@ SHORT_ADMISSIBLE = dict(name="short_admissible", duration=0.2, horizon=0.3)
 
 
 def _short_admissible_cfg(**kw):
-    from scvjax.scenario import ADMISSIBLE
+    from scvjax.study.scenario import ADMISSIBLE
     sc = dict(ADMISSIBLE.to_dict(), **SHORT_ADMISSIBLE)
     base = dict(scenario=sc, steps=4, batch=2, holdout=4, resample_every=100, optimizer=dict(learning_rate=0.05, warmup=1),
                 remat=False, val_batch=2, val_every=1, checkpoint_every=100, limit_schedule=(3.0, 1.0))

@@ -91,7 +91,7 @@ def test_an_earlier_sweep_of_other_settings_is_not_replaced(tmp_path, capsys, mo
 
 
 def test_a_misspelt_field_gets_a_did_you_mean():
-    from scvjax.scenario import Scenario
+    from scvjax.study.scenario import Scenario
     with pytest.raises(ValueError, match=r"scenario\.u_maxx: unknown field; did you mean 'u_max'\?"):
         Scenario.from_dict({"u_maxx": [0.3, 0.3]})
     with pytest.raises(ValueError, match=r"duraton: unknown field; did you mean 'duration'\?"):
@@ -104,7 +104,7 @@ def test_a_misspelt_field_gets_a_did_you_mean():
 def _summary(rng, n=4, diverged=(), robust=1.0):
     from types import SimpleNamespace
     import numpy as np
-    from scvjax.metrics import Metrics
+    from scvjax.sim.metrics import Metrics
     from tuning.report import summarize
     two = ("u_max_abs", "u_abs_int", "u_sq_int", "u_tv", "u_excess_sq", "rate_max_abs", "u_dev_sq_int",
            "u_rate_sq_int", "rate_rms_settled")
@@ -119,7 +119,7 @@ def _summary(rng, n=4, diverged=(), robust=1.0):
 
 
 def _rep(before, after):
-    from scvjax.scenario import ADMISSIBLE
+    from scvjax.study.scenario import ADMISSIBLE
     return dict(before=before, after=after, scenario=ADMISSIBLE.to_dict(), horizon_s=6.0, dt_s=0.001,
                 rms_window_start_s=3.0, holdout_samples=4, holdout_seed=1, switching="tanh", aggregation="cvar",
                 improvement=before["robust_cost"] / after["robust_cost"], effort_ratio=1.0)
@@ -159,7 +159,7 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "docs" / "scenarios"
 
 
 def test_every_example_scenario_loads_round_trips_and_is_documented():
-    from scvjax.scenario import Scenario, get_scenario
+    from scvjax.study.scenario import Scenario, get_scenario
     files = sorted(EXAMPLES.glob("*.json"))
     assert {f.stem for f in files} == {"short_dive", "slow_servos", "infeasible_tight_fins"}
     readme = (EXAMPLES / "README.md").read_text()
@@ -169,7 +169,7 @@ def test_every_example_scenario_loads_round_trips_and_is_documented():
         assert Scenario.from_dict(sc.to_dict()) == sc
         feasible = f.stem != "infeasible_tight_fins"
         assert sc.feasibility().within_amplitude == feasible and sc.feasibility().within_rate
-    from scvjax.scenario import ADMISSIBLE
+    from scvjax.study.scenario import ADMISSIBLE
     import dataclasses
     for name in (f.name for f in dataclasses.fields(ADMISSIBLE)):  # every field explained
         assert f"`{name}`" in readme, name

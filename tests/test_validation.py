@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import pytest
 
 import scvjax
-from scvjax import closed_loop
+from scvjax.sim import closed_loop
 from helpers import SMOOTH_CONFIG, smooth_params
 
 
@@ -41,15 +41,15 @@ def test_bad_sim_config(kw, match):
 
 
 @pytest.mark.parametrize("kw,match", [
-    (dict(switching="signum"), r"ControllerConfig.switching: unknown option 'signum'"),
-    (dict(rbf_input="x"), r"ControllerConfig.rbf_input: unknown option"),
-    (dict(gain_norm="max"), r"ControllerConfig.gain_norm"),
-    (dict(adaptation="other"), r"ControllerConfig.adaptation"),
-    (dict(integral="yes"), r"ControllerConfig.integral: must be a bool"),
+    (dict(switching="signum"), r"SMCConfig.switching: unknown option 'signum'"),
+    (dict(rbf_input="x"), r"SMCConfig.rbf_input: unknown option"),
+    (dict(gain_norm="max"), r"SMCConfig.gain_norm"),
+    (dict(adaptation="other"), r"SMCConfig.adaptation"),
+    (dict(integral="yes"), r"SMCConfig.integral: must be a bool"),
 ])
 def test_bad_controller_config(kw, match):
     with pytest.raises(ValueError, match=match):
-        scvjax.ControllerConfig(**kw)
+        scvjax.SMCConfig(**kw)
 
 
 def test_unknown_preset():

@@ -128,7 +128,7 @@ def plot_history(history, path):
 
 def main(argv=None, host_devices=False):
     """The command; ``host_devices`` (True when run as ``python -m tuning``, never when imported):
-    one XLA host device per core before JAX starts (``scvjax.sharding.use_host_cores``)."""
+    one XLA host device per core before JAX starts (``scvjax.study.sharding.use_host_cores``)."""
     ap = argparse.ArgumentParser(prog="python -m tuning", description=__doc__.split("\n\n")[1].replace("``", ""),
                                  epilog=__doc__.split("\n\n")[2].replace("``", ""),
                                  formatter_class=_HelpFormatter)
@@ -175,7 +175,7 @@ def main(argv=None, host_devices=False):
     ap.add_argument("--precision", choices=PRECISIONS, default=None,
                     help="dtype of the training rollouts and their gradient (default float64); the gains, the "
                          "optimiser, validation and the report stay float64")
-    from scvjax.presets import ADAPTIVE_LAWS
+    from scvjax.control.presets import ADAPTIVE_LAWS
     ap.add_argument("--adaptive-law", choices=tuple(ADAPTIVE_LAWS), default=None,
                     help="switch a robust adaptive law on in the start (RBF SMC only; its parameter, e.g. the leakage "
                          "rate or dead-zone width, is tuned with the gains)")
@@ -190,7 +190,8 @@ def main(argv=None, host_devices=False):
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz (same settings; a larger "
                     "--steps extends a finished run)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    from scvjax import compile_cache, distributed
+    from scvjax import compile_cache
+    from scvjax.study import distributed
     compile_cache.add_argument(ap)
     distributed.add_arguments(ap)
     args = ap.parse_args(argv)
@@ -213,7 +214,7 @@ def main(argv=None, host_devices=False):
     single = args.coordinator is None and args.num_processes is None and not args.distributed_auto
     if host_devices and single:  # the training and validation batches split over one device per core
         import math
-        from scvjax.sharding import use_host_cores
+        from scvjax.study.sharding import use_host_cores
         use_host_cores(divides=math.gcd(cfg.batch, cfg.val_batch))
     jax.config.update("jax_enable_x64", True)
     compile_cache.configure(args.compile_cache, ap)
@@ -222,13 +223,13 @@ def main(argv=None, host_devices=False):
 
 
 def _run(args, argv, cfg, group):
-    from scvjax.gains_io import save_gains
+    from scvjax.control.gains_io import save_gains
     from tuning.report import compare, report_markdown, worse_than_start
     from tuning.train import never_escaped, tune_with_restarts
     t0 = time.perf_counter()
     sc = cfg.resolved_scenario
     # a start whose level trim lies beyond the servo limits cannot fly: refused before any tuning
-    from scvjax.scenario import trim_limit_message
+    from scvjax.study.scenario import trim_limit_message
     msg = trim_limit_message(sc, sc.initial_state()[1], "the nominal plant")
     if msg is None and sc.actuators:
         held = sc.samples(jax.random.PRNGKey(cfg.holdout_seed + cfg.seed), cfg.holdout, cfg.uncertainty)
@@ -319,7 +320,7 @@ def _run(args, argv, cfg, group):
     if res.estimator is not None:
         write_json(args.out / "estimator.json", dict(res.estimator, scenario=cfg.resolved_scenario.name,
                                                      note="the Kalman filter's process noise kf_q tuned with the "
-                                                          "gains (scvjax.sensing.Sensors.kf_q)"))
+                                                          "gains (scvjax.model.sensing.Sensors.kf_q)"))
     try:
         rep = compare(res.start, res.params, res.config, cfg, cfg.objective_config, estimator=res.estimator)
     except KeyboardInterrupt:

@@ -1,6 +1,6 @@
 """Robust tuning objective over a batch of uncertainty samples, simulated in one batched call.
 
-Per sample i (metrics from ``scvjax.metrics``, accumulated over the horizon H):
+Per sample i (metrics from ``scvjax.sim.metrics``, accumulated over the horizon H):
 
   c_i = w_ise_z ISE_z + w_ise_theta ISE_theta + w_iae_z IAE_z          (tracking)
       + w_effort sum_j int u_j^2 dt                                     (control effort; with
@@ -37,11 +37,11 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import PartitionSpec as P
 
-from scvjax import closed_loop
-from scvjax import sharding
+from scvjax.sim import closed_loop
+from scvjax.study import sharding
 from scvjax import config_checks as cc
-from scvjax.reference import Reference, paper_reference
-from scvjax.uncertainty import Samples
+from scvjax.model.reference import Reference, paper_reference
+from scvjax.study.uncertainty import Samples
 
 AGGREGATIONS = ("mean", "cvar", "smooth_max")
 
@@ -144,7 +144,7 @@ def robust_loss(params, scenarios: Samples, *, config, sim: closed_loop.SimConfi
                 reference: Reference | None = None, effort_scale=None, mesh=None):
     """(aggregate loss, CostTerms) for ``params`` (any controller family) over ``scenarios``.
 
-    ``mesh`` (a 1-D ``scvjax.sharding`` mesh; static): data parallel. Each device runs the
+    ``mesh`` (a 1-D ``scvjax.study.sharding`` mesh; static): data parallel. Each device runs the
     closed loop of its own block of samples with no communication inside the scan
     (``jax.shard_map``); the per-sample costs are all-gathered (B numbers) and aggregated on
     every device, and the gradient of the replicated parameters is summed over the devices

@@ -1,6 +1,6 @@
 """The one place where unconstrained raw parameters become valid controller gains.
 
-raw (a dict of arrays, unconstrained)  ->  ControllerParams (valid by construction)
+raw (a dict of arrays, unconstrained)  ->  SMCParams (valid by construction)
 
   G              G = [G_left | H B_2^-1], with G_left = raw (2, 2) free and H = G B (2x2)
                  = R(phi1) diag(s1, s2) R(phi2), s1 = exp(l), s2 = s1 (1/kappa + (1 - 1/kappa)
@@ -19,14 +19,14 @@ raw (a dict of arrays, unconstrained)  ->  ControllerParams (valid by constructi
 Every raw argument of exp/sigmoid is clipped to +-RAW_CLIP (30) first, so that extreme raw
 values saturate instead of overflowing to inf or rounding alpha to exactly 1.
 
-The other controller families (``scvjax.control_law``) have positive tunables only, tuned
+The other controller families (``scvjax.control.control_law``) have positive tunables only, tuned
 in log space with the same clip: the LQR's q (5,) and r (2,); the PID's six gains and
 theta_max (``FAMILY_TUNABLE``).
 
 ``to_raw`` is the inverse on valid gains (used for initialisation); ``from_raw(to_raw(p))``
 reproduces ``p`` to rounding. A ``mask`` (field -> bool) selects what is tuned; the rest stays
 at its base value. ``TUNABLE`` (and ``FULL_MASK``, every one of them) are the paper's
-quantities; ``tunable_fields(ControllerParams)`` adds ``ROBUST_TUNABLE``.
+quantities; ``tunable_fields(SMCParams)`` adds ``ROBUST_TUNABLE``.
 """
 from __future__ import annotations
 
@@ -36,10 +36,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scvjax.controller import GB_COND_MAX, ControllerParams
-from scvjax.lqr import LQRParams
-from scvjax.pid import GAINS as PID_GAINS, PIDParams
-from scvjax.plant import plant_matrices
+from scvjax.control.smc import GB_COND_MAX, SMCParams
+from scvjax.control.lqr import LQRParams
+from scvjax.control.pid import GAINS as PID_GAINS, PIDParams
+from scvjax.model.plant import plant_matrices
 
 KAPPA_MAX = GB_COND_MAX  # the controller's bound on cond(G B)
 RAW_CLIP = 30.0
@@ -57,9 +57,9 @@ DEFAULT_MASK = {f: f in ("G", "Gamma", "xi", "centres", "widths", "eta", "alpha"
 FAMILY_TUNABLE = {LQRParams: ("q", "r"), PIDParams: PID_GAINS}
 
 
-def tunable_fields(params_type=ControllerParams) -> tuple:
+def tunable_fields(params_type=SMCParams) -> tuple:
     """The fields of a family's parameters that can be tuned."""
-    return TUNABLE + ROBUST_TUNABLE if params_type is ControllerParams else FAMILY_TUNABLE[params_type]
+    return TUNABLE + ROBUST_TUNABLE if params_type is SMCParams else FAMILY_TUNABLE[params_type]
 
 
 def _rot(phi):
@@ -86,9 +86,9 @@ def gb_from_raw(r):
     return _rot(r["gb_phi1"]) @ jnp.diag(jnp.stack([s1, s2])) @ _rot(r["gb_phi2"])
 
 
-def from_raw(raw: Mapping[str, jnp.ndarray], base: ControllerParams) -> ControllerParams:
+def from_raw(raw: Mapping[str, jnp.ndarray], base: SMCParams) -> SMCParams:
     """Valid parameters from raw values; fields absent from ``raw`` keep ``base``."""
-    if not isinstance(base, ControllerParams):  # LQR / PID: positive fields in log space
+    if not isinstance(base, SMCParams):  # LQR / PID: positive fields in log space
         return base._replace(**{f: jnp.exp(_c(r)) for f, r in raw.items()})
     upd = {}
     if "G" in raw:
@@ -114,13 +114,13 @@ def from_raw(raw: Mapping[str, jnp.ndarray], base: ControllerParams) -> Controll
     return base._replace(**upd)
 
 
-def to_raw(params: ControllerParams, mask: Mapping[str, bool] = DEFAULT_MASK) -> Dict[str, object]:
+def to_raw(params: SMCParams, mask: Mapping[str, bool] = DEFAULT_MASK) -> Dict[str, object]:
     """Raw values that map back to ``params`` (for the fields selected by ``mask``)."""
     allowed = tunable_fields(type(params))
     unknown = set(mask) - set(allowed)
     if unknown:
         raise ValueError(f"mask: unknown fields {sorted(unknown)}; tunable fields are {allowed}")
-    if not isinstance(params, ControllerParams):
+    if not isinstance(params, SMCParams):
         raw = {}
         for f, on in mask.items():
             if on:
@@ -166,7 +166,7 @@ def to_raw(params: ControllerParams, mask: Mapping[str, bool] = DEFAULT_MASK) ->
     return raw
 
 
-def validate_mask(mask, params_type=ControllerParams) -> Dict[str, bool]:
+def validate_mask(mask, params_type=SMCParams) -> Dict[str, bool]:
     if not isinstance(mask, Mapping):
         raise ValueError(f"mask: expected a mapping field -> bool, got {type(mask).__name__}")
     allowed = tunable_fields(params_type)

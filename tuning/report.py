@@ -6,7 +6,7 @@ never use, with the scenario's manoeuvre, start, actuators, horizon and RMS wind
 
 Per sample: *stable* = not diverged; *success* = stable and RMS e_z in the window <=
 scenario.tol; *in validity* = |theta| and |w|/V stayed inside the small-angle range
-(``scvjax.metrics.THETA_VALID``, ``W_OVER_V_VALID``). Undefined metrics (the RMS of a
+(``scvjax.sim.metrics.THETA_VALID``, ``W_OVER_V_VALID``). Undefined metrics (the RMS of a
 diverged sample) are NaN in the per-sample arrays and left out of the statistics, which
 state how many samples they cover.
 """
@@ -16,9 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scvjax import sharding
-from scvjax.sweep import pad_rows
-from scvjax.uncertainty import take
+from scvjax.study import sharding
+from scvjax.study.sweep import pad_rows
+from scvjax.study.uncertainty import take
 from tuning.objective import aggregate, batch_rollout, sample_costs, sim_for
 
 CHUNK = 64
@@ -26,7 +26,7 @@ CHUNK = 64
 
 def evaluate(params, config, scenarios, sim, obj, *, reference=None, chunk: int = CHUNK, mesh=None):
     """Per-sample rollouts (metrics only), costs and the robust cost (exact laws: ``config`` as given);
-    with a device ``mesh`` (``scvjax.sharding``) each chunk is split over its devices."""
+    with a device ``mesh`` (``scvjax.study.sharding``) each chunk is split over its devices."""
     sim = sim_for(obj, sim)
     n = int(scenarios.x0.shape[0])
     # batch_rollout is a module-level jit with static (config, sim): the start and the tuned gains

@@ -2,7 +2,7 @@
 
 ``tune(cfg, out_dir)`` optimises the raw parameters of ``tuning.parameterization`` on the
 robust objective of ``tuning.objective`` over batches of uncertainty samples of the
-scenario ``cfg.scenario`` (``scvjax.scenario``: manoeuvre, start, actuators, uncertainty,
+scenario ``cfg.scenario`` (``scvjax.study.scenario``: manoeuvre, start, actuators, uncertainty,
 horizon), from a preset or a gains file (``cfg.gains``, warm start), with
 
   * the smooth switching surrogate ``cfg.surrogate`` ('tanh' or 'sat') whose width is the
@@ -15,7 +15,7 @@ horizon), from a preset or a gains file (``cfg.gains``, warm start), with
   * training samples redrawn every ``resample_every`` steps from fold_in(seed, step // k), so a
     resumed run sees exactly the samples an uninterrupted one would;
   * an atomic, checksummed checkpoint every ``checkpoint_every`` steps (``tuning.checkpoint``);
-  * under actuator limits: the smooth saturation surrogate (``scvjax.actuator.softclip``) of
+  * under actuator limits: the smooth saturation surrogate (``scvjax.model.actuator.softclip``) of
     width annealed geometrically from ``smooth_width[0]`` to ``smooth_width[1]`` rad, and a
     continuation over the limits: u_max and rate_max multiplied by the factors of
     ``limit_schedule`` over equal segments of the run (loose -> the scenario's; 1 last);
@@ -59,10 +59,10 @@ import optax
 
 import scvjax
 from scvjax import config_checks as cc
-from scvjax import distributed as dist_
-from scvjax import sharding
-from scvjax.scenario import Scenario, get_scenario
-from scvjax.uncertainty import TUNING_SPEC, Samples, UncertaintySpec, take
+from scvjax.study import distributed as dist_
+from scvjax.study import sharding
+from scvjax.study.scenario import Scenario, get_scenario
+from scvjax.study.uncertainty import TUNING_SPEC, Samples, UncertaintySpec, take
 from tuning import checkpoint as ckpt
 from tuning.objective import ObjectiveConfig, robust_loss
 from tuning.optimizer import FIELDS as OPTIMIZER_FIELDS
@@ -78,7 +78,7 @@ PRECISIONS = ("float64", "float32")
 # gradient step ('none': not moved; 'fixed_gain_twin': fixed_gain_twin_start)
 HOMOTOPIES = ("none", "fixed_gain_twin")
 # the paper scenario's former tuning set (c_x0 +-10 %, 0-10 % planing, a perturbed start): one definition,
-# scvjax.uncertainty.TUNING_SPEC, as a dict of its fields (JSON configs)
+# scvjax.study.uncertainty.TUNING_SPEC, as a dict of its fields (JSON configs)
 DEFAULT_TUNE_SPEC = dataclasses.asdict(TUNING_SPEC)
 # Objective weights per scenario when TuneConfig.objective gives none (ObjectiveConfig fields).
 # admissible: depth errors are cm and deflections ~0.13 rad of trim, so the tracking weight is
@@ -126,10 +126,10 @@ class TuneConfig:
     val_seed: int = 2_000_003
     keep_best: bool = True
     backtrack: bool = True
-    data_parallel: bool = True    # split every batch over all devices when there are several (scvjax.sharding)
+    data_parallel: bool = True    # split every batch over all devices when there are several (scvjax.study.sharding)
     precision: str = "float64"    # dtype of the training rollouts and their gradient (PRECISIONS); the
     #                               parameters, optimiser state, validation and evaluation stay float64
-    adaptive_law: Optional[str] = None  # a robust adaptive law switched on in the start (scvjax.presets.ADAPTIVE_LAWS)
+    adaptive_law: Optional[str] = None  # a robust adaptive law switched on in the start (scvjax.control.presets.ADAPTIVE_LAWS)
     tune_estimator: bool = False  # tune the Kalman filter's process noise kf_q (log space) with the gains
     #                               (the scenario's sensing must use estimator 'kalman')
     # stop on convergence (Plateau; needs keep_best): 0 = off, the run uses its whole budget of ``steps``
@@ -200,9 +200,9 @@ class TuneConfig:
                 raise ValueError(f"TuneConfig.{f}: {e}") from None
         self.resolved_scenario  # validates the scenario and the horizon / dt overrides
         if self.adaptive_law is not None:
-            from scvjax.presets import ADAPTIVE_LAWS
+            from scvjax.control.presets import ADAPTIVE_LAWS
             cc.check_option("TuneConfig.adaptive_law", self.adaptive_law, tuple(ADAPTIVE_LAWS))
-            if self.gains is None and not isinstance(scvjax.get_preset(self.preset).config, scvjax.ControllerConfig):
+            if self.gains is None and not isinstance(scvjax.get_preset(self.preset).config, scvjax.SMCConfig):
                 raise ValueError(f"TuneConfig.adaptive_law: the preset {self.preset!r} is not a sliding-mode "
                                  f"controller (robust adaptive laws are options of the RBF SMC)")
         if self.tune_estimator and not (self.resolved_scenario.sensing.active
@@ -319,7 +319,7 @@ def block_size(n_steps: int) -> int:
 class TuneResult(NamedTuple):
     params: object                   # tuned gains of the preset's family (the best validation gains with keep_best)
     start: object                    # starting gains
-    config: object                   # the starting preset's exact structure (ControllerConfig, LQRConfig, PIDConfig)
+    config: object                   # the starting preset's exact structure (SMCConfig, LQRConfig, PIDConfig)
     history: list
     stopped: Optional[str]           # reason if the run stopped early, else None
     best_step: Optional[int] = None  # step whose gains are returned (keep_best), None: the last
@@ -416,7 +416,7 @@ def jittered(raw: dict, std: float, seed: int) -> dict:
 def fixed_gain_twin_start(raw: dict, base: scvjax.Preset, x0, reference) -> Optional[dict]:
     """The homotopy ``fixed_gain_twin``: the RBF sliding-mode start raised to its fixed-gain twin.
 
-    The twin (``scvjax.presets.without_rbf``: same gains, gamma = ``fixed_gamma``) flies where the
+    The twin (``scvjax.control.presets.without_rbf``: same gains, gamma = ``fixed_gamma``) flies where the
     RBF start may not: ``recommended`` starts with w0 = 0, so its adapted switching gain
     gamma_hat = w^T phi(v) (eq. 28) stays at 0.02-0.17 where the twin's 5 holds the dive. Here
     every initial weight is set to one value c so that gamma_hat at the start input v0 equals the
@@ -429,11 +429,11 @@ def fixed_gain_twin_start(raw: dict, base: scvjax.Preset, x0, reference) -> Opti
     on 32/32 (cost 2688); this start on 0/32 (cost 0.177). Returns None when it does not apply (not
     the RBF family, or w0 not among the tuned fields).
     """
-    if not (isinstance(base.params, scvjax.ControllerParams) and base.config.use_rbf and "w0" in raw):
+    if not (isinstance(base.params, scvjax.SMCParams) and base.config.use_rbf and "w0" in raw):
         return None
     p = from_raw(split_estimator(raw)[0], base.params)
-    from scvjax import rbf
-    from scvjax.reference import reference_at
+    from scvjax.control import rbf
+    from scvjax.model.reference import reference_at
     x0 = jnp.asarray(x0, jnp.result_type(float))
     v0 = x0 if base.config.rbf_input == "state" else x0 - reference_at(0.0, reference).x_d
     phi = rbf.features(v0 * p.input_scale, p.centres, p.widths)
@@ -488,10 +488,10 @@ def starting_preset(cfg: TuneConfig) -> scvjax.Preset:
     if cfg.gains is None:
         pre = scvjax.get_preset(cfg.preset)
     else:
-        from scvjax.gains_io import load_gains
+        from scvjax.control.gains_io import load_gains
         pre = load_gains(cfg.gains)
     if cfg.adaptive_law is not None:
-        from scvjax.presets import with_adaptive_law
+        from scvjax.control.presets import with_adaptive_law
         try:
             pre = with_adaptive_law(pre, cfg.adaptive_law)
         except ValueError as e:
@@ -506,7 +506,7 @@ def default_tuned_fields(preset: scvjax.Preset) -> tuple:
     """The fields tuned by default: the RBF controller's (with the rate of its leakage and the width
     of its dead zone when those robust laws are on), the fixed-gain baseline's, or every tunable
     field of the LQR and PID families."""
-    if not isinstance(preset.params, scvjax.ControllerParams):
+    if not isinstance(preset.params, scvjax.SMCParams):
         return tunable_fields(type(preset.params))
     if preset.config.use_rbf:
         robust = (("leak",) if preset.config.leakage != "none" else ()) + (
@@ -559,7 +559,7 @@ def training_loss(raw, base_params, samples, reference, scale, limit_factor, wid
     raw, est = split_estimator(raw)
     samples = with_estimator(samples, est)
     p = from_raw(raw, base_params)
-    if isinstance(p, scvjax.ControllerParams):  # the annealed width of the switching surrogate
+    if isinstance(p, scvjax.SMCParams):  # the annealed width of the switching surrogate
         p = p._replace(boundary_layer=p.boundary_layer * scale)
     return robust_loss(p, _with_limits(samples, limit_factor, width), config=config, sim=sim, obj=obj,
                        reference=reference, effort_scale=effort_scale, mesh=mesh)
@@ -684,7 +684,7 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
          processes: dist_.ProcessGroup = dist_.SINGLE) -> TuneResult:
     """Run (or resume) a tuning run; checkpoints go to ``out_dir / 'checkpoint.npz'``.
 
-    ``processes``: a run of several processes (``scvjax.distributed``): every process calls
+    ``processes``: a run of several processes (``scvjax.study.distributed``): every process calls
     ``tune`` with the same config; the batches are split over every device of every process
     (``data_parallel``), and only process 0 writes the checkpoint (``out_dir`` must be shared
     for a resume). Every process returns the same result.

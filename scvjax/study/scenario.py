@@ -1,0 +1,491 @@
+"""Scenarios: the whole setting of a study in one object (manoeuvre, start, actuators, uncertainty, time).
+
+A ``Scenario`` is a frozen, validated dataclass of plain numbers that flows unchanged through
+``rollout`` (``scenario.reference()``, ``.sim()``, ``.actuator(u0)``), the tuner
+(``python -m tuning --scenario``), its report, the sweeps (``python -m experiments.robustness
+--scenario``), the frontier and the main job. It is saved and loaded as JSON
+(``to_dict``/``from_dict``/``load``) with errors naming the field.
+
+Named scenarios (``SCENARIOS``):
+
+  paper       Section IV, unchanged (the reproduction): z_d = 2 sin t + 20 flown with
+              theta_d = 0 (on angle of attack), x0 = [0, 0, 2, 0], no actuator model,
+              c_x0 +-10 %, planing disturbance 0-10 %, 10 s, settling window from 2 s.
+  admissible  a 20 m quintic dive over 3 s flown by pitching at zero angle of attack
+              (``scvjax.model.reference.dive``), starting in level trim at the true plant's trim
+              inputs, through the ``admissible`` servos (|delta| <= 0.35 rad, 10 rad/s,
+              20 ms lag; ``scvjax.model.actuator``), same uncertainty set, 6 s, RMS window from
+              the end of the dive.
+
+The values that change per run (reference numbers, limits, initial positions) reach the
+compiled rollout as traced leaves: changing them does not recompile.
+
+``feasibility()`` checks the manoeuvre on the nominal model before anything is tuned: the
+feedforward input along the path (``scvjax.model.reference.feedforward``) against the amplitude
+limit, its rate against the rate limit, and whether the path itself needs planing
+(|w_d| above the immersion threshold), angle of attack (w_d != 0) or leaves the model's
+small-angle range.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+from pathlib import Path
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from scvjax.model import actuator as act
+from scvjax.sim.closed_loop import SimConfig
+from scvjax.sim.metrics import THETA_VALID, W_OVER_V_VALID, MetricConfig
+from scvjax.model.plant import PlantParams, cavity_geometry
+from scvjax.model.reference import (PAPER_X0, Reference, depth_sine, dive, feedforward, paper_reference, reference_at)
+from scvjax.model.trim import trim
+from scvjax.model.fault import NO_FAULTS, FaultSpec, after, fault as _fault
+
+NO_FAULTS_FAULT = _fault()  # no fault: t_fault = inf
+from scvjax.model.sensing import IDEAL, SensorSpec
+from scvjax.study.uncertainty import Samples, UncertaintySpec, check_draw, grid_scenarios, sample_scenarios
+
+MANOEUVRES = ("paper", "dive", "depth_sine")
+INPUTS = ("fin", "cavitator")
+
+
+def _num(name, val, *, lo=None, lo_open=False, allow_inf=False):
+    if isinstance(val, bool) or not isinstance(val, (int, float)):
+        raise ValueError(f"Scenario.{name}: must be a number, got {val!r}")
+    if math.isnan(val) or (not allow_inf and not math.isfinite(val)):
+        raise ValueError(f"Scenario.{name}: must be finite, got {val!r}")
+    if lo is not None and (val <= lo if lo_open else val < lo):
+        raise ValueError(f"Scenario.{name}: must be {'>' if lo_open else '>='} {lo}, got {val!r}")
+
+
+def _pair(name, val, **kw):
+    if not (isinstance(val, (tuple, list)) and len(val) == 2):
+        raise ValueError(f"Scenario.{name}: must be a pair (fin, cavitator), got {val!r}")
+    for i, x in enumerate(val):
+        _num(f"{name}[{i}]", x, **kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """One study setting (every field a plain number, string or tuple; JSON round-trips)."""
+
+    name: str = "custom"
+    manoeuvre: str = "dive"          # 'paper' (z_d = 2 sin t + 20, theta_d = 0), 'dive', 'depth_sine'
+    height: float = 20.0             # dive: depth change, m
+    duration: float = 3.0            # dive: duration T, s
+    t_start: float = 0.0             # dive: start, s
+    offset: float = 20.0             # depth_sine: mean depth, m
+    amplitude: float = 2.0           # depth_sine: amplitude, m
+    omega: float = 1.0               # depth_sine: angular frequency, rad/s
+    x0: object = "trim"              # 'trim' (level trim of the true plant at z_d(0)) or 4 numbers
+    actuators: bool = True           # False: the command acts directly (the paper)
+    u_max: tuple = (act.ADMISSIBLE_U_MAX, act.ADMISSIBLE_U_MAX)           # rad (inf: none)
+    rate_max: tuple = (act.ADMISSIBLE_RATE_MAX, act.ADMISSIBLE_RATE_MAX)  # rad/s (inf: none)
+    tau: tuple = (act.ADMISSIBLE_TAU, act.ADMISSIBLE_TAU)                 # s, servo lag (0: none)
+    uncertainty: UncertaintySpec = UncertaintySpec()
+    horizon: float = 6.0             # s
+    dt: float = 1.0e-3               # s
+    settle_time: Optional[float] = None  # s, start of the RMS window; None: end of the dive (2 s for paper)
+    tol: float = 0.01                # m, success: RMS e_z in the window <= tol
+    sensing: SensorSpec = IDEAL      # what the controller measures (IDEAL: the true state at the plant rate)
+    faults: FaultSpec = NO_FAULTS    # one fault per sample (NO_FAULTS: none)
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"Scenario.name: must be a non-empty string, got {self.name!r}")
+        if self.manoeuvre not in MANOEUVRES:
+            raise ValueError(f"Scenario.manoeuvre: unknown option {self.manoeuvre!r}; expected one of {MANOEUVRES}")
+        for f in ("height", "t_start", "offset", "amplitude", "omega"):
+            _num(f, getattr(self, f))
+        _num("t_start", self.t_start, lo=0.0)
+        _num("duration", self.duration, lo=0.0, lo_open=True)
+        if isinstance(self.x0, list):
+            object.__setattr__(self, "x0", tuple(self.x0))
+        if self.x0 != "trim":
+            if not (isinstance(self.x0, tuple) and len(self.x0) == 4):
+                raise ValueError(f"Scenario.x0: must be 'trim' or 4 numbers [z, theta, w, q], got {self.x0!r}")
+            for i, x in enumerate(self.x0):
+                _num(f"x0[{i}]", x)
+        if not isinstance(self.actuators, bool):
+            raise ValueError(f"Scenario.actuators: must be a bool, got {self.actuators!r}")
+        for f in ("u_max", "rate_max", "tau"):
+            if isinstance(getattr(self, f), list):
+                object.__setattr__(self, f, tuple(getattr(self, f)))
+        _pair("u_max", self.u_max, lo=0.0, lo_open=True, allow_inf=True)
+        _pair("rate_max", self.rate_max, lo=0.0, lo_open=True, allow_inf=True)
+        _pair("tau", self.tau, lo=0.0)
+        if isinstance(self.uncertainty, dict):
+            try:
+                object.__setattr__(self, "uncertainty", UncertaintySpec(
+                    **{k: tuple(v) if isinstance(v, list) else v for k, v in self.uncertainty.items()}))
+            except TypeError as e:
+                raise ValueError(f"Scenario.uncertainty: {e}") from None
+        if not isinstance(self.uncertainty, UncertaintySpec):
+            raise ValueError(f"Scenario.uncertainty: expected UncertaintySpec fields, got {self.uncertainty!r}")
+        for f, typ in (("sensing", SensorSpec), ("faults", FaultSpec)):
+            val = getattr(self, f)
+            if isinstance(val, dict):
+                try:
+                    object.__setattr__(self, f, typ(**val))
+                except (TypeError, ValueError) as e:
+                    raise ValueError(f"Scenario.{f}: {e}") from None
+            elif not isinstance(val, typ):
+                raise ValueError(f"Scenario.{f}: expected {typ.__name__} fields, got {val!r}")
+        _num("horizon", self.horizon, lo=0.0, lo_open=True)
+        try:
+            self.faults.check_horizon(self.horizon)
+        except ValueError as e:
+            raise ValueError(f"Scenario.faults: {e}") from None
+        _num("dt", self.dt, lo=0.0, lo_open=True)
+        if self.settle_time is not None:
+            _num("settle_time", self.settle_time, lo=0.0)
+        _num("tol", self.tol, lo=0.0, lo_open=True)
+        try:
+            self.sim()
+        except ValueError as e:
+            raise ValueError(f"Scenario: {e}") from None
+
+    # ---- derived settings -------------------------------------------------------------------
+    @property
+    def window_start(self) -> float:
+        """Start of the RMS window (s): ``settle_time``, else the end of the dive (2 s otherwise)."""
+        if self.settle_time is not None:
+            return float(self.settle_time)
+        return float(self.t_start + self.duration) if self.manoeuvre == "dive" else 2.0
+
+    @property
+    def window_empty(self) -> bool:
+        """True when the horizon ends before the RMS window starts: RMS and success are undefined (NaN)."""
+        return self.window_start >= self.horizon
+
+    def reference(self, model: PlantParams = PlantParams()) -> Reference:
+        if self.manoeuvre == "paper":
+            return paper_reference()
+        if self.manoeuvre == "dive":
+            return dive(self.height, self.duration, self.t_start, self.z0, model=model)
+        return depth_sine(self.offset, self.amplitude, self.omega, model=model)
+
+    @property
+    def z0(self) -> float:
+        return 0.0 if self.manoeuvre == "dive" else (20.0 if self.manoeuvre == "paper" else self.offset)
+
+    def sim(self, **overrides) -> SimConfig:
+        """The scenario's SimConfig (its dt, horizon and RMS window), with SimConfig ``overrides``."""
+        kw = dict(dt=self.dt, horizon=self.horizon, metric_config=MetricConfig(settle_time=self.window_start))
+        if self.sensing.active:
+            kw["sensing"] = self.sensing.config()
+        kw.update(overrides)
+        return SimConfig(**kw)
+
+    def initial_state(self, plant: PlantParams = PlantParams()):
+        """(x0, u0) for a (possibly batched) true plant: the trim of that plant, or the given x0."""
+        if self.x0 == "trim":
+            with jax.ensure_compile_time_eval():  # a constant of the scenario, also under jit
+                z_start = float(reference_at(jnp.asarray(0.0), self.reference()).x_d[0])
+            tr = trim(plant, z=z_start)
+            return tr.x, tr.u
+        x0 = jnp.asarray(self.x0, dtype=jnp.result_type(float))
+        tr = trim(plant)
+        return x0, tr.u
+
+    def actuator(self, u0=(0.0, 0.0)) -> Optional[act.Actuator]:
+        if not self.actuators:
+            return None
+        return act.actuator(self.u_max, self.rate_max, self.tau, u0)
+
+    def start(self, s: Samples, key=None) -> Samples:
+        """A batch of samples (plant leaves (n,)) started as this scenario starts: with x0 = 'trim'
+        each at its own plant's trim (plus the spread of ``s.x0`` around the nominal x0), and the
+        servos, if any, at that plant's trim inputs; with ``key``, each sample's sensors and fault
+        drawn from ``self.sensing`` and ``self.faults`` (when they are active)."""
+        n = int(s.x0.shape[0])
+        x0, u0 = self.initial_state(s.plant)
+        if self.x0 == "trim":  # trim of each true plant (batch axis last -> first), plus the x0 spread
+            x0 = jnp.moveaxis(x0, -1, 0) + (s.x0 - jnp.asarray(PAPER_X0, float))
+        else:
+            x0 = s.x0  # the given x0 with the spread of the uncertainty set
+        u0 = jnp.moveaxis(jnp.broadcast_to(u0, (2, n)), -1, 0)
+        a = self.actuator()
+        if a is not None:
+            a = jax.tree_util.tree_map(lambda l: jnp.broadcast_to(l, (n,) + l.shape), a)._replace(u0=u0)
+        key = jax.random.PRNGKey(0) if key is None else key
+        sensors = self.sensing.draw(jax.random.fold_in(key, 101), n) if self.sensing.active else None
+        fault = self.faults.draw(jax.random.fold_in(key, 102), n) if self.faults.active else None
+        return s._replace(x0=x0, actuator=a, sensors=sensors, fault=fault)
+
+    def samples(self, key, n: int, spec: Optional[UncertaintySpec] = None) -> Samples:
+        """``n`` samples of the uncertainty set; each starts at its own plant's trim (x0 = 'trim')."""
+        spec = self.uncertainty if spec is None else spec
+        check_draw(n, spec)  # before the static arguments of the compiled draw are hashed
+        # one compiled program per (scenario, n, spec): drawn eagerly, the ~100 small operations of
+        # a draw each compiled on first use (about 4 s before a tuning run's first step)
+        return _draw(self, key, int(n), spec)
+
+    def grid(self, cx0_rel, planing_fraction=(0.1,)) -> Samples:
+        """The grid c_x0 change x planing fraction (``uncertainty.grid_scenarios``), started as ``samples``."""
+        return self.start(grid_scenarios(cx0_rel, planing_fraction, x0=PAPER_X0 if self.x0 == "trim" else self.x0),
+                          jax.random.PRNGKey(0))
+
+    def nominal(self) -> Samples:
+        """The nominal plant, no disturbance and no fault, one sample (batched with n = 1); the
+        sensors, if any, are those of the first sample of key 0."""
+        nom = dataclasses.replace(self.uncertainty, cx0_rel=(0.0, 0.0), planing_fraction=(0.0, 0.0),
+                                  V_rel=(0.0, 0.0), sigma_rel=(0.0, 0.0), n_rel=(0.0, 0.0), k_rel=(0.0, 0.0),
+                                  x0_halfwidth=(0.0, 0.0, 0.0, 0.0), noise_rms=(0.0, 0.0, 0.0, 0.0))
+        return dataclasses.replace(self, faults=NO_FAULTS).samples(jax.random.PRNGKey(0), 1, nom)
+
+    # ---- feasibility --------------------------------------------------------------------------
+    def feasibility(self, model: PlantParams = PlantParams(), n: int = 2001) -> "Feasibility":
+        """The nominal feedforward along the path against the limits, and what the path needs."""
+        ref = self.reference(model)
+        t_end = self.horizon
+        ts = jnp.linspace(0.0, t_end, n)
+        with jax.ensure_compile_time_eval():
+            uff, xd = (np.asarray(a) for a in _path_curves(ts, ref, model))               # (n, 2), (n, 4)
+            thr = float(cavity_geometry(model).w_threshold)
+        rate = np.abs(np.diff(uff, axis=0)) / float(ts[1] - ts[0])
+        peak = np.abs(uff).max(axis=0)
+        U = np.asarray(self.u_max, float) if self.actuators else np.full(2, np.inf)
+        R = np.asarray(self.rate_max, float) if self.actuators else np.full(2, np.inf)
+        w_peak = float(np.abs(xd[:, 2]).max())
+        theta_peak = float(np.abs(xd[:, 1]).max())
+        return Feasibility(
+            u_ff_peak=tuple(float(x) for x in peak), u_ff_rate_peak=tuple(float(x) for x in rate.max(axis=0)),
+            within_amplitude=bool(np.all(peak <= U)), within_rate=bool(np.all(rate.max(axis=0) <= R)),
+            w_d_peak=w_peak, needs_angle_of_attack=w_peak > 1e-9, needs_planing=w_peak > thr,
+            theta_d_peak=theta_peak, in_validity=bool(theta_peak <= THETA_VALID and w_peak / model.V <= W_OVER_V_VALID),
+            window_empty=self.window_empty)
+
+    def authority(self, samples: Samples, n: int = 601) -> "Authority":
+        """Whether each sample's true plant can fly the path within the servo limits at all.
+
+        The feedforward that tracks the scenario's path exactly (eqs. 30-31 inverted on the sample's
+        true plant, and on its faulted plant from ``t_fault`` on) is evaluated at ``n`` times over
+        the horizon; a sample whose peak |feedforward| exceeds ``u_max`` on some input lies beyond the
+        servos' authority: no controller can track that path on that plant. Its rate is checked
+        against ``rate_max`` away from the fault instant (where the feedforward jumps). Sensors,
+        the disturbance and the start offset are not part of the check."""
+        if not (isinstance(n, int) and n >= 3):
+            raise ValueError(f"Scenario.authority: n must be an int >= 3, got {n!r}")
+        ts = jnp.linspace(0.0, self.horizon, n)
+        fault = samples.fault
+        if fault is None:
+            m = int(jnp.shape(samples.plant.V)[0]) if jnp.ndim(samples.plant.V) else 1
+            fault = jax.tree_util.tree_map(lambda a: jnp.full((m,), a), NO_FAULTS_FAULT)
+        plant = samples.plant
+        if jnp.ndim(plant.V) == 0:
+            plant = jax.tree_util.tree_map(lambda a: jnp.reshape(a, (1,)), plant)
+            fault = jax.tree_util.tree_map(lambda a: jnp.reshape(a, (1,)), fault)
+        uff, jump = _authority_curves(ts, self.reference(), plant, fault)
+        uff, jump = np.asarray(uff), np.asarray(jump)                                  # (m, n, 2), (m, n - 1)
+        rate = np.abs(np.diff(uff, axis=1)) / float(ts[1] - ts[0])
+        rate = np.where(jump[..., None], 0.0, rate)
+        peak, rate_peak = np.abs(uff).max(axis=1), rate.max(axis=1)
+        U = np.asarray(self.u_max, float) if self.actuators else np.full(2, np.inf)
+        R = np.asarray(self.rate_max, float) if self.actuators else np.full(2, np.inf)
+        within = np.all(peak <= U * (1 + 1e-12), axis=-1) & np.all(rate_peak <= R * (1 + 1e-12), axis=-1)
+        return Authority(u_ff_peak=peak, u_ff_rate_peak=rate_peak, within=within)
+
+    # ---- JSON ---------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["uncertainty"] = dataclasses.asdict(self.uncertainty)
+        # fields at their defaults that older files lack are left out, so that a scenario written
+        # before they existed has the same dict (and run fingerprints) as before
+        if self.uncertainty.k_rel == (0.0, 0.0):
+            d["uncertainty"].pop("k_rel")
+        for f, default in (("sensing", IDEAL), ("faults", NO_FAULTS)):
+            if getattr(self, f) == default:
+                d.pop(f)
+            else:
+                d[f] = dataclasses.asdict(getattr(self, f))
+        for k in ("u_max", "rate_max"):
+            d[k] = ["inf" if math.isinf(x) else x for x in d[k]]
+        return json.loads(json.dumps(d))  # tuples -> lists
+
+    @classmethod
+    def from_dict(cls, d, *, source: str = "scenario") -> "Scenario":
+        if not isinstance(d, dict):
+            raise ValueError(f"{source}: expected a JSON object of Scenario fields, got {type(d).__name__}")
+        names = [f.name for f in dataclasses.fields(cls)]
+        for k in d:
+            if k not in names:
+                import difflib
+                close = difflib.get_close_matches(str(k), names, n=1)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                raise ValueError(f"{source}.{k}: unknown field{hint} (expected some of {names})")
+        d = dict(d)
+        for k in ("u_max", "rate_max"):
+            if isinstance(d.get(k), list):
+                d[k] = [math.inf if x == "inf" else x for x in d[k]]
+        try:
+            return cls(**d)
+        except ValueError as e:
+            raise ValueError(f"{source}: {e}") from None
+
+    def save(self, path) -> None:
+        from scvjax._io import write_atomic
+        write_atomic(path, json.dumps(self.to_dict(), indent=2) + "\n")
+
+
+class Authority(NamedTuple):
+    """Per sample of a batch (``Scenario.authority``): can its true plant fly the path in the servos' limits?"""
+    u_ff_peak: np.ndarray       # (n, 2) peak |exact-tracking feedforward| on the sample's true plant, rad
+    u_ff_rate_peak: np.ndarray  # (n, 2) its peak rate away from a fault instant, rad/s
+    within: np.ndarray          # (n,) bool: both within u_max and rate_max on both inputs
+
+
+class Feasibility(NamedTuple):
+    u_ff_peak: tuple            # (2,) peak |nominal feedforward|, rad
+    u_ff_rate_peak: tuple       # (2,) its peak rate, rad/s
+    within_amplitude: bool      # u_ff_peak <= u_max
+    within_rate: bool           # u_ff_rate_peak <= rate_max
+    w_d_peak: float             # m/s, peak |w_d| of the path
+    needs_angle_of_attack: bool  # w_d != 0 somewhere
+    needs_planing: bool         # |w_d| above the immersion threshold somewhere
+    theta_d_peak: float         # rad
+    in_validity: bool           # the path stays in the small-angle range of eq. (13)
+    window_empty: bool          # horizon <= start of the RMS window
+
+    def warnings(self) -> list:
+        out = []
+        if not self.within_amplitude:
+            out.append(f"the nominal feedforward needs {max(self.u_ff_peak):.3g} rad, beyond the amplitude limit: "
+                       "only planing or angle of attack can supply the rest")
+        if not self.within_rate:
+            out.append(f"the nominal feedforward moves at up to {max(self.u_ff_rate_peak):.3g} rad/s, beyond the "
+                       "rate limit")
+        if self.needs_planing:
+            out.append(f"the path itself planes (|w_d| up to {self.w_d_peak:.3g} m/s, above the immersion threshold)")
+        elif self.needs_angle_of_attack:
+            out.append(f"the path is flown on angle of attack (|w_d| up to {self.w_d_peak:.3g} m/s)")
+        if not self.in_validity:
+            out.append("the path leaves the small-angle range of eq. (13)")
+        if self.window_empty:
+            out.append("the horizon ends before the RMS window starts: RMS e_z and success are undefined (NaN)")
+        return out
+
+
+PAPER = Scenario(name="paper", manoeuvre="paper", x0=tuple(PAPER_X0), actuators=False,
+                 u_max=(math.inf, math.inf), rate_max=(math.inf, math.inf), tau=(0.0, 0.0),
+                 uncertainty=UncertaintySpec(), horizon=10.0, dt=1.0e-3, settle_time=2.0, tol=0.1)
+ADMISSIBLE = Scenario(name="admissible")
+# The documented sensor suite (docs/sensing.md: which real sensor class each figure stands for),
+# at a 500 Hz control rate on the 1 kHz plant step, one control sample (2 ms) of latency, w estimated.
+SENSOR_SUITE = SensorSpec(
+    noise_rms=(0.01, 1.0e-3, 0.0, 2.0e-3),   # pressure depth sensor 1 cm; AHRS pitch 1 mrad; gyro 2 mrad/s
+    bias_sd=(0.01, 1.0e-3, 0.0, 1.0e-3),     # calibration / turn-on bias per run
+    drift_rms=(0.0, 4.4e-5, 0.0, 0.0),       # pitch: the gyro's angle random walk 0.15 deg/sqrt(h)
+    latency=1, control_every=2, estimator="kalman", feed="w")
+# Broadened uncertainty (docs/sensing.md gives each range and whether it has a source or is assumed),
+# with a start disturbed in w (a launch transient of up to 0.5 m/s, 0.4 deg of angle of attack).
+SENSED_UNCERTAINTY = UncertaintySpec(cx0_rel=(-0.1, 0.1), planing_fraction=(0.0, 0.3), V_rel=(-0.05, 0.05),
+                                     sigma_rel=(-0.1, 0.1), n_rel=(-0.1, 0.1), k_rel=(-0.05, 0.05),
+                                     x0_halfwidth=(0.0, 0.0, 0.5, 0.0))
+SENSED_TOL = 0.05  # m: 3 bias_sd + 2 noise RMS of the depth sensor (docs/sensing.md)
+SENSED = Scenario(name="sensed", uncertainty=SENSED_UNCERTAINTY, sensing=SENSOR_SUITE, tol=SENSED_TOL)
+SENSED_FAULTS = dataclasses.replace(SENSED, name="sensed_faults", faults=FaultSpec(
+    t_range=(1.0, 4.0), fin_loss=(0.0, 0.3), V_step=(-0.05, 0.0), sigma_step=(0.0, 0.1)))
+SCENARIOS = {"paper": PAPER, "admissible": ADMISSIBLE, "sensed": SENSED, "sensed_faults": SENSED_FAULTS}
+
+
+def get_scenario(name_or_path) -> Scenario:
+    """A named scenario (``SCENARIOS``) or one loaded from a JSON file of Scenario fields."""
+    if isinstance(name_or_path, Scenario):
+        return name_or_path
+    key = str(name_or_path)
+    if key in SCENARIOS:
+        return SCENARIOS[key]
+    path = Path(key)
+    if path.suffix == ".json" or path.exists():
+        try:
+            d = json.loads(path.read_text())
+        except OSError as e:
+            raise ValueError(f"scenario file {path}: cannot be read ({e.strerror})") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"scenario file {path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+        return Scenario.from_dict(d, source=str(path))
+    raise ValueError(f"scenario: unknown scenario {key!r}; expected one of {tuple(SCENARIOS)} or a JSON file")
+
+
+def with_limits(s: Scenario, *, u_max=None, rate_max=None, duration=None, name=None) -> Scenario:
+    """A copy with other limits or dive duration (scalars apply to both inputs); for the frontier."""
+    kw = {}
+    if u_max is not None:
+        kw["u_max"] = (float(u_max), float(u_max)) if np.ndim(u_max) == 0 else tuple(u_max)
+    if rate_max is not None:
+        kw["rate_max"] = (float(rate_max), float(rate_max)) if np.ndim(rate_max) == 0 else tuple(rate_max)
+    if duration is not None:
+        kw["duration"] = float(duration)
+        kw["horizon"] = max(s.horizon, float(duration) + s.t_start + 3.0)
+    if name is not None:
+        kw["name"] = name
+    return dataclasses.replace(s, **kw)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2, 3))
+def _draw(scenario: "Scenario", key, n: int, spec: UncertaintySpec) -> Samples:
+    return scenario.start(sample_scenarios(key, n, spec, x0=PAPER_X0 if scenario.x0 == "trim" else scenario.x0), key)
+
+
+@jax.jit
+def _path_curves(ts, ref, model):
+    """The nominal feedforward (n, 2) and the desired state (n, 4) at the times ``ts``: one compiled
+    program (evaluated eagerly, its few dozen operations were each compiled on first use)."""
+    return (jax.vmap(lambda t: feedforward(t, ref, model))(ts), jax.vmap(lambda t: reference_at(t, ref).x_d)(ts))
+
+
+@jax.jit
+def _authority_curves(ts, ref, plants, faults):
+    """The exact-tracking feedforward (m, n, 2) of each true plant (its faulted plant from t_fault
+    on) at the times ``ts``, and (m, n - 1) whether the interval [ts[i], ts[i+1]] contains the fault."""
+    def one(p, f):
+        pf = after(p, f)
+        u = jax.vmap(lambda t: jnp.where(t >= f.t_fault, feedforward(t, ref, pf), feedforward(t, ref, p)))(ts)
+        return u, (ts[:-1] < f.t_fault) & (ts[1:] >= f.t_fault)
+    return jax.vmap(one)(plants, faults)
+
+
+# ---- trim against the servo limits: every CLI refuses such a run before any work ----------------
+
+def _ceil_sig(x: float, digits: int = 3) -> float:
+    """``x`` rounded up to ``digits`` significant digits (a limit quoted as "at least" must suffice)."""
+    if x <= 0 or not math.isfinite(x):
+        return x
+    e = math.floor(math.log10(x)) - digits + 1
+    return math.ceil(x / 10.0 ** e - 1e-9) * 10.0 ** e
+
+
+def trim_within_limits(sc, u0) -> np.ndarray:
+    """(n,) bool: whether each start's trim inputs ``u0`` (..., 2) lie within the scenario's servo limits."""
+    a = np.abs(np.asarray(u0, float)).reshape(-1, 2)
+    if not sc.actuators:
+        return np.ones(a.shape[0], bool)
+    return np.all(a <= np.asarray(sc.u_max, float) * (1 + 1e-12), axis=-1)
+
+
+def trim_limit_message(sc, u0, what: str) -> str | None:
+    """One line naming the Scenario field, the value needed and the value given, when the level trim
+    ``u0`` (..., 2) of ``what`` (e.g. "the nominal plant", "the Monte Carlo samples") lies beyond the
+    servo amplitude limit ``Scenario.u_max`` (the servos start at the trim: such a run cannot start);
+    None when it lies within (or the scenario has no actuators)."""
+    if not sc.actuators:
+        return None
+    a = np.abs(np.asarray(u0, float)).reshape(-1, 2)
+    U = np.asarray(sc.u_max, float)
+    bad = a > U * (1 + 1e-12)
+    if not bad.any():
+        return None
+    i = int(np.argmax(bad.any(axis=0)))  # the first input over its limit
+    need = float(a[:, i].max())
+    n_bad = int(bad[:, i].sum())
+    where = what if a.shape[0] == 1 else f"{n_bad} of {a.shape[0]} {what}"
+    return (f"scenario {sc.name}: Scenario.u_max[{i}] ({INPUTS[i]}) is {U[i]:.4g} rad, but the level trim of {where} "
+            f"needs up to {need:.4g} rad; give u_max[{i}] >= {_ceil_sig(need):.3g} rad"
+            + ("" if a.shape[0] == 1 else " (or narrow the uncertainty)"))
