@@ -88,6 +88,10 @@ def build_parser():
     ap.add_argument("--grid", type=float, nargs=6, default=(-0.3, 0.5, 33, 0.0, 0.2, 3),
                     metavar=("CX0_LO", "CX0_HI", "N_CX0", "D_LO", "D_HI", "N_D"),
                     help="c_x0 relative change x planing-disturbance grid (default -0.3 0.5 33 0 0.2 3)")
+    ap.add_argument("--within-authority", action="store_true",
+                    help="tune every family on samples whose true plant can fly the path within the servo limits "
+                         "(python -m tuning --within-authority); the held-out table covers every sample and gives "
+                         "the rates within authority beside them")
     ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
     ap.add_argument("--replot", action="store_true",
                     help="only redraw OUT/stability.png from OUT/compare.json (no tuning)")
@@ -108,7 +112,7 @@ def _scenario(args):
 def _tune_cfg(args, sc, gains_path, steps, patience=0):
     from tuning.train import TuneConfig
     return TuneConfig(scenario=sc.to_dict(), gains=str(gains_path), steps=steps, batch=args.batch, seed=args.seed,
-                      holdout=1, plateau_patience=patience)
+                      holdout=1, plateau_patience=patience, within_authority=args.within_authority)
 
 
 def tune_family(family, args, sc, fam_dir: Path, steps_given=None) -> dict:
@@ -154,14 +158,14 @@ def tune_family(family, args, sc, fam_dir: Path, steps_given=None) -> dict:
                 probe_wall_s=probe_wall, best_step=res.best_step, config=cfg, **conv)
 
 
-def evaluate_family(pre, sc, obj, scen, grid, tol) -> dict:
+def evaluate_family(pre, sc, obj, scen, grid, tol, within=None) -> dict:
     """Held-out summary and grid stability of one controller (exact laws)."""
     from scvjax.study.sweep import stable_range, sweep
     from tuning.report import evaluate, summarize
     sim = sc.sim(record=False)
     ref = sc.reference()
     out, terms, robust = evaluate(pre.params, pre.config, scen, sim, obj, reference=ref)
-    s = summarize(out, terms, robust, tol=tol)
+    s = summarize(out, terms, robust, tol=tol, within=within)
     m = out.metrics
     ok = ~np.asarray(out.diverged, bool)
     per_sample = dict(rms_z_settled=np.where(ok, np.asarray(m.rms_z_settled, float), np.nan),
@@ -179,7 +183,9 @@ def evaluate_family(pre, sc, obj, scen, grid, tol) -> dict:
         u_max_abs_per_input=s.get("u_max_abs_per_input"), rate_max_abs_per_input=s.get("rate_max_abs_per_input"),
         planing_fraction_median=float(np.median(planing)) if planing.size else None,
         planing_fraction_p95=float(np.percentile(planing, 95)) if planing.size else None,
-        stable_cx0_rel_range=stable_range(cx, fr, gdiv), grid_diverged=gdiv.tolist())
+        stable_cx0_rel_range=stable_range(cx, fr, gdiv), grid_diverged=gdiv.tolist(),
+        **{k: s[k] for k in ("authority_rate", "stable_rate_within_authority", "success_rate_within_authority",
+                             "validity_rate_within_authority") if k in s})
     return dict(summary=row, per_sample=per_sample)
 
 
@@ -268,7 +274,26 @@ def markdown(result, command) -> str:
                          f"{_fmt(s['effort_above_start_mean'])} | {_fmt(s['tv_median'])} | "
                          f"{_fmt(peak_u)} | {_fmt(peak_r)} | {rng} | {pl} | {s['validity_rate']:.1%} | {budget} | "
                          f"{conv} | {steps} | {wall} |")
-    return "\n".join(lines) + "\n\n" + convergence_note(result) + "\n"
+    return "\n".join(lines) + "\n\n" + authority_note(result) + convergence_note(result) + "\n"
+
+
+def authority_note(result) -> str:
+    """The rates over the held-out samples within the servos' authority, when some lie beyond it."""
+    fams = {f: r["tuned"] for f, r in result["families"].items() if "authority_rate" in r["tuned"]}
+    if not fams:
+        return ""
+    rate = next(iter(fams.values()))["authority_rate"]
+    trained = ("tuned on samples within authority (`--within-authority`)" if result.get("within_authority")
+               else "tuned on every sample")
+    lines = [f"**{1 - rate:.1%} of the held-out samples lie beyond the servos' authority** (their true plant needs "
+             f"more than the servo limits to fly the path exactly: `Scenario.authority`); every family {trained}. "
+             f"Over the {rate:.1%} within it:\n",
+             "| family | success within authority | stable within authority | in validity within authority |",
+             "|---|---|---|---|"]
+    for f, s in fams.items():
+        lines.append(f"| {LABELS[f]} | {_rate(s.get('success_rate_within_authority'))} | "
+                     f"{_rate(s.get('stable_rate_within_authority'))} | {_rate(s.get('validity_rate_within_authority'))} |")
+    return "\n".join(lines) + "\n\n"
 
 
 def stability_figure(out_dir, result):
@@ -389,13 +414,15 @@ def main(argv=None):
     obj = TuneConfig(scenario=sc.to_dict(), holdout=1).objective_config
     tol = sc.tol
     scen = sc.samples(jax.random.PRNGKey(args.holdout_seed), args.holdout, sc.uncertainty)
+    within = sc.authority(scen).within  # whether each held-out sample's plant can fly the path in the servo limits
     cx = np.linspace(g[0], g[1], int(g[2]))
     fr = np.linspace(g[3], g[4], int(g[5]))
     grid = (cx, fr, sc.grid(cx, fr))
     command = "python -m experiments.compare_controllers " + " ".join(sys.argv[1:] if argv is None else argv)
     budget = (dict(budget_mode="converged", max_steps=args.max_steps, patience=args.patience, unconverged=[])
               if args.budget_mode == "converged" else dict(budget_mode="equal", budget_s=args.budget_s))
-    result = dict(command=command, scenario=sc.to_dict(), **budget, batch=args.batch, seed=args.seed,
+    result = dict(command=command, scenario=sc.to_dict(), **budget, within_authority=args.within_authority,
+                  authority_rate=float(within.mean()), batch=args.batch, seed=args.seed,
                   holdout=args.holdout, holdout_seed=args.holdout_seed, rms_window_start_s=sc.window_start,
                   objective=dataclasses.asdict(obj), grid=dict(cx0_rel=cx.tolist(), planing_fraction=fr.tolist()),
                   families={})
@@ -405,8 +432,8 @@ def main(argv=None):
         print(f"== {fam} ({LABELS[fam]}): " + ("tune to convergence, evaluate" if args.budget_mode == "converged"
                                                 else "probe, tune, evaluate"), flush=True)
         tr = tune_family(fam, args, sc, args.out / fam, steps_given.get(fam))
-        ev_start = evaluate_family(tr["start"], sc, obj, scen, grid, tol)
-        ev = evaluate_family(tr["tuned"], sc, obj, scen, grid, tol)
+        ev_start = evaluate_family(tr["start"], sc, obj, scen, grid, tol, within)
+        ev = evaluate_family(tr["tuned"], sc, obj, scen, grid, tol, within)
         per_sample[fam] = ev["per_sample"]
         result["families"][fam] = dict(start_preset=FAMILY_STARTS[fam], budget_mode=args.budget_mode,
                                        steps=tr["steps"], budget_steps=tr["budget_steps"],

@@ -76,3 +76,13 @@ def test_the_report_gives_rates_within_authority_only_when_some_sample_lies_beyo
     rep = dict(before=d, after=d, scenario=sc, horizon_s=6, dt_s=1e-3, rms_window_start_s=3, holdout_samples=4,
                holdout_seed=1, switching="sat", aggregation="cvar", improvement=1.0, effort_ratio=None)
     assert "50.0% of the held-out samples lie beyond the servos' authority" in report_markdown(rep, "cmd")
+
+
+def test_the_comparison_table_gives_each_family_its_rates_within_authority():
+    from experiments.compare_controllers import authority_note
+    tuned = dict(authority_rate=0.92, success_rate_within_authority=0.995, stable_rate_within_authority=1.0,
+                 validity_rate_within_authority=None)
+    note = authority_note(dict(within_authority=True, families={"lqr": dict(tuned=tuned), "pid": dict(tuned={})}))
+    assert "8.0% of the held-out samples lie beyond" in note and "`--within-authority`" in note
+    assert "| LQR + integral | 99.5% | 100.0% | undefined |" in note and "cascade PID" not in note
+    assert authority_note(dict(families={"lqr": dict(tuned={})})) == ""
