@@ -46,7 +46,14 @@ ADMISSIBLE_TAU = 0.02       # s
 
 
 class Actuator(NamedTuple):
-    """Servo of each input (traced leaves: changing them does not recompile)."""
+    """Servo of each input (traced leaves: changing them does not recompile).
+
+    The servo model of the module docstring: the command saturated at ``u_max``, then followed at
+    most at ``rate_max`` with the lag ``tau`` (exact response over each control interval). Build it
+    with ``actuator``; a rollout given one validates it (``ValueError`` naming the field: u_max and
+    rate_max > 0 or inf, tau >= 0, |u0| <= u_max, smooth > 0). In ``rollout_batch`` every field may
+    carry a leading sample axis (e.g. each sample's servos starting at its own trim).
+    """
 
     u_max: jnp.ndarray     # (2,) amplitude limit U, rad (inf: none)
     rate_max: jnp.ndarray  # (2,) rate limit R, rad/s (inf: none)
@@ -58,7 +65,27 @@ class Actuator(NamedTuple):
 
 def actuator(u_max=(math.inf, math.inf), rate_max=(math.inf, math.inf), tau=(0.0, 0.0), u0=(0.0, 0.0),
              smooth=0.02) -> Actuator:
-    """An Actuator from numbers or sequences (scalars are used for both inputs)."""
+    """An Actuator from numbers or sequences (scalars are used for both inputs).
+
+    Arguments:
+      u_max: amplitude limit U, rad: a number or (fin, cavitator); inf: none.
+      rate_max: rate limit R, rad/s; inf: none.
+      tau: first-order lag time constant, s; 0: none.
+      u0: initial servo position, rad (e.g. the trim input, ``Scenario.initial_state``).
+      smooth: width w of the smooth surrogate of the clip, rad (used only with
+        ``SimConfig.saturation = 'smooth'``, for training).
+
+    Returns:
+      ``Actuator`` with (2,) leaves in the default float dtype and a () ``smooth``.
+
+    Not validated here: ``rollout`` checks it (``ValueError``) before it runs.
+
+    Examples:
+      >>> import scvjax
+      >>> a = scvjax.actuator(0.35, 10.0, 0.02)   # the 'admissible' servos
+      >>> a.u_max.tolist(), a.rate_max.tolist(), a.tau.tolist()
+      ([0.35, 0.35], [10.0, 10.0], [0.02, 0.02])
+    """
     two = lambda a: jnp.broadcast_to(jnp.asarray(a, dtype=jnp.result_type(float)), (2,))
     return Actuator(u_max=two(u_max), rate_max=two(rate_max), tau=two(tau), u0=two(u0),
                     smooth=jnp.asarray(smooth, dtype=jnp.result_type(float)))

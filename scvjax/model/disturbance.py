@@ -24,6 +24,15 @@ from scvjax import _validation as v
 
 
 class Disturbance(NamedTuple):
+    """The external disturbance f(t, x) of eq. (14) of one rollout (module docstring: its three terms).
+
+    Build it with ``no_disturbance``, ``planing_disturbance``, ``sinusoidal_disturbance`` and
+    ``band_limited_noise`` (which set every array field; ``rollout`` refuses a Disturbance with a
+    field left None). Every leaf is traced (changing it does not recompile; K, the number of noise
+    components, is a shape and does); in ``rollout_batch`` each may carry a leading sample axis.
+    Units of f per state channel: [m/s, rad/s, m/s^2, rad/s^2] (it adds to dx/dt).
+    """
+
     planing_fraction: float = 0.0      # extra fraction of F_p acting through D_p, -
     sine_amplitude: jnp.ndarray = None  # (4,) amplitude per channel, units of dx/dt
     sine_freq: float = 0.0             # Hz
@@ -34,6 +43,15 @@ class Disturbance(NamedTuple):
 
 
 def no_disturbance(n_components: int = 1) -> Disturbance:
+    """No disturbance: every amplitude and the planing fraction zero (the default of ``rollout``).
+
+    Arguments:
+      n_components: K, the length of the (unused) noise arrays: a base for a noise of K components.
+
+    Returns:
+      ``Disturbance`` with sine_amplitude, noise_amplitude zeros (4,), noise_freqs ones (K,) and
+      noise_phases zeros (K, 4).
+    """
     return Disturbance(
         planing_fraction=0.0,
         sine_amplitude=jnp.zeros(4),
@@ -46,13 +64,40 @@ def no_disturbance(n_components: int = 1) -> Disturbance:
 
 
 def planing_disturbance(fraction: float = 0.1) -> Disturbance:
-    """The paper's "||f|| = 10% F_p": an extra ``fraction`` of F_p acting through D_p."""
+    """The paper's "||f|| = 10% F_p": an extra ``fraction`` of F_p acting through D_p.
+
+    f(t, x) = fraction D_p F_p(w) of the true plant (it changes with the state; zero below the
+    immersion threshold).
+
+    Arguments:
+      fraction: the extra fraction of the planing force, - (0.1: the paper's 10 %).
+
+    Returns:
+      ``Disturbance`` (``no_disturbance()`` with ``planing_fraction`` set).
+
+    Raises:
+      ValueError: a non-finite ``fraction``.
+    """
     v.check_finite("fraction", fraction)
     return no_disturbance()._replace(planing_fraction=fraction)
 
 
 def sinusoidal_disturbance(amplitude, freq: float, phase: float = 0.0, base: Disturbance | None = None) -> Disturbance:
-    """Add amplitude (4,) * sin(2 pi freq t + phase) to ``base`` (default: none)."""
+    """Add amplitude (4,) * sin(2 pi freq t + phase) to ``base`` (default: none).
+
+    Arguments:
+      amplitude: (4,) amplitude per state channel, [m/s, rad/s, m/s^2, rad/s^2].
+      freq: frequency, Hz (>= 0).
+      phase: phase, rad.
+      base: the disturbance to add it to (its planing fraction and noise are kept; a sinusoid it
+        has is replaced); default ``no_disturbance()``.
+
+    Returns:
+      ``Disturbance``.
+
+    Raises:
+      ValueError: ``amplitude`` not of shape (4,) or not finite, or ``freq`` < 0.
+    """
     amplitude = jnp.asarray(amplitude, dtype=float)
     v.check_shape("amplitude", amplitude, (4,))
     v.check_finite("amplitude", amplitude)
@@ -63,7 +108,27 @@ def sinusoidal_disturbance(amplitude, freq: float, phase: float = 0.0, base: Dis
 
 def band_limited_noise(key, amplitude, f_max: float = 5.0, n_components: int = 16,
                        base: Disturbance | None = None) -> Disturbance:
-    """Band-limited noise up to ``f_max`` Hz with RMS ``amplitude`` (4,) per channel."""
+    """Band-limited noise up to ``f_max`` Hz with RMS ``amplitude`` (4,) per channel.
+
+    A sum of ``n_components`` sinusoids per channel, frequencies uniform in (0, f_max] and phases
+    uniform in [0, 2 pi) drawn from ``key`` (deterministic for a key), normalised to RMS
+    ``amplitude``: smooth in t, so the RK4 stages see a continuous signal.
+
+    Arguments:
+      key: a ``jax.random.PRNGKey``.
+      amplitude: (4,) RMS per state channel, [m/s, rad/s, m/s^2, rad/s^2] (>= 0).
+      f_max: bandwidth, Hz (> 0).
+      n_components: K, the number of sinusoids (an int >= 1).
+      base: the disturbance to add it to (its planing fraction and sinusoid are kept; noise it has
+        is replaced); default ``no_disturbance(n_components)``.
+
+    Returns:
+      ``Disturbance`` with noise_freqs (K,) and noise_phases (K, 4).
+
+    Raises:
+      ValueError: ``amplitude`` not (4,) or negative, ``f_max`` not > 0, or ``n_components`` not an
+        int >= 1.
+    """
     amplitude = jnp.asarray(amplitude, dtype=float)
     v.check_shape("amplitude", amplitude, (4,))
     v.check_nonnegative("amplitude", amplitude)

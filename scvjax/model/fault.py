@@ -29,6 +29,13 @@ from scvjax.model.plant import PlantParams
 
 
 class Fault(NamedTuple):
+    """One change of the true plant's constants at ``t_fault`` (module docstring), traced.
+
+    Build it with ``fault`` (one sample) or ``FaultSpec.draw`` (a batch, leaves (n,)); a rollout
+    given one validates it (``ValueError``: t_fault >= 0 and inside the horizon unless inf,
+    fin_loss in [0, 1), the steps finite and > -1). The controller never sees the fault.
+    """
+
     t_fault: jnp.ndarray     # () s, onset; inf: no fault
     fin_loss: jnp.ndarray    # () fraction of the fin effectiveness n lost, in [0, 1)
     V_step: jnp.ndarray      # () relative step of the speed V, > -1
@@ -36,7 +43,26 @@ class Fault(NamedTuple):
 
 
 def fault(t_fault=math.inf, fin_loss=0.0, V_step=0.0, sigma_step=0.0) -> Fault:
-    """A Fault from numbers (validated: ValueError naming the field)."""
+    """A Fault from numbers (validated: ValueError naming the field).
+
+    Arguments:
+      t_fault: onset, s (>= 0); inf (the default): no fault.
+      fin_loss: fraction of the fin effectiveness n lost from the onset on, in [0, 1).
+      V_step: relative step of the speed V, > -1 (e.g. -0.05: 5 % slower).
+      sigma_step: relative step of the cavitation number sigma, > -1.
+
+    Returns:
+      ``Fault`` of () leaves in the default float dtype.
+
+    Raises:
+      ValueError: a value outside its range (the horizon is checked by ``rollout``).
+
+    Examples:
+      >>> import scvjax
+      >>> f = scvjax.fault(2.0, fin_loss=0.3)
+      >>> float(f.t_fault), float(f.fin_loss), float(f.V_step)
+      (2.0, 0.3, 0.0)
+    """
     f = jnp.result_type(float)
     out = Fault(*(jnp.asarray(a, f) for a in (t_fault, fin_loss, V_step, sigma_step)))
     validate_fault(out)
@@ -91,7 +117,11 @@ def _range(name, r, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False):
 
 @dataclasses.dataclass(frozen=True)
 class FaultSpec:
-    """One fault per sample: onset uniform on ``t_range`` (s), each change uniform on its range."""
+    """One fault per sample: onset uniform on ``t_range`` (s), each change uniform on its range.
+
+    Plain numbers (``Scenario.faults``, JSON); each field a (lo, hi) pair with lo <= hi, checked on
+    construction (``ValueError`` naming the field). ``NO_FAULTS = FaultSpec()`` changes nothing.
+    """
 
     t_range: tuple = (0.0, 0.0)        # s, onset
     fin_loss: tuple = (0.0, 0.0)       # fraction in [0, 1)
@@ -106,14 +136,33 @@ class FaultSpec:
 
     @property
     def active(self) -> bool:
+        """Whether any change is possible (a range of fin_loss, V_step or sigma_step not (0, 0));
+        False: the samples get no fault (``Scenario.start``)."""
         return any(self.fin_loss) or any(self.V_step) or any(self.sigma_step)
 
     def check_horizon(self, horizon: float) -> None:
+        """Refuse onsets at or beyond the end of a run.
+
+        Arguments:
+          horizon: the run's horizon, s.
+
+        Raises:
+          ValueError: the spec is active and ``t_range[1] >= horizon``.
+        """
         if self.active and self.t_range[1] >= horizon:
             raise ValueError(f"FaultSpec.t_range: onsets up to {self.t_range[1]} s lie outside the horizon "
                              f"[0, {horizon}) s")
 
     def draw(self, key, n: int) -> Fault:
+        """``n`` faults, each field uniform on its range (independent draws).
+
+        Arguments:
+          key: a ``jax.random.PRNGKey``.
+          n: the number of samples.
+
+        Returns:
+          ``Fault`` with (n,) leaves.
+        """
         ks = jax.random.split(key, 4)
         f = jnp.result_type(float)
         u = lambda k, r: r[0] + (r[1] - r[0]) * jax.random.uniform(k, (n,), f)

@@ -33,7 +33,16 @@ from scvjax import _validation as v
 
 
 class PlantParams(NamedTuple):
-    """Physical constants of the vehicle and flow (SI units). Defaults: nominal values."""
+    """Physical constants of the vehicle and flow (SI units). Defaults: nominal values.
+
+    The true plant of a rollout (``rollout(plant, ...)``) and the controller's nominal model
+    (``SMCParams.model`` etc.) are both a ``PlantParams``; the paper's model uncertainty is a
+    change of ``cx0`` (+-10 %). Every field is a scalar, or (in ``rollout_batch``, a ``Samples``
+    batch) a 1-D array of one value per sample; the functions of this module also accept leaves
+    with trailing batch axes. Values are checked (``ValueError`` naming the field) when a rollout
+    validates its inputs: positive V, sigma, cx0, Rn, R, L, n, k, rho; g >= 0; fin_arm in (0, 1];
+    sigma < 0.64 and a cavity (eqs. 10-12) wider than the body.
+    """
 
     g: float = 9.81        # gravitational acceleration, m/s^2
     V: float = 75.0        # forward speed, m/s
@@ -49,7 +58,12 @@ class PlantParams(NamedTuple):
 
 
 class PlantMatrices(NamedTuple):
-    """Matrices of eq. (13): dx/dt = A x + B u + Cg + Dp * F_p."""
+    """Matrices of eq. (13): dx/dt = A x + B u + Cg + Dp * F_p.
+
+    Returned by ``plant_matrices``; every field may carry the trailing batch axes of the
+    ``PlantParams`` leaves it was computed from (A (4, 4, ...)). Units per row of x = [z, theta,
+    w, q]: dx/dt in [m/s, rad/s, m/s^2, rad/s^2].
+    """
 
     A: jnp.ndarray   # (4, 4) state matrix, 1/s (row 0 has -V in m/(s rad))
     B: jnp.ndarray   # (4, 2) input matrix, (m/s^2)/rad and (rad/s^2)/rad
@@ -58,7 +72,11 @@ class PlantMatrices(NamedTuple):
 
 
 class CavityGeometry(NamedTuple):
-    """Cavity at the transom (eqs. 10-12), derived from PlantParams."""
+    """Cavity at the transom (eqs. 10-12), derived from PlantParams.
+
+    Returned by ``cavity_geometry``; the body touches the cavity wall (planing, eq. 9) when
+    |w| > ``w_threshold``.
+    """
 
     Rc: jnp.ndarray          # cavity radius at the transom, m (eq. 11)
     Rc_dot: jnp.ndarray      # rate of change of the cavity radius, m/s (eq. 12), negative
@@ -98,6 +116,19 @@ def plant_matrices(p: PlantParams) -> PlantMatrices:
       a43 = K (b/L - a l),            a44 = K L (b l - a l^2),
       b31 = V a33,  b41 = V a43,      b32 = S C V^2/(k (aS - b^2) L),  b42 = -b C V^2/(k (aS - b^2) L),
       d3 = (S - b L) / (k (aS - b^2) rho pi R^2 L),  d4 = (a L - b) / (k (aS - b^2) rho pi R^2 L).
+    (a, b, S: the shape constants of eq. 1 for a cone L/3 + cylinder 2L/3.) Pure and
+    differentiable (jit / vmap / grad).
+
+    Arguments:
+      p: the plant's constants; scalar leaves, or leaves with (common, broadcastable) trailing
+        batch axes.
+
+    Returns:
+      ``PlantMatrices``: A (4, 4, ...) with row 0 [0, -V, 1, 0] and row 1 [0, 0, 0, 1]; B (4, 2,
+      ...) with rows 2-3 [b31, b32], [b41, b42]; Cg (4, ...) = [0, 0, g, 0]; Dp (4, ...) =
+      [0, 0, d3, d4]; ``...`` the broadcast batch shape of the leaves.
+
+    Not validated (constants outside the model's range give inf or NaN; ``rollout`` refuses them).
     """
     a, b, S = shape_constants(p)
     C = 0.5 * p.cx0 * (1.0 + p.sigma) * (p.Rn / p.R) ** 2
@@ -150,6 +181,16 @@ def cavity_geometry(p: PlantParams) -> CavityGeometry:
     R_c = Rn (cx0 (1 + sigma)/sigma)^(1/2) kappa_2,
     dR_c/dt = -(20/17) (cx0 (1+sigma)/sigma)^(1/2) V (1 - 4.5 sigma/(1+sigma)) kappa_1^(23/17)
               / (kappa_2 (1.92/sigma - 3)).
+
+    Arguments:
+      p: the plant's constants (leaves may carry batch axes; every output then has them).
+
+    Returns:
+      ``CavityGeometry``: Rc (m), Rc_dot (m/s, negative), R_prime = (Rc - R)/R (-) and the
+      immersion threshold w_threshold = V (Rc - R)/L (m/s).
+
+    Not validated: outside the model's range (sigma >= 0.64, kappa_1 <= 0, ...) the result is
+    NaN (``rollout`` refuses such constants with a ``ValueError``).
     """
     beta = 1.92 / p.sigma - 3.0
     kappa1 = (p.L / p.Rn) / beta - 1.0
@@ -195,6 +236,20 @@ def planing_force(w, p: PlantParams = PlantParams()):
     alpha' = (w - dR_c/dt)/V for w > 0 and (w + dR_c/dt)/V for w <= 0;
     F_p = -rho pi R^2 V^2 [1 - (R'/(R' + h'))^2] (1 + h')/(1 + 2 h') alpha'.
     F_p is zero inside the threshold, continuous at it, and odd in w.
+
+    Arguments:
+      w: vertical speed, m/s: a scalar or an array (broadcast against the leaves of ``p``).
+      p: the plant's constants (default the nominal ``PlantParams()``).
+
+    Returns:
+      F_p, N, of the broadcast shape of ``w`` and the leaves of ``p``. Pure and differentiable.
+
+    Examples:
+      >>> import scvjax
+      >>> round(float(scvjax.cavity_geometry(scvjax.PlantParams()).w_threshold), 3)   # m/s
+      1.641
+      >>> bool(scvjax.planing_force(1.0) == 0), round(float(scvjax.planing_force(2.0)))   # N: none below it
+      (True, -920)
     """
     return planing_force_from(w, planing_constants(p))
 
@@ -221,6 +276,15 @@ def dynamics(t, x, u, p: PlantParams = PlantParams()):
     """dx/dt of the nominal plant with planing and no disturbance, eq. (13). Shapes (4,),(2,)->(4,).
 
     Trailing batch axes are allowed everywhere (x (4, ...), u (2, ...), PlantParams leaves (...)).
+
+    Arguments:
+      t: time, s (unused: the plant is time-invariant; kept for an ODE solver's signature).
+      x: state (4, ...) [z m, theta rad, w m/s, q rad/s].
+      u: input (2, ...) [delta_f, delta_c], rad.
+      p: the plant's constants (default the nominal ``PlantParams()``).
+
+    Returns:
+      dx/dt = A x + B u + C_g + D_p F_p(w), (4, ...) in [m/s, rad/s, m/s^2, rad/s^2].
     """
     del t  # time-invariant
     m = plant_matrices(p)

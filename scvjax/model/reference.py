@@ -34,9 +34,22 @@ from scvjax.model.trim import inverse_input
 
 
 PAPER_X0 = (0.0, 0.0, 2.0, 0.0)  # x(0) of Section IV: [z m, theta rad, w m/s, q rad/s]
+"""The initial state of the paper's Section IV, x(0) = [0 m, 0 rad, 2 m/s, 0 rad/s]: the default
+``x0`` of ``rollout`` and ``rollout_batch`` (a tuple of floats, (4,))."""
 
 
 class Reference(NamedTuple):
+    """A reference manoeuvre x_d(t) and its state equation dx_d/dt = A_d x_d + B_d u_d (eq. 15).
+
+    z_d(t) = offset + amplitude sin(omega t) + step S((t - t_start)/duration), S the quintic
+    smooth step; the other components of x_d follow from ``pitch`` and ``V`` (module docstring).
+    Build it with a constructor (``paper_reference``, ``sine_reference``, ``smooth_step_reference``,
+    ``dive``; ``scvjax.model.reference.depth_sine``), which set A_d, B_d (and U_d) consistently:
+    ``rollout`` refuses a Reference without A_d / B_d, or whose x_d does not satisfy its own state
+    equation (``ValueError``). Every leaf is traced (changing it does not recompile); in
+    ``rollout_batch`` each may carry a leading sample axis.
+    """
+
     offset: float = 20.0      # z offset, m
     amplitude: float = 2.0    # sine amplitude, m
     omega: float = 1.0        # sine angular frequency, rad/s
@@ -62,7 +75,21 @@ def _B_d():
 
 
 def sine_reference(offset: float = 20.0, amplitude: float = 2.0, omega: float = 1.0) -> Reference:
-    """z_d = offset + amplitude sin(omega t); A_d is the oscillator z'' = -omega^2 z + u_d1."""
+    """z_d = offset + amplitude sin(omega t); A_d is the oscillator z'' = -omega^2 z + u_d1.
+
+    theta_d = q_d = 0 and w_d = dz_d/dt (the paper's form: flown on angle of attack).
+
+    Arguments:
+      offset: mean depth, m.
+      amplitude: amplitude of the sine, m.
+      omega: angular frequency, rad/s.
+
+    Returns:
+      ``Reference`` with A_d (4, 4) = [[0,0,1,0],[0,0,0,0],[-omega^2,0,0,0],[0,0,0,0]] and
+      B_d (4, 2) = e_3 e_1^T; u_d = [omega^2 offset, 0].
+
+    Not validated here (``rollout`` checks the reference before it runs).
+    """
     A_d = np.zeros((4, 4))
     A_d[0, 2] = 1.0
     A_d[2, 0] = -float(omega) ** 2
@@ -71,13 +98,36 @@ def sine_reference(offset: float = 20.0, amplitude: float = 2.0, omega: float = 
 
 
 def paper_reference() -> Reference:
-    """Section IV: z_d = 2 sin t + 20, u_d = [20, 0], x_d(0) = [20, 0, 2, 0]."""
+    """Section IV: z_d = 2 sin t + 20, u_d = [20, 0], x_d(0) = [20, 0, 2, 0].
+
+    The default reference of ``rollout``: ``sine_reference(20.0, 2.0, 1.0)``.
+
+    Returns:
+      ``Reference``.
+    """
     return sine_reference(20.0, 2.0, 1.0)
 
 
 def smooth_step_reference(z_from: float = 0.0, z_to: float = 20.0, t_start: float = 0.0,
                           duration: float = 2.0) -> Reference:
-    """Quintic smooth step of depth from ``z_from`` to ``z_to`` (m) over ``duration`` (s)."""
+    """Quintic smooth step of depth from ``z_from`` to ``z_to`` (m) over ``duration`` (s).
+
+    z_d = z_from + (z_to - z_from) S((t - t_start)/duration), S(r) = 10 r^3 - 15 r^4 + 6 r^5;
+    theta_d = q_d = 0, w_d = dz_d/dt (flown on angle of attack). A_d is the double integrator
+    (only the z <- w entry), so u_d1 = d^2 z_d/dt^2 (the reference vertical acceleration).
+
+    Arguments:
+      z_from: depth before the step, m.
+      z_to: depth after it, m.
+      t_start: start of the step, s.
+      duration: its duration, s (> 0).
+
+    Returns:
+      ``Reference``.
+
+    Raises:
+      ValueError: ``duration`` not > 0, or a non-finite ``z_from``, ``z_to`` or ``t_start``.
+    """
     v.check_positive("duration", duration)
     v.check_finite("z_from", z_from)
     v.check_finite("z_to", z_to)
@@ -120,6 +170,30 @@ def dive(height: float = 20.0, duration: float = 3.0, t_start: float = 0.0, z0: 
     q_d = -(d^2 z_d/dt^2)/V: the states satisfy dz/dt = w - V theta and dtheta/dt = q
     exactly, so the manoeuvre needs neither angle of attack nor planing (docs/model.md,
     "Consistent manoeuvres"). A 20 m dive over 3 s peaks at theta_d = -0.167 rad.
+
+    A_d rows 2-3 and B_d are the nominal A and B of eq. (13) of ``model``, and u_d is the nominal
+    input along the path less gravity and planing (``U_d`` set); the manoeuvre of the
+    ``admissible`` scenario (``get_scenario``).
+
+    Arguments:
+      height: depth change, m (positive: deeper).
+      duration: duration T of the dive, s (> 0).
+      t_start: start of the dive, s.
+      z0: depth before the dive, m.
+      model: the nominal plant whose kinematics (V) and matrices the reference uses.
+
+    Returns:
+      ``Reference`` (pitch = 1, V = model.V).
+
+    Raises:
+      ValueError: ``duration`` not > 0, or a non-finite ``height``, ``t_start`` or ``z0``.
+
+    Examples:
+      >>> import scvjax
+      >>> ref = scvjax.dive(20.0, 3.0)
+      >>> p = scvjax.reference_at(1.5, ref)   # half-way: the steepest point
+      >>> round(float(p.x_d[0]), 3), round(float(p.x_d[1]), 3), float(p.x_d[2])   # z_d m, theta_d rad, w_d
+      (10.0, -0.167, 0.0)
     """
     v.check_positive("duration", duration)
     for name, val in (("height", height), ("t_start", t_start), ("z0", z0)):
@@ -160,6 +234,15 @@ def reference_at(t, ref: Reference) -> ReferencePoint:
     """x_d(t), dx_d/dt and u_d(t) of the reference (pure, jit/vmap/grad compatible).
 
     The Reference leaves may carry trailing batch axes (A_d (4, 4, ...)); the outputs then do.
+
+    Arguments:
+      t: time, s (a scalar).
+      ref: the ``Reference``.
+
+    Returns:
+      ``ReferencePoint(x_d, xd_dot, u_d)``: x_d (4, ...) = [z_d m, theta_d rad, w_d m/s, q_d rad/s],
+      its time derivative xd_dot (4, ...) and the reference input u_d (2, ...), which satisfy
+      xd_dot = A_d x_d + B_d u_d.
     """
     z, zd, zdd, zddd = depth_profile(t, ref)
     if ref.U_d is None:  # the paper's form (theta_d = q_d = 0), kept operation for operation

@@ -60,7 +60,12 @@ KF_R_FLOOR = 1.0e-12          # floor of the filter's assumed measurement varian
 
 @dataclasses.dataclass(frozen=True)
 class SensingConfig:
-    """Static structure of the sensing (``SimConfig.sensing``; not a pytree: changing it recompiles)."""
+    """Static structure of the sensing (``SimConfig.sensing``; not a pytree: changing it recompiles).
+
+    Used only by a rollout given ``sensors``. ``SensorSpec.config()`` gives the one a sensor suite
+    needs. Raises ``ValueError`` (naming the field) for an unknown estimator or feed, or a
+    ``max_latency`` that is not an int >= 0.
+    """
 
     estimator: str = "none"   # 'none' (w measured) or 'kalman' (w estimated from z, theta, q)
     feed: str = "w"           # with 'kalman': 'w' (only w replaced by its estimate) or 'all'
@@ -73,7 +78,13 @@ class SensingConfig:
 
 
 class Sensors(NamedTuple):
-    """The sensor suite of one sample (traced leaves; every field as in the module docstring)."""
+    """The sensor suite of one sample (traced leaves; every field as in the module docstring).
+
+    Build it with ``sensors`` (one suite) or ``SensorSpec.draw`` (a batch, leaves with a leading
+    (n,)); a rollout given one validates it (``ValueError`` naming the field; the latency must not
+    exceed ``SimConfig.sensing.max_latency``, and ``control_every`` must be the same for every
+    sample of a batch). Changing a value does not recompile.
+    """
 
     noise_rms: jnp.ndarray      # (4,) white noise RMS per control sample [m, rad, m/s, rad/s]
     bias: jnp.ndarray           # (4,) this sample's constant bias, units of x
@@ -98,6 +109,34 @@ def sensors(noise_rms=0.0, bias=0.0, drift_rms=0.0, latency=0, control_every=1, 
     ``latency`` and ``control_every`` must be whole numbers (control samples, plant steps);
     ``key`` default ``PRNGKey(0)``; ``kf_r`` default the white-noise variance of z, theta, q
     (floored at 1e-12). Refuses bad values with a ValueError naming the field.
+
+    Arguments:
+      noise_rms: white-noise RMS per control sample, [m, rad, m/s, rad/s]: a number, 4 numbers or a
+        mapping {channel: value} over 'z', 'theta', 'w', 'q' (missing channels 0); >= 0.
+      bias: this sample's constant bias, units of x (same forms).
+      drift_rms: random-walk intensity, units of x per sqrt(s) (same forms); >= 0.
+      latency: transport delay, control samples (a whole number >= 0; a rollout also needs
+        ``SimConfig.sensing.max_latency`` >= it).
+      control_every: control period in plant steps (a whole number >= 1): dt_c = control_every dt.
+      key: PRNG key of this sample's noise realisation; default ``jax.random.PRNGKey(0)``.
+      kf_q: the Kalman filter's process-noise intensity (4,), (units of dx/dt)^2 s (> 0); used only
+        with ``SensingConfig.estimator = 'kalman'``.
+      kf_r: its measurement-noise variance (3,) of [z, theta, q], [m^2, rad^2, (rad/s)^2] (> 0, or a
+        mapping over 'z', 'theta', 'q'); default max(noise_rms^2, 1e-12) of those channels.
+      model: the filter's nominal model (default the nominal ``PlantParams()``).
+
+    Returns:
+      ``Sensors`` (latency and control_every int32 scalars, key uint32 (2,)).
+
+    Raises:
+      ValueError: a wrong number of values, an unknown channel, a latency or control period that
+        is not a whole number, or a value outside its range (the message names the field).
+
+    Examples:
+      >>> import scvjax
+      >>> s = scvjax.sensors(noise_rms={"z": 0.01, "q": 2e-3}, latency=1, control_every=2)
+      >>> s.noise_rms.tolist(), int(s.latency), int(s.control_every)
+      ([0.01, 0.0, 0.0, 0.002], 1, 2)
     """
     f = jnp.result_type(float)
     four = lambda name, a: _vec(name, a, 4, f)
@@ -372,9 +411,9 @@ class SensorSpec:
     drift_rms: tuple = (0.0, 0.0, 0.0, 0.0)   # per sqrt(s)
     latency: int = 0                          # control samples
     control_every: int = 1                    # plant steps per control sample
-    estimator: str = "none"
-    feed: str = "w"
-    kf_q: tuple = DEFAULT_KF_Q
+    estimator: str = "none"                   # 'none' (w measured) or 'kalman' (SensingConfig.estimator)
+    feed: str = "w"                           # with 'kalman': 'w' or 'all' (SensingConfig.feed)
+    kf_q: tuple = DEFAULT_KF_Q                # the filter's process-noise intensity, (units of dx/dt)^2 s
     kf_r: tuple | None = None                 # None: the white-noise variance of z, theta, q
 
     def __post_init__(self):
@@ -401,17 +440,39 @@ class SensorSpec:
                 or self.control_every > 1 or self.estimator != "none")
 
     def config(self) -> SensingConfig:
+        """The static ``SensingConfig`` of this suite (its estimator and feed; a delay line of
+        ``max_latency = latency``), for ``SimConfig.sensing``."""
         return SensingConfig(estimator=self.estimator, feed=self.feed, max_latency=self.latency)
 
     def scaled(self, factor: float) -> "SensorSpec":
-        """The suite with its noise, bias and drift multiplied by ``factor`` (the noise frontier)."""
+        """The suite with its noise, bias and drift multiplied by ``factor`` (the noise frontier).
+
+        Arguments:
+          factor: the multiplier (a finite number >= 0).
+
+        Returns:
+          ``SensorSpec`` (latency, control rate, estimator and filter design unchanged).
+
+        Raises:
+          ValueError: ``factor`` not a finite number >= 0.
+        """
         cc.check_number("factor", factor, strict=False)
         mul = lambda t: tuple(float(factor) * x for x in t)
         return dataclasses.replace(self, noise_rms=mul(self.noise_rms), bias_sd=mul(self.bias_sd),
                                    drift_rms=mul(self.drift_rms))
 
     def draw(self, key, n: int, model: PlantParams = PlantParams()) -> Sensors:
-        """``n`` samples' Sensors (leaves with a leading (n,)): a noise key and a bias each."""
+        """``n`` samples' Sensors (leaves with a leading (n,)): a noise key and a bias each.
+
+        Arguments:
+          key: a ``jax.random.PRNGKey``; split into one noise key per sample, and the biases drawn
+            normal with standard deviation ``bias_sd``.
+          n: the number of samples.
+          model: the filter's nominal model (default ``PlantParams()``).
+
+        Returns:
+          ``Sensors`` whose leaves carry a leading (n,) (``model``'s too).
+        """
         kb, kn = jax.random.split(key)
         f = jnp.result_type(float)
         bias = jnp.asarray(self.bias_sd, f) * jax.random.normal(kb, (n, 4), f)
