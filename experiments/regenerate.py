@@ -7,38 +7,41 @@ which numbers moved and by how much.
 Discovery. A folder (or, at the top of docs/figures, a file) is a result when it records its
 command, found in this order:
 
-* ``manifest.json`` with a ``command`` field (compare_controllers, robustness, noise_frontier,
-  uncertainty_classes);
+* ``manifest.json`` with a ``command`` field (every study writes one, ``experiments._cli.finish``);
 * any other JSON file whose top-level ``command`` is a ``python -m`` command line (pareto.json,
   seeds.json, scaling.json, and the single-file benchmarks at the top of docs/figures:
   benchmark.json, profile.json, ...);
 * a Markdown file whose first line is ``# python -m ...`` (tuning_seeds' seeds.md) or that holds a
   line ``Command: `python -m ...``` (``python -m tuning``'s report.md, ablation.md).
 
-A command whose output flag is ``--json`` (the benchmarks) makes a file result: the JSON file
-that records it; a command whose output flag is ``--out`` makes a folder result: the folder that
-holds the record, with every file under it. A folder inside a result that records a command but
-has no manifest.json is a subrun of the enclosing result (tuning_seeds' seed_K, made by the parent
-command): only the parent is rerun. A folder inside a result with its own manifest.json
-(admissible/robustness) is a result of its own. Everything under docs/figures
+A command whose output flag is ``--json`` (the benchmarks) makes a file result: the JSON file that
+records it; a command whose output flag is ``--out`` makes a folder result: the folder that holds
+the record, with every file under it. A manifest.json in the folder a command names with a second
+output flag (``--docs-dir``: reproduce_paper's small figures and claims tables at the top of
+docs/figures) makes a file result of itself and the files it lists. A folder inside a result that
+records a command but has no manifest.json is a subrun of the enclosing result (tuning_seeds'
+seed_K, made by the parent command): only the parent is rerun. A folder inside a result with its
+own manifest.json (admissible/robustness) is a result of its own. Everything under docs/figures
 that belongs to no result is listed as "no recorded command", never guessed. Files git ignores
 (checkpoint.npz, chunks/) are left out of both.
 
 Rerun. Each command runs in ``--root`` (the repository) with its output flag (``--out`` or
 ``--json``, read from the command or, where the command leaves it to the default, from the
-module's source) pointed at a scratch path under ``--work`` (default a new folder under
-results/regenerate/); flags after a ``--`` (passed on to subruns) are left alone, and the other
-paths of the command (inputs such as ``--gains docs/figures/...``) are kept, so a command reads
-the committed inputs; results whose command reads another result's files run after it. Every
-JSON file of the old result is then compared with the new one leaf by leaf: numbers (absolute
-and relative difference), other values, keys missing from or new in the new file; other files
-bit for bit. The scratch path in the new files (the command they record) is first written back
-to the recorded output path, so a report.md that only records its command is identical. Numbers
-under a key naming a wall-clock or compile time (``wall``, ``compile``, ``step_time``) are
-reported apart and do not make a result "moved" (nor, with ``--rtol R``, numbers whose relative
-change is at most R; they are still listed). A result is *identical* when nothing else
-differs, *moved* otherwise, *failed* when its command exits non-zero (its exit status and the
-tail of its stderr are reported and the next command runs).
+module's source: ``add_argument`` or the kit's ``out_flag`` / ``json_flag``) pointed at a scratch
+path under ``--work`` (default a new folder under results/regenerate/), and a second output folder
+(``--docs-dir``) at a folder inside that scratch path, never at the committed files; flags after a
+``--`` (passed on to subruns) are left alone, and the other paths of the command (inputs such as
+``--gains docs/figures/...``) are kept, so a command reads the committed inputs; results whose
+command reads another result's files run after it. Every JSON file of the old result is then
+compared with the new one leaf by leaf: numbers (absolute and relative difference), other values,
+keys missing from or new in the new file; other files bit for bit. The scratch path in the new
+files (the command they record) is first written back to the recorded output path, so a report.md
+that only records its command is identical. Numbers under a key naming a wall-clock or compile
+time (``wall``, ``compile``, ``step_time``) are reported apart and do not make a result "moved"
+(nor, with ``--rtol R``, numbers whose relative change is at most R; they are still listed). A
+result is *identical* when nothing else differs, *moved* otherwise, *failed* when its command
+exits non-zero (its exit status and the tail of its stderr are reported and the next command
+runs).
 
 Writes WORK/regenerate.json (every difference) and WORK/regenerate.md (per result, the numbers
 that moved, largest relative change first; a summary line), rewritten atomically after every
@@ -72,6 +75,10 @@ REPO = Path(__file__).resolve().parents[1]
 FILE_FLAGS = ("--json",)  # output flags that name a file
 DIR_FLAGS = ("--out",)  # output flags that name a folder
 OUT_FLAGS = DIR_FLAGS + FILE_FLAGS
+# second output folders a command may name besides its output (reproduce_paper --docs-dir): a rerun
+# writes them into the scratch folder too, never over the committed files; a manifest.json in such a
+# folder records the files the command wrote there (a result of kind "file" whose files it lists)
+EXTRA_DIR_FLAGS = ("--docs-dir",)
 TIMING_KEYS = ("wall", "compile", "step_time")  # a number under a key holding one of these is a timing
 _MD_HEAD = re.compile(r"^#\s*(python3?\s+-m\s+\S.*?)\s*$")
 _MD_LINE = re.compile(r"^Command:\s*`(python3?\s+-m\s+[^`]+)`")
@@ -93,6 +100,7 @@ class Record(NamedTuple):
     cost_s: float | None  # wall time recorded by the result's JSON files
     deps: tuple  # names of results whose files the command reads
     notes: tuple  # warnings for the listing and the report
+    via: str | None = None  # the second output flag (EXTRA_DIR_FLAGS) that wrote the result's folder
 
 
 class Unrecorded(NamedTuple):
@@ -200,6 +208,20 @@ def redirect(args, flag: str, target: str):
     return out + rest
 
 
+def extra_outputs(args) -> dict:
+    """{flag: value} of the second output folders (``EXTRA_DIR_FLAGS``) the command names."""
+    return {f: v for f in EXTRA_DIR_FLAGS if (v := flag_value(args, f)) is not None}
+
+
+def manifest_files(path: Path) -> list:
+    """The ``files`` a manifest.json lists (names relative to its folder), [] when unreadable."""
+    try:
+        files = json.loads(path.read_text()).get("files")
+    except (OSError, ValueError, UnicodeDecodeError, AttributeError):
+        return []
+    return [f for f in files if isinstance(f, str)] if isinstance(files, list) else []
+
+
 def module_source(module: str, root: Path):
     """The source file of ``module`` (``a.b`` -> a/b.py or a/b/__main__.py) under ``root`` or a
     sys.path folder, found without importing anything; None when none is found."""
@@ -213,12 +235,17 @@ def module_source(module: str, root: Path):
 
 def output_flag(args, source_text: str | None):
     """(flag, default) of the command's output: the output flag the command uses, else the one the
-    module's source declares (``--out`` before ``--json``); (None, None) when there is none."""
+    module's source declares (``--out`` before ``--json``), with ``add_argument("--out", ...,
+    default=...)`` or the CLI kit's ``out_flag("DEFAULT", ...)`` / ``json_flag("DEFAULT", ...)``
+    (``experiments._cli``); (None, None) when there is none."""
     declared = {}
-    for m in re.finditer(r"add_argument\(\s*[\"'](--[\w-]+)[\"']([^\n]*)", source_text or ""):
+    text = source_text or ""
+    for m in re.finditer(r"add_argument\(\s*[\"'](--[\w-]+)[\"']([^\n]*)", text):
         if m.group(1) in OUT_FLAGS:
             d = re.search(r"default\s*=\s*(?:Path\()?\s*[\"']([^\"']+)[\"']", m.group(2))
             declared.setdefault(m.group(1), d.group(1) if d else None)
+    for m in re.finditer(r"\b(out|json)_flag\(\s*(?:default\s*=\s*)?(?:Path\(\s*)?(?:[\"']([^\"']+)[\"'])?", text):
+        declared.setdefault(f"--{m.group(1)}", m.group(2))
     for f in OUT_FLAGS:
         if flag_value(args, f) is not None:
             return f, declared.get(f)
@@ -351,7 +378,7 @@ def discover(figures: Path, root: Path = REPO) -> Discovery:
     all_files = [p for p in all_files if p not in ignored]
     dirs = sorted({figures} | {p.parent for p in all_files} | {a for p in all_files for a in p.parents
                                                                if figures in a.parents})
-    raw = []  # (name, kind, command, source, path)
+    raw = []  # (name, kind, command, source, path, via)
     dir_records = {}  # Path -> (name, command)
     subruns = {}
     for d in dirs:
@@ -362,8 +389,13 @@ def discover(figures: Path, root: Path = REPO) -> Discovery:
             _, module, args = split_command(cmd)
             src = module_source(module, root)
             flag, _ = output_flag(args, src.read_text() if src else None)
-            if flag in FILE_FLAGS or d == figures:
-                raw.append((_rel(d / fname, figures), "file", cmd, _rel(d / fname, figures), d / fname))
+            out = flag_value(args, flag) if flag else None
+            via = next((f for f, v in extra_outputs(args).items() if _resolve(v, root) == d
+                        and (out is None or _resolve(out, root) != d)), None)
+            if via is not None and fname == "manifest.json":  # the files a second output flag wrote here
+                raw.append((_rel(d / fname, figures), "file", cmd, _rel(d / fname, figures), d / fname, via))
+            elif flag in FILE_FLAGS or d == figures:
+                raw.append((_rel(d / fname, figures), "file", cmd, _rel(d / fname, figures), d / fname, None))
             elif folder_cmd is None:
                 folder_cmd = (fname, cmd, flag, args)
         if folder_cmd is None:
@@ -373,12 +405,16 @@ def discover(figures: Path, root: Path = REPO) -> Discovery:
             subruns[enclosing] = subruns.get(enclosing, 0) + 1
             continue
         dir_records[d] = (_rel(d, figures), cmd)
-        raw.append((_rel(d, figures), "dir", cmd, _rel(d / fname, figures), d))
+        raw.append((_rel(d, figures), "dir", cmd, _rel(d / fname, figures), d, None))
     # the files of each result; everything else is unrecorded
     covered = set()
     files_of = {}
-    for name, kind, cmd, source, path in raw:
-        if kind == "file":
+    present = set(all_files)
+    for name, kind, cmd, source, path, via in raw:
+        if kind == "file" and via is not None:  # the manifest and the files it lists
+            files_of[name] = tuple(dict.fromkeys([path] + [q for q in (path.parent / f for f in manifest_files(path))
+                                                           if q in present]))
+        elif kind == "file":
             files_of[name] = (path,)
         else:
             nested = [q for q in dir_records if q != path and path in q.parents]
@@ -386,7 +422,7 @@ def discover(figures: Path, root: Path = REPO) -> Discovery:
                                    and not any(q in p.parents for q in nested))
         covered.update(files_of[name])
     records = []
-    for name, kind, cmd, source, path in raw:
+    for name, kind, cmd, source, path, via in raw:
         _, module, args = split_command(cmd)
         src = module_source(module, root)
         flag, default = output_flag(args, src.read_text() if src else None)
@@ -405,25 +441,29 @@ def discover(figures: Path, root: Path = REPO) -> Discovery:
             notes.append("same command as " + ", ".join(same) + ": what makes them differ is not recorded")
         base = path if kind == "dir" else path.parent
         deps = set()
-        for tok in (redirect(args, flag, "") if flag else args):  # the inputs: every path but the output
+        inputs = redirect(args, flag, "") if flag else list(args)
+        for f in extra_outputs(args):
+            inputs = redirect(inputs, f, "")
+        for tok in inputs:  # the inputs: every path but the outputs
             for part in ([tok] + tok.split("=", 1)[1:]):
                 if part.startswith("-") or not part:
                     continue
                 q = _resolve(part, root)
-                for n2, k2, _, _, p2 in raw:
+                for n2, k2, _, _, p2, _ in raw:
                     if n2 != name and (q == p2 or (k2 == "dir" and p2 in q.parents)):
                         deps.add(n2)
         records.append(Record(name=name, kind=kind, command=cmd, source=source,
                               files=tuple(_rel(p, base) for p in files_of[name]),
                               subruns=subruns.get(path, 0), flag=flag, recorded_out=out, default_out=default,
-                              cost_s=_cost(files_of[name]), deps=tuple(sorted(deps)), notes=tuple(notes)))
+                              cost_s=_cost(files_of[name]), deps=tuple(sorted(deps)), notes=tuple(notes),
+                              via=via))
     records = order_by_dependencies(sorted(records, key=lambda r: r.name))
     return Discovery(tuple(records), tuple(_unrecorded(figures, all_files, covered, raw)))
 
 
 def _unrecorded(figures, all_files, covered, raw):
     """The files of no result, grouped by the topmost folder holding no result at all."""
-    rec_paths = [p for *_, p in raw]
+    rec_paths = [r[4] for r in raw]
 
     def holds_result(d):
         return any(p == d or d in p.parents for p in rec_paths)
@@ -521,10 +561,12 @@ def diff_json(old, new):
 
 
 def normaliser(module: str, old_args, new_args, scratch: str, recorded_out: str | None, default_out: str | None,
-               extra=()) -> Callable[[str], str]:
+               extra=(), also=()) -> Callable[[str], str]:
     """A function writing the rerun's command line and scratch path in a text back to the recorded
-    ones (the command line first, then the bare path; ``extra``: other spellings of the path)."""
+    ones (the command line first, then the bare path; ``extra``: other spellings of the path;
+    ``also``: (scratch, recorded) pairs of the second output folders, written back before the path)."""
     pairs = [(" ".join([module, *new_args]), " ".join([module, *old_args]))]
+    pairs += sorted(also, key=lambda sr: len(sr[0]), reverse=True)
     back = recorded_out if recorded_out is not None else (default_out or "<default output>")
     pairs += [(s, back) for s in sorted({scratch, *extra}, key=len, reverse=True) if s]
 
@@ -650,6 +692,9 @@ def regenerate_one(rec: Record, k: int, figures: Path, root: Path, work: Path, *
     # a folder command recorded by one file (at the top of the figures folder): that file is compared
     passed = run_dir if rec.kind == "dir" or rec.flag in DIR_FLAGS else target
     new_args = redirect(args, rec.flag, _display(passed, root))
+    seconds = {f: run_dir / f.lstrip("-") for f in extra_outputs(args)}  # never over the committed files
+    for f, p in seconds.items():
+        new_args = redirect(new_args, f, _display(p, root))
     argv = [sys.executable, "-m", module, *new_args]
     shown = " ".join(["python", "-m", module, *(shlex.quote(a) for a in new_args)])
     env = dict(os.environ, **env_add) if env_add else None
@@ -659,9 +704,10 @@ def regenerate_one(rec: Record, k: int, figures: Path, root: Path, work: Path, *
         return Outcome(run_command=shown, status="failed", rc=res.rc, wall_s=res.wall_s, stderr_tail=res.stderr_tail,
                        files=(), new_files=(), replaced=(), **base)
     old_base = figures / rec.name if rec.kind == "dir" else (figures / rec.name).parent
-    new_base = run_dir
+    new_base = seconds[rec.via] if rec.via in seconds else run_dir
+    also = [(s, flag_value(args, f)) for f, p in seconds.items() for s in (_display(p, root), str(p.resolve()))]
     norm = normaliser(module, args, new_args, _display(passed, root), rec.recorded_out, rec.default_out,
-                      extra=(str(passed.resolve()),))
+                      extra=(str(passed.resolve()),), also=also)
     files = tuple(compare_file(old_base / f, new_base / f, f, norm, rtol) for f in rec.files)
     produced = sorted(_rel(p, new_base) for p in new_base.rglob("*") if p.is_file()) if new_base.is_dir() else []
     new_files = tuple(f for f in produced if f not in set(rec.files))
@@ -814,6 +860,8 @@ def listing(found: Discovery, records) -> str:
         lines.append(f"{k:>3} / {n}  {r.name}{'/' if r.kind == 'dir' else ''}  [{_cost_text(r)}]")
         lines.append(f"          {r.command}")
         info = [f"recorded in {r.source}"]
+        if r.via:
+            info.append(f"{len(r.files)} files written through {r.via}")
         if r.subruns:
             info.append(f"{r.subruns} subrun folder{'s' * (r.subruns != 1)} made by this command")
         if r.deps:
