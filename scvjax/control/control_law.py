@@ -39,6 +39,9 @@ FAMILIES = {
     "lqr": (LQRConfig, LQRParams),
     "pid": (PIDConfig, PIDParams),
 }
+"""The controller families: {name: (config class, parameter class)}: 'smc' (``SMCConfig``,
+``SMCParams``), 'lqr' (``LQRConfig``, ``LQRParams``), 'pid' (``PIDConfig``, ``PIDParams``). A gains
+file's "family" key is one of these names (``load_gains``)."""
 
 
 def config_types() -> tuple:

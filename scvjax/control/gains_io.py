@@ -82,7 +82,21 @@ def gains_to_dict(preset: Preset, base_preset: str | None = None) -> dict:
 
 
 def save_gains(path, preset: Preset, *, base_preset: str | None = None) -> None:
-    """Write ``preset`` atomically (temporary file + rename) to ``path``."""
+    """Write ``preset`` atomically (temporary file + rename) to ``path``.
+
+    The format of the module docstring (version 2, any family, with a checksum); the parent folders
+    are created. Stored: the family, name, base_preset, config fields and parameter fields (the
+    robust laws' ones only where they differ from their defaults); not the description.
+
+    Arguments:
+      path: the file to write (str or Path), e.g. ``gains.json``.
+      preset: a ``Preset`` (``get_preset``, ``load_gains``, a tuned result).
+      base_preset: the preset it was derived from, recorded as "base_preset"; default ``preset.name``.
+
+    Raises:
+      ValueError: ``preset.params`` not of ``preset.config``'s family, or a NaN / -inf value (not
+        representable in the file).
+    """
     d = gains_to_dict(preset, base_preset)
     write_atomic(path, json.dumps(d, indent=2, allow_nan=False) + "\n")
 
@@ -161,6 +175,33 @@ def gains_from_dict(d: dict, *, source: str = "gains") -> Preset:
 
 
 def load_gains(path) -> Preset:
+    """Read a gains file (``save_gains``; versions 1 and 2) into a checked ``Preset``.
+
+    The schema, the checksum, the shapes of the family's shape table and the parameters
+    themselves (as a rollout would check them) are validated before anything is returned.
+
+    Arguments:
+      path: the gains file (str or Path).
+
+    Returns:
+      ``Preset`` with the file's name, the description ``'loaded from <path>'`` and the config and
+      params of its family (params as float64 arrays where x64 is on, else float32; the model as
+      Python floats). The file's "base_preset" is not returned.
+
+    Raises:
+      ValueError: the file cannot be read or is not JSON, or an entry is unknown, missing, of the
+        wrong shape, non-finite or invalid, or the checksum does not match (the file was edited by
+        hand); the message names the entry, e.g. ``gains.json.params.G``.
+
+    Examples:
+      >>> import pathlib, tempfile, scvjax
+      >>> with tempfile.TemporaryDirectory() as d:
+      ...     path = pathlib.Path(d) / "gains.json"
+      ...     scvjax.save_gains(path, scvjax.get_preset("recommended"))
+      ...     pre = scvjax.load_gains(path)
+      >>> pre.name, pre.config.switching, pre.params.centres.shape, pre.description.startswith("loaded from")
+      ('recommended', 'sat', (4, 9), True)
+    """
     path = Path(path)
     try:
         text = path.read_text()

@@ -51,7 +51,13 @@ SHAPES = dict(q=(5,), r=(2,), u_max=(2,))
 
 
 class LQRParams(NamedTuple):
-    """Traced quantities of the LQR (differentiable)."""
+    """Traced quantities of the LQR (differentiable).
+
+    The ``controller`` of ``rollout`` for an ``LQRConfig`` (e.g. ``get_preset('lqr').params``:
+    Bryson's rule). The gain K is designed from (q, r) and ``model`` once per rollout
+    (module docstring of ``scvjax.control.lqr``). Validated by a rollout (``ValueError``: shapes,
+    q, r finite and > 0, u_max > 0 or inf).
+    """
 
     q: jnp.ndarray       # (5,) diag of Q on [e_z 1/m^2, e_theta 1/rad^2, e_w s^2/m^2, e_q s^2/rad^2, int e_z 1/(m s)^2]
     r: jnp.ndarray       # (2,) diag of R on [delta_f, delta_c], 1/rad^2
@@ -114,7 +120,12 @@ def design_gain(params: LQRParams, dt):
 
 @dataclasses.dataclass(frozen=True)
 class LQRConfig:
-    """Static structure of the LQR family (not a pytree node)."""
+    """Static structure of the LQR family (not a pytree node).
+
+    Family 'lqr' of ``scvjax.control.control_law``, paired with ``LQRParams``: LQR with integral
+    action on depth, u = u_ff - K [e, int e_z dt]. Implements the control-law interface. Raises
+    ``ValueError`` for a non-bool ``anti_windup``.
+    """
 
     anti_windup: bool = True   # freeze int e_z while |u| > u_max
 

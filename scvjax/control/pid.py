@@ -46,7 +46,12 @@ GAINS = ("kp_z", "ki_z", "kd_z", "theta_max", "kp_theta", "kp_q", "kp_w")
 
 
 class PIDParams(NamedTuple):
-    """Traced quantities of the cascade PID (differentiable)."""
+    """Traced quantities of the cascade PID (differentiable).
+
+    The ``controller`` of ``rollout`` for a ``PIDConfig`` (e.g. ``get_preset('pid').params``: loop
+    separation). The loops are in the module docstring of ``scvjax.control.pid``. Validated by a
+    rollout (``ValueError``: shapes, the seven gains finite and > 0, u_max > 0 or inf).
+    """
 
     kp_z: jnp.ndarray       # () rad/m, depth -> pitch offset
     ki_z: jnp.ndarray       # () rad/(m s)
@@ -84,9 +89,14 @@ class PIDRecord(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class PIDConfig:
-    """Static structure of the cascade PID (not a pytree node)."""
+    """Static structure of the cascade PID (not a pytree node).
 
-    anti_windup: bool = True
+    Family 'pid' of ``scvjax.control.control_law``, paired with ``PIDParams``: depth -> pitch ->
+    pitch rate -> fins. Implements the control-law interface. Raises ``ValueError`` for a non-bool
+    ``anti_windup``.
+    """
+
+    anti_windup: bool = True   # freeze int e_z while the depth loop is clipped or |u| > u_max
 
     family = "pid"
     params_type = PIDParams

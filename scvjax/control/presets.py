@@ -67,12 +67,20 @@ RECOMMENDED_DEVIATIONS = {
     "fixed_gamma": "5.0 for the no-RBF baseline: a constant of the order of the bound the network learns "
                    "(gamma_hat peaks at 5.5-7 in these runs)",
 }
+"""Each deviation of the ``recommended`` preset from ``paper`` (an option of ``SMCConfig`` or a value of
+``SMCParams``) and the run that justifies it (docs/model.md)."""
 RECOMMENDED_INPUT_SCALE = (0.2, 1.0, 0.2, 1.0)
 
 
 class Preset(NamedTuple):
-    name: str
-    description: str
+    """A named controller: its structure (``config``, which selects the family) and parameters.
+
+    ``get_preset(name)`` returns one (``PRESETS``); ``load_gains`` reads one from a gains file and
+    ``save_gains`` writes one. ``rollout(plant, preset.params, config=preset.config, ...)`` flies it.
+    """
+
+    name: str         # e.g. 'recommended', 'paper_no_rbf', or a gains file's name
+    description: str  # one line: what it is (its deviations from the paper, its robust law, ...)
     config: object   # SMCConfig, LQRConfig or PIDConfig (scvjax.control.control_law)
     params: object   # the matching SMCParams, LQRParams or PIDParams
 
@@ -140,6 +148,10 @@ ADAPTIVE_LAWS = {
     "projection": (dict(projection=True), dict(w_max=10.0, m_radius=1.0)),
     "freeze": (dict(freeze_on_saturation=True), dict(adapt_limit=(0.35, 0.35))),
 }
+"""The robust adaptive laws: {law: (the ``SMCConfig`` options it switches on, the default values of its
+``SMCParams`` fields)} for 'sigma', 'e' (leakage), 'dead_zone', 'projection' and 'freeze' (conditional
+adaptation); ``with_adaptive_law`` applies one, ``ADAPTIVE_LAW_DEFAULTS`` gives the reasons for the
+values (``scvjax.control.smc``; docs/model.md, "Robust adaptive laws")."""
 # Why each default value (evidence: the paper scenario, 10 s, dt = 1 ms, c_x0 nominal/+10 %/-10 %, 10 %
 # planing disturbance, RMS e_z after 2 s of `recommended` = 0.83 / 11.8 / 2.27 mm; docs/model.md).
 ADAPTIVE_LAW_DEFAULTS = {
@@ -173,6 +185,25 @@ def with_adaptive_law(preset: Preset, law: str, **values) -> Preset:
     fields are accepted. The other options of ``preset.config`` are kept, so laws compose
     ('sigma' and 'e' are the two values of one option: the later one wins). Named
     ``<preset>_<law>``.
+
+    Arguments:
+      preset: a sliding-mode ``Preset`` (``SMCConfig``).
+      law: 'sigma', 'e', 'dead_zone', 'projection' or 'freeze'.
+      **values: the law's parameters (``SMCParams`` fields: leak; dead_zone_width; w_max, m_radius;
+        adapt_limit), in the dtype of ``preset.params.G``.
+
+    Returns:
+      ``Preset`` named ``<preset.name>_<law>``, its description naming the law and its values.
+
+    Raises:
+      ValueError: not a sliding-mode preset, an unknown law, a value for another law's field, or a
+        value the controller refuses (e.g. a negative leak).
+
+    Examples:
+      >>> import scvjax
+      >>> p = scvjax.with_adaptive_law(scvjax.get_preset("recommended"), "sigma", leak=0.02)
+      >>> p.name, p.config.leakage, float(p.params.leak)
+      ('recommended_sigma', 'sigma', 0.02)
     """
     if not isinstance(preset.config, SMCConfig):
         raise ValueError(f"preset: {preset.name!r} is not a sliding-mode preset (no adaptive laws)")
@@ -210,17 +241,49 @@ PRESETS: Dict[str, Callable[[], Preset]] = {
     "lqr": _lqr,
     "pid": _pid,
 }
+"""The named presets: {name: a function of no arguments that builds the ``Preset``} (call
+``get_preset(name)``): 'paper', 'paper_no_rbf', 'recommended', 'recommended_no_rbf', 'recommended_<law>'
+for each law of ``ADAPTIVE_LAWS``, 'lqr' and 'pid' (the module docstring of ``scvjax.control.presets``)."""
 
 
 def get_preset(name: str) -> Preset:
-    """The named preset (fresh arrays each call)."""
+    """The named preset (fresh arrays each call).
+
+    Arguments:
+      name: a key of ``PRESETS``: 'paper', 'paper_no_rbf', 'recommended', 'recommended_no_rbf',
+        'recommended_sigma', 'recommended_e', 'recommended_dead_zone', 'recommended_projection',
+        'recommended_freeze', 'lqr' or 'pid'.
+
+    Returns:
+      ``Preset`` (config and params of its family; float leaves in the default dtype).
+
+    Raises:
+      ValueError: an unknown name (the message lists the known ones).
+
+    Examples:
+      >>> import scvjax
+      >>> pre = scvjax.get_preset("paper")
+      >>> type(pre.config).__name__, pre.params.G.shape, pre.params.centres.shape
+      ('SMCConfig', (2, 4), (4, 9))
+    """
     if name not in PRESETS:
         raise ValueError(f"preset: unknown preset {name!r}; expected one of {tuple(PRESETS)}")
     return PRESETS[name]()
 
 
 def without_rbf(preset: Preset) -> Preset:
-    """The fixed-gain baseline of a sliding-mode preset (same gains, gamma = params.fixed_gamma)."""
+    """The fixed-gain baseline of a sliding-mode preset (same gains, gamma = params.fixed_gamma).
+
+    Arguments:
+      preset: a sliding-mode ``Preset``.
+
+    Returns:
+      ``Preset`` named ``<name>_no_rbf`` with ``config.use_rbf = False`` (Fig. 11); the parameters
+      are unchanged (the RBF fields are then unused).
+
+    Raises:
+      ValueError: not a sliding-mode preset.
+    """
     if not isinstance(preset.config, SMCConfig):
         raise ValueError(f"preset: {preset.name!r} is not a sliding-mode preset (no RBF network to remove)")
     return preset._replace(name=preset.name + "_no_rbf", config=dataclasses.replace(preset.config, use_rbf=False))

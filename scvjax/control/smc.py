@@ -81,7 +81,15 @@ ROBUST_FIELDS = ("leak", "dead_zone_width", "w_max", "m_radius", "adapt_limit")
 
 @dataclasses.dataclass(frozen=True)
 class SMCConfig:
-    """Static structure of the controller (not a pytree node: changing it recompiles)."""
+    """Static structure of the controller (not a pytree node: changing it recompiles).
+
+    The sliding-mode family ('smc') of ``scvjax.control.control_law``: the ``config`` of
+    ``rollout`` paired with ``SMCParams``. Every option is described in the module docstring
+    (``scvjax.control.smc``); all at their defaults is the paper's controller (the ``paper`` preset).
+    Implements the control-law interface (``shapes``, ``validate``, ``prepare``, ``init``,
+    ``step``, ``record``, ``for_training``: ``scvjax.control.control_law``). Raises ``ValueError``
+    (naming the field) for a non-bool flag or an unknown option.
+    """
 
     integral: bool = True          # integral term of the sliding surface, eq. (19)
     switching: str = "sign"        # 'sign' (eq. 23), 'sat' or 'tanh' (boundary layer)
@@ -156,7 +164,15 @@ _INF2.flags.writeable = False  # shared by every default construction
 
 
 class SMCParams(NamedTuple):
-    """Tunable quantities (traced leaves: differentiable, never static)."""
+    """Tunable quantities (traced leaves: differentiable, never static).
+
+    The ``controller`` of ``rollout`` for an ``SMCConfig``; e.g. ``get_preset('recommended').params``
+    or a gains file (``load_gains``). N is the number of RBF centres (9 in the paper's 4-9-1
+    network). A rollout validates them (``ValueError`` naming the field: shapes, finiteness, Gamma
+    SPD, xi, widths, boundary_layer, input_scale > 0, eta, fixed_gamma >= 0, alpha in [0, 1), and
+    G B invertible with cond(G B) <= 1e6). In ``rollout_batch`` each leaf may carry a leading sample
+    axis. The last five fields are read only when their robust-law option of ``SMCConfig`` is on.
+    """
 
     G: jnp.ndarray              # (2, 4) sliding matrix, [1/m... mixed]: s in units of G e
     Gamma: jnp.ndarray          # (2, 2) SPD adaptation gain of eq. (35)
@@ -182,6 +198,13 @@ class SMCParams(NamedTuple):
 
 
 class ControllerState(NamedTuple):
+    """The sliding-mode controller's internal state between control samples (``scvjax.control.smc``).
+
+    Starts at e_int = 0, the nominal M1_hat^T, M2_hat (eq. 21) and the RBF network of ``SMCParams``
+    (w0, centres, widths); advanced by eqs. (35), (37), (30) with explicit Euler at the control
+    period. Shapes for one sample; the loop adds trailing batch axes.
+    """
+
     e_int: jnp.ndarray   # (4,) int_0^t e dt, [m s, rad s, m, rad]
     M1T: jnp.ndarray     # (2, 4) M1_hat^T
     M2: jnp.ndarray      # (2, 2) M2_hat
@@ -190,6 +213,12 @@ class ControllerState(NamedTuple):
 
 
 class ControlOutput(NamedTuple):
+    """What the sliding-mode controller computes at one control sample (shapes of one sample).
+
+    A recorded rollout keeps ``u`` (as ``Trajectory.u``), ``u_raw`` (``Trajectory.u_cmd``) and,
+    in ``Trajectory.controller`` (an ``SMCRecord``), s and gamma_hat.
+    """
+
     u: jnp.ndarray          # (2,) output after the controller's own saturation/rate limit, rad
     u_raw: jnp.ndarray      # (2,) the command before them (eq. 23), rad
     s: jnp.ndarray          # (2,) sliding variable
@@ -477,4 +506,6 @@ SMCConfig.params_type = SMCParams  # the control-law interface (scvjax.control.c
 
 # the names before the families were several: kept as aliases of the same classes
 ControllerConfig = SMCConfig
+"""The former name of ``SMCConfig`` (the same class), kept so that older code and pickles work."""
 ControllerParams = SMCParams
+"""The former name of ``SMCParams`` (the same class), kept so that older code works."""
