@@ -122,13 +122,14 @@ def rollout(plant: PlantParams, controller, x0=None, *,
             config=None, sim: SimConfig | None = None, check: bool = True) -> Rollout:
     """Simulate the closed loop (jitted; compiled once per (config, sim, shapes, dtype)).
 
-    Args:
+    Arguments:
       plant: the true plant's constants (``PlantParams``); e.g. ``cx0`` +-10 % for the
         paper's model uncertainty.
       controller: tunable quantities of the controller's family: ``SMCParams`` (e.g. from
         ``scvjax.get_preset``), ``LQRParams`` or ``PIDParams``.
-      x0: initial state (4,) [z, theta, w, q]; default the paper's [0, 0, 2, 0]. Its dtype
-        sets the precision of the whole rollout (float32 or float64).
+      x0: initial state (4,) float, [z m, theta rad, w m/s, q rad/s]; default the paper's
+        [0, 0, 2, 0] (``PAPER_X0``). Its dtype sets the precision of the whole rollout (float32
+        or float64; an integer x0 becomes the default float).
       reference: default ``paper_reference()`` (z_d = 2 sin t + 20).
       disturbance: default none; ``planing_disturbance(0.1)`` is the paper's 10 % F_p.
       actuator: default none (the paper: the command acts directly); an ``Actuator``
@@ -143,25 +144,34 @@ def rollout(plant: PlantParams, controller, x0=None, *,
       check: validate the inputs first (default). ``False`` skips it, for hot loops whose
         inputs were validated once (``tuning``, ``sweep``).
 
-    Returns a ``Rollout`` (``metrics``, ``diverged``, ``diverged_step``, and with ``sim.record``
-    the time-major ``trajectory``; ``out.x`` etc. read it).
-    Inputs are validated before compilation (``ValueError`` naming the parameter); inside
-    ``jax.vmap``/``jax.grad`` only shapes can be checked.
+    Returns:
+      ``Rollout``: ``metrics`` (``Metrics``: () per metric, (2,) per input), ``diverged`` () bool,
+      ``diverged_step`` () int32 (the step whose update failed, -1 if none) and, with
+      ``sim.record``, the time-major ``trajectory`` (t (T/K + 1,), x and x_d (T/K + 1, 4), u and
+      u_cmd (T/K, 2), with T = ``sim.n_steps``, K = ``sim.record_every``); ``out.x`` etc. read it
+      (None without a record). A diverged run is frozen at its last valid state: no NaN or inf
+      leaves it.
 
-    Example::
+    Raises:
+      ValueError: an input of the wrong type, shape or dtype, a non-finite or out-of-range value,
+        ``controller`` not of ``config``'s family, x0 outside ``sim.state_bound``, a latency beyond
+        ``sim.sensing.max_latency`` or a fault onset outside the horizon; the message names the
+        parameter. Inputs are validated before compilation; inside ``jax.jit``/``jax.vmap``/
+        ``jax.grad`` only shapes and types can be checked (the values are tracers).
 
-        >>> import jax, scvjax
-        >>> preset = scvjax.get_preset("paper")
-        >>> sim = scvjax.SimConfig(horizon=0.5)
-        >>> out = scvjax.rollout(scvjax.PlantParams(), preset.params, config=preset.config, sim=sim,
-        ...                      disturbance=scvjax.planing_disturbance(0.1))
-        >>> out.x.shape, bool(out.diverged)   # the faithful preset diverges within 60 ms
-        ((501, 4), True)
-        >>> cx0s = jax.numpy.array([0.738, 0.82, 0.902])   # paper's -10 %, nominal, +10 %
-        >>> batch = jax.vmap(lambda c: scvjax.rollout(scvjax.PlantParams(cx0=c), preset.params,
-        ...                  config=preset.config, sim=sim).metrics.iae_z)(cx0s)
-        >>> batch.shape
-        (3,)
+    Examples:
+      >>> import jax, scvjax
+      >>> preset = scvjax.get_preset("paper")
+      >>> sim = scvjax.SimConfig(horizon=0.1)
+      >>> out = scvjax.rollout(scvjax.PlantParams(), preset.params, config=preset.config, sim=sim,
+      ...                      disturbance=scvjax.planing_disturbance(0.1))
+      >>> out.x.shape, bool(out.diverged)   # the faithful preset diverges within 60 ms
+      ((101, 4), True)
+      >>> cx0s = jax.numpy.array([0.738, 0.902])   # paper's -10 % and +10 %
+      >>> batch = jax.vmap(lambda c: scvjax.rollout(scvjax.PlantParams(cx0=c), preset.params,
+      ...                  config=preset.config, sim=sim).metrics.iae_z)(cx0s)
+      >>> batch.shape
+      (2,)
     """
     x0, reference, disturbance, config, sim = _with_defaults(x0, reference, disturbance, config, sim)
     if check:
@@ -186,14 +196,36 @@ def rollout_batch(plant: PlantParams, controller, x0=None, *,
     Defaults as in ``rollout``. Inputs are validated before compilation (ValueError naming the
     parameter and, for a per-sample value, the first offending sample).
 
-    Example::
+    Arguments:
+      plant: ``PlantParams``, each field a scalar (shared) or (B,) (one per sample).
+      controller: the family's parameters (``SMCParams``, ...), each leaf of its one-sample shape
+        (shared: one controller flown on every sample, the usual case) or with a leading (B,).
+      x0: (4,) or (B, 4) float, [z m, theta rad, w m/s, q rad/s]; default ``PAPER_X0`` for every
+        sample.
+      reference, disturbance, actuator, sensors, fault: as in ``rollout``, each leaf shared or
+        with a leading (B,) (e.g. the fields of a ``Samples`` batch). ``sensors.control_every``,
+        and with the Kalman estimator the filter's design (kf_q, kf_r, model), must be the same
+        for every sample.
+      config, sim, check: as in ``rollout`` (one structure and one set of static settings for the
+        whole batch).
 
-        >>> import jax.numpy as jnp, scvjax
-        >>> pre = scvjax.get_preset("recommended")
-        >>> out = scvjax.rollout_batch(scvjax.PlantParams(cx0=jnp.array([0.738, 0.82, 0.902])), pre.params,
-        ...                            config=pre.config, sim=scvjax.SimConfig(horizon=0.2, record=False))
-        >>> out.metrics.ise_z.shape, out.diverged.shape
-        ((3,), (3,))
+    Returns:
+      ``Rollout`` whose every leaf has a leading (B,): metrics (B,) or (B, 2), diverged (B,),
+      diverged_step (B,) and, with ``sim.record``, t (B, T/K + 1), x (B, T/K + 1, 4), u (B, T/K, 2),
+      ... B is the common size of the batched leaves (1 when no leaf is batched).
+
+    Raises:
+      ValueError: as ``rollout``, and batched leaves of different sizes B, a leaf with more than
+        one extra axis, or a per-sample ``control_every`` / filter design; the message names the
+        parameter and the first offending sample.
+
+    Examples:
+      >>> import jax.numpy as jnp, scvjax
+      >>> pre = scvjax.get_preset("recommended")
+      >>> out = scvjax.rollout_batch(scvjax.PlantParams(cx0=jnp.array([0.738, 0.902])), pre.params,
+      ...                            config=pre.config, sim=scvjax.SimConfig(horizon=0.1, record=False))
+      >>> out.metrics.ise_z.shape, out.diverged.shape, out.x is None
+      ((2,), (2,), True)
     """
     x0, reference, disturbance, config, sim = _with_defaults(x0, reference, disturbance, config, sim)
     if check:

@@ -63,10 +63,10 @@ class Rollout(NamedTuple):
     ``record=False``); the controller's internals are ``trajectory.controller``.
     """
 
-    metrics: met.Metrics
+    metrics: met.Metrics                   # the run's metrics (over its valid steps)
     diverged: jnp.ndarray                  # () bool
     diverged_step: jnp.ndarray             # () int32, step whose update failed; -1 if none
-    trajectory: Optional[Trajectory] = None
+    trajectory: Optional[Trajectory] = None  # the record (SimConfig.record=True), else None
 
     def _traj(self, name):
         return None if self.trajectory is None else getattr(self.trajectory, name)
@@ -109,7 +109,25 @@ def _tree_where(c, a, b):
 
 
 def cast_floats(tree, dtype):
-    """Every floating-point leaf of ``tree`` as ``dtype`` (float32 / float64); other leaves unchanged."""
+    """Every floating-point leaf of ``tree`` as ``dtype`` (float32 / float64); other leaves unchanged.
+
+    How a rollout takes the precision of its ``x0`` (and the tuner its ``precision``): every input
+    is cast first.
+
+    Arguments:
+      tree: any pytree (NamedTuples, dicts, ...; None leaves stay None).
+      dtype: the floating dtype, e.g. ``jnp.float32``.
+
+    Returns:
+      The tree with every leaf as a JAX array: floating ones cast to ``dtype``, the others (ints,
+      bools) with their own values and dtypes.
+
+    Examples:
+      >>> import jax.numpy as jnp, scvjax
+      >>> out = scvjax.cast_floats({"x": 1.5, "n": 3}, jnp.float32)
+      >>> out["x"].dtype, out["n"].dtype == jnp.asarray(3).dtype
+      (dtype('float32'), True)
+    """
     def f(l):
         a = jnp.asarray(l)
         return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a

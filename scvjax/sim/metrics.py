@@ -71,6 +71,14 @@ class MetricConfig:
 
 
 class Metrics(NamedTuple):
+    """The closed-loop metrics of one rollout (definitions in ``scvjax.sim.metrics``' module docstring).
+
+    ``Rollout.metrics``. Shapes for one sample ((2,): per input [fin, cavitator]);
+    ``rollout_batch`` adds a leading (B,). Accumulated over the valid steps only: a diverged run's
+    metrics cover the steps before its divergence (and rms_z_settled, rate_rms_settled are NaN).
+    The errors are those of the true state, whatever the controller measures.
+    """
+
     iae_z: jnp.ndarray          # m s
     ise_z: jnp.ndarray          # m^2 s
     itae_z: jnp.ndarray         # m s^2

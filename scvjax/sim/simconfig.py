@@ -29,15 +29,20 @@ class SimConfig:
       each block; with ``checkpoint=True`` every block is recomputed in the backward pass
       (``jax.checkpoint``), so reverse-mode memory grows with T / record_every + record_every
       instead of T (use record=False and record_every ~ sqrt(T) for gradients of long runs).
+
+    Every field is checked on construction (``ValueError`` naming the field): dt in (0, 5 ms] and
+    <= horizon, n_steps <= max_steps, record_every dividing n_steps, known integrator and
+    saturation options, ints >= 1, bools. ``Scenario.sim()`` builds the one of a scenario.
     """
 
-    dt: float = 1.0e-3
-    horizon: float = 10.0
-    integrator: str = "rk4"
-    substeps: int = 1
-    state_bound: tuple = DEFAULT_STATE_BOUND
-    record: bool = True
-    record_every: int = 1
+    dt: float = 1.0e-3          # s, control period and ZOH interval (<= DT_MAX = 5 ms; see above)
+    horizon: float = 10.0       # s, simulated time: n_steps = ceil(horizon / dt)
+    integrator: str = "rk4"     # 'rk4' or 'euler' (scvjax.sim.integrators)
+    substeps: int = 1           # integrator sub-steps per control interval (h = dt / substeps)
+    state_bound: tuple = DEFAULT_STATE_BOUND  # |z| m, |theta| rad, |w| m/s, |q| rad/s: leaving it is a
+    #                                           divergence (the run is frozen; inf allowed)
+    record: bool = True         # keep the trajectory (Rollout.trajectory); False: metrics only
+    record_every: int = 1       # record every K-th step, and the block length of ``checkpoint`` (see above)
     metric_config: MetricConfig = MetricConfig()  # (or a dict of its fields) thresholds of the metrics
     checkpoint: bool = False    # rematerialise each block of record_every steps in the backward pass
     unroll: int = 1             # lax.scan unroll factor (speed only; results are identical)
@@ -82,9 +87,20 @@ class SimConfig:
                 f"(horizon {self.horizon} s / dt {self.dt} s), got {self.record_every}")
 
     def with_metrics(self, **kw) -> "SimConfig":
-        """A copy with the given ``MetricConfig`` fields replaced."""
+        """A copy with the given ``MetricConfig`` fields replaced.
+
+        Arguments:
+          **kw: ``MetricConfig`` fields (reach_tol, settle_time, u_soft_limit, x_soft_limit).
+
+        Returns:
+          ``SimConfig``.
+
+        Raises:
+          TypeError: an unknown field name; ValueError: a value ``MetricConfig`` refuses.
+        """
         return dataclasses.replace(self, metric_config=dataclasses.replace(self.metric_config, **kw))
 
     @property
     def n_steps(self) -> int:
+        """T, the number of control steps: ceil(horizon / dt), at least 1."""
         return max(1, int(math.ceil(self.horizon / self.dt - 1e-9)))
