@@ -73,9 +73,17 @@ def _pair(name, val, **kw):
 
 @dataclasses.dataclass(frozen=True)
 class Scenario:
-    """One study setting (every field a plain number, string or tuple; JSON round-trips)."""
+    """One study setting (every field a plain number, string or tuple; JSON round-trips).
 
-    name: str = "custom"
+    The named ones are ``SCENARIOS`` (``get_scenario``); ``Scenario(name=..., ...)`` or a JSON file
+    of fields (``from_dict``, ``get_scenario(path)``) makes another. Every field is checked on
+    construction (``ValueError`` naming the field; ``uncertainty``, ``sensing`` and ``faults`` may be
+    given as dicts of their fields). The methods give what a rollout needs: ``reference()``,
+    ``sim()``, ``samples(key, n)`` (true plants, disturbances, starts, servos, sensors, faults) and
+    ``actuator(u0)``.
+    """
+
+    name: str = "custom"             # a label (outputs, reports, run fingerprints); non-empty
     manoeuvre: str = "dive"          # 'paper' (z_d = 2 sin t + 20, theta_d = 0), 'dive', 'depth_sine'
     height: float = 20.0             # dive: depth change, m
     duration: float = 3.0            # dive: duration T, s
@@ -88,7 +96,7 @@ class Scenario:
     u_max: tuple = (act.ADMISSIBLE_U_MAX, act.ADMISSIBLE_U_MAX)           # rad (inf: none)
     rate_max: tuple = (act.ADMISSIBLE_RATE_MAX, act.ADMISSIBLE_RATE_MAX)  # rad/s (inf: none)
     tau: tuple = (act.ADMISSIBLE_TAU, act.ADMISSIBLE_TAU)                 # s, servo lag (0: none)
-    uncertainty: UncertaintySpec = UncertaintySpec()
+    uncertainty: UncertaintySpec = UncertaintySpec()  # the set the samples are drawn from (or a dict of its fields)
     horizon: float = 6.0             # s
     dt: float = 1.0e-3               # s
     settle_time: Optional[float] = None  # s, start of the RMS window; None: end of the dive (2 s for paper)
@@ -165,6 +173,15 @@ class Scenario:
         return self.window_start >= self.horizon
 
     def reference(self, model: PlantParams = PlantParams()) -> Reference:
+        """The scenario's path: ``paper_reference()`` for 'paper', else ``dive`` (from z0 = 0) or
+        ``depth_sine`` flown at zero angle of attack on the nominal ``model``.
+
+        Arguments:
+          model: the nominal plant of the consistent manoeuvres (default ``PlantParams()``).
+
+        Returns:
+          ``Reference`` (the ``reference`` of ``rollout`` / ``sweep``).
+        """
         if self.manoeuvre == "paper":
             return paper_reference()
         if self.manoeuvre == "dive":
@@ -173,10 +190,22 @@ class Scenario:
 
     @property
     def z0(self) -> float:
+        """The path's depth at t = 0, m: 0 (a dive), 20 (paper), ``offset`` (depth_sine)."""
         return 0.0 if self.manoeuvre == "dive" else (20.0 if self.manoeuvre == "paper" else self.offset)
 
     def sim(self, **overrides) -> SimConfig:
-        """The scenario's SimConfig (its dt, horizon and RMS window), with SimConfig ``overrides``."""
+        """The scenario's SimConfig (its dt, horizon and RMS window), with SimConfig ``overrides``.
+
+        Arguments:
+          **overrides: ``SimConfig`` fields, e.g. ``record=False`` or a shorter ``horizon``.
+
+        Returns:
+          ``SimConfig`` with the scenario's dt and horizon, ``metric_config.settle_time =
+          window_start`` and, when its sensing is active, ``sensing = self.sensing.config()``.
+
+        Raises:
+          ValueError: a value ``SimConfig`` refuses; TypeError: an unknown field.
+        """
         kw = dict(dt=self.dt, horizon=self.horizon, metric_config=MetricConfig(settle_time=self.window_start))
         if self.sensing.active:
             kw["sensing"] = self.sensing.config()
@@ -184,7 +213,16 @@ class Scenario:
         return SimConfig(**kw)
 
     def initial_state(self, plant: PlantParams = PlantParams()):
-        """(x0, u0) for a (possibly batched) true plant: the trim of that plant, or the given x0."""
+        """(x0, u0) for a (possibly batched) true plant: the trim of that plant, or the given x0.
+
+        Arguments:
+          plant: the true plant (``PlantParams``; leaves may be (n,)).
+
+        Returns:
+          (x0, u0): with ``x0 = 'trim'`` the level trim of ``plant`` at the path's starting depth,
+          x0 (4,) or (4, n) [z m, theta rad, w m/s, q rad/s] and u0 (2,) or (2, n) rad (batch axis
+          last); else the scenario's x0 (4,) and the trim inputs u0 of ``plant``.
+        """
         if self.x0 == "trim":
             with jax.ensure_compile_time_eval():  # a constant of the scenario, also under jit
                 z_start = float(reference_at(jnp.asarray(0.0), self.reference()).x_d[0])
@@ -195,6 +233,14 @@ class Scenario:
         return x0, tr.u
 
     def actuator(self, u0=(0.0, 0.0)) -> Optional[act.Actuator]:
+        """The scenario's servos (``u_max``, ``rate_max``, ``tau``) starting at ``u0``.
+
+        Arguments:
+          u0: initial servo positions (2,), rad (e.g. the trim inputs of ``initial_state``).
+
+        Returns:
+          ``Actuator``, or None when the scenario has no actuators (``actuators=False``).
+        """
         if not self.actuators:
             return None
         return act.actuator(self.u_max, self.rate_max, self.tau, u0)
@@ -203,7 +249,16 @@ class Scenario:
         """A batch of samples (plant leaves (n,)) started as this scenario starts: with x0 = 'trim'
         each at its own plant's trim (plus the spread of ``s.x0`` around the nominal x0), and the
         servos, if any, at that plant's trim inputs; with ``key``, each sample's sensors and fault
-        drawn from ``self.sensing`` and ``self.faults`` (when they are active)."""
+        drawn from ``self.sensing`` and ``self.faults`` (when they are active).
+
+        Arguments:
+          s: a batch of ``Samples`` (e.g. ``sample_scenarios``; x0 (n, 4)).
+          key: the PRNG key of the sensors and faults; default ``jax.random.PRNGKey(0)``.
+
+        Returns:
+          ``Samples`` with x0 (n, 4), actuator leaves (n, 2) (or None), sensors and fault (leaves
+          (n, ...)) or None when inactive.
+        """
         n = int(s.x0.shape[0])
         x0, u0 = self.initial_state(s.plant)
         if self.x0 == "trim":  # trim of each true plant (batch axis last -> first), plus the x0 spread
@@ -220,7 +275,31 @@ class Scenario:
         return s._replace(x0=x0, actuator=a, sensors=sensors, fault=fault)
 
     def samples(self, key, n: int, spec: Optional[UncertaintySpec] = None) -> Samples:
-        """``n`` samples of the uncertainty set; each starts at its own plant's trim (x0 = 'trim')."""
+        """``n`` samples of the uncertainty set; each starts at its own plant's trim (x0 = 'trim').
+
+        ``sample_scenarios(key, n, spec)`` followed by ``start(..., key)``: one compiled program per
+        (scenario, n, spec). Reproducible: the same key gives the same batch.
+
+        Arguments:
+          key: a ``jax.random.PRNGKey``.
+          n: the number of samples (an int >= 1).
+          spec: the uncertainty set; default the scenario's ``uncertainty``.
+
+        Returns:
+          ``Samples`` of n: plant leaves (n,), disturbance leaves (n, ...), x0 (n, 4) [z m, theta
+          rad, w m/s, q rad/s], actuator leaves (n, 2) (None without actuators), sensors and fault
+          (None when the scenario has none).
+
+        Raises:
+          ValueError: ``n`` not an int >= 1 or ``spec`` not an ``UncertaintySpec``.
+
+        Examples:
+          >>> import jax, scvjax
+          >>> sc = scvjax.get_scenario("admissible")
+          >>> s = sc.samples(jax.random.PRNGKey(0), 2)
+          >>> s.x0.shape, s.plant.cx0.shape, s.actuator.u0.shape, s.sensors is None, s.fault is None
+          ((2, 4), (2,), (2, 2), True, True)
+        """
         spec = self.uncertainty if spec is None else spec
         check_draw(n, spec)  # before the static arguments of the compiled draw are hashed
         # one compiled program per (scenario, n, spec): drawn eagerly, the ~100 small operations of
@@ -228,13 +307,29 @@ class Scenario:
         return _draw(self, key, int(n), spec)
 
     def grid(self, cx0_rel, planing_fraction=(0.1,)) -> Samples:
-        """The grid c_x0 change x planing fraction (``uncertainty.grid_scenarios``), started as ``samples``."""
+        """The grid c_x0 change x planing fraction (``uncertainty.grid_scenarios``), started as ``samples``.
+
+        Arguments:
+          cx0_rel: relative changes of c_x0 (a 1-D sequence, each > -1).
+          planing_fraction: planing-disturbance fractions (a 1-D sequence).
+
+        Returns:
+          ``Samples`` of len(cx0_rel) * len(planing_fraction), c_x0 varying slowest; no noise, the
+          nominal x0 (no spread); sensors and faults drawn from key 0 when active.
+
+        Raises:
+          ValueError: empty or non-1-D sequences, or non-finite values (cx0_rel <= -1).
+        """
         return self.start(grid_scenarios(cx0_rel, planing_fraction, x0=PAPER_X0 if self.x0 == "trim" else self.x0),
                           jax.random.PRNGKey(0))
 
     def nominal(self) -> Samples:
         """The nominal plant, no disturbance and no fault, one sample (batched with n = 1); the
-        sensors, if any, are those of the first sample of key 0."""
+        sensors, if any, are those of the first sample of key 0.
+
+        Returns:
+          ``Samples`` with n = 1 (leaves with a leading (1,)).
+        """
         nom = dataclasses.replace(self.uncertainty, cx0_rel=(0.0, 0.0), planing_fraction=(0.0, 0.0),
                                   V_rel=(0.0, 0.0), sigma_rel=(0.0, 0.0), n_rel=(0.0, 0.0), k_rel=(0.0, 0.0),
                                   x0_halfwidth=(0.0, 0.0, 0.0, 0.0), noise_rms=(0.0, 0.0, 0.0, 0.0))
@@ -242,7 +337,15 @@ class Scenario:
 
     # ---- feasibility --------------------------------------------------------------------------
     def feasibility(self, model: PlantParams = PlantParams(), n: int = 2001) -> "Feasibility":
-        """The nominal feedforward along the path against the limits, and what the path needs."""
+        """The nominal feedforward along the path against the limits, and what the path needs.
+
+        Arguments:
+          model: the nominal plant (default ``PlantParams()``).
+          n: the number of instants on [0, horizon] at which the path is evaluated.
+
+        Returns:
+          ``Feasibility``.
+        """
         ref = self.reference(model)
         t_end = self.horizon
         ts = jnp.linspace(0.0, t_end, n)
@@ -265,12 +368,24 @@ class Scenario:
     def authority(self, samples: Samples, n: int = 601) -> "Authority":
         """Whether each sample's true plant can fly the path within the servo limits at all.
 
-        The feedforward that tracks the scenario's path exactly (eqs. 30-31 inverted on the sample's
-        true plant, and on its faulted plant from ``t_fault`` on) is evaluated at ``n`` times over
-        the horizon; a sample whose peak |feedforward| exceeds ``u_max`` on some input lies beyond the
-        servos' authority: no controller can track that path on that plant. Its rate is checked
-        against ``rate_max`` away from the fault instant (where the feedforward jumps). Sensors,
-        the disturbance and the start offset are not part of the check."""
+        The feedforward that tracks the scenario's path exactly (eq. 13 inverted,
+        ``scvjax.model.trim``, on the sample's true plant, and on its faulted plant from ``t_fault``
+        on) is evaluated at ``n`` times over the horizon; a sample whose peak |feedforward| exceeds
+        ``u_max`` on some input lies beyond the servos' authority: no controller can track that path
+        on that plant. Its rate is checked against ``rate_max`` away from the fault instant (where
+        the feedforward jumps). Sensors, the disturbance and the start offset are not part of the
+        check.
+
+        Arguments:
+          samples: ``Samples`` (a batch of m, or one sample).
+          n: the number of instants on [0, horizon] (an int >= 3).
+
+        Returns:
+          ``Authority`` of m samples (m = 1 for one sample).
+
+        Raises:
+          ValueError: ``n`` not an int >= 3.
+        """
         if not (isinstance(n, int) and n >= 3):
             raise ValueError(f"Scenario.authority: n must be an int >= 3, got {n!r}")
         ts = jnp.linspace(0.0, self.horizon, n)
@@ -294,6 +409,14 @@ class Scenario:
 
     # ---- JSON ---------------------------------------------------------------------------------
     def to_dict(self) -> dict:
+        """The scenario as a JSON-ready dict (tuples as lists, infinite servo limits as "inf").
+
+        Fields at their defaults that older files lack (``uncertainty.k_rel``, ``sensing``,
+        ``faults``) are left out, so older scenarios keep their dict and run fingerprints.
+
+        Returns:
+          dict of the fields (``from_dict`` reads it back).
+        """
         d = dataclasses.asdict(self)
         d["uncertainty"] = dataclasses.asdict(self.uncertainty)
         # fields at their defaults that older files lack are left out, so that a scenario written
@@ -311,6 +434,20 @@ class Scenario:
 
     @classmethod
     def from_dict(cls, d, *, source: str = "scenario") -> "Scenario":
+        """A Scenario from a dict of its fields (``to_dict``, a JSON file).
+
+        Arguments:
+          d: {field: value}; lists for tuples, "inf" allowed in u_max and rate_max, dicts for
+            uncertainty, sensing and faults; absent fields take their defaults.
+          source: the name errors start with (e.g. the file's path).
+
+        Returns:
+          ``Scenario``.
+
+        Raises:
+          ValueError: not a dict, an unknown field (with the closest known name) or a value the
+            Scenario refuses; the message starts with ``source``.
+        """
         if not isinstance(d, dict):
             raise ValueError(f"{source}: expected a JSON object of Scenario fields, got {type(d).__name__}")
         names = [f.name for f in dataclasses.fields(cls)]
@@ -330,18 +467,34 @@ class Scenario:
             raise ValueError(f"{source}: {e}") from None
 
     def save(self, path) -> None:
+        """Write ``to_dict()`` as JSON to ``path`` atomically (parent folders created); read it back
+        with ``get_scenario(path)``.
+
+        Arguments:
+          path: the file (str or Path), e.g. ``my_scenario.json``.
+        """
         from scvjax._io import write_atomic
         write_atomic(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
 
 class Authority(NamedTuple):
-    """Per sample of a batch (``Scenario.authority``): can its true plant fly the path in the servos' limits?"""
+    """Per sample of a batch (``Scenario.authority``): can its true plant fly the path in the servos' limits?
+
+    n samples; NumPy arrays. ``within`` False: no controller can track the path exactly on that
+    plant (``TuneConfig.within_authority`` trains only on the samples within).
+    """
+
     u_ff_peak: np.ndarray       # (n, 2) peak |exact-tracking feedforward| on the sample's true plant, rad
     u_ff_rate_peak: np.ndarray  # (n, 2) its peak rate away from a fault instant, rad/s
     within: np.ndarray          # (n,) bool: both within u_max and rate_max on both inputs
 
 
 class Feasibility(NamedTuple):
+    """What the scenario's path needs on the nominal model (``Scenario.feasibility``), plain numbers.
+
+    ``warnings()`` words each problem as a sentence (the CLIs print them before they run).
+    """
+
     u_ff_peak: tuple            # (2,) peak |nominal feedforward|, rad
     u_ff_rate_peak: tuple       # (2,) its peak rate, rad/s
     within_amplitude: bool      # u_ff_peak <= u_max
@@ -354,6 +507,13 @@ class Feasibility(NamedTuple):
     window_empty: bool          # horizon <= start of the RMS window
 
     def warnings(self) -> list:
+        """The problems of the path, one sentence each (empty: none): a feedforward beyond the
+        amplitude or rate limit, a path that planes or is flown on angle of attack, leaves the
+        small-angle range, or an empty RMS window.
+
+        Returns:
+          list of str.
+        """
         out = []
         if not self.within_amplitude:
             out.append(f"the nominal feedforward needs {max(self.u_ff_peak):.3g} rad, beyond the amplitude limit: "
@@ -393,10 +553,35 @@ SENSED = Scenario(name="sensed", uncertainty=SENSED_UNCERTAINTY, sensing=SENSOR_
 SENSED_FAULTS = dataclasses.replace(SENSED, name="sensed_faults", faults=FaultSpec(
     t_range=(1.0, 4.0), fin_loss=(0.0, 0.3), V_step=(-0.05, 0.0), sigma_step=(0.0, 0.1)))
 SCENARIOS = {"paper": PAPER, "admissible": ADMISSIBLE, "sensed": SENSED, "sensed_faults": SENSED_FAULTS}
+"""The named scenarios {name: Scenario}: 'paper' (Section IV), 'admissible' (a 20 m dive through the
+admissible servos), 'sensed' (the same with the documented sensor suite, a Kalman estimate of w and a
+broadened uncertainty set; tol 5 cm) and 'sensed_faults' ('sensed' with one fault per sample between
+1 and 4 s); the module docstring of ``scvjax.study.scenario`` and docs/sensing.md."""
 
 
 def get_scenario(name_or_path) -> Scenario:
-    """A named scenario (``SCENARIOS``) or one loaded from a JSON file of Scenario fields."""
+    """A named scenario (``SCENARIOS``) or one loaded from a JSON file of Scenario fields.
+
+    Arguments:
+      name_or_path: a ``Scenario`` (returned as it is), a key of ``SCENARIOS`` ('paper',
+        'admissible', 'sensed', 'sensed_faults'), or the path of a JSON file of Scenario fields
+        (``Scenario.save``; a name ending in .json or an existing file).
+
+    Returns:
+      ``Scenario``.
+
+    Raises:
+      ValueError: an unknown name, a file that cannot be read or is not JSON, or fields the
+        Scenario refuses (the message names the file and the field).
+
+    Examples:
+      >>> import scvjax
+      >>> sc = scvjax.get_scenario("admissible")
+      >>> sc.manoeuvre, sc.height, sc.horizon, sc.u_max, sc.window_start
+      ('dive', 20.0, 6.0, (0.35, 0.35), 3.0)
+      >>> sorted(scvjax.SCENARIOS)
+      ['admissible', 'paper', 'sensed', 'sensed_faults']
+    """
     if isinstance(name_or_path, Scenario):
         return name_or_path
     key = str(name_or_path)

@@ -44,15 +44,18 @@ from scvjax.study.uncertainty import Samples, scenario_count
 
 
 class SweepResult(NamedTuple):
+    """What ``sweep`` returns: per-sample metrics and divergence (NumPy arrays, n samples), the
+    decimated depth with ``trajectories=True``, and how the work was split."""
+
     metrics: dict            # field -> (n, ...) numpy arrays (scvjax.sim.metrics.Metrics fields)
     diverged: np.ndarray     # (n,) bool
     diverged_step: np.ndarray  # (n,) int, -1 if none
     depth: Optional[np.ndarray]  # (n, T/K + 1) decimated z, m (only with trajectories=True)
     t: Optional[np.ndarray]      # (T/K + 1,) s
-    devices: int
-    chunks: int
+    devices: int             # devices the chunks were sharded over (over every process)
+    chunks: int              # chunks of chunk_size samples (the last one padded)
     chunks_loaded: int       # this process's chunks read back from resume_dir instead of recomputed
-    wall_s: float
+    wall_s: float            # s, from this process's first chunk to the result (compilation included)
     processes: int = 1       # processes that shared the chunks (devices counts all of theirs)
 
 
@@ -108,6 +111,46 @@ def sweep(params: SMCParams, scenarios: Samples, *, config: SMCConfig,
 
     ``devices``: this process's devices to shard each chunk over (default: all of its local
     devices). ``progress(done, total)``: called after each of this process's chunks.
+
+    Arguments:
+      params: the controller's parameters, shared by every sample (any family: ``SMCParams``,
+        ``LQRParams``, ``PIDParams``).
+      scenarios: a batch of ``Samples`` (leaves with a leading (n,)), e.g. ``Scenario.samples``.
+      config: the controller's structure (its family's config).
+      sim: ``SimConfig`` (default ``SimConfig()``: 10 s); ``record`` and ``record_every`` are set
+        from ``trajectories`` and ``decimate``.
+      reference: default ``paper_reference()``; pass ``Scenario.reference()`` for a scenario's
+        samples (they carry no reference).
+      chunk_size: samples per compiled call (an int >= 1): memory stays bounded whatever n.
+      trajectories: also return the depth z every ``decimate`` steps.
+      decimate: the record interval with ``trajectories`` (an int >= 1 dividing ``sim.n_steps``).
+      devices: this process's devices to shard each chunk over (default: all of its local devices).
+      resume_dir: a folder where each finished chunk is saved (``chunk_<i>.npz``); a rerun with the
+        same folder and the same inputs loads them instead of recomputing.
+      progress: ``progress(done, total)``, called after each of this process's chunks.
+      processes: a ``scvjax.study.distributed.ProcessGroup`` (default one process); with several,
+        chunk c runs on process c mod P and ``resume_dir`` must be shared.
+
+    Returns:
+      ``SweepResult``: metrics {field: (n, ...)} of every ``Metrics`` field, diverged (n,),
+      diverged_step (n,), with ``trajectories`` depth (n, T/decimate + 1) m and t
+      (T/decimate + 1,) s (else None); the same on every process.
+
+    Raises:
+      ValueError: a bad ``chunk_size`` or ``decimate``, an invalid sample (the message names the
+        field and the first offending sample), a ``processes`` that is no ProcessGroup, a
+        multi-process sweep without ``resume_dir``, or a chunk in ``resume_dir`` written by another
+        sweep. ``scvjax.study.distributed.ProcessFailure``: a process of the group died (or a chunk
+        is missing after every process finished).
+
+    Examples:
+      >>> import jax, scvjax
+      >>> sc = scvjax.get_scenario("admissible")
+      >>> pre = scvjax.get_preset("recommended")
+      >>> res = scvjax.sweep(pre.params, sc.samples(jax.random.PRNGKey(0), 2), config=pre.config,
+      ...                    sim=sc.sim(horizon=0.1), reference=sc.reference())
+      >>> res.diverged.shape, res.metrics["iae_z"].shape, res.chunks, res.depth is None
+      ((2,), (2,), 1, True)
     """
     sim = closed_loop.SimConfig() if sim is None else sim
     reference = paper_reference() if reference is None else reference
@@ -206,6 +249,24 @@ def interval_around_zero(values, ok):
 
 def stable_range(cx0_rel, fractions, diverged_grid):
     """Largest interval of c_x0 (relative change) around 0 on which no disturbance level of the
-    (len(cx0_rel), len(fractions)) grid diverges; None if the nominal column diverges."""
+    (len(cx0_rel), len(fractions)) grid diverges; None if the nominal column diverges.
+
+    Arguments:
+      cx0_rel: the grid's relative changes of c_x0 (sorted), (m,).
+      fractions: the grid's disturbance levels, (k,) (not read: the columns of ``diverged_grid``
+        stand for them).
+      diverged_grid: (m, k) bool, whether the run at (cx0_rel[i], fractions[j]) diverged (e.g.
+        ``SweepResult.diverged`` of ``Scenario.grid`` reshaped).
+
+    Returns:
+      [lo, hi] (rounded to 6 digits): the widest run of consecutive grid values around the one
+      nearest 0 on which no level diverged; None when some level diverges at that one.
+
+    Examples:
+      >>> import scvjax
+      >>> diverged = [[True, True], [False, True], [False, False], [False, False]]
+      >>> scvjax.stable_range([-0.2, -0.1, 0.0, 0.1], [0.0, 0.1], diverged)
+      [0.0, 0.1]
+    """
     r = interval_around_zero(cx0_rel, ~np.asarray(diverged_grid, bool).any(axis=1))
     return None if r is None else [round(x, 6) for x in r]

@@ -41,6 +41,13 @@ N_NOISE = 8  # sinusoids per band-limited noise realisation
 
 
 class Samples(NamedTuple):
+    """Closed-loop situations: true plant, disturbance, start and optional servos, sensors, fault.
+
+    One sample (leaves of their natural shapes) or a batch of n (every leaf with a leading (n,)),
+    from ``sample_scenarios`` or ``Scenario.samples``; its fields are the matching arguments of
+    ``rollout_batch`` (``sweep`` and the tuner take it whole).
+    """
+
     plant: PlantParams        # true plant (leaves (n,) in a batch)
     disturbance: Disturbance  # (leaves with a leading (n,) in a batch)
     x0: jnp.ndarray           # (4,) or (n, 4)
@@ -57,15 +64,23 @@ def _range(name, r):
 
 @dataclasses.dataclass(frozen=True)
 class UncertaintySpec:
-    cx0_rel: tuple = (-0.1, 0.1)
-    planing_fraction: tuple = (0.0, 0.1)
-    V_rel: tuple = (0.0, 0.0)
-    sigma_rel: tuple = (0.0, 0.0)
-    n_rel: tuple = (0.0, 0.0)
-    k_rel: tuple = (0.0, 0.0)
-    x0_halfwidth: tuple = (0.0, 0.0, 0.0, 0.0)
-    noise_rms: tuple = (0.0, 0.0, 0.0, 0.0)
-    noise_fmax: float = 5.0
+    """An uncertainty set: independent uniform ranges (lo, hi) of the true plant and disturbance.
+
+    The default is the paper's set (c_x0 +-10 %, planing disturbance 0-10 %). Relative changes
+    multiply the nominal value by (1 + change). Checked on construction (``ValueError`` naming
+    the field: pairs of finite numbers with lo <= hi, relative lower ends > -1, 4 finite numbers
+    >= 0 for the vectors, noise_fmax > 0). ``sample_scenarios`` draws from it.
+    """
+
+    cx0_rel: tuple = (-0.1, 0.1)        # relative change of the cavitator drag c_x0 (the paper's model uncertainty)
+    planing_fraction: tuple = (0.0, 0.1)  # extra fraction of F_p acting through D_p (the paper's disturbance)
+    V_rel: tuple = (0.0, 0.0)           # relative change of the speed V
+    sigma_rel: tuple = (0.0, 0.0)       # relative change of the cavitation number sigma
+    n_rel: tuple = (0.0, 0.0)           # relative change of the fin effectiveness n
+    k_rel: tuple = (0.0, 0.0)           # relative change of the density ratio k: mass and pitch inertia (eq. 1)
+    x0_halfwidth: tuple = (0.0, 0.0, 0.0, 0.0)  # half-width of the uniform perturbation of x0, [m, rad, m/s, rad/s]
+    noise_rms: tuple = (0.0, 0.0, 0.0, 0.0)     # RMS of band-limited process noise per channel, units of dx/dt
+    noise_fmax: float = 5.0             # bandwidth of that noise, Hz
 
     def __post_init__(self):
         for f in ("cx0_rel", "planing_fraction", "V_rel", "sigma_rel", "n_rel", "k_rel"):
@@ -107,7 +122,34 @@ def check_draw(n, spec) -> None:
 
 def sample_scenarios(key, n: int, spec: UncertaintySpec = PAPER_SPEC, *, nominal: PlantParams = PlantParams(),
                      x0: Sequence[float] = PAPER_X0) -> Samples:
-    """``n`` scenarios drawn from ``spec`` with PRNG ``key`` (reproducible)."""
+    """``n`` scenarios drawn from ``spec`` with PRNG ``key`` (reproducible).
+
+    Each range uniform and independent; the noise (when ``spec.noise_rms`` is not zero) is
+    ``band_limited_noise`` of 8 components per sample. ``Scenario.samples`` also sets each
+    sample's start (its trim), servos, sensors and fault.
+
+    Arguments:
+      key: a ``jax.random.PRNGKey``.
+      n: the number of samples (an int >= 1).
+      spec: the uncertainty set (default the paper's: c_x0 +-10 %, planing 0-10 %).
+      nominal: the nominal plant the relative changes apply to.
+      x0: the nominal start (4,) [z m, theta rad, w m/s, q rad/s], perturbed by
+        ``spec.x0_halfwidth``.
+
+    Returns:
+      ``Samples``: plant leaves (n,), disturbance leaves with a leading (n,), x0 (n, 4); actuator,
+      sensors and fault None.
+
+    Raises:
+      ValueError: ``n`` not an int >= 1, ``spec`` not an ``UncertaintySpec``, or ``x0`` not 4
+        finite numbers.
+
+    Examples:
+      >>> import jax, scvjax
+      >>> s = scvjax.sample_scenarios(jax.random.PRNGKey(0), 2)
+      >>> s.plant.cx0.shape, s.x0.shape, bool((abs(s.plant.cx0 / 0.82 - 1) <= 0.1 + 1e-6).all())   # +-10 %
+      ((2,), (2, 4), True)
+    """
     check_draw(n, spec)
     v.check_shape("x0", x0, (4,))
     v.check_finite("x0", x0)
