@@ -4,9 +4,9 @@
     # e.g. the continuation over the servo limits:
     python -m experiments.tuning_seeds --out results/seeds_continuation -- --limit-schedule 3 1.5 1
 
-Runs ``python -m tuning --out DIR/seed_K --seed K --restarts 0 --allow-worse EXTRA --no-progress`` for every
-seed, one after the other (each run uses every core; one run per seed unless EXTRA sets
-``--restarts``), and writes DIR/seeds.json and DIR/seeds.md: per seed
+Runs ``python -m tuning --out DIR/seed_K --seed K --allow-worse EXTRA --no-progress`` for every seed, one
+after the other (each run uses every core; with ``-- --population 1`` also ``--restarts 0``, one run per
+seed, unless EXTRA sets ``--restarts``), and writes DIR/seeds.json and DIR/seeds.md: per seed
 the held-out report of that run (256 samples, exact laws: diverged, success, share inside the
 model's validity range, peak deflection of each servo against the scenario's limits, robust
 cost, median settled RMS error), the best step, whether and where the run converged (or stopped on
@@ -21,6 +21,8 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from scvjax.outputs import check_out_dir, write_atomic, write_json
 
@@ -45,8 +47,10 @@ def main(argv=None):
         run = args.out / f"seed_{s}"
         if not (run / "report.json").exists():
             cmd_extra = ["--resume"] if (run / "checkpoint.npz").exists() else []  # an interrupted run: continue it
-            # one run per seed, unless asked (a population has no restarts)
-            once = [] if "--restarts" in extra or "--population" in extra else ["--restarts", "0"]
+            # one run per seed: a single member (--population 1) is not restarted unless asked; a population
+            # (the default) has no restarts
+            single = "--population" in extra and extra[extra.index("--population") + 1:][:1] == ["1"]
+            once = ["--restarts", "0"] if single and "--restarts" not in extra else []
             # a run no better than its start is a result of the study (a column), not a failure (exit 3)
             cmd = [sys.executable, "-m", "tuning", "--out", str(run), "--seed", str(s), "--no-progress", *once,
                    "--allow-worse", *extra, *cmd_extra]
@@ -75,16 +79,28 @@ def main(argv=None):
                          returned_start=hist.get("returned_start")))
     clean = sum(r["diverged"] == 0 for r in rows)
     converged = sum(bool(r["converged"]) for r in rows)
+    # the reliability targets: held-out success and validity >= 99.5 % in every run, and the spread of the
+    # (member-selected) median settled RMS across runs (undefined when a run has no stable sample)
+    ok995 = sum(r["success_rate"] is not None and r["success_rate"] >= 0.995 and r["validity_rate"] >= 0.995
+                for r in rows)
+    rms_all = [r["rms_z_settled_median_m"] for r in rows]
+    spread = (max(rms_all) / min(rms_all)) if rms_all and all(x is not None and x > 0 for x in rms_all) else None
+    walls = [r["tune_wall_s"] for r in rows if r["tune_wall_s"] is not None]
     res = dict(command="python -m experiments.tuning_seeds " + " ".join(argv), tuning_flags=extra,
-               runs=rows, runs_without_divergence=clean, runs_converged=converged, n_runs=len(rows))
+               runs=rows, runs_without_divergence=clean, runs_converged=converged, runs_success_995=ok995,
+               rms_worst_over_best=spread, tune_wall_s_median=float(np.median(walls)) if walls else None,
+               n_runs=len(rows))
     write_json(args.out / "seeds.json", res)
     lines = [f"# {res['command']}", "", f"runs with no held-out divergence: **{clean} / {len(rows)}**; "
-             f"converged: **{converged} / {len(rows)}**", "",
+             f"converged: **{converged} / {len(rows)}**; success and validity >= 99.5 %: **{ok995} / {len(rows)}**; "
+             f"worst / best median settled RMS across runs: **"
+             f"{'undefined (a run has no stable sample)' if spread is None else f'{spread:.2f}'}**; median tuning "
+             f"time {'n/a' if not walls else f'{np.median(walls):.0f} s'}", "",
              "| seed | diverged (held out) | success | in validity | peak abs u fin / cav (rad) | robust cost | "
              "RMS e_z settled, median (mm) | best step | converged at | tuning (s) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        rms = "n/a" if r["rms_z_settled_median_m"] is None else f"{1e3 * r['rms_z_settled_median_m']:.2f}"
+        rms = "n/a" if r["rms_z_settled_median_m"] is None else f"{1e3 * r['rms_z_settled_median_m']:.3g}"
         peak = " / ".join("n/a" if u is None else f"{u:.3f}" for u in r["u_peak_rad"])
         conv = ("no (budget)" if not r["converged"] else f"step {r['converged_step']}") \
             if r["converged"] is not None else "n/a"

@@ -276,7 +276,7 @@ def test_cli_exits_3_when_no_step_beats_the_start(tmp_path, capsys):
     from tuning.__main__ import main
     cfg = _cli_config(tmp_path, optimizer=dict(learning_rate=20.0, schedule="constant", clip_norm=1.0))
     out = tmp_path / "worse"
-    assert main(["--out", str(out), "--config", str(cfg), "--no-progress", "--patience", "0"]) == 3
+    assert main(["--out", str(out), "--config", str(cfg), "--no-progress", "--patience", "0", "--population", "1"]) == 3
     err = capsys.readouterr().err
     assert "no validation beat the start" in err and "exit status 3 (pass --allow-worse to accept)" in err
     hist = json.loads((out / "history.json").read_text())
@@ -292,7 +292,7 @@ def test_cli_exits_3_when_no_step_beats_the_start(tmp_path, capsys):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # asked to accept it: exit 0, the same warning without the exit
     assert main(["--out", str(tmp_path / "ok"), "--config", str(cfg), "--no-progress", "--patience", "0",
-                 "--allow-worse"]) == 0
+                 "--population", "1", "--allow-worse"]) == 0
     err = capsys.readouterr().err
     assert "no validation beat the start" in err and "exit status 3" not in err
 
@@ -302,8 +302,9 @@ def test_the_same_command_twice_gives_identical_gains_and_history(tmp_path):
     cfg = _cli_config(tmp_path)
     outs = [tmp_path / "one", tmp_path / "two"]
     for out in outs:
+        # a population, as the default command runs (of 2 here, to keep the test short)
         assert main(["--out", str(out), "--config", str(cfg), "--no-progress", "--patience", "1",
-                     "--allow-worse"]) in (0, 3)
+                     "--population", "2", "--allow-worse"]) in (0, 3)
     for f in ("gains.json", "history.json"):
         assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes(), f
     hist = json.loads((outs[0] / "history.json").read_text())

@@ -73,7 +73,8 @@ def test_ctrl_c_prints_one_line_on_how_to_resume(tmp_path, capsys, monkeypatch):
     def interrupted(*a, **k):
         raise KeyboardInterrupt
     monkeypatch.setattr(tuning.train, "tune", interrupted)
-    assert main(["--out", str(tmp_path / "o"), "--scenario", "paper", "--horizon", "0.1", "--no-progress"]) == 130
+    assert main(["--out", str(tmp_path / "o"), "--scenario", "paper", "--horizon", "0.1", "--no-progress",
+                 "--population", "1"]) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and "--resume" in err and "Traceback" not in err
 

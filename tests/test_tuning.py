@@ -253,7 +253,8 @@ def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
     out = tmp_path / "run"
     import tuning.train
     n_programs = tuning.train._loss_vg._cache_size()
-    assert main(["--out", str(out), "--config", str(cfgfile), "--no-progress", "--limit-schedule", "2", "1"]) == 0
+    assert main(["--out", str(out), "--config", str(cfgfile), "--no-progress", "--limit-schedule", "2", "1",
+                 "--population", "1"]) == 0  # a single member: it checkpoints
     # the second step reuses the first step's compiled value-and-grad (no recompilation)
     assert tuning.train._loss_vg._cache_size() <= n_programs + 1
     for f in ("gains.json", "history.json", "timing.json", "loss_curve.png", "report.json", "report.md",

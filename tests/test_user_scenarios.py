@@ -260,7 +260,7 @@ def test_ctrl_c_during_the_held_out_evaluation_of_tuning_is_one_line(tmp_path, c
     monkeypatch.setattr(rp, "compare", interrupt)
     out = tmp_path / "t"
     rc = main(["--out", str(out), "--steps", "2", "--batch", "2", "--horizon", "0.05", "--holdout", "2",
-               "--patience", "0", "--no-progress"])
+               "--patience", "0", "--no-progress", "--population", "1"])
     assert rc == 130 and (out / "gains.json").exists()
     err = capsys.readouterr().err
     assert "Traceback" not in err and "interrupted during the held-out evaluation" in err

@@ -10,8 +10,10 @@ closed loop on a scenario (default ``admissible``: a 20 m dive over 3 s through 
 history.json, loss_curve.png, report.json and report.md (held-out comparison on the same
 scenario, exact laws), checkpoint.npz. On a CPU it gives XLA one host device per core (the
 largest count <= cores that divides the batches; not when XLA_FLAGS sets a count) and splits
-every batch over them. A run that never leaves the diverged region (every validation sample
-diverged at every validation) is restarted with the next seed (``--restarts``, default 1).
+every batch over them (a population runs on one device). By default it tunes a population of
+``DEFAULT_POPULATION`` members (training seeds seed, seed + 1, ...) in one vmapped program and keeps
+the best by validation; ``--population 1`` runs one member, which checkpoints, resumes and restarts a
+run that never leaves the diverged region (``--restarts``, default 1).
 
 The run stops on convergence (``--patience``: a plateau of the validation cost, after step-size
 reductions) or on its budget of ``--steps`` steps, and says which. A start that diverges on every
@@ -88,6 +90,10 @@ def build_config(args, ap):
         ap.error(str(e))
 
 
+# members of the default population: over training seeds 0-9 the single-member default run converged
+# with 0 held-out divergences every time, but its median settled RMS ranged 0.030-0.16 mm (5.3x;
+# docs/figures/tuning_seeds/population1); a population keeps the best of K training batches
+DEFAULT_POPULATION = 4
 DEFAULT_PATIENCE = 3  # validations (every val_every = 5 steps: 15 steps) without a 0.1 % improvement
 # the budget (--steps) of this command: a guard, the run stops on convergence before it. Measured on
 # admissible (seed 0, 2 cores): the default run converges at step 70 of 200; at the former budget of 60 it
@@ -151,10 +157,11 @@ def main(argv=None, host_devices=False):
                     help="a start that diverges on every validation sample is first moved out: fixed_gain_twin raises "
                          "the RBF's initial weights so that its switching gain starts at the fixed-gain twin's "
                          "(default fixed_gain_twin; none: tune from the dead start)")
-    ap.add_argument("--population", type=int, default=1, metavar="K",
-                    help="tune K members at once (training seeds seed, seed + 1, ...; one vmapped program per step, "
-                         "on one device, not checkpointed) and keep the best member by validation; history.json "
-                         "and report.json give the spread; replaces --restarts")
+    ap.add_argument("--population", type=int, default=None, metavar="K",
+                    help=f"tune K members at once (training seeds seed, seed + 1, ...; one vmapped program per step, "
+                         f"on one device, not checkpointed) and keep the best member by validation; history.json "
+                         f"and report.json give the spread; replaces --restarts (default {DEFAULT_POPULATION}; 1 "
+                         f"when --resume or --restarts is given: a single member checkpoints)")
     ap.add_argument("--start-jitter", type=float, default=0.0, metavar="S",
                     help="with --population: members 1..K-1 start from the start perturbed by S N(0, 1) on every tuned "
                          "raw parameter (log-gains, ...), drawn from their seed; member 0 from the start itself")
@@ -197,6 +204,8 @@ def main(argv=None, host_devices=False):
     args = ap.parse_args(argv)
     args.out_created = not args.out.exists()  # removed again if the run is refused before any work
     check_out_dir(args.out, ap)
+    if args.population is None:  # a single member is what checkpoints, resumes and restarts
+        args.population = 1 if (args.resume or args.restarts is not None) else DEFAULT_POPULATION
     if args.population > 1 and args.restarts is not None:
         ap.error("--restarts with --population: the population replaces the restarts (its members are the seeds)")
     args.restarts = 1 if args.restarts is None else args.restarts
@@ -293,6 +302,10 @@ def _run(args, argv, cfg, group):
     except KeyboardInterrupt:
         ck = args.out / "checkpoint.npz"
         saved = f"the last checkpoint is {ck}" if ck.exists() else "no checkpoint was written yet"
+        if args.population > 1:
+            saved = "a population run writes no checkpoint (--population 1 does)"
+            print(f"\ninterrupted: {saved}; rerun the same command to start again", file=sys.stderr)
+            return 130
         print(f"\ninterrupted: {saved}; rerun the same command with --resume to continue", file=sys.stderr)
         return 130
     finally:
