@@ -17,8 +17,10 @@ import numpy as np
 
 
 class CMAResult(NamedTuple):
-    best_x: np.ndarray
-    best_loss: float
+    """What ``run_cmaes`` and ``tuning.cmaes_jax.run_cmaes_jax`` return."""
+
+    best_x: np.ndarray  # (d,) the best point evaluated (x0 if none was better), float64
+    best_loss: float    # its loss (a non-finite loss counts as 1e30)
     trace: list  # dicts: generation, wall_s, rollouts, best_loss, mean_loss
 
 
@@ -29,6 +31,27 @@ def run_cmaes(loss_flat: Callable, x0: np.ndarray, *, sigma0: float = 0.3, popsi
 
     The clock starts after the population evaluator is compiled (the compile time is reported
     in the first trace entry as ``compile_s``).
+
+    Arguments:
+      loss_flat: a jittable function of a flat (d,) vector to a scalar loss (vmapped over the
+        population), e.g. the robust loss of ``tuning.parameterization.from_raw`` of the
+        unflattened raw parameters.
+      x0: (d,) the start (a float array).
+      sigma0: the initial step size of CMA-ES, in raw units.
+      popsize: the population per generation; None: pycma's default 4 + floor(3 ln d).
+      budget_s: wall-clock budget in seconds; the run stops after the generation that exceeds it.
+      max_generations: the most generations.
+      samples_per_eval: rollouts per loss evaluation (the batch size), only for the ``rollouts``
+        count of the trace.
+      seed: pycma's seed is ``seed + 1``.
+      progress: ``progress(entry)`` with each generation's trace entry.
+
+    Returns:
+      ``CMAResult``; its trace has one dict per generation: generation, wall_s, rollouts,
+      best_loss, mean_loss, compile_s (first entry only, else None).
+
+    Raises:
+      ImportError: the ``cma`` package is not installed (``pip install -e '.[bench]'``).
     """
     try:
         import cma

@@ -27,7 +27,19 @@ _WORST = 1e30
 
 
 def default_popsize(n: int) -> int:
-    """pycma's default population for ``n`` parameters: 4 + floor(3 ln n)."""
+    """pycma's default population for ``n`` parameters: 4 + floor(3 ln n).
+
+    Arguments:
+      n: the number of parameters (>= 1).
+
+    Returns:
+      int.
+
+    Examples:
+      >>> from tuning.cmaes_jax import default_popsize
+      >>> default_popsize(1), default_popsize(30)
+      (4, 14)
+    """
     return 4 + int(math.floor(3 * math.log(n)))
 
 
@@ -38,6 +50,20 @@ def run_cmaes_jax(loss_flat: Callable, x0: np.ndarray, *, sigma0: float = 0.3, p
 
     The clock starts after the population evaluator, ask and tell are compiled (the compile
     time is reported in the first trace entry as ``compile_s``).
+
+    Arguments:
+      loss_flat, sigma0, budget_s, max_generations, samples_per_eval, progress: as in
+        ``tuning.cmaes.run_cmaes``.
+      x0: (d,) the start, a non-empty flat vector (its dtype is the search's).
+      popsize: the population; None: ``default_popsize(d)``.
+      seed: the seed of ``jax.random.key`` (the run is deterministic for a seed).
+
+    Returns:
+      ``tuning.cmaes.CMAResult`` (its trace as in ``run_cmaes``).
+
+    Raises:
+      ImportError: the ``evosax`` package is not installed; ValueError: ``x0`` not a non-empty
+        flat vector.
     """
     try:
         from evosax.algorithms import CMA_ES

@@ -48,6 +48,14 @@ AGGREGATIONS = ("mean", "cvar", "smooth_max")
 
 @dataclasses.dataclass(frozen=True)
 class ObjectiveConfig:
+    """The weights and aggregation of the robust objective (the cost c_i of the module docstring).
+
+    Static (hashable: part of the compiled loss). Checked on construction (``ValueError`` naming
+    the field: finite weights >= 0, a penalty > 0, a known aggregation, cvar_alpha in (0, 1],
+    tau > 0, soft limits of 2 and 4 numbers > 0 or inf). ``TuneConfig.objective_config`` picks
+    the scenario's weights when none are given.
+    """
+
     w_ise_z: float = 1.0          # 1/(m^2 s)
     w_ise_theta: float = 0.0      # 1/(rad^2 s)
     w_iae_z: float = 0.0          # 1/(m s)
@@ -58,11 +66,11 @@ class ObjectiveConfig:
     w_state: float = 10.0         # 1/s
     u_soft_limit: tuple = (math.inf, math.inf)  # rad
     x_soft_limit: tuple = (math.inf, 0.5, 60.0, 20.0)  # m, rad, m/s, rad/s
-    divergence_penalty: float = 1.0e3
-    aggregation: str = "cvar"
-    cvar_alpha: float = 0.25
-    smooth_max_tau: float = 1.0
-    log_loss: bool = False
+    divergence_penalty: float = 1.0e3  # P: a sample diverging at step k costs P (1 + (T - k)/T) + the barrier
+    aggregation: str = "cvar"     # over the batch: 'mean', 'cvar' or 'smooth_max' (AGGREGATIONS)
+    cvar_alpha: float = 0.25      # cvar: the mean of the worst ceil(alpha n) costs, alpha in (0, 1]
+    smooth_max_tau: float = 1.0   # smooth_max: temperature tau of tau logsumexp(c / tau) - tau log n
+    log_loss: bool = False        # minimise log(aggregate) instead
     effort_about_start: bool = False  # effort of u - u(0) (above the trim the servos start at), not of u
 
     def __post_init__(self):
@@ -82,11 +90,25 @@ class ObjectiveConfig:
 
 
 def sim_for(obj: ObjectiveConfig, sim: closed_loop.SimConfig) -> closed_loop.SimConfig:
-    """``sim`` with the objective's soft limits (the metrics they need are accumulated in the scan)."""
+    """``sim`` with the objective's soft limits (the metrics they need are accumulated in the scan).
+
+    Arguments:
+      obj: the objective (its ``u_soft_limit`` and ``x_soft_limit``).
+      sim: the ``SimConfig`` to copy.
+
+    Returns:
+      ``SimConfig`` (``sim.with_metrics(u_soft_limit=..., x_soft_limit=...)``).
+    """
     return sim.with_metrics(u_soft_limit=tuple(obj.u_soft_limit), x_soft_limit=tuple(obj.x_soft_limit))
 
 
 class CostTerms(NamedTuple):
+    """Each sample's cost and its terms, weighted (``sample_costs``; n the batch size).
+
+    ``cost`` is what is aggregated; the terms are those of a tracked sample (a diverged one's cost
+    is the penalty plus ``state``).
+    """
+
     tracking: jnp.ndarray    # (n,)
     effort: jnp.ndarray      # (n,)
     chattering: jnp.ndarray  # (n,)
@@ -98,7 +120,18 @@ class CostTerms(NamedTuple):
 
 
 def sample_costs(out: closed_loop.Rollout, obj: ObjectiveConfig, n_steps: int, effort_scale=None) -> CostTerms:
-    """Per-sample costs; ``effort_scale`` (traced, optional) multiplies the effort weight (Pareto fronts)."""
+    """Per-sample costs; ``effort_scale`` (traced, optional) multiplies the effort weight (Pareto fronts).
+
+    Arguments:
+      out: a batched ``Rollout`` (metrics (n,) / (n, 2), diverged and diverged_step (n,)), run with
+        ``sim_for(obj, sim)`` so that the soft-limit metrics are measured.
+      obj: the objective.
+      n_steps: T, the rollout's number of steps (the divergence penalty's time weight).
+      effort_scale: a factor on the effort term (None: 1).
+
+    Returns:
+      ``CostTerms`` of (n,) arrays.
+    """
     m = out.metrics
     tracking = obj.w_ise_z * m.ise_z + obj.w_ise_theta * m.ise_theta + obj.w_iae_z * m.iae_z
     effort = obj.w_effort * jnp.sum(m.u_dev_sq_int if obj.effort_about_start else m.u_sq_int, axis=-1)
@@ -118,6 +151,23 @@ def sample_costs(out: closed_loop.Rollout, obj: ObjectiveConfig, n_steps: int, e
 
 
 def aggregate(costs, obj: ObjectiveConfig):
+    """The robust loss of a batch: ``obj.aggregation`` of the per-sample costs (log with ``log_loss``).
+
+    Arguments:
+      costs: (n,) per-sample costs (``CostTerms.cost``).
+      obj: the objective: 'mean'; 'cvar' (the mean of the worst ceil(cvar_alpha n)); 'smooth_max'
+        (tau logsumexp(c / tau) - tau log n).
+
+    Returns:
+      () the aggregate. Differentiable.
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> from tuning.objective import ObjectiveConfig, aggregate
+      >>> c = jnp.array([1.0, 2.0, 3.0, 10.0])
+      >>> float(aggregate(c, ObjectiveConfig(aggregation="mean"))), float(aggregate(c, ObjectiveConfig(cvar_alpha=0.5)))
+      (4.0, 6.5)
+    """
     n = costs.shape[0]
     if obj.aggregation == "mean":
         val = jnp.mean(costs)
@@ -132,7 +182,18 @@ def aggregate(costs, obj: ObjectiveConfig):
 
 def batch_rollout(params, scenarios: Samples, *, config, sim: closed_loop.SimConfig, reference: Reference | None = None) -> closed_loop.Rollout:
     """The closed loop over a batch of samples in one call (``scvjax.rollout_batch``, unchecked:
-    callers validate once; inside the tuner's jit the values are tracers anyway)."""
+    callers validate once; inside the tuner's jit the values are tracers anyway).
+
+    Arguments:
+      params: the controller's parameters (any family), shared by every sample.
+      scenarios: a batch of ``Samples`` (leaves with a leading (n,)).
+      config: the controller's structure.
+      sim: ``SimConfig``.
+      reference: default ``paper_reference()``.
+
+    Returns:
+      ``Rollout`` with a leading (n,) on every leaf.
+    """
     reference = paper_reference() if reference is None else reference
     return closed_loop.rollout_batch(scenarios.plant, params, scenarios.x0, reference=reference,
                                      disturbance=scenarios.disturbance, actuator=scenarios.actuator,
@@ -149,6 +210,20 @@ def robust_loss(params, scenarios: Samples, *, config, sim: closed_loop.SimConfi
     (``jax.shard_map``); the per-sample costs are all-gathered (B numbers) and aggregated on
     every device, and the gradient of the replicated parameters is summed over the devices
     once, by the transpose of the shard_map. The samples must be split over the mesh.
+
+    Arguments:
+      params: the controller's parameters (any family), shared by every sample.
+      scenarios: a batch of ``Samples`` (leaves (n,)).
+      config: the controller's structure (static).
+      sim: ``SimConfig`` (static; the objective's soft limits are added, ``sim_for``).
+      obj: the objective (static).
+      reference: default ``paper_reference()``.
+      effort_scale: a factor on the effort term (``tuning.pareto``); None: 1.
+      mesh: a 1-D device mesh to split the samples over, or None (one device).
+
+    Returns:
+      (loss, ``CostTerms``): the aggregate () and the per-sample terms (n,). Differentiable in
+      ``params`` (``jax.grad`` with ``has_aux=True``).
     """
     sim = sim_for(obj, sim)
 

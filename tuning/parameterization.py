@@ -58,7 +58,18 @@ FAMILY_TUNABLE = {LQRParams: ("q", "r"), PIDParams: PID_GAINS}
 
 
 def tunable_fields(params_type=SMCParams) -> tuple:
-    """The fields of a family's parameters that can be tuned."""
+    """The fields of a family's parameters that can be tuned.
+
+    Arguments:
+      params_type: ``SMCParams``, ``LQRParams`` or ``PIDParams``.
+
+    Returns:
+      tuple of field names: ``TUNABLE + ROBUST_TUNABLE`` for SMCParams, ('q', 'r') for the LQR, the
+      six gains and theta_max for the PID.
+
+    Raises:
+      KeyError: another type.
+    """
     return TUNABLE + ROBUST_TUNABLE if params_type is SMCParams else FAMILY_TUNABLE[params_type]
 
 
@@ -87,7 +98,20 @@ def gb_from_raw(r):
 
 
 def from_raw(raw: Mapping[str, jnp.ndarray], base: SMCParams) -> SMCParams:
-    """Valid parameters from raw values; fields absent from ``raw`` keep ``base``."""
+    """Valid parameters from raw values; fields absent from ``raw`` keep ``base``.
+
+    The maps of the module docstring (G through G B's SVD with cond(G B) <= 1e6, Gamma SPD, exp,
+    sigmoid, free); LQR and PID fields are exp(raw). Pure and differentiable (the tuner's gradient
+    flows through it).
+
+    Arguments:
+      raw: {field: raw value} (``to_raw``); G's raw value is a dict (left, gb_log_s1, gb_ratio,
+        gb_phi1, gb_phi2).
+      base: the parameters the other fields (and G's nominal model) come from.
+
+    Returns:
+      Parameters of ``base``'s type, valid by construction.
+    """
     if not isinstance(base, SMCParams):  # LQR / PID: positive fields in log space
         return base._replace(**{f: jnp.exp(_c(r)) for f, r in raw.items()})
     upd = {}
@@ -115,7 +139,21 @@ def from_raw(raw: Mapping[str, jnp.ndarray], base: SMCParams) -> SMCParams:
 
 
 def to_raw(params: SMCParams, mask: Mapping[str, bool] = DEFAULT_MASK) -> Dict[str, object]:
-    """Raw values that map back to ``params`` (for the fields selected by ``mask``)."""
+    """Raw values that map back to ``params`` (for the fields selected by ``mask``).
+
+    Arguments:
+      params: ``SMCParams``, ``LQRParams`` or ``PIDParams``.
+      mask: {field: bool} of the fields to tune (default ``DEFAULT_MASK``: the sliding-mode
+        family's usual fields; for the LQR / PID pass their own, e.g. {'q': True, 'r': True}).
+
+    Returns:
+      dict {field: raw value} of the selected fields; ``from_raw(to_raw(p, mask), p)`` equals ``p``
+      to rounding.
+
+    Raises:
+      ValueError: an unknown field in ``mask``, or a value the map cannot invert: det(G B) <= 0,
+        |corr(Gamma)| >= 0.99, a positive field not finite and > 0, eta or alpha outside (0, 1).
+    """
     allowed = tunable_fields(type(params))
     unknown = set(mask) - set(allowed)
     if unknown:

@@ -39,6 +39,8 @@ from tuning.parameterization import from_raw
 
 
 class ParetoResult(NamedTuple):
+    """What ``pareto_front`` returns: K weightings of the effort term and each one's tuned gains."""
+
     factors: np.ndarray        # (K,) multipliers of the effort weight
     params: list               # K tuned parameter sets (the best validation gains of each weighting)
     best_step: list            # K steps whose gains are returned
@@ -52,7 +54,21 @@ class ParetoResult(NamedTuple):
 
 def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callable[[dict], None]] = None
                  ) -> ParetoResult:
-    """Tune ``len(factors)`` weightings of ``cfg``'s objective at once (see the module docstring)."""
+    """Tune ``len(factors)`` weightings of ``cfg``'s objective at once (see the module docstring).
+
+    Arguments:
+      cfg: the run's settings (``TuneConfig``: scenario, start, budget, keep-best, plateau, ...;
+        ``backtrack`` is not used). No checkpoint is written.
+      factors: K multipliers lambda_k > 0 of the effort weight (``geometric_factors``).
+      on_progress: ``on_progress(entry)`` with each step's history entry (lists of K values).
+
+    Returns:
+      ``ParetoResult``.
+
+    Raises:
+      ValueError: ``factors`` not a non-empty list of finite numbers > 0, or what
+        ``tuning.train.make_problem`` raises.
+    """
     factors = np.asarray(factors, float)
     if factors.ndim != 1 or factors.size < 1 or not np.all(np.isfinite(factors)) or np.any(factors <= 0):
         raise ValueError(f"factors: must be a non-empty list of finite numbers > 0, got {factors.tolist()}")
@@ -139,7 +155,21 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
 
 
 def dominated(points) -> np.ndarray:
-    """(K,) bool: point k = (tracking, effort) is dominated by another (both no larger, one smaller)."""
+    """(K,) bool: point k = (tracking, effort) is dominated by another (both no larger, one smaller).
+
+    A point with a non-finite coordinate counts as dominated (and dominates none).
+
+    Arguments:
+      points: (K, 2) (tracking, effort) per weighting (any number of columns works the same way).
+
+    Returns:
+      (K,) bool NumPy array.
+
+    Examples:
+      >>> from tuning.pareto import dominated
+      >>> dominated([[1.0, 3.0], [2.0, 2.0], [2.0, 4.0]]).tolist()
+      [False, False, True]
+    """
     p = np.asarray(points, float)
     out = np.zeros(len(p), bool)
     for k in range(len(p)):
@@ -153,7 +183,21 @@ def dominated(points) -> np.ndarray:
 
 
 def geometric_factors(lo: float, hi: float, k: int) -> list:
-    """k multipliers spaced geometrically from lo to hi."""
+    """k multipliers spaced geometrically from lo to hi.
+
+    Arguments:
+      lo: the first multiplier (> 0).
+      hi: the last (> 0).
+      k: how many (k = 1: [lo]).
+
+    Returns:
+      list of k floats.
+
+    Examples:
+      >>> from tuning.pareto import geometric_factors
+      >>> geometric_factors(0.1, 10.0, 3)
+      [0.1, 1.0, 10.0]
+    """
     if k == 1:
         return [float(lo)]
     return [float(lo * (hi / lo) ** (i / (k - 1))) for i in range(k)]

@@ -11,6 +11,17 @@ from __future__ import annotations
 
 
 class ProgressBar:
+    """A tqdm bar over a run's steps, called with each history entry (``tune(..., on_progress=bar)``).
+
+    Its postfix shows the loss, the gradient norm and the diverged samples of the step (and the
+    validation's with one). Needs ``tqdm``.
+
+    Arguments:
+      total: the run's steps (``cfg.steps``).
+      initial: the steps already done (a resumed run's).
+      desc: the bar's label.
+    """
+
     def __init__(self, total: int, initial: int = 0, desc: str = "tuning"):
         from tqdm.auto import tqdm
         self._desc = desc
@@ -31,4 +42,5 @@ class ProgressBar:
         self._bar.update(1)
 
     def close(self) -> None:
+        """Close the bar (after the run)."""
         self._bar.close()

@@ -26,7 +26,22 @@ CHUNK = 64
 
 def evaluate(params, config, scenarios, sim, obj, *, reference=None, chunk: int = CHUNK, mesh=None):
     """Per-sample rollouts (metrics only), costs and the robust cost (exact laws: ``config`` as given);
-    with a device ``mesh`` (``scvjax.study.sharding``) each chunk is split over its devices."""
+    with a device ``mesh`` (``scvjax.study.sharding``) each chunk is split over its devices.
+
+    Arguments:
+      params: the controller's parameters (any family).
+      config: its structure, used as given (pass the exact one, not the training surrogate).
+      scenarios: a batch of ``Samples`` (n samples).
+      sim: ``SimConfig`` (the objective's soft limits are added; use ``record=False``).
+      obj: the ``ObjectiveConfig`` of the costs.
+      reference: default ``paper_reference()``; ``Scenario.reference()`` for a scenario's samples.
+      chunk: samples per compiled call (the last chunk padded).
+      mesh: a device mesh to split each chunk over (used when the chunk divides over it), or None.
+
+    Returns:
+      (out, terms, robust): the batched ``Rollout`` as NumPy arrays (n leading), its
+      ``CostTerms`` (n,) and the aggregate cost (a float).
+    """
     sim = sim_for(obj, sim)
     n = int(scenarios.x0.shape[0])
     # batch_rollout is a module-level jit with static (config, sim): the start and the tuned gains
@@ -58,7 +73,20 @@ def _stats(a):
 def summarize(out, terms, robust, tol=None, within=None):
     """Rates and statistics of one evaluation (metrics over the stable samples); ``within`` ((n,) bool,
     ``Scenario.authority``): when some sample lies beyond the servos' authority, the share within and
-    the stable, success and validity rates over the samples within (left out when every sample is)."""
+    the stable, success and validity rates over the samples within (left out when every sample is).
+
+    Arguments:
+      out, terms, robust: what ``evaluate`` returns.
+      tol: the success threshold on RMS e_z in the window, m (None: no success rate).
+      within: (n,) bool, each sample within the servos' authority, or None.
+
+    Returns:
+      dict: robust_cost, mean_cost, diverged, samples, stable_rate, validity_rate, (tolerance_m,
+      success_rate: None when no sample has an RMS window), the authority rates, and for every
+      ``Metrics`` field {mean, median, p95, max, n} over the stable, finite samples (per-input
+      metrics summed over the two inputs; ``per_input`` gives each input's), u_max_abs_per_input,
+      rate_max_abs_per_input and control_effort_mean.
+    """
     m = out.metrics
     div = np.asarray(out.diverged, bool)
     ok = ~div
@@ -98,7 +126,22 @@ def summarize(out, terms, robust, tol=None, within=None):
 def compare(start, tuned, config, cfg, obj, estimator=None):
     """report dict: before/after on ``cfg.holdout`` held-out samples of the tuning scenario;
     ``estimator`` ({'kf_q': ...}, from a run with ``tune_estimator``): the tuned gains fly with
-    that filter design, the start with the scenario's."""
+    that filter design, the start with the scenario's.
+
+    Arguments:
+      start: the starting parameters.
+      tuned: the tuned parameters (same family).
+      config: the exact structure both fly with (``TuneResult.config``).
+      cfg: the run's ``TuneConfig`` (scenario, holdout, holdout_seed + seed, uncertainty).
+      obj: the ``ObjectiveConfig`` of the costs (``cfg.objective_config``).
+      estimator: {'kf_q': 4 floats} of a run with ``tune_estimator``, else None.
+
+    Returns:
+      dict: scenario (its dict), holdout_samples, holdout_seed, switching, saturation, horizon_s, dt_s,
+      rms_window_start_s, aggregation, before and after (``summarize``), improvement (robust cost
+      before / after), estimator, effort_ratio (mean effort after / before). ``report_markdown``
+      formats it.
+    """
     sc = cfg.resolved_scenario
     sim = sc.sim(record=False)
     ref = sc.reference()
@@ -152,7 +195,14 @@ def _per_input_text(v):
 
 
 def worse_than_start(rep) -> bool:
-    """The tuned gains are worse than the start on the held-out set: a higher robust cost or more divergences."""
+    """The tuned gains are worse than the start on the held-out set: a higher robust cost or more divergences.
+
+    Arguments:
+      rep: a report dict (``compare``; a ``worse_than_start`` key set True also counts).
+
+    Returns:
+      bool.
+    """
     b, a = rep["before"], rep["after"]
     return bool(rep.get("worse_than_start") or a["robust_cost"] > b["robust_cost"] or a["diverged"] > b["diverged"])
 
@@ -171,7 +221,15 @@ def _authority_lines(b, a) -> list:
 
 def report_markdown(rep, command):
     """The report as Markdown: the verdict first (worse than the start, if so), then the held-out table
-    (3-4 significant digits; the per-input metrics one row per input; no rows of undefined values)."""
+    (3-4 significant digits; the per-input metrics one row per input; no rows of undefined values).
+
+    Arguments:
+      rep: a report dict (``compare``; older reports without ``per_input`` are read too).
+      command: the command line that made it (printed in the report).
+
+    Returns:
+      str, Markdown (``report.md`` of ``python -m tuning``).
+    """
     b, a = rep["before"], rep["after"]
     sc = rep["scenario"]
     lim = lambda v: "[" + ", ".join(_fmt(x if x != "inf" else float("inf")) for x in v) + "]"

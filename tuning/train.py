@@ -100,32 +100,43 @@ def _tuplify(d):
 
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
+    """Every setting of a tuning run (``tune``; ``python -m tuning`` builds one from its flags).
+
+    Plain values (JSON: ``to_dict`` / ``from_dict``); ``spec``, ``objective`` and ``optimizer`` may
+    be given as dicts of their fields. The module docstring of ``tuning.train`` describes what each
+    rule does. Checked on construction, the scenario included (``ValueError`` naming the field:
+    ints >= 1, seeds >= 0, known options and presets, ``limit_schedule`` ending in 1, a plateau
+    criterion only with keep_best and within the budget, an adaptive law only for a sliding-mode
+    start, ``tune_estimator`` only for a scenario with a Kalman estimator). ``settings()`` and
+    ``fingerprint()`` identify a run's result (its checkpoint).
+    """
+
     scenario: object = "admissible"   # scenario name, JSON file, or dict of Scenario fields
     preset: str = "recommended"       # starting gains (and structure), unless ``gains`` is given
     gains: Optional[str] = None       # warm start: a gains file (python -m tuning writes one)
-    steps: int = 60
-    batch: int = 16
+    steps: int = 60                   # the budget of optimiser steps (the most, with plateau_patience)
+    batch: int = 16                   # training samples per step
     horizon: Optional[float] = None   # s; None: the scenario's
     dt: Optional[float] = None        # s; None: the scenario's
-    seed: int = 0
+    seed: int = 0                     # training seed: batch k is drawn from fold_in(PRNGKey(seed), k)
     optimizer: OptimizerConfig = OptimizerConfig()  # (or a dict of its fields) the optax chain and its schedule
-    surrogate: str = "tanh"
-    anneal: tuple = (2.0, 1.0)
-    resample_every: int = 10
-    checkpoint_every: int = 5
+    surrogate: str = "tanh"           # smooth switching law trained with: 'tanh' or 'sat' (SURROGATES)
+    anneal: tuple = (2.0, 1.0)        # factor on the surrogate's width, linear from anneal[0] to anneal[1]
+    resample_every: int = 10          # steps between redraws of the training batch (k = step // resample_every)
+    checkpoint_every: int = 5         # steps between checkpoints (out_dir/checkpoint.npz)
     fields: tuple = ()                # tuned fields; () = the default of the preset (default_tuned_fields)
     spec: Optional[UncertaintySpec] = None     # (or a dict of its fields) None: the scenario's uncertainty set
     objective: Optional[ObjectiveConfig] = None  # (or a dict of its fields) None: SCENARIO_OBJECTIVES or defaults
-    holdout: int = 256
-    holdout_seed: int = 1_000_003
+    holdout: int = 256                # held-out samples of the report (tuning.report.compare)
+    holdout_seed: int = 1_000_003     # their seed is holdout_seed + seed (never a training or validation one)
     remat: bool = True            # jax.checkpoint on sqrt(T)-step blocks (memory ~ sqrt(T))
     limit_schedule: tuple = (1.0,)        # continuation factors on u_max, rate_max (>= 1, last 1)
     smooth_width: tuple = (0.05, 0.002)   # rad, saturation surrogate width, start -> end
-    val_batch: int = 32
-    val_every: int = 5
-    val_seed: int = 2_000_003
-    keep_best: bool = True
-    backtrack: bool = True
+    val_batch: int = 32               # validation samples (exact laws, the scenario's limits), drawn once
+    val_every: int = 5                # steps between validations (and after the last step)
+    val_seed: int = 2_000_003         # the validation batch's seed is val_seed + seed
+    keep_best: bool = True            # return the best validated gains (the start is validated too), not the last
+    backtrack: bool = True            # the cliff safeguard: more divergences than the best -> back to it, step / 2
     data_parallel: bool = True    # split every batch over all devices when there are several (scvjax.study.sharding)
     precision: str = "float64"    # dtype of the training rollouts and their gradient (PRECISIONS); the
     #                               parameters, optimiser state, validation and evaluation stay float64
@@ -230,16 +241,25 @@ class TuneConfig:
 
     @property
     def uncertainty(self) -> UncertaintySpec:
+        """The uncertainty set of training, validation and the report: ``spec``, else the scenario's."""
         return self.resolved_scenario.uncertainty if self.spec is None else self.spec
 
     @property
     def objective_config(self) -> ObjectiveConfig:
+        """The objective: ``objective``, else the scenario's weights (``SCENARIO_OBJECTIVES``), else
+        ``ObjectiveConfig()``'s defaults."""
         if self.objective is not None:
             return self.objective
         name = self.resolved_scenario.name
         return ObjectiveConfig(**_tuplify(SCENARIO_OBJECTIVES.get(name, {})))
 
     def to_dict(self) -> dict:
+        """The config as a JSON-ready dict: the resolved scenario's fields in place of its name,
+        nested configs as dicts, tuples as lists (``within_authority`` left out when False).
+
+        Returns:
+          dict (``from_dict`` reads it back).
+        """
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["scenario"] = self.resolved_scenario.to_dict()
         for k in ("spec", "objective", "optimizer"):
@@ -253,6 +273,20 @@ class TuneConfig:
 
     @classmethod
     def from_dict(cls, d: dict, *, source: str = "config") -> "TuneConfig":
+        """A TuneConfig from a dict of its fields (``to_dict``, a JSON config).
+
+        Older names are read too: ``tune`` for ``fields``, and the optimiser's fields at the top level.
+
+        Arguments:
+          d: {field: value} (lists for tuples).
+          source: the name unknown-key errors start with.
+
+        Returns:
+          ``TuneConfig``.
+
+        Raises:
+          ValueError: not a dict, an unknown key, or a value TuneConfig refuses.
+        """
         if not isinstance(d, dict):
             raise ValueError(f"{source}: expected a JSON object")
         names = {f.name for f in dataclasses.fields(cls)}
@@ -277,7 +311,15 @@ class TuneConfig:
         return cls(**d)
 
     def settings(self) -> dict:
-        """The settings that change the result of the run (the checkpoint's fingerprint)."""
+        """The settings that change the result of the run (the checkpoint's fingerprint).
+
+        ``to_dict()`` less what does not change the result (holdout, holdout_seed, checkpoint_every,
+        steps, data_parallel) and less the fields at the defaults that runs before them had; a gains
+        file by the hash of its content, not its path.
+
+        Returns:
+          dict.
+        """
         d = self.to_dict()
         # steps is left out so that --resume with a larger --steps extends a finished run (the
         # learning-rate schedule and the continuation then follow the new total from there on)
@@ -305,6 +347,7 @@ class TuneConfig:
         return d
 
     def fingerprint(self) -> str:
+        """16 hex digits of the SHA-256 of ``settings()``: a checkpoint resumes only under the same one."""
         return hashlib.sha256(json.dumps(self.settings(), sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -317,10 +360,16 @@ def block_size(n_steps: int) -> int:
 
 
 class TuneResult(NamedTuple):
+    """What ``tune`` returns (``python -m tuning`` writes its gains, history and report).
+
+    ``params`` with ``config`` flies the tuned controller (``scvjax.rollout``); ``validation`` has
+    one entry per validation (step 0: the start; with the homotopy a second step-0 entry).
+    """
+
     params: object                   # tuned gains of the preset's family (the best validation gains with keep_best)
     start: object                    # starting gains
     config: object                   # the starting preset's exact structure (SMCConfig, LQRConfig, PIDConfig)
-    history: list
+    history: list                    # one dict per step: loss, its terms, diverged, grad_norm, skipped, ...
     stopped: Optional[str]           # reason if the run stopped early, else None
     best_step: Optional[int] = None  # step whose gains are returned (keep_best), None: the last
     validation: Optional[list] = None  # [{step, cost, diverged, accepted}] of every validation
@@ -361,9 +410,9 @@ class Plateau:
     the checkpoint records, so a resumed run rebuilds it with ``replay``).
     """
 
-    patience: int
-    rtol: float = 1e-3
-    max_reductions: int = 2
+    patience: int                # validations in a row without an improvement before a reduction (>= 1)
+    rtol: float = 1e-3           # relative improvement of the reference cost that counts as one (>= 0)
+    max_reductions: int = 2      # reductions without an improvement before the next plateau converges
 
     def __post_init__(self):
         cc.check_int("Plateau.patience", self.patience, 1)
@@ -371,9 +420,20 @@ class Plateau:
         cc.check_number("Plateau.rtol", self.rtol, lo=0.0, strict=False)
 
     def init(self) -> PlateauState:
+        """The state before any validation (reference cost inf, counters 0)."""
         return PlateauState(best=math.inf, count=0, reductions=0, reduce=False, converged=False)
 
     def update(self, state: PlateauState, cost: float) -> PlateauState:
+        """The state after one more validation cost (the rule of the class docstring).
+
+        Arguments:
+          state: the state so far (``init``, or a previous ``update``).
+          cost: the validation cost (inf or NaN never improves once a finite cost was seen).
+
+        Returns:
+          ``PlateauState``; ``reduce`` True asks for one step-size reduction now, ``converged``
+          True stays True.
+        """
         if state.converged:
             return state._replace(reduce=False)
         cost = float(cost)
@@ -389,7 +449,20 @@ class Plateau:
         return state._replace(count=count, reduce=False, converged=True)
 
     def replay(self, costs) -> PlateauState:
-        """The state after the validation costs ``costs`` in order (a resumed run's)."""
+        """The state after the validation costs ``costs`` in order (a resumed run's).
+
+        Arguments:
+          costs: an iterable of validation costs.
+
+        Returns:
+          ``PlateauState``.
+
+        Examples:
+          >>> from tuning.train import Plateau
+          >>> st = Plateau(patience=2, max_reductions=1).replay([5.0, 4.0, 4.0, 4.0, 4.0, 4.0])
+          >>> st.best, st.reductions, st.converged
+          (4.0, 1, True)
+        """
         st = self.init()
         for c in costs:
             st = self.update(st, c)
@@ -447,10 +520,10 @@ class Problem(NamedTuple):
     base: scvjax.Preset          # starting preset (or the warm-start gains)
     raw0: dict                   # raw parameters of the start
     loss_fn: Callable            # (raw, samples, scale, limit_factor, width) -> (loss, CostTerms)
-    opt: optax.GradientTransformation
+    opt: optax.GradientTransformation  # the optimiser (OptimizerConfig.build(steps))
     sampler: Callable            # step -> training Samples
-    scenario: Scenario
-    reference: scvjax.Reference
+    scenario: Scenario           # the resolved scenario (cfg.resolved_scenario)
+    reference: scvjax.Reference  # its path (scenario.reference())
     val_samples: object          # fixed validation Samples (exact laws, target limits)
     val_fn: Callable             # raw -> (robust cost, number diverged) under the exact laws
     train_config: object = None  # the structure trained (smooth surrogates), static
@@ -597,6 +670,24 @@ def within_authority_samples(sc: Scenario, key, n: int, spec: UncertaintySpec) -
 
 
 def make_problem(cfg: TuneConfig) -> Problem:
+    """Build what a run of ``cfg`` needs, once: its start, loss, optimiser, sampler and validation.
+
+    The start is the preset or gains file (with ``adaptive_law`` on), its float leaves as arrays;
+    its tuned fields (``fields``, else ``default_tuned_fields``) become raw parameters
+    (``tuning.parameterization.to_raw``, the filter's log kf_q with ``tune_estimator``, jittered by
+    ``start_jitter``). The fixed validation batch is drawn here (one compiled draw).
+
+    Arguments:
+      cfg: the run's settings.
+
+    Returns:
+      ``Problem``.
+
+    Raises:
+      ValueError: a gains file that cannot be loaded, tuned fields the family does not have, a
+        start the parameterisation cannot represent (e.g. det(G B) <= 0), or too few samples within
+        the servos' authority (``within_authority``).
+    """
     base = starting_preset(cfg)
     tuned = cfg.fields or default_tuned_fields(base)
     allowed = tunable_fields(type(base.params))
@@ -692,6 +783,27 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
     ``on_progress``: called with each history entry (e.g. ``tuning.progress.ProgressBar``, which
     ``python -m tuning`` uses); ``on_step``: called with the number of finished steps.
     ``progress=True`` is a shorthand for a ``ProgressBar`` on stderr.
+
+    Arguments:
+      cfg: the run's settings (``TuneConfig``).
+      out_dir: the run's folder (str or Path; created): its checkpoint is ``out_dir/checkpoint.npz``.
+        ``tune`` writes no gains file and no report (``python -m tuning`` does).
+      resume: continue from the checkpoint in ``out_dir`` (written under the same
+        ``cfg.fingerprint()``; ``steps`` may be larger than the checkpoint's run).
+      progress: show a ``ProgressBar`` on stderr.
+      on_step: ``on_step(steps_done)``, after each step (and its checkpoint).
+      on_progress: ``on_progress(entry)`` with each step's history entry.
+      processes: the ``scvjax.study.distributed.ProcessGroup`` of a multi-process run (default one).
+
+    Returns:
+      ``TuneResult``: the returned gains (``params``, the best validated ones with ``keep_best``, the
+      start itself when no validation beat it), the start, the exact structure, the history and the
+      validations, why and where it stopped or converged.
+
+    Raises:
+      ValueError: ``resume`` without a checkpoint, a checkpoint in ``out_dir`` without ``resume``,
+        a checkpoint that is unreadable, of other settings or beyond ``steps``, or a problem
+        ``make_problem`` refuses.
     """
     out_dir = Path(out_dir)
     ck_path = out_dir / "checkpoint.npz"
@@ -875,7 +987,15 @@ def homotopy_record(validation: list, cfg: TuneConfig) -> Optional[dict]:
 def never_escaped(res: TuneResult, cfg: TuneConfig) -> bool:
     """True when every validation of the run diverged on every validation sample: the run never
     left the diverged region its start may sit in (the admissible scenario's ``recommended`` does).
-    Runs without validations (``keep_best=False``) are never judged so."""
+    Runs without validations (``keep_best=False``) are never judged so.
+
+    Arguments:
+      res: a run's ``TuneResult``.
+      cfg: its ``TuneConfig`` (``val_batch``).
+
+    Returns:
+      bool.
+    """
     return bool(res.validation) and all(v["diverged"] >= cfg.val_batch for v in res.validation)
 
 
@@ -889,6 +1009,21 @@ def tune_with_restarts(cfg: TuneConfig, out_dir: Path, *, restarts: int = 0, res
     first run resumes from ``out_dir``'s checkpoint and a restart from its own when it has one.
     ``on_restart(k, seed)`` is called before restart ``k``; ``kw`` goes to ``tune``. Returns
     ``(result, config)`` of the last run.
+
+    Arguments:
+      cfg: the first run's settings.
+      out_dir: the first run's folder; restart k runs in ``out_dir/restart_k``.
+      restarts: the most restarts (an int >= 0).
+      resume: resume the first run (and every restart that has a checkpoint).
+      on_restart: ``on_restart(k, seed)``, before restart k.
+      **kw: passed to ``tune`` (progress, on_step, on_progress, processes).
+
+    Returns:
+      (``TuneResult``, ``TuneConfig``) of the last run made (the first that escaped, or the last
+      restart).
+
+    Raises:
+      ValueError: ``restarts`` not an int >= 0, or what ``tune`` raises.
     """
     cc.check_int("restarts", restarts, 0)
     out_dir = Path(out_dir)
@@ -923,7 +1058,19 @@ class PopulationResult(NamedTuple):
 def member_configs(cfg: TuneConfig, population: int, start_jitter: float = 0.0) -> list:
     """The members of a population of ``population``: ``cfg`` with training seeds cfg.seed + k; members
     k >= 1 start jittered by ``start_jitter`` (``TuneConfig.start_jitter``, drawn from their seed) when
-    it is > 0, member 0 from ``cfg``'s own start."""
+    it is > 0, member 0 from ``cfg``'s own start.
+
+    Arguments:
+      cfg: the population's settings.
+      population: K, the number of members (an int >= 1).
+      start_jitter: the std of the raw-parameter perturbation of members 1..K-1 (>= 0).
+
+    Returns:
+      list of K ``TuneConfig``.
+
+    Raises:
+      ValueError: ``population`` < 1 or ``start_jitter`` not a finite number >= 0.
+    """
     cc.check_int("population (--population)", population, 1)
     cc.check_number("start_jitter (--start-jitter)", start_jitter, lo=0.0, strict=False)
     return [dataclasses.replace(cfg, seed=cfg.seed + k, **({"start_jitter": start_jitter} if k and start_jitter else {}))
@@ -949,7 +1096,20 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
     differ, so their returned gains are compared on one batch, the first member's (``selection_costs``),
     and so is the start: never worse than the start, when no member beats it there the best member's
     result is the start. Returns every member, the best and the spread of the selection costs. Runs on one device (``data_parallel`` is not used)
-    and writes no checkpoint (a population is not resumable)."""
+    and writes no checkpoint (a population is not resumable).
+
+    Arguments:
+      cfg: the population's settings (member k: ``member_configs(cfg, population, start_jitter)[k]``).
+      population: K, the number of members (an int >= 1).
+      start_jitter: std of the start's raw-parameter perturbation of members k >= 1 (>= 0).
+      on_progress: ``on_progress(k, entry)`` with member k's history entry of each step.
+
+    Returns:
+      ``PopulationResult``.
+
+    Raises:
+      ValueError: as ``member_configs`` and ``make_problem``.
+    """
     cfgs = member_configs(cfg, population, start_jitter)
     K = len(cfgs)
     probs = [make_problem(dataclasses.replace(c, data_parallel=False)) for c in cfgs]
