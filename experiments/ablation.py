@@ -6,7 +6,7 @@ Runs ``recommended`` and, for each of its deviations from ``paper``, ``recommend
 that one deviation reverted to the paper preset's value, on the paper's scenario (c_x0
 nominal, +10 %, -10 %, 10 % planing disturbance, RBF controller), at each control period
 given (default 1 ms and 0.5 ms: a deviation must not work only at one dt). Writes ``ablation.json``,
-``ablation.md`` and ``ablation.png``.
+``ablation.md``, ``ablation.png`` and ``manifest.json`` (the command and the files).
 """
 from __future__ import annotations
 
@@ -14,13 +14,12 @@ import argparse
 import dataclasses
 import math
 import time
-from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 import scvjax
+from experiments._cli import finish, horizon_flag, out_flag, setup
 from experiments._common import save_figure, write_atomic, write_json
 from experiments.paper_study import CASES, DISTURBANCE_FRACTION, TRACK_TOL, run_preset
 
@@ -42,9 +41,9 @@ def variants():
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m experiments.ablation", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("results/ablation"), help="output folder (default results/ablation)")
-    ap.add_argument("--horizon", type=float, default=10.0, help="simulated time, s (default 10)")
+    ap = argparse.ArgumentParser(prog="python -m experiments.ablation", description=__doc__.split("\n\n")[0],
+                                 parents=[out_flag("results/ablation", help="output folder (default results/ablation)"),
+                                          horizon_flag(10.0, help="simulated time, s (default 10)")])
     ap.add_argument("--dt", type=float, nargs="+", default=[1e-3, 5e-4], help="control periods to compare, s (default 1e-3 5e-4)")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.horizon) and args.horizon > 0):
@@ -52,7 +51,7 @@ def main(argv=None):
     for dt in args.dt:
         if not (math.isfinite(dt) and 0 < dt <= 0.01):
             ap.error(f"--dt: must lie in (0, 0.01], got {dt}")
-    jax.config.update("jax_enable_x64", True)
+    setup(precision="float64")
     dist = scvjax.planing_disturbance(DISTURBANCE_FRACTION)
     rows = []
     t_all = time.perf_counter()
@@ -84,8 +83,6 @@ def main(argv=None):
                   f"{r['u_tv_rad'][0]:.3g} |")
     write_atomic(args.out / "ablation.md", "\n".join(md) + "\n")
 
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     names = list(vs)
     fig, ax = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
@@ -112,6 +109,7 @@ def main(argv=None):
     ax[0].invert_yaxis()
     ax[1].invert_yaxis()
     save_figure(fig, args.out / "ablation.png")
+    finish(args.out, argv, ["ablation.json", "ablation.md", "ablation.png"])
     print(f"wrote {args.out}/ablation.json, ablation.md, ablation.png")
 
 

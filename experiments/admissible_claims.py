@@ -101,8 +101,6 @@ def claims(rbf, fixed, u0, sc):
 
 
 def figure(rbf, fixed, sc, path):
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from experiments._common import save_figure
     fig, ax = plt.subplots(2, 2, figsize=(11, 6.5), layout="constrained", sharex=True)

@@ -6,20 +6,19 @@ For each dt in {4, 2, 1, 0.5, 0.25} ms it runs (a) the faithful ``paper`` preset
 (b) a non-diverging study configuration (no integral term, feedforward, 'sat' switching,
 fixed gamma = 1, frozen M estimates: the configuration used by the tests), on the nominal
 plant with the paper's 10 % planing disturbance, and reports the divergence time of (a) and
-the largest depth difference of (b) from the finest dt. Writes ``dt_study.json`` and
-``dt_study.png``.
+the largest depth difference of (b) from the finest dt. Writes ``dt_study.json``,
+``dt_study.png`` and ``manifest.json`` (the command and the files).
 """
 from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 import scvjax
+from experiments._cli import finish, horizon_flag, out_flag, setup
 from experiments._common import save_figure, write_json
 
 DTS = (4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4)
@@ -28,13 +27,13 @@ STUDY_CONFIG = scvjax.SMCConfig(integral=False, feedforward=True, switching="sat
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("results/dt_study"), help="output folder (default results/dt_study)")
-    ap.add_argument("--horizon", type=float, default=5.0, help="simulated time, s (default 5)")
+    ap = argparse.ArgumentParser(prog="python -m experiments.dt_study", description=__doc__.split("\n\n")[0],
+                                 parents=[out_flag("results/dt_study", help="output folder (default results/dt_study)"),
+                                          horizon_flag(5.0, help="simulated time, s (default 5)")])
     args = ap.parse_args(argv)
     if not args.horizon > 0:
         ap.error("--horizon: must be > 0")
-    jax.config.update("jax_enable_x64", True)
+    setup(precision="float64")
     pre = scvjax.get_preset("paper")
     study_params = pre.params._replace(fixed_gamma=jnp.asarray(1.0), boundary_layer=jnp.asarray(0.5))
     dist = scvjax.planing_disturbance(0.1)
@@ -61,8 +60,6 @@ def main(argv=None):
     write_json(args.out / "dt_study.json", dict(horizon=args.horizon, rows=rows,
                                                  note="finest = rk4 at dt=0.25 ms; study config: "
                                                       "no integral, feedforward, sat, fixed gamma=1, frozen M"))
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(1, 2, layout="constrained", figsize=(10, 3.6))
     for method, mk in (("rk4", "o-"), ("euler", "s--")):
@@ -75,6 +72,7 @@ def main(argv=None):
         a.grid(True, which="both", alpha=0.3)
         a.legend()
     save_figure(fig, args.out / "dt_study.png")
+    finish(args.out, argv, ["dt_study.json", "dt_study.png"])
     print(f"wrote {args.out / 'dt_study.json'} and {args.out / 'dt_study.png'}")
 
 

@@ -32,8 +32,9 @@ cells/<key>.gains.json, frontier.json (every cell, the frontier per T, the setti
 ``convergence``: the cells that reached the guard unconverged), frontier.md (one row per cell,
 with the columns converged and steps; the cells cut by the guard named under it), heat maps
 success.png, tracking.png, validity.png, planing.png (one panel per T,
-U x R), frontier.png (the smallest flying U and R per T, RBF vs baseline) and rbf_vs_fixed.png
-(success of the RBF controller minus its baseline's, per cell).
+U x R), frontier.png (the smallest flying U and R per T, RBF vs baseline), rbf_vs_fixed.png
+(success of the RBF controller minus its baseline's, per cell) and manifest.json (the command and
+the files).
 
 It uses every core: ``--workers`` processes (one per core by default) each take whole
 warm-start chains (family, T, rate) and write their own cells; the parent merges them. A
@@ -54,6 +55,7 @@ from pathlib import Path  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments._cli import finish, out_flag, quick_flag, scenario_flag, seed_flag, setup  # noqa: E402
 from experiments._common import check_out_dir, save_figure, trim_limit_message, write_json  # noqa: E402
 from experiments.families import (add_budget_arguments, check_budget_arguments, convergence_record,  # noqa: E402
                                   status_text)
@@ -75,15 +77,15 @@ def cell_key(U, R, T, family):
 
 def build_parser():
     doc = __doc__.replace("``", "").split("\n\n")
-    ap = argparse.ArgumentParser(prog="python -m experiments.frontier", description=doc[0] + " " + doc[3])
-    ap.add_argument("--out", type=Path, default=Path("results/frontier"), help="output folder")
-    ap.add_argument("--scenario", default="admissible",
-                    help="base scenario (name or JSON file) whose U, rate limit and dive duration the grid replaces "
-                         "(default admissible)")
-    ap.add_argument("--quick", action="store_true",
-                    help="a smoke run (U 1 and 0.35 rad x rate 10 rad/s x the admissible 3 s dive, 1 s after it, "
-                         "both families, tiny batches, a guard of 3 steps with a validation every step and patience 1, "
-                         "or 2 steps with --budget-mode equal; for the tests)")
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.frontier", description=doc[0] + " " + doc[3],
+        parents=[out_flag("results/frontier", help="output folder"),
+                 scenario_flag("admissible", help="base scenario (name or JSON file) whose U, rate limit and dive "
+                                                  "duration the grid replaces (default admissible)"),
+                 quick_flag(help="a smoke run (U 1 and 0.35 rad x rate 10 rad/s x the admissible 3 s dive, 1 s after "
+                                 "it, both families, tiny batches, a guard of 3 steps with a validation every step and "
+                                 "patience 1, or 2 steps with --budget-mode equal; for the tests)"),
+                 seed_flag(0, help="seed of the training samples (default 0)")])
     ap.add_argument("--u-max", type=float, nargs="+", default=list(DEFAULT_U),
                     help=f"amplitude limits U, rad, loose to tight (default {' '.join(map(str, DEFAULT_U))})")
     ap.add_argument("--rate-max", type=float, nargs="+", default=list(DEFAULT_R),
@@ -97,7 +99,6 @@ def build_parser():
     ap.add_argument("--holdout", type=int, default=64, help="held-out samples per cell (default 64)")
     ap.add_argument("--horizon-pad", type=float, default=3.0,
                     help="simulated time after the end of the dive, s (default 3)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the training samples (default 0)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the fixed-gain baseline")
     ap.add_argument("--resume", action="store_true", help="keep finished cells in OUT/cells (default: start afresh)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -220,7 +221,7 @@ def main(argv=None):
     if not (math.isfinite(args.horizon_pad) and args.horizon_pad > 0):
         ap.error(f"--horizon-pad: must be > 0, got {args.horizon_pad}")
     check_out_dir(args.out, ap)
-    jax.config.update("jax_enable_x64", True)
+    setup(precision="float64")
     from scvjax.study.scenario import get_scenario
     try:
         base = get_scenario(args.scenario)
@@ -250,7 +251,9 @@ def main(argv=None):
         cells = [(U, R, T, fam) for (fam, T, R) in chains for U in Us]
         results = {cell_key(U, R, T, fam): json.loads((cells_dir / f"{cell_key(U, R, T, fam)}.json").read_text())
                    for (U, R, T, fam) in cells}
-        return _finish(results, Us, args, families, t0, len(cells))
+        rc = _finish(results, Us, args, families, t0, len(cells))
+        finish(args.out, argv, _written(results, families))
+        return rc
     if args.worker_index is not None:
         chains = [c for i, c in enumerate(chains) if i % workers == args.worker_index]
     cells = [(U, R, T, fam) for (fam, T, R) in chains for U in Us]
@@ -282,7 +285,17 @@ def main(argv=None):
         bar.close()
     if args.worker_index is not None:
         return 0
-    return _finish(results, Us, args, families, t0, len(cells))
+    rc = _finish(results, Us, args, families, t0, len(cells))
+    finish(args.out, argv, _written(results, families))
+    return rc
+
+
+def _written(results, families) -> list:
+    """The files of OUT a finished run wrote (for its manifest): the summary, the figures, every cell."""
+    figures = ["success.png", "tracking.png", "validity.png", "planing.png", "frontier.png"]
+    figures += ["rbf_vs_fixed.png"] if len(families) == 2 else []
+    cells = [f"cells/{key}{ext}" for key in results for ext in (".json", ".gains.json")]
+    return ["frontier.json", "frontier.md", *figures, *cells]
 
 
 def _run_workers(argv, args, workers, n_cells):
@@ -406,8 +419,6 @@ def _grid(summary, key, fam, T, Us, Rs):
 
 
 def _plots(summary, out, Us, args, families):
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     Rs = list(args.rate_max)
     Ts = list(args.durations)

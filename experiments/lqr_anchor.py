@@ -64,20 +64,21 @@ non-finite or leaves |z| <= 1e3, |theta| <= pi/2, |w| <= 1e3, |q| <= 1e3; it is 
 x(k dt). Metrics are taken over the control steps k = 0 .. n-1 (states x(k dt) from which a
 control is computed) while the sample is valid; ``rms_z_settled`` is NaN for a diverged sample.
 
-Writes DIR/lqr_anchor.json (settings, gain K, samples, per-sample results, summary).
+Writes DIR/lqr_anchor.json (settings, gain K, samples, per-sample results, summary) and
+DIR/manifest.json (the command and the files).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import time
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
 import numpy as np
 import scipy.linalg
 
+from experiments._cli import finish, horizon_flag, out_flag, overwrite_flag, seed_flag, setup
 from experiments._common import check_out_dir, refuse_overwrite, write_json
 from scvjax.model.plant import PlantParams, cavity_geometry, plant_matrices, planing_force
 
@@ -420,13 +421,17 @@ def format_summary(s: dict) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.lqr_anchor", description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        parents=[out_flag("results/lqr_anchor", help="output directory for lqr_anchor.json (default: %(default)s)"),
+                 seed_flag(0, help="seed of numpy default_rng (default: %(default)s)"),
+                 horizon_flag(6.0, help="simulated time in s (default: %(default)s)"),
+                 overwrite_flag(help="replace an earlier lqr_anchor.json in --out (refused otherwise) "
+                                     "(default: %(default)s)")])
     ap.add_argument("--samples", type=int, default=64, help="number of uncertainty samples (default: %(default)s)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of numpy default_rng (default: %(default)s)")
     ap.add_argument("--duration", type=float, default=3.0, help="dive duration in s (default: %(default)s)")
     ap.add_argument("--height", type=float, default=20.0, help="dive depth change in m (default: %(default)s)")
-    ap.add_argument("--horizon", type=float, default=6.0, help="simulated time in s (default: %(default)s)")
     ap.add_argument("--tau", type=float, default=0.02, help="actuator lag time constant in s (default: %(default)s)")
     ap.add_argument("--rate", type=float, default=10.0, help="actuator rate limit in rad/s (default: %(default)s)")
     ap.add_argument("--umax", type=float, default=0.35, help="actuator amplitude limit in rad (default: %(default)s)")
@@ -434,10 +439,6 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--command", choices=("increment", "integrated"), default="integrated",
                     help="rate-to-position conversion, see the module docstring: 'integrated' flies, 'increment' (the "
                          "variant as specified) diverges with the default dt and tau (default: %(default)s)")
-    ap.add_argument("--out", type=Path, default=Path("results/lqr_anchor"),
-                    help="output directory for lqr_anchor.json (default: %(default)s)")
-    ap.add_argument("--overwrite", action="store_true",
-                    help="replace an earlier lqr_anchor.json in --out (refused otherwise) (default: %(default)s)")
     return ap
 
 
@@ -450,6 +451,7 @@ def main(argv=None) -> int:
     if not args.overwrite:
         refuse_overwrite(args.out / "lqr_anchor.json", ap)
     check_out_dir(args.out, ap)
+    setup(precision=None, backend=None)  # the loop runs in NumPy, JAX's values under its own float64 context
     cx0, pf = draw_samples(args.samples, args.seed)
     t0 = time.perf_counter()
     res = simulate_lqr(cx0, pf, height=args.height, duration=args.duration, U=args.umax, R=args.rate,
@@ -470,6 +472,7 @@ def main(argv=None) -> int:
         results=res._asdict(), summary=s, wall_s=wall,
     )
     write_json(args.out / "lqr_anchor.json", out)
+    finish(args.out, argv, ["lqr_anchor.json"])
     print(f"wrote {args.out / 'lqr_anchor.json'}")
     return 0
 

@@ -36,6 +36,8 @@ from pathlib import Path  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments._cli import (command_line, finish, out_flag, overwrite_flag, scenario_flag, seed_flag,  # noqa: E402
+                              setup)
 from experiments._common import check_out_dir, save_figure, write_atomic, write_json  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,18 +77,18 @@ def load_entry(path, law):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m experiments.noise_frontier", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--scenario", default="sensed", help="scenario with a sensor suite (name or JSON file)")
-    ap.add_argument("--out", type=Path, default=Path("results/noise_frontier"), help="output folder")
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                                 parents=[scenario_flag("sensed", help="scenario with a sensor suite (name or JSON file)"),
+                                          out_flag("results/noise_frontier", help="output folder"),
+                                          seed_flag(7_000_003, help="seed of the held-out samples"),
+                                          overwrite_flag(help="replace an earlier frontier.json in --out")])
     ap.add_argument("--samples", type=int, default=256, help="held-out samples per entry and scale")
-    ap.add_argument("--seed", type=int, default=7_000_003, help="seed of the held-out samples")
     ap.add_argument("--scales", type=float, nargs="+", default=list(DEFAULT_SCALES), metavar="F",
                     help="factors on the suite's noise, bias and drift")
     ap.add_argument("--fly", type=float, default=0.99, help="success rate at which an entry counts as flying")
     ap.add_argument("--entry", action="append", default=[], metavar="NAME=FILE[:LAW]",
                     help="an entry: a gains file, optionally with a robust adaptive law (repeatable)")
     ap.add_argument("--no-default-entries", action="store_true", help="only the --entry entries")
-    ap.add_argument("--overwrite", action="store_true", help="replace an earlier frontier.json in --out")
     args = ap.parse_args(argv)
     if args.samples < 1:
         ap.error(f"--samples: must be an int >= 1, got {args.samples}")
@@ -100,7 +102,7 @@ def main(argv=None):
     names = [e[0] for e in entries]
     if len(set(names)) != len(names):
         ap.error(f"--entry: names must be unique, got {names}")
-    jax.config.update("jax_enable_x64", True)
+    setup(precision="float64")
     from scvjax.study.scenario import get_scenario
     try:
         sc = get_scenario(args.scenario)
@@ -147,16 +149,14 @@ def main(argv=None):
     for name in names:
         ok = [r["scale"] for r in rows if r["entry"] == name and (r["success_rate"] or 0) >= args.fly]
         flies[name] = max(ok) if ok else None
-    cmd = "python -m experiments.noise_frontier " + " ".join(sys.argv[1:] if argv is None else argv)
-    res = dict(command=cmd.strip(), scenario=sc.to_dict(), seed=args.seed, samples=args.samples, scales=args.scales,
+    res = dict(command=command_line("experiments.noise_frontier", argv), scenario=sc.to_dict(), seed=args.seed, samples=args.samples, scales=args.scales,
                fly_threshold=args.fly, rows=rows, flies_up_to=flies, wall_s=time.perf_counter() - t0,
                note="success = stable and RMS e_z after the dive <= the scenario's tolerance; the suite's noise, bias "
                     "and drift scaled together; exact laws")
     write_json(args.out / "frontier.json", res)
     write_atomic(args.out / "frontier.md", markdown(res))
     plot(res, args.out / "frontier.png")
-    write_json(args.out / "manifest.json", dict(command=res["command"], files=["frontier.json", "frontier.md",
-                                                                              "frontier.png"]))
+    finish(args.out, argv, ["frontier.json", "frontier.md", "frontier.png"])
     print(f"wrote {args.out} in {res['wall_s']:.0f} s")
     return 0
 
@@ -189,8 +189,6 @@ def markdown(res):
 
 
 def plot(res, path):
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
     scales = res["scales"]

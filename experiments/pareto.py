@@ -27,8 +27,9 @@ deflection every controller must hold, so its weight would trade tracking agains
 Writes DIR/pareto.json (per point: converged, converged_step; per family: steps_used, tune wall
 time; ``unconverged``: the families with a weighting that reached the guard unconverged),
 DIR/pareto.md (one row per point, with the columns converged and steps), DIR/pareto.png (the
-fronts overlaid) and DIR/pareto_by_family.png (one panel per family, points labelled by their
-factor; dominated points hollow).
+fronts overlaid), DIR/pareto_by_family.png (one panel per family, points labelled by their
+factor; dominated points hollow) and DIR/manifest.json (the command and the files; --replot and
+--reevaluate redraw and re-evaluate a finished run in place and leave its manifest).
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from experiments._cli import command_line, finish, out_flag, quick_flag, scenario_flag, seed_flag, setup
 from experiments._common import read_json
 from experiments.families import (COLORS, FAMILY_STARTS, LABELS, add_budget_arguments, check_budget_arguments,
                                   parse_families, start_preset, status_text)
@@ -52,9 +54,14 @@ def build_parser():
     ap = argparse.ArgumentParser(prog="python -m experiments.pareto",
                                  description="Tracking-effort Pareto fronts of the controller families, each traced "
                                              "by tuning K weightings at once (by default each to convergence, with a "
-                                             "step budget as a guard; --budget-mode equal: the same steps for all).")
-    ap.add_argument("--out", type=Path, default=Path("results/pareto"), help="output folder (default results/pareto)")
-    ap.add_argument("--scenario", default="admissible", help="scenario name or JSON file (default admissible)")
+                                             "step budget as a guard; --budget-mode equal: the same steps for all).",
+                                 parents=[out_flag("results/pareto", help="output folder (default results/pareto)"),
+                                          scenario_flag("admissible", help="scenario name or JSON file (default "
+                                                                           "admissible)"),
+                                          seed_flag(0, help="seed of the training samples (default 0)"),
+                                          quick_flag(help="a smoke run: a guard of 5 steps and patience 1 (equal mode: "
+                                                          "3 steps), 3 weightings, 16 held-out samples, a horizon 0.5 s "
+                                                          "past the RMS window's start")])
     ap.add_argument("--families", default="rbf,fixed,lqr,pid",
                     help=f"comma-separated families among {','.join(FAMILY_STARTS)} (default all)")
     ap.add_argument("--factors", type=float, nargs=3, default=(0.1, 100.0, 5), metavar=("LO", "HI", "K"),
@@ -66,24 +73,20 @@ def build_parser():
                     help="start each family from DIR/<family>/gains.json (e.g. the tuned gains of "
                          "experiments.compare_controllers) instead of its documented start")
     ap.add_argument("--batch", type=int, default=16, help="training samples per step (default 16)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the training samples (default 0)")
     ap.add_argument("--holdout", type=int, default=256, help="held-out evaluation samples (default 256)")
     ap.add_argument("--holdout-seed", type=int, default=7_000_003, help="seed of the held-out samples")
     ap.add_argument("--replot", action="store_true", help="only redraw the figures from OUT/pareto.json")
     ap.add_argument("--reevaluate", action="store_true",
                     help="only evaluate the saved gains of every point again (OUT/<family>/gains_factor_<k>.json) on "
                          "the held-out samples of OUT/pareto.json, and redraw (no tuning)")
-    ap.add_argument("--quick", action="store_true",
-                    help="a smoke run: a guard of 5 steps and patience 1 (equal mode: 3 steps), 3 weightings, 16 "
-                         "held-out samples, a horizon 0.5 s past the RMS window's start")
     return ap
 
 
 def main(argv=None):
     ap = build_parser()
     args = ap.parse_args(argv)
+    setup(precision="float64")
     if args.reevaluate:
-        jax.config.update("jax_enable_x64", True)
         return _reevaluate(args, ap)
     if args.replot:
         result = read_json(args.out / "pareto.json", ap, "--replot")
@@ -108,7 +111,6 @@ def main(argv=None):
         if getattr(args, f) < 1:
             ap.error(f"--{f}: must be >= 1, got {getattr(args, f)}")
     check_out_dir(args.out, ap)
-    jax.config.update("jax_enable_x64", True)
     from scvjax.control.gains_io import save_gains
     from scvjax.study.scenario import get_scenario
     from tuning.pareto import geometric_factors, pareto_front
@@ -126,7 +128,7 @@ def main(argv=None):
     obj = dataclasses.replace(TuneConfig(scenario=sc.to_dict(), holdout=1).objective_config, effort_about_start=True)
     obj_dict = {k_: (list(v) if isinstance(v, tuple) else v) for k_, v in dataclasses.asdict(obj).items()}
     scen = sc.samples(jax.random.PRNGKey(args.holdout_seed), args.holdout, sc.uncertainty)
-    command = "python -m experiments.pareto " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = command_line("experiments.pareto", argv)
     converged_mode = args.budget_mode == "converged"
     budget = (dict(budget_mode="converged", max_steps=args.max_steps, patience=args.patience, unconverged=[])
               if converged_mode else dict(budget_mode="equal", steps=args.steps))
@@ -177,6 +179,9 @@ def main(argv=None):
     write_json(args.out / "pareto.json", result)
     _figures(args.out, result)
     (args.out / "pareto.md").write_text(markdown(result))
+    finish(args.out, argv, ["pareto.json", "pareto.md", "pareto.png", "pareto_by_family.png",
+                            *(f"{fam}/{f}" for fam in fams
+                              for f in ["start.json", *(f"gains_factor_{j}.json" for j in range(len(factors)))])])
     print(convergence_note(result).replace("**", "").replace("`", ""))
     print(f"wrote {args.out} in {result['total_wall_s']:.0f} s")
     return 0
@@ -283,8 +288,6 @@ def _reevaluate(args, ap):
 
 
 def _figures(out_dir, result):
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fams = list(result["families"])
     name = result["scenario"]["name"]

@@ -69,6 +69,7 @@ import time
 from pathlib import Path
 from typing import Callable, NamedTuple
 
+from experiments._cli import command_line
 from scvjax.outputs import write_atomic, write_json
 
 REPO = Path(__file__).resolve().parents[1]
@@ -934,7 +935,7 @@ def main(argv=None, runner=run_command) -> int:
         if work == figures or figures in work.parents:
             ap.error(f"--work: {work} lies inside --figures")
         work.mkdir(parents=True, exist_ok=True)
-    meta = dict(command="python -m experiments.regenerate " + " ".join(sys.argv[1:] if argv is None else argv),
+    meta = dict(command=command_line("experiments.regenerate", argv),
                 work=str(work), figures=str(figures), root=str(root), started=time.strftime("%Y-%m-%d %H:%M:%S"),
                 python=sys.executable, replace=args.replace, rtol=args.rtol)
     outcomes = []

@@ -9,8 +9,10 @@ Scenario (Section IV): z_d = 2 sin t + 20 from x(0) = [0, 0, 2, 0], G = [[5.5, -
 run with its RBF network and with the fixed-gain baseline (``use_rbf=False``).
 
 Writes, in --out: one folder of PNG figures per preset (fig04 ... fig12), ``summary.json``
-(``runs`` and ``claims``) and ``summary.md``. Every claim is decided from the trajectories by
-the criterion stated next to it (``CRITERIA``).
+(``runs`` and ``claims``), ``summary.md`` and ``manifest.json`` (the command and the files it
+wrote); with ``--docs-dir DIR``, small copies of the key figures, ``claims.md`` (and
+``claims_admissible.md``) in DIR, with a manifest.json of those. Every claim is decided from the
+trajectories by the criterion stated next to it (``CRITERIA``).
 """
 from __future__ import annotations
 
@@ -20,12 +22,12 @@ import sys
 import time
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 import scvjax
 from scvjax.control.presets import PRESETS, without_rbf
+from experiments._cli import command_line, finish, gains_flag, horizon_flag, out_flag, setup
 from experiments._common import check_out_dir, save_figure, write_atomic, write_json
 from experiments.paper_study import CASES, DISTURBANCE_FRACTION, TRACK_TOL, run_preset
 
@@ -120,8 +122,6 @@ def run_entries(name, controller, out, cx0s, dt):
 
 # ----------------------------------------------------------------------------------------- plots
 def _plt():
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
 
@@ -364,11 +364,12 @@ def _check_admissible_gains(path: Path, ap) -> None:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m experiments.reproduce_paper", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("results/paper"), help="output folder (default results/paper)")
-    ap.add_argument("--horizon", type=float, default=10.0, help="simulated time in s (default 10, the paper's)")
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.reproduce_paper", description=__doc__.split("\n\n")[0],
+        parents=[out_flag("results/paper", help="output folder (default results/paper)"),
+                 horizon_flag(10.0, help="simulated time in s (default 10, the paper's)"),
+                 gains_flag(help="gains file(s) to run as extra presets", append=True)])
     ap.add_argument("--dt", type=float, default=scvjax.SimConfig().dt, help="control period in s (default 0.001)")
-    ap.add_argument("--gains", type=Path, action="append", default=[], help="gains file(s) to run as extra presets")
     ap.add_argument("--preset", nargs="+", default=None, help=f"presets to run (default: paper recommended); "
                                                               f"choices: {', '.join(PRESETS)}")
     ap.add_argument("--docs-dir", type=Path, default=None, help="also write small key figures and the claims "
@@ -403,13 +404,16 @@ def main(argv=None):
         except ValueError as e:
             ap.error(f"--gains: {e}")
 
-    jax.config.update("jax_enable_x64", True)
+    # here, after the presets and gains are built (in float32, JAX's default: as every committed result of this
+    # command), not before: float64 from the start would change the gains' values and so the numbers
+    setup(precision="float64")
     t_start = time.perf_counter()
     sim = scvjax.SimConfig(dt=args.dt, horizon=args.horizon,
                            metric_config=scvjax.MetricConfig(reach_tol=TRACK_TOL, settle_time=2.0))
     x0 = jnp.asarray(scvjax.PAPER_X0)
     dist = scvjax.planing_disturbance(DISTURBANCE_FRACTION)
     runs, claims, paragraphs, figures = [], [], {}, {}
+    docs = []  # the files written in --docs-dir
     total = 2 * len(presets)
     done = 0
     for pre in presets:
@@ -434,6 +438,7 @@ def main(argv=None):
                 src = args.out / pre.name / f
                 if src.exists():
                     _small_copy(src, args.docs_dir / f"{pre.name}_{f}")
+                    docs.append(f"{pre.name}_{f}")
 
     adm_claims, adm_runs = [], []
     if not args.no_admissible:
@@ -444,6 +449,7 @@ def main(argv=None):
               f"{time.perf_counter() - t0:.1f} s -> {args.out / 'admissible'}", flush=True)
         if args.docs_dir is not None:
             _small_copy(args.out / "admissible" / "admissible_fig.png", args.docs_dir / "admissible_fig.png")
+            docs.append("admissible_fig.png")
 
     wall = time.perf_counter() - t_start
     settings = dict(horizon_s=args.horizon, dt_s=args.dt, x0=list(scvjax.PAPER_X0), reference="z_d = 2 sin t + 20",
@@ -455,7 +461,7 @@ def main(argv=None):
                                                                                gains=str(args.admissible_gains))
                                               if adm_claims else None))
     md = ["# Reproduction of the paper's simulation study\n",
-          f"Command: `python -m experiments.reproduce_paper {' '.join(sys.argv[1:]) if argv is None else ' '.join(argv)}`"
+          f"Command: `{command_line('experiments.reproduce_paper', argv)}`"
           f" (wall time {wall:.0f} s). Horizon {args.horizon:g} s, dt {args.dt * 1e3:g} ms, x(0) = [0, 0, 2, 0], "
           f"z_d = 2 sin t + 20, c_x0 nominal / +10 % / -10 %, extra {DISTURBANCE_FRACTION:.0%} of F_p through D_p.\n",
           "## Claims\n", claims_table(claims), "", "Criteria:", ""]
@@ -483,13 +489,18 @@ def main(argv=None):
     owned = ["summary.json", "summary.md"] + [str(Path(f).relative_to(args.out)) for fs in figures.values() for f in fs]
     if adm_claims:
         owned.append("admissible/admissible_fig.png")
-    # what this run wrote: folders of presets not run this time (an earlier --preset) are not this run's
-    write_json(args.out / "manifest.json", dict(command="python -m experiments.reproduce_paper " +
-                                                " ".join(sys.argv[1:] if argv is None else argv), files=owned))
     if args.docs_dir is not None:
         write_atomic(args.docs_dir / "claims.md", claims_table(claims) + "\n")
+        docs.append("claims.md")
         if adm_claims:
             write_atomic(args.docs_dir / "claims_admissible.md", claims_table(adm_claims) + "\n")
+            docs.append("claims_admissible.md")
+        if args.docs_dir.resolve() == args.out.resolve():  # one folder: one manifest of both
+            owned, docs = owned + docs, []
+    # what this run wrote: folders of presets not run this time (an earlier --preset) are not this run's
+    finish(args.out, argv, owned)
+    if docs:  # the small figures and the claims tables in --docs-dir: a record of their own (docs/figures)
+        finish(args.docs_dir, argv, docs)
     print(f"wrote {args.out / 'summary.json'}, {args.out / 'summary.md'} and the figures in {wall:.1f} s")
     print(claims_table(claims))
     if adm_claims:

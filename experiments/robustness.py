@@ -52,12 +52,13 @@ import dataclasses  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments._cli import (finish, gains_flag, horizon_flag, out_flag, overwrite_flag, precision_flag,  # noqa: E402
+                              precision_of, scenario_flag, seed_flag, setup)
 from experiments._common import (check_grid, check_out_dir, check_scenario_trim, save_figure,  # noqa: E402
                                  to_jsonable, trim_limit_message, trim_within_limits, write_json)
 from scvjax.study.sweep import stable_range  # noqa: E402
@@ -91,12 +92,17 @@ def _per_input(a, ok):
 
 
 def build_parser():
-    ap = argparse.ArgumentParser(prog="python -m experiments.robustness", description=__doc__.split("\n\n")[1])
-    ap.add_argument("--scenario", default="admissible",
-                    help="scenario name (admissible, paper) or JSON file of Scenario fields (default admissible)")
-    ap.add_argument("--out", type=Path, default=Path("results/robustness"), help="output folder")
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.robustness", description=__doc__.split("\n\n")[1],
+        parents=[scenario_flag("admissible", help="scenario name (admissible, paper) or JSON file of Scenario fields "
+                                                  "(default admissible)"),
+                 out_flag("results/robustness", help="output folder"),
+                 gains_flag(None, help="gains file (e.g. from python -m tuning)"),
+                 horizon_flag(None, help="simulated time, s (default: the scenario's)"),
+                 seed_flag(0, help="seed of the Monte Carlo samples (default 0)"),
+                 overwrite_flag(help="replace an earlier sweep of other settings in OUT (refused otherwise)"),
+                 precision_flag(help="run in float32 (faster; default float64)")])
     ap.add_argument("--samples", type=int, default=10_000, help="Monte Carlo samples (default 10000)")
-    ap.add_argument("--gains", type=Path, default=None, help="gains file (e.g. from python -m tuning)")
     ap.add_argument("--preset", default=None, help="preset when no --gains (default recommended; not with --gains)")
     ap.add_argument("--spec", choices=tuple(SPECS), default=None,
                     help="uncertainty set replacing the scenario's (default: the scenario's)")
@@ -104,19 +110,14 @@ def build_parser():
                     metavar=("CX0_LO", "CX0_HI", "N_CX0", "D_LO", "D_HI", "N_D"),
                     help="c_x0 change x planing disturbance grid (default -0.5 0.5 41 0 0.2 5)")
     ap.add_argument("--no-grid", action="store_true", help="skip the grid (and remove an old heatmap.png)")
-    ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
     ap.add_argument("--dt", type=float, default=None, help="control period, s (default: the scenario's)")
     ap.add_argument("--chunk", type=int, default=2048, help="samples per compiled chunk (default 2048)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo samples (default 0)")
     ap.add_argument("--tol", type=float, default=None, help="success: RMS e_z in the window <= tol, m "
                     "(default: the scenario's, 0.01 for admissible, 0.1 for paper)")
     ap.add_argument("--lqr-anchor", action="store_true",
                     help="also run the untuned LQR anchor (experiments.lqr_anchor, needs scipy) on the same samples "
                          "(dive scenarios with actuators only)")
     ap.add_argument("--resume", action="store_true", help="reuse finished chunks in OUT/chunks")
-    ap.add_argument("--overwrite", action="store_true",
-                    help="replace an earlier sweep of other settings in OUT (refused otherwise)")
-    ap.add_argument("--float32", action="store_true", help="run in float32 (faster; default float64)")
     from scvjax.study import distributed
     distributed.add_arguments(ap)
     return ap
@@ -141,8 +142,7 @@ def main(argv=None):
             import scipy  # noqa: F401
         except ImportError:
             ap.error("--lqr-anchor: needs scipy (pip install -e '.[bench]')")
-    if not args.float32:
-        jax.config.update("jax_enable_x64", True)
+    setup(precision=precision_of(args))
     from scvjax.study import distributed
     group = distributed.from_arguments(args, ap)  # before anything starts JAX's backend
     try:
@@ -224,8 +224,7 @@ def _run(args, ap, group, argv):
         (args.out / "heatmap.png").unlink()
     summary["total_wall_s"] = time.perf_counter() - t0
     write_json(args.out / "sweep.json", summary)
-    write_json(args.out / "manifest.json", dict(command="python -m experiments.robustness " +
-                                                " ".join(sys.argv[1:] if argv is None else argv), files=written))
+    finish(args.out, argv, written)
     print(f"wrote {args.out}: " + ", ".join(written))
     return rc
 
@@ -357,8 +356,6 @@ def _lqr_anchor(sc, scen, tol):
 
 
 def _figures(args, sc, pre, res, div, decimate):
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator, NullFormatter
     from scvjax.model.reference import reference_at
@@ -414,8 +411,6 @@ def _figures(args, sc, pre, res, div, decimate):
 
 def _grid(args, sc, pre, summary, tol, group):
     import scvjax
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from scvjax.study.sweep import sweep
     g = args.grid

@@ -17,15 +17,15 @@ gains, on one fixed batch of training samples, with the training surrogate law. 
 The target is the better (lower) of the two CMA-ES best losses; writes ``race.json`` (the three
 traces, each method's time and rollouts to the target, the gradient's wall-time speed-up over
 each CMA-ES; a CMA-ES that never reaches the target counts its whole run, so its speed-up is a
-lower bound, flagged; the fields against pycma's own best are kept) and ``race.png`` (loss
-against wall time and against rollouts). Needs the ``bench`` extra (cma, evosax).
+lower bound, flagged; the fields against pycma's own best are kept), ``race.png`` (loss
+against wall time and against rollouts) and ``manifest.json`` (the command and the files). Needs
+the ``bench`` extra (cma, evosax).
 """
 from __future__ import annotations
 
 import argparse
 import math
 import time
-from pathlib import Path
 
 import jax
 import jax.flatten_util
@@ -33,20 +33,20 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from experiments._cli import finish, horizon_flag, out_flag, scenario_flag, seed_flag, setup
 from experiments._common import check_out_dir, save_figure, write_json
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m experiments.tuning_race", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("results/tuning_race"), help="output folder")
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.tuning_race", description=__doc__.split("\n\n")[0],
+        parents=[out_flag("results/tuning_race", help="output folder"),
+                 scenario_flag("paper", help="scenario name or JSON file (default paper, as in docs/results.md)"),
+                 horizon_flag(3.0, help="simulated time, s (default 3)"),
+                 seed_flag(0, help="seed of the training batch, both CMA-ES runs and the members' jitter (default 0)")])
     ap.add_argument("--budget", type=float, default=120.0, help="wall seconds per method (default 120)")
-    ap.add_argument("--scenario", default="paper", help="scenario name or JSON file (default paper, as in "
-                    "docs/results.md)")
-    ap.add_argument("--horizon", type=float, default=3.0, help="simulated time, s (default 3)")
     ap.add_argument("--batch", type=int, default=32, help="training samples (default 32)")
     ap.add_argument("--preset", default="recommended", help="starting preset (default recommended)")
-    ap.add_argument("--seed", type=int, default=0,
-                    help="seed of the training batch, both CMA-ES runs and the members' jitter (default 0)")
     ap.add_argument("--learning-rate", type=float, default=0.3, help="adam step size (default 0.3)")
     ap.add_argument("--population", type=int, default=1, metavar="K",
                     help="adam members advanced as one vmapped step (default 1: the start alone)")
@@ -70,7 +70,7 @@ def main(argv=None):
         import evosax  # noqa: F401
     except ImportError:
         ap.error("the evosax CMA-ES needs the evosax package: pip install -e '.[bench]'")
-    jax.config.update("jax_enable_x64", True)
+    setup(precision="float64")
     from tuning.cmaes import run_cmaes
     from tuning.cmaes_jax import run_cmaes_jax
     from tuning.parameterization import TUNABLE
@@ -189,8 +189,6 @@ def main(argv=None):
                    gradient=g_trace, cmaes=res.trace, evosax=res_jax.trace)
     write_json(args.out / "race.json", summary)
 
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     labels = {"gradient": f"gradient (adam, population {K})", "pycma": "CMA-ES (pycma)", "evosax": "CMA-ES (evosax)"}
     fig, ax = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
@@ -209,6 +207,7 @@ def main(argv=None):
                  f"CMA-ES's best {fmt('pycma')}, {fmt('evosax')} sooner" if g_t["reached"]
                  else "gradient did not reach the better CMA-ES's best", fontsize=10)
     save_figure(fig, args.out / "race.png")
+    finish(args.out, argv, ["race.json", "race.png"])
     print(f"target {target:.4g} (best of {target_from}); time / rollouts to it:")
     for name, t in to_target.items():
         tt = f"{t['time_s']:.1f} s / {t['rollouts']}" if t["reached"] else f"not reached in {t['run_s']:.1f} s"

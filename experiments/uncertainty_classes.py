@@ -32,6 +32,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments._cli import (command_line, finish, gains_flag, out_flag, overwrite_flag, scenario_flag,  # noqa: E402
+                              seed_flag, setup)
 from experiments._common import check_out_dir, save_figure, write_atomic, write_json  # noqa: E402
 from scvjax.study.sweep import interval_around_zero  # noqa: E402
 
@@ -80,16 +82,17 @@ def _paper_x0():
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m experiments.uncertainty_classes",
                                  description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--scenario", default="sensed", help="scenario (name or JSON file); its sensors stay in the loop")
-    ap.add_argument("--gains", type=Path, default=DEFAULT_GAINS, help="gains file to fly")
-    ap.add_argument("--out", type=Path, default=Path("results/uncertainty_classes"), help="output folder")
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                                 parents=[scenario_flag("sensed", help="scenario (name or JSON file); its sensors "
+                                                                       "stay in the loop"),
+                                          gains_flag(DEFAULT_GAINS, help="gains file to fly"),
+                                          out_flag("results/uncertainty_classes", help="output folder"),
+                                          seed_flag(8_000_003, help="seed of the sensor realisations"),
+                                          overwrite_flag(help="replace an earlier classes.json in --out")])
     ap.add_argument("--samples", type=int, default=32, help="sensor realisations per grid value")
     ap.add_argument("--points", type=int, default=9, help="grid values per class (odd: nominal included)")
-    ap.add_argument("--seed", type=int, default=8_000_003, help="seed of the sensor realisations")
     ap.add_argument("--classes", nargs="+", default=list(CLASSES), choices=list(CLASSES), metavar="CLASS",
                     help=f"classes to sweep (default all: {', '.join(CLASSES)})")
-    ap.add_argument("--overwrite", action="store_true", help="replace an earlier classes.json in --out")
     args = ap.parse_args(argv)
     if args.samples < 1:
         ap.error(f"--samples: must be an int >= 1, got {args.samples}")
@@ -97,7 +100,7 @@ def main(argv=None):
         ap.error(f"--points: must be an odd int >= 3 (the nominal value on the grid), got {args.points}")
     if not args.gains.is_file():
         ap.error(f"--gains: {args.gains} is not a file")
-    jax.config.update("jax_enable_x64", True)
+    setup(precision="float64")
     from scvjax.control.gains_io import load_gains
     from scvjax.study.scenario import get_scenario
     from scvjax.model.fault import NO_FAULTS
@@ -136,9 +139,8 @@ def main(argv=None):
                   f"{(d.get('success_rate') or 0):.0%}", flush=True)
         ranges[name] = dict(unit=unit, stable=interval_around_zero(grid, np.asarray(stable) >= 1.0),
                             success=interval_around_zero(grid, np.asarray(success) >= 1.0))
-    cmd = "python -m experiments.uncertainty_classes " + " ".join(sys.argv[1:] if argv is None else argv)
     g = args.gains.resolve()
-    res = dict(command=cmd.strip(), scenario=sc.to_dict(),
+    res = dict(command=command_line("experiments.uncertainty_classes", argv), scenario=sc.to_dict(),
                gains=str(g.relative_to(ROOT) if g.is_relative_to(ROOT) else args.gains), samples=args.samples,
                seed=args.seed, fault_onset_s=T_FAULT, rows=rows, ranges=ranges, wall_s=time.perf_counter() - t0,
                note="one class at a time, every other class nominal, the scenario's sensors in the loop; stable "
@@ -146,8 +148,7 @@ def main(argv=None):
     write_json(args.out / "classes.json", res)
     write_atomic(args.out / "classes.md", markdown(res))
     plot(res, args.out / "classes.png")
-    write_json(args.out / "manifest.json", dict(command=res["command"], files=["classes.json", "classes.md",
-                                                                              "classes.png"]))
+    finish(args.out, argv, ["classes.json", "classes.md", "classes.png"])
     print(f"wrote {args.out} in {res['wall_s']:.0f} s")
     return 0
 
@@ -165,8 +166,6 @@ def markdown(res):
 
 
 def plot(res, path):
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     names = list(res["ranges"])
     cols = 5
