@@ -5,8 +5,8 @@
 
 The public names are every name of ``scvjax.__all__``, grouped by the subpackage that
 ``scvjax/__init__.py`` imports it from (model, control, sim, study; in ``__all__`` order within
-each), then the public names of ``tuning`` (``TUNING``: the package has no ``__all__`` and imports
-nothing, so they are listed here by their module path). For each name: its signature
+each), then the public names of ``tuning`` by module path (the table of its package docstring: the
+package has no ``__all__`` and imports nothing). For each name: its signature
 (``inspect.signature``; defaults by ``repr``, or the type name where the repr holds a memory
 address), its docstring, for a NamedTuple or dataclass a table of its fields (type, default and
 the comment that follows the field in the source), and the public methods and properties the
@@ -37,20 +37,30 @@ from typing import NamedTuple
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "api.md"
 GROUPS = ("model", "control", "sim", "study")
-# the public surface of tuning, by module (the package's __init__ is empty and stays free of imports)
-TUNING = (
-    ("tuning.train", ("TuneConfig", "tune", "TuneResult", "tune_with_restarts", "never_escaped", "tune_population",
-                      "PopulationResult", "member_configs", "Plateau", "PlateauState", "make_problem", "Problem")),
-    ("tuning.objective", ("ObjectiveConfig", "robust_loss", "CostTerms", "sample_costs", "aggregate",
-                          "batch_rollout", "sim_for")),
-    ("tuning.optimizer", ("OptimizerConfig",)),
-    ("tuning.parameterization", ("tunable_fields", "to_raw", "from_raw")),
-    ("tuning.report", ("evaluate", "summarize", "compare", "report_markdown", "worse_than_start")),
-    ("tuning.cmaes", ("run_cmaes", "CMAResult")),
-    ("tuning.cmaes_jax", ("run_cmaes_jax", "default_popsize")),
-    ("tuning.pareto", ("pareto_front", "ParetoResult", "dominated", "geometric_factors")),
-    ("tuning.progress", ("ProgressBar",)),
-)
+# the public surface of tuning is the table in its package docstring (tuning/__init__.py, which has no
+# __all__ and imports nothing): "  tuning.module   Name, name, ..." lines, continued on indented lines
+
+
+def tuning_public() -> tuple:
+    """((module, (names...)), ...) from the table of ``tuning.__doc__``, in its order."""
+    import tuning
+    out, cur = [], None
+    for line in (tuning.__doc__ or "").splitlines():
+        m = re.match(r"^  (tuning\.\w+)\s+(\S.*)$", line)
+        if m:
+            cur = [m.group(1), []]
+            out.append(cur)
+            text = m.group(2)
+        elif cur is not None and line.startswith(" " * 10) and line.strip():
+            text = line
+        else:
+            cur = None
+            continue
+        text = re.sub(r"\([^)]*\)", "", text)
+        cur[1] += [n for n in re.findall(r"[A-Za-z_]\w*", text)]
+    return tuple((mod, tuple(names)) for mod, names in out)
+
+
 # the control-law interface every family's config implements (scvjax.control.control_law): documented there
 INTERFACE = frozenset({"shapes", "validate", "prepare", "init", "step", "record", "for_training"})
 ADDRESS = re.compile(r"0x[0-9a-fA-F]{4,}")
@@ -141,11 +151,18 @@ def entries() -> tuple:
         by_group[parts[1]].append(Entry(f"scvjax.{name}", f"scvjax.{parts[1]}", name, obj, defined))
     for g in GROUPS:
         out += by_group[g]
-    for mod, names in TUNING:
-        m = importlib.import_module(mod)
+    table = tuning_public()
+    if not table:
+        problems.append("tuning/__init__.py: its docstring has no table of the public names (tuning.module  Name, ...)")
+    for mod, names in table:
+        try:
+            m = importlib.import_module(mod)
+        except ImportError as e:
+            problems.append(f"{mod}: listed in tuning's docstring, cannot be imported ({e})")
+            continue
         for name in names:
             if not hasattr(m, name):
-                problems.append(f"{mod}.{name}: listed in experiments/api_reference.py TUNING, not defined there")
+                problems.append(f"{mod}.{name}: listed in tuning's docstring, not defined there")
                 continue
             out.append(Entry(f"{mod}.{name}", mod, name, getattr(m, name), mod))
     return out, problems
@@ -323,7 +340,7 @@ def render(entry: Entry, seen: dict, problems: list) -> list:
     lines = [f"### `{title}`", ""]
     alias = seen.get(id(obj)) if (inspect.isclass(obj) or inspect.isfunction(obj)) else None
     if alias is not None:
-        doc = attribute_doc(entry.module if entry.group == "tuning" else "scvjax", entry.name)
+        doc = attribute_doc(entry.module if entry.title.startswith("tuning.") else "scvjax", entry.name)
         lines += [f"*alias of `{alias}` (the same object)*", ""]
         if doc is None:
             problems.append(f"{title}: an alias without an attribute docstring (a string right after the assignment)")
@@ -421,7 +438,8 @@ def build() -> tuple:
              "is out of date, when a public name has no docstring, when a function that takes arguments has no "
              "`Arguments:` section or when a field has no description.", "",
              "Public: every name of `scvjax.__all__` (grouped by the subpackage it comes from; every one is "
-             "importable as `scvjax.NAME`), then the public names of `tuning` by module (import them from there: "
+             "importable as `scvjax.NAME`), then the public names of `tuning` by module (the table of its package "
+             "docstring; import them from their module: "
              "`from tuning.train import TuneConfig, tune`). Notation and units: x = [z m, theta rad, w m/s, "
              "q rad/s], u = [delta_f, delta_c] rad, t in s (`scvjax.model.plant`; docs/model.md). Equation "
              "numbers are the paper's.", "", "## Contents", ""]

@@ -19,7 +19,7 @@ import numpy as np
 class CMAResult(NamedTuple):
     """What ``run_cmaes`` and ``tuning.cmaes_jax.run_cmaes_jax`` return."""
 
-    best_x: np.ndarray  # (d,) the best point evaluated (x0 if none was better), float64
+    best_x: np.ndarray  # (d,) the best point of any generation's population (x0 itself is not scored), float64
     best_loss: float    # its loss (a non-finite loss counts as 1e30)
     trace: list  # dicts: generation, wall_s, rollouts, best_loss, mean_loss
 

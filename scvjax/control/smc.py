@@ -506,6 +506,6 @@ SMCConfig.params_type = SMCParams  # the control-law interface (scvjax.control.c
 
 # the names before the families were several: kept as aliases of the same classes
 ControllerConfig = SMCConfig
-"""The former name of ``SMCConfig`` (the same class), kept so that older code and pickles work."""
+"""The former name of ``SMCConfig`` (the same class), kept so that older code works."""
 ControllerParams = SMCParams
 """The former name of ``SMCParams`` (the same class), kept so that older code works."""

@@ -159,19 +159,18 @@ def rollout(plant: PlantParams, controller, x0=None, *,
         parameter. Inputs are validated before compilation; inside ``jax.jit``/``jax.vmap``/
         ``jax.grad`` only shapes and types can be checked (the values are tracers).
 
+    ``rollout`` composes with ``jax.vmap`` (over any traced leaf, e.g. ``PlantParams(cx0=c)``; for
+    batches ``rollout_batch`` is faster) and ``jax.grad`` (of a metric with respect to the
+    controller's parameters: the README's example, ``tests/test_composability.py``).
+
     Examples:
-      >>> import jax, scvjax
+      >>> import scvjax
       >>> preset = scvjax.get_preset("paper")
       >>> sim = scvjax.SimConfig(horizon=0.1)
       >>> out = scvjax.rollout(scvjax.PlantParams(), preset.params, config=preset.config, sim=sim,
       ...                      disturbance=scvjax.planing_disturbance(0.1))
-      >>> out.x.shape, bool(out.diverged)   # the faithful preset diverges within 60 ms
-      ((101, 4), True)
-      >>> cx0s = jax.numpy.array([0.738, 0.902])   # paper's -10 % and +10 %
-      >>> batch = jax.vmap(lambda c: scvjax.rollout(scvjax.PlantParams(cx0=c), preset.params,
-      ...                  config=preset.config, sim=sim).metrics.iae_z)(cx0s)
-      >>> batch.shape
-      (2,)
+      >>> out.x.shape, out.u.shape, bool(out.diverged)   # the faithful preset diverges within 60 ms
+      ((101, 4), (100, 2), True)
     """
     x0, reference, disturbance, config, sim = _with_defaults(x0, reference, disturbance, config, sim)
     if check:

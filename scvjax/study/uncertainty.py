@@ -143,12 +143,6 @@ def sample_scenarios(key, n: int, spec: UncertaintySpec = PAPER_SPEC, *, nominal
     Raises:
       ValueError: ``n`` not an int >= 1, ``spec`` not an ``UncertaintySpec``, or ``x0`` not 4
         finite numbers.
-
-    Examples:
-      >>> import jax, scvjax
-      >>> s = scvjax.sample_scenarios(jax.random.PRNGKey(0), 2)
-      >>> s.plant.cx0.shape, s.x0.shape, bool((abs(s.plant.cx0 / 0.82 - 1) <= 0.1 + 1e-6).all())   # +-10 %
-      ((2,), (2, 4), True)
     """
     check_draw(n, spec)
     v.check_shape("x0", x0, (4,))
