@@ -18,8 +18,8 @@ validated gains).
 
 Stop on convergence per weighting (``cfg.plateau_patience`` > 0): the plateau criterion of
 ``tuning.train`` (``train.plateau_of``: the same ``Plateau``, on each weighting's own validation
-cost) halves that weighting's step size (its own learning-rate scale, ``cfg.plateau_factor``) after
-a plateau, and declares it converged after ``cfg.plateau_reductions`` reductions without an
+cost) multiplies that weighting's step size (its own learning-rate scale) by ``cfg.plateau_factor``
+after a plateau, and declares it converged after ``cfg.plateau_reductions`` reductions without an
 improvement; a converged weighting is frozen (its gains and optimiser state no longer move) while
 the others go on, and the run stops when every weighting has converged or after ``cfg.steps``
 steps (the guard). ``converged`` / ``converged_step`` per weighting say which.

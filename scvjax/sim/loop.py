@@ -49,7 +49,7 @@ class Trajectory(NamedTuple):
     t: jnp.ndarray         # (T+1,) s
     x: jnp.ndarray         # (T+1, 4) [z m, theta rad, w m/s, q rad/s]
     x_d: jnp.ndarray       # (T+1, 4) reference state
-    F_p: jnp.ndarray       # (T+1,) planing force of the true plant, N
+    F_p: jnp.ndarray       # (T+1,) planing force of the true plant, N (from its constants before any fault)
     u: jnp.ndarray         # (T, 2) [delta_f, delta_c] applied (servo position at t_k), rad
     u_cmd: jnp.ndarray     # (T, 2) the controller's command before any saturation, rad
     controller: object     # the family's record (``config.record``): e.g. SMCRecord (s, gamma_hat, ...)
