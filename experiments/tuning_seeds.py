@@ -4,9 +4,9 @@
     # e.g. the continuation over the servo limits:
     python -m experiments.tuning_seeds --out results/seeds_continuation -- --limit-schedule 3 1.5 1
 
-Runs ``python -m tuning --out DIR/seed_K --seed K --allow-worse EXTRA --no-progress`` for every seed, one
-after the other (each run uses every core; with ``-- --population 1`` also ``--restarts 0``, one run per
-seed, unless EXTRA sets ``--restarts``), and writes DIR/seeds.json and DIR/seeds.md: per seed
+Runs ``python -m tuning --out DIR/seed_K --seed K --restarts 0 --allow-worse EXTRA --no-progress`` for
+every seed, one after the other (each run uses every core; one run per seed: ``--restarts 0`` is left
+out when EXTRA sets ``--restarts`` or a ``--population`` of more than one), and writes DIR/seeds.json and DIR/seeds.md: per seed
 the held-out report of that run (256 samples, exact laws: diverged, success, share inside the
 model's validity range, peak deflection of each servo against the scenario's limits, robust
 cost, median settled RMS error), the best step, whether and where the run converged (or stopped on
@@ -47,10 +47,10 @@ def main(argv=None):
         run = args.out / f"seed_{s}"
         if not (run / "report.json").exists():
             cmd_extra = ["--resume"] if (run / "checkpoint.npz").exists() else []  # an interrupted run: continue it
-            # one run per seed: a single member (--population 1) is not restarted unless asked; a population
-            # (the default) has no restarts
-            single = "--population" in extra and extra[extra.index("--population") + 1:][:1] == ["1"]
-            once = ["--restarts", "0"] if single and "--restarts" not in extra else []
+            # one run per seed: a single member (the default) is not restarted unless asked; a population
+            # has no restarts
+            pop = extra[extra.index("--population") + 1:][:1] if "--population" in extra else ["1"]
+            once = ["--restarts", "0"] if pop == ["1"] and "--restarts" not in extra else []
             # a run no better than its start is a result of the study (a column), not a failure (exit 3)
             cmd = [sys.executable, "-m", "tuning", "--out", str(run), "--seed", str(s), "--no-progress", *once,
                    "--allow-worse", *extra, *cmd_extra]

@@ -10,10 +10,10 @@ closed loop on a scenario (default ``admissible``: a 20 m dive over 3 s through 
 history.json, loss_curve.png, report.json and report.md (held-out comparison on the same
 scenario, exact laws), checkpoint.npz. On a CPU it gives XLA one host device per core (the
 largest count <= cores that divides the batches; not when XLA_FLAGS sets a count) and splits
-every batch over them (a population runs on one device). By default it tunes a population of
-``DEFAULT_POPULATION`` members (training seeds seed, seed + 1, ...) in one vmapped program and keeps
-the best by validation; ``--population 1`` runs one member, which checkpoints, resumes and restarts a
-run that never leaves the diverged region (``--restarts``, default 1).
+every batch over them. A single member (the default) checkpoints, resumes, and restarts a run that
+never leaves the diverged region (``--restarts``, default 1); ``--population K`` tunes K members
+(training seeds seed, seed + 1, ...) in one vmapped program, its members split over the devices, and
+keeps the best by validation.
 
 The run stops on convergence (``--patience``: a plateau of the validation cost, after step-size
 reductions) or on its budget of ``--steps`` steps, and says which. A start that diverges on every
@@ -90,10 +90,10 @@ def build_config(args, ap):
         ap.error(str(e))
 
 
-# members of the default population: over training seeds 0-9 the single-member default run converged
-# with 0 held-out divergences every time, but its median settled RMS ranged 0.030-0.16 mm (5.3x;
-# docs/figures/tuning_seeds/population1); a population keeps the best of K training batches
-DEFAULT_POPULATION = 4
+# members of the default run: one. Over training seeds 0-15 the single-member run converged with no
+# held-out divergence every time (docs/figures/tuning_seeds/default); a population of 4 costs about 4x the
+# compute per step on this 2-core machine for no measured gain in reliability
+DEFAULT_POPULATION = 1
 DEFAULT_PATIENCE = 3  # validations (every val_every = 5 steps: 15 steps) without a 0.1 % improvement
 # the budget (--steps) of this command: a guard, the run stops on convergence before it. Measured on
 # admissible (seed 0, 2 cores): the default run converges at step 70 of 200; at the former budget of 60 it
@@ -159,7 +159,7 @@ def main(argv=None, host_devices=False):
                          "(default fixed_gain_twin; none: tune from the dead start)")
     ap.add_argument("--population", type=int, default=None, metavar="K",
                     help=f"tune K members at once (training seeds seed, seed + 1, ...; one vmapped program per step, "
-                         f"on one device, not checkpointed) and keep the best member by validation; history.json "
+                         f"its members split over the devices, not checkpointed) and keep the best member by validation; history.json "
                          f"and report.json give the spread; replaces --restarts (default {DEFAULT_POPULATION}; 1 "
                          f"when --resume or --restarts is given: a single member checkpoints)")
     ap.add_argument("--start-jitter", type=float, default=0.0, metavar="S",

@@ -1077,6 +1077,14 @@ def member_configs(cfg: TuneConfig, population: int, start_jitter: float = 0.0) 
             for k in range(population)]
 
 
+def member_mesh(population: int):
+    """A 1-D mesh over the local devices for a population's member axis: the largest device count that
+    divides ``population``; None when that is one device (the members then run on the default device)."""
+    devs = jax.local_devices()
+    n = max(d for d in range(1, len(devs) + 1) if population % d == 0)
+    return None if n == 1 else sharding.sample_mesh(devs[:n])
+
+
 def _stack(trees):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
 
@@ -1095,7 +1103,7 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
     that converged or stopped is frozen while the others go on. The members' validation batches
     differ, so their returned gains are compared on one batch, the first member's (``selection_costs``),
     and so is the start: never worse than the start, when no member beats it there the best member's
-    result is the start. Returns every member, the best and the spread of the selection costs. Runs on one device (``data_parallel`` is not used)
+    result is the start. Returns every member, the best and the spread of the selection costs. The members are split over the local devices (``member_mesh``; ``data_parallel`` is not used)
     and writes no checkpoint (a population is not resumable).
 
     Arguments:
@@ -1112,6 +1120,9 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
     """
     cfgs = member_configs(cfg, population, start_jitter)
     K = len(cfgs)
+    mesh = member_mesh(K)  # the members split over the local devices (one XLA CPU device runs on one core)
+    stack = _stack if mesh is None else (lambda trees: sharding.shard_batch(
+        jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees), mesh))
     probs = [make_problem(dataclasses.replace(c, data_parallel=False)) for c in cfgs]
     p0 = probs[0]
     base, opt = p0.base, p0.opt
@@ -1128,7 +1139,7 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
     step_all = jax.jit(jax.vmap(member_step, in_axes=(0, 0, 0, 0, None, None, None)))
     val_all = jax.jit(jax.vmap(lambda raw, samples: validation_cost(
         raw, base.params, samples, p0.reference, config=base.config, sim=p0.eval_sim, obj=p0.objective)))
-    val_samples = _stack([p.val_samples for p in probs])
+    val_samples = stack([p.val_samples for p in probs])
     plateau = plateau_of(cfg)
 
     raws = [p.raw0 for p in probs]
@@ -1143,7 +1154,7 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
     conv_step = [None] * K
 
     def validate(members, step_done, **tags):
-        out = val_all(_stack(raws), val_samples)
+        out = val_all(stack(raws), val_samples)
         costs, divs = np.asarray(out[0]), np.asarray(out[1])
         for k in members:  # the same rules as tune's validate, per member
             cost = float(costs[k]) if math.isfinite(float(costs[k])) else math.inf
@@ -1188,7 +1199,7 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
         t0 = time.perf_counter()
         lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
         new_raw, new_opt, gnorm, loss, terms = step_all(
-            _stack(raws), _stack([p.sampler(step) for p in probs]), _stack(opts),
+            stack(raws), stack([p.sampler(step) for p in probs]), stack(opts),
             jnp.asarray([b["lr_scale"] for b in bests]), jnp.asarray(anneal_scale(cfg, step)), jnp.asarray(lf),
             jnp.asarray(width))
         jax.block_until_ready(new_raw)
@@ -1245,8 +1256,8 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
                                 start_cost=None)
     # the members' validation batches differ (val_seed + their seed): they are compared, and the start with
     # them, on one batch, the first member's (the base seed's), under the exact laws
-    common = _stack([p0.val_samples] * K)
-    costs = np.asarray(val_all(_stack([b["raw"] for b in bests]), common)[0])
+    common = stack([p0.val_samples] * K)
+    costs = np.asarray(val_all(stack([b["raw"] for b in bests]), common)[0])
     score = [float(c) if math.isfinite(float(c)) else math.inf for c in costs]
     best = int(np.argmin(score))
     start_cost = validations[0][0]["cost"]  # the start on that batch: the first member's step-0 validation
