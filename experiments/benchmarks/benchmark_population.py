@@ -1,0 +1,88 @@
+"""The cost of a population per step: K members in one vmapped program against one member.
+
+    python -m experiments.benchmarks.benchmark_population [--populations 1 2 4 8] [--steps 8]
+        [--json results/population.json]
+
+One member is the default ``python -m tuning`` step (``tuning.train.tune``: the batch of 16 split over
+one XLA host device per core); a population of K is ``tuning.train.tune_population`` (K members of 16
+samples each, one vmapped step, the members split over the same devices). Both run the default
+``TuneConfig`` on the admissible scenario (6000 control steps, the sqrt(T) block checkpoint) without
+validation (keep-best off), for ``--steps`` steps; the time of a step is the median of the steps
+after the first (which compiles), as each run records it (``step_time_s``: the step waited for).
+The runs alternate in one process, so that a change of the machine's load hits all of them.
+Reported per K: the median step time, its ratio to one member's, and the cost per member.
+The target: a population of 8 costs <= 3x one member per step.
+"""
+from __future__ import annotations
+
+from scvjax.study.sharding import use_host_cores  # imports JAX, whose backend starts later
+
+if __name__ == "__main__":
+    use_host_cores()
+
+import argparse  # noqa: E402  (after the device count is fixed, before JAX starts)
+import dataclasses  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+
+from experiments._cli import command_line, json_flag, setup  # noqa: E402
+from experiments.benchmarks._timer import median  # noqa: E402
+from scvjax.outputs import write_json  # noqa: E402
+
+
+def step_times(cfg, population: int) -> list:
+    """The step times (s) of one run: ``tune`` for one member, ``tune_population`` for several."""
+    from tuning.train import tune, tune_population
+    if population == 1:
+        with tempfile.TemporaryDirectory() as tmp:
+            res = tune(cfg, Path(tmp))
+        return [h["step_time_s"] for h in res.history]
+    pop = tune_population(cfg, population)
+    return [h["step_time_s"] for h in pop.members[0].history]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m experiments.benchmarks.benchmark_population",
+                                 description=__doc__.split("\n\n")[0],
+                                 parents=[json_flag("results/population.json",
+                                                    help="output JSON (default results/population.json)")])
+    ap.add_argument("--populations", type=int, nargs="+", default=[1, 8],
+                    help="population sizes K to time (1: the default single-member run; default 1 8)")
+    ap.add_argument("--steps", type=int, default=8, help="optimiser steps per run (the first compiles; default 8)")
+    ap.add_argument("--rounds", type=int, default=1, help="times each size is run, alternating (default 1)")
+    args = ap.parse_args(argv)
+    if any(k < 1 for k in args.populations) or 1 not in args.populations:
+        ap.error(f"--populations: sizes >= 1, including 1 (the reference), got {args.populations}")
+    if args.steps < 3:
+        ap.error(f"--steps: at least 3 (the first step compiles), got {args.steps}")
+    if args.rounds < 1:
+        ap.error(f"--rounds: must be >= 1, got {args.rounds}")
+    setup("float64")
+    from tuning.train import TuneConfig
+    cfg = dataclasses.replace(TuneConfig(), steps=args.steps, keep_best=False, checkpoint_every=10**6)
+    times = {k: [] for k in args.populations}
+    for r in range(args.rounds):
+        for k in args.populations:
+            t = step_times(cfg, k)
+            times[k] += t[1:]
+            print(f"round {r + 1}: K={k}: median step {median(t[1:]):.3f} s (first, compiling: {t[0]:.1f} s)",
+                  flush=True)
+    one = median(times[1])
+    rows = [dict(population=k, step_s_median=median(times[k]), ratio_to_one=median(times[k]) / one,
+                 per_member_s=median(times[k]) / k, step_times_s=times[k]) for k in args.populations]
+    out = dict(command=command_line("experiments.benchmarks.benchmark_population", argv), devices=len(jax.devices()),
+               batch_per_member=cfg.batch, steps=args.steps, rounds=args.rounds, rows=rows,
+               target="population of 8 <= 3x one member per step")
+    write_json(Path(args.json), out)
+    for row in rows:
+        print(f"K={row['population']}: {row['step_s_median']:.3f} s/step, {row['ratio_to_one']:.2f}x one member, "
+              f"{row['per_member_s']:.3f} s per member")
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
