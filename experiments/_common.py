@@ -11,7 +11,7 @@ from scvjax.outputs import (check_out_dir, check_out_file, refuse_overwrite, sav
                             write_atomic, write_json)
 
 # the trim checks live in scvjax.study.scenario, where tuning uses them too
-from scvjax.study.scenario import INPUTS, trim_limit_message, trim_within_limits  # noqa: E402,F401
+from scvjax.study.feasibility import INPUTS, trim_limit_message, trim_within_limits  # noqa: E402,F401
 
 
 def check_grid(g, parser) -> None:

@@ -54,7 +54,8 @@ from scvjax.control.gains_io import load_gains, save_gains
 from scvjax.sim.metrics import MetricConfig, Metrics
 from scvjax.sim.closed_loop import PAPER_X0, Rollout, SimConfig, Trajectory, cast_floats, rollout, rollout_batch
 from scvjax.study.uncertainty import Samples, UncertaintySpec, sample_scenarios
-from scvjax.study.scenario import SCENARIOS, Authority, Feasibility, Scenario, get_scenario
+from scvjax.study.feasibility import Authority, Feasibility
+from scvjax.study.scenario import SCENARIOS, Scenario, get_scenario
 from scvjax.study.sweep import SweepResult, stable_range, sweep
 
 __all__ = [

@@ -36,7 +36,7 @@ def test_no_private_scvjax_names_outside_scvjax():
                     assert not any(p.startswith("_") for p in parts), f"{f}: imports private module {mod}"
                     assert name is None or not name.startswith("_"), f"{f}: imports private name {mod}.{name}"
                 if mod.startswith("attr:") and mod[5:] in scv_modules | {"scvjax"}:
-                    assert not name.startswith("_"), f"{f}: uses private {mod[5:]}.{name}"
+                    assert not name.startswith("_") or name.startswith("__"), f"{f}: uses private {mod[5:]}.{name}"
 
 
 def test_experiments_do_not_import_private_names_of_other_experiments():

@@ -238,7 +238,7 @@ def _run(args, argv, cfg, group):
     t0 = time.perf_counter()
     sc = cfg.resolved_scenario
     # a start whose level trim lies beyond the servo limits cannot fly: refused before any tuning
-    from scvjax.study.scenario import trim_limit_message
+    from scvjax.study.feasibility import trim_limit_message
     msg = trim_limit_message(sc, sc.initial_state()[1], "the nominal plant")
     if msg is None and sc.actuators:
         held = sc.samples(jax.random.PRNGKey(cfg.holdout_seed + cfg.seed), cfg.holdout, cfg.uncertainty)
