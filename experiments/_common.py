@@ -10,7 +10,7 @@ import numpy as np
 from scvjax.outputs import (check_out_dir, check_out_file, refuse_overwrite, save_figure, to_jsonable,  # noqa: F401
                             write_atomic, write_json)
 
-# the trim checks live in scvjax.study.scenario, where tuning uses them too
+# the trim checks live in scvjax.study.feasibility, where tuning uses them too
 from scvjax.study.feasibility import INPUTS, trim_limit_message, trim_within_limits  # noqa: E402,F401
 
 
