@@ -1,5 +1,5 @@
 """The closed loop of ``scvjax.rollout`` written as a user without JAX would: NumPy, all
-samples stepped together in a Python loop (baseline of ``experiments.benchmark``), and a
+samples stepped together in a Python loop (baseline of ``experiments.benchmarks.benchmark``), and a
 per-sample SciPy ``solve_ivp`` per control interval. Supports the configuration of the
 ``recommended`` preset (no integral term, feedforward, 'sat' switching, state RBF input,
 eq. 35 'paper' adaptation, eq. 30 shape updates), which is what the benchmark runs; the test

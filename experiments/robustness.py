@@ -37,7 +37,7 @@ Run as a command, it gives XLA one host device per CPU core (``XLA_FLAGS=
 --xla_force_host_platform_device_count=<cores>``, unless XLA_FLAGS already sets a device
 count) and the sweep shards every chunk over them: one XLA CPU device runs the batched loop on
 one core, and two devices give 1.96x the throughput of one on this 2-core machine
-(``python -m experiments.benchmark_sweep``, docs/results.md). Imported, it changes nothing.
+(``python -m experiments.benchmarks.benchmark_sweep``, docs/results.md). Imported, it changes nothing.
 """
 from __future__ import annotations
 

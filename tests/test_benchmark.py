@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from experiments.benchmark import main
+from experiments.benchmarks.benchmark import main
 
 
 @pytest.mark.slow  # 75 s; the benchmark is a measuring tool, its numbers are checked by running it
@@ -27,7 +27,7 @@ def test_quick_benchmark_schema(tmp_path):
 
 @pytest.mark.slow
 def test_profile_harness_runs(tmp_path):
-    from experiments.benchmark_profile import main as profile_main
+    from experiments.benchmarks.benchmark_profile import main as profile_main
     out = tmp_path / "p.json"
     assert profile_main(["--batch", "8", "--steps", "4", "--json", str(out)]) == 0
     d = json.loads(out.read_text())
@@ -39,7 +39,7 @@ def test_loop_kernels_names_every_loop_of_a_nested_scan_and_its_gradient():
     import jax
     import jax.numpy as jnp
 
-    from experiments.benchmark_tuning_step import loop_kernels
+    from experiments.benchmarks.benchmark_tuning_step import loop_kernels
 
     def f(w, x):
         def inner(c, _):
@@ -68,7 +68,7 @@ def test_loop_kernels_names_every_loop_of_a_nested_scan_and_its_gradient():
     (["--horizon", "-1"], "--horizon: must be > 0"),
 ])
 def test_tuning_step_benchmark_refuses_bad_arguments(argv, match, capsys):
-    from experiments.benchmark_tuning_step import main as step_main
+    from experiments.benchmarks.benchmark_tuning_step import main as step_main
     with pytest.raises(SystemExit):
         step_main(argv)
     assert match in capsys.readouterr().err
@@ -76,7 +76,7 @@ def test_tuning_step_benchmark_refuses_bad_arguments(argv, match, capsys):
 
 @pytest.mark.slow  # 40 s: compiles the tuner's forward and value-and-grad
 def test_tuning_step_benchmark_writes_times_and_kernel_counts(tmp_path):
-    from experiments.benchmark_tuning_step import main as step_main
+    from experiments.benchmarks.benchmark_tuning_step import main as step_main
     out = tmp_path / "t.json"
     step_main(["--batches", "2", "--calls", "1", "--horizon", "0.05", "--json", str(out)])
     d = json.loads(out.read_text())

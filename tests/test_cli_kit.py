@@ -127,3 +127,100 @@ def test_regenerate_reruns_a_docs_dir_record_into_scratch_never_over_the_committ
     assert docs != "docs/figures" and (tmp_path / docs / "claims.md").exists()
     assert o.status == "identical", o
     assert {p.name: p.read_bytes() for p in fig.iterdir()} == committed
+
+
+# ---- every command of experiments records its command; one start-up switch; one timer ----------------
+
+import ast  # noqa: E402
+import re  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+STUDIES = {"ablation", "dt_study", "frontier", "lqr_anchor", "noise_frontier", "pareto", "reproduce_paper",
+           "robustness", "tuning_race", "uncertainty_classes", "compare_controllers", "tuning_seeds"}
+BENCHMARKS = {"benchmark", "benchmark_grad", "benchmark_layout", "benchmark_profile", "benchmark_scaling",
+              "benchmark_sweep", "benchmark_tuning_step"}
+# converted to the kit once the long studies they were running had finished (they record a command by hand)
+PENDING = {"compare_controllers", "tuning_seeds"}
+
+
+def _commands():
+    """{name: (path, source, ast)} of the modules of experiments/ (benchmarks/ included) that define main."""
+    out = {}
+    for f in sorted(EXPERIMENTS.rglob("*.py")):
+        if f.name.startswith("_"):
+            continue
+        src = f.read_text()
+        tree = ast.parse(src)
+        if any(isinstance(n, ast.FunctionDef) and n.name == "main" for n in tree.body):
+            out[f.stem] = (f, src, tree)
+    return out
+
+
+def _called(tree):
+    return {n.func.id if isinstance(n.func, ast.Name) else n.func.attr for n in ast.walk(tree)
+            if isinstance(n, ast.Call) and isinstance(n.func, (ast.Name, ast.Attribute))}
+
+
+def _declares(tree, flag):
+    """Whether the module declares ``flag``: add_argument("--flag", ...) or the kit's parent flag_flag(...)."""
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr == "add_argument" \
+                and n.args and isinstance(n.args[0], ast.Constant) and n.args[0].value == flag:
+            return True
+    return f"{flag[2:]}_flag" in _called(tree)
+
+
+def test_every_command_that_writes_results_records_its_command():
+    cmds = _commands()
+    assert STUDIES | BENCHMARKS | {"regenerate"} <= set(cmds)
+    for name, (f, src, tree) in cmds.items():
+        calls = _called(tree)
+        if name in PENDING:
+            assert re.search(r"command\s*=", src), f"{f}: records no command"
+        elif _declares(tree, "--out"):  # a folder of results: OUT/manifest.json
+            assert "finish" in calls, f"{f}: writes --out without calling finish()"
+        elif _declares(tree, "--json") or _declares(tree, "--work"):  # one file (or a report): its command in it
+            assert "command_line" in calls or "finish" in calls, f"{f}: records no command_line()"
+        else:
+            assert name not in STUDIES | BENCHMARKS, f"{f}: declares no output flag"
+
+
+def test_x64_and_the_backend_are_switched_only_by_setup():
+    for f in sorted(EXPERIMENTS.rglob("*.py")):
+        if f.name == "_cli.py" or f.stem in PENDING:
+            continue
+        src = f.read_text()
+        assert "jax_enable_x64" not in src and "matplotlib.use(" not in src, f"{f}: call experiments._cli.setup"
+    for name, (f, src, tree) in _commands().items():
+        if name in STUDIES - PENDING and ("jax" in src or "matplotlib" in src):
+            assert "setup" in _called(tree), f"{f}: main does not call setup()"
+
+
+def _import_time_calls(tree):
+    """The calls a module makes when imported (outside functions, classes and the __main__ block), but for
+    Path(...) constants."""
+    calls = []
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef, ast.Import, ast.ImportFrom)):
+            continue
+        if isinstance(node, ast.If) and "__main__" in ast.unparse(node.test):
+            continue
+        for n in ast.walk(node):
+            if isinstance(n, ast.Call) and not ast.unparse(n).startswith("Path("):
+                calls.append(ast.unparse(n))
+    return calls
+
+
+def test_the_benchmarks_share_one_timer_and_do_nothing_at_import():
+    for name in BENCHMARKS:
+        f = EXPERIMENTS / "benchmarks" / f"{name}.py"
+        src = f.read_text()
+        assert "perf_counter" not in src and "statistics" not in src, f"{f}: time with experiments.benchmarks._timer"
+        # benchmark_profile reads the kernels' times from the profiler's trace: no wall clock
+        assert "_timer" in src or name == "benchmark_profile", f
+        assert _import_time_calls(ast.parse(src)) == [], f
+        assert f"prog=\"python -m experiments.benchmarks.{name}\"" in src or "MODULE" in src, f
+    assert not any(EXPERIMENTS.glob("benchmark*.py"))  # moved into experiments/benchmarks/
+    readme = (EXPERIMENTS / "benchmarks" / "README.md").read_text()
+    assert all(f"python -m experiments.benchmarks.{name}" in readme for name in BENCHMARKS)

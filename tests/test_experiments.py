@@ -232,7 +232,7 @@ def test_lqr_anchor_checks_its_output_before_running(tmp_path, capsys, monkeypat
 
 
 def test_benchmark_refuses_an_existing_json_unless_overwrite(tmp_path, capsys, monkeypatch):
-    from experiments import benchmark
+    from experiments.benchmarks import benchmark
     Started = _no_run(monkeypatch, benchmark, "cpu_peak")
     f = tmp_path / "existing.json"
     f.write_text("{}")

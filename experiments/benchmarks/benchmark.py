@@ -1,6 +1,6 @@
 """Benchmark harness of the closed loop (RK4 plant, RBF adaptive SMC, ``recommended`` preset).
 
-    python -m experiments.benchmark [--json results/benchmark.json] [--quick]
+    python -m experiments.benchmarks.benchmark [--json results/benchmark.json] [--quick] [--only sensing]
 
 Measures in one run (medians of several timed calls after compilation):
   1. forward throughput (sample-steps/s) at batch 1, 16, 256, 4096 in float32 and float64;
@@ -10,13 +10,16 @@ Measures in one run (medians of several timed calls after compilation):
      temporaries, no execution);
   4. compile time against horizon;
   5. baselines on the same closed loop: NumPy stepping all samples together in a Python loop,
-     and one SciPy ``solve_ivp`` per sample per control interval (``experiments._numpy_loop``);
+     and one SciPy ``solve_ivp`` per sample per control interval (``experiments._numpy_loop``; one timed
+     call after a one-step warm-up);
   6. FLOPs per sample-step from XLA's cost analysis and the fraction of this CPU's peak rate
      (cores x clock x SIMD lanes x FMA units x 2);
   7. the cost of the sensing model (``scvjax.model.sensing``: the ``sensed`` scenario's suite, Kalman
      estimate of w, latency, 500 Hz control) against the noise-free forward on the same samples,
      batch and dtype, the two timed alternately in one run (``--only sensing`` runs this alone).
-``--quick`` shrinks every size (for the test suite); its numbers are not meaningful.
+``--quick`` shrinks every size (for the test suite); its numbers are not meaningful. Every time is
+taken by the benchmarks' one timer (``experiments.benchmarks._timer``). The JSON records the command
+(``command``).
 """
 from __future__ import annotations
 
@@ -26,12 +29,16 @@ import os
 import platform
 import re
 import sys
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from experiments._cli import command_line, json_flag, overwrite_flag, quick_flag, setup
+from experiments.benchmarks._timer import median, median_time, stopwatch, time_calls
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def cpu_peak():
@@ -57,11 +64,12 @@ def cpu_peak():
 
 
 TWO_DEVICE_CHILD = r"""
-import os, sys, time, json
+import os, sys, json
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=%(nd)d"
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 import scvjax
+from experiments.benchmarks._timer import median_time
 from scvjax.study.uncertainty import sample_scenarios
 from tuning.objective import batch_rollout
 pre = scvjax.get_preset("recommended")
@@ -74,11 +82,7 @@ for B in %(batches)r:
     sc = cast(sample_scenarios(jax.random.PRNGKey(0), B))
     sc = jax.tree_util.tree_map(lambda a: jax.device_put(a, NamedSharding(mesh, P("samples", *([None] * (a.ndim - 1))))), sc)
     f = jax.jit(lambda s: batch_rollout(params, s, config=pre.config, sim=sim).metrics.ise_z)
-    jax.block_until_ready(f(sc))
-    ts = []
-    for _ in range(%(repeats)d):
-        t0 = time.perf_counter(); jax.block_until_ready(f(sc)); ts.append(time.perf_counter() - t0)
-    out[str(B)] = B * sim.n_steps / float(np.median(ts))
+    out[str(B)] = B * sim.n_steps / median_time(f, sc, repeats=%(repeats)d)
 print(json.dumps(dict(devices=len(jax.devices()), rates=out)))
 """
 
@@ -88,6 +92,7 @@ def two_device_forward(steps, batches, repeats):
     import json
     import subprocess
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")  # the timer, from any folder
     code = TWO_DEVICE_CHILD % dict(nd=2, steps=steps, batches=tuple(batches), repeats=repeats)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     if r.returncode != 0:
@@ -98,16 +103,6 @@ def two_device_forward(steps, batches, repeats):
 def _cast(tree, dtype):
     import scvjax
     return scvjax.cast_floats(tree, dtype)
-
-
-def _median_time(f, *args, repeats):
-    jax.block_until_ready(f(*args))
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
 
 
 def sensing_cost(batches, steps, repeats, dtypes=("float32", "float64")):
@@ -130,30 +125,25 @@ def sensing_cost(batches, steps, repeats, dtypes=("float32", "float64")):
             f0 = jax.jit(lambda s: batch_rollout(params, s._replace(sensors=None), config=pre.config, sim=sim_0,
                                                  reference=r).metrics.ise_z)
             fs = jax.jit(lambda s: batch_rollout(params, s, config=pre.config, sim=sim_s, reference=r).metrics.ise_z)
-            jax.block_until_ready((f0(s), fs(s)))
-            t0s, tss = [], []
-            for _ in range(repeats):  # alternating: a load change on the machine hits both
-                for f, ts in ((f0, t0s), (fs, tss)):
-                    t = time.perf_counter()
-                    jax.block_until_ready(f(s))
-                    ts.append(time.perf_counter() - t)
-            a, b = float(np.median(t0s)), float(np.median(tss))
+            ts = time_calls(dict(forward=f0, sensing=fs), s, repeats=repeats)  # alternating: a load change hits both
+            a, b = median(ts["forward"]), median(ts["sensing"])
             out[dtype][str(B)] = dict(forward_s=a, sensing_s=b, ratio=b / a)
             print(f"sensing {dtype} batch {B}: forward {a:.3f} s, with sensing {b:.3f} s, ratio {b / a:.2f}", flush=True)
     return out
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m experiments.benchmark", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--json", type=Path, default=Path("results/benchmark.json"), help="output JSON (default results/benchmark.json)")
-    ap.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.benchmarks.benchmark", description=__doc__.split("\n\n")[0],
+        parents=[json_flag("results/benchmark.json", help="output JSON (default results/benchmark.json)"),
+                 quick_flag(help="tiny sizes, for the tests"),
+                 overwrite_flag(help="replace an existing --json file (refused otherwise)")])
     ap.add_argument("--only", choices=("sensing",), default=None,
                     help="run one section alone: 'sensing' (the sensing model against the noise-free forward)")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing --json file (refused otherwise)")
     args = ap.parse_args(argv)
     from experiments._common import check_out_file
     check_out_file(args.json, ap, flag="--json", overwrite=args.overwrite)  # before any measurement
-    jax.config.update("jax_enable_x64", True)  # float64 available; each measurement picks its dtype
+    setup(precision="float64", backend=None)  # float64 available; each measurement picks its dtype
     import scvjax
     from scvjax.study.uncertainty import sample_scenarios
     from tuning.objective import ObjectiveConfig, batch_rollout, robust_loss
@@ -168,7 +158,7 @@ def main(argv=None):
     steps = 20 if q else 1000
     repeats = 2 if q else 5
     pre = scvjax.get_preset("recommended")
-    res = dict(command="python -m experiments.benchmark" + (" --quick" if q else ""), quick=q, preset=pre.name,
+    res = dict(command=command_line(ap.prog, argv), quick=q, preset=pre.name,
                machine=dict(platform=platform.platform(), python=sys.version.split()[0], jax=jax.__version__,
                             devices=[str(d) for d in jax.devices()], cpu_count=os.cpu_count(),
                             backend=jax.default_backend(), device_kind=jax.devices()[0].device_kind))
@@ -176,7 +166,6 @@ def main(argv=None):
     res["peak_flops"] = dict(float32=p32, float64=p64, derivation=desc)
     sens_batches, sens_steps = ((16,), 20) if q else ((256, 4096), 1000)
     if args.only == "sensing":
-        res["command"] += " --only sensing"
         res["sensing_over_forward"] = sensing_cost(sens_batches, sens_steps, repeats)
         res["sensing_setup"] = dict(steps=sens_steps, scenario="sensed", preset=pre.name)
         write_json(args.json, res)
@@ -195,12 +184,12 @@ def main(argv=None):
         fwd[dtype] = {}
         for B in batches:
             f, sc = forward_fn(sim, dtype, B)
-            t = _median_time(f, sc, repeats=repeats)
+            t = median_time(f, sc, repeats=repeats)
             fwd[dtype][str(B)] = B * sim.n_steps / t
             print(f"forward {dtype} batch {B}: {fwd[dtype][str(B)]:.3g} sample-steps/s", flush=True)
     for B in ladder:  # float32 only: float64 is a fraction of the rate on most accelerators
         f, sc = forward_fn(sim, "float32", B)
-        t = _median_time(f, sc, repeats=repeats)
+        t = median_time(f, sc, repeats=repeats)
         fwd["float32"][str(B)] = B * sim.n_steps / t
         print(f"forward float32 batch {B}: {fwd['float32'][str(B)]:.3g} sample-steps/s", flush=True)
     res["forward_sample_steps_per_s"] = fwd
@@ -216,7 +205,7 @@ def main(argv=None):
     fv = jax.jit(lambda s: jax.vmap(lambda pl, d, x: scvjax.rollout(
         pl, pv, x, reference=refv, disturbance=d, config=pre.config, sim=sim, check=False).metrics.ise_z)(
         s.plant, s.disturbance, s.x0))
-    vm = Bv * sim.n_steps / _median_time(fv, scv, repeats=repeats)
+    vm = Bv * sim.n_steps / median_time(fv, scv, repeats=repeats)
     res["vmap_forward_float32"] = {str(Bv): vm}
     res["batched_over_vmap_float32"] = fwd["float32"][str(Bv)] / vm
     print(f"vmap of the single rollout, float32 batch {Bv}: {vm:.3g} sample-steps/s "
@@ -237,8 +226,8 @@ def main(argv=None):
     tcfg = dataclasses.replace(pre.config, switching="tanh")
     loss = lambda r, s, sim_: robust_loss(from_raw(r, base), s, config=tcfg, sim=sim_, obj=obj)[0]
     simg = scvjax.SimConfig(horizon=steps * 1e-3, record=False)
-    t_f = _median_time(jax.jit(lambda r, s: loss(r, s, simg)), raw, sc, repeats=repeats)
-    t_g = _median_time(jax.jit(jax.value_and_grad(lambda r, s: loss(r, s, simg))), raw, sc, repeats=repeats)
+    t_f = median_time(jax.jit(lambda r, s: loss(r, s, simg)), raw, sc, repeats=repeats)
+    t_g = median_time(jax.jit(jax.value_and_grad(lambda r, s: loss(r, s, simg))), raw, sc, repeats=repeats)
     res["grad_over_forward"] = t_g / t_f
     res["grad_over_forward_setup"] = dict(batch=Bg, steps=simg.n_steps, dtype="float32", forward_s=t_f, grad_s=t_g)
     print(f"value_and_grad / forward = {t_g / t_f:.2f} (batch {Bg}, {simg.n_steps} steps)", flush=True)
@@ -253,22 +242,20 @@ def main(argv=None):
         mem[str(n)] = {}
         for ck in (False, True):
             s_ = scvjax.SimConfig(horizon=n * 1e-3, record=False, checkpoint=ck, record_every=block_size(n) if ck else 1)
-            t0 = time.perf_counter()
-            compiled = jax.jit(jax.value_and_grad(lambda r, s: loss(r, s, s_))).lower(raw, scm).compile()
+            compiled, t_c = stopwatch(lambda: jax.jit(jax.value_and_grad(lambda r, s: loss(r, s, s_))).lower(
+                raw, scm).compile())
             ma = compiled.memory_analysis()
             total = int(ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
                         - getattr(ma, "alias_size_in_bytes", 0))
             mem[str(n)]["checkpoint" if ck else "no_checkpoint"] = total
             print(f"grad memory, {n} steps x {Bm} samples, checkpoint={ck}: {total / 2**20:.1f} MiB "
-                  f"(compile {time.perf_counter() - t0:.1f} s)", flush=True)
+                  f"(compile {t_c:.1f} s)", flush=True)
         s_ = scvjax.SimConfig(horizon=n * 1e-3, record=False)
         f, scf = forward_fn(s_, "float32", Bm)
         ts = []
         for _ in range(1 if q else 3):  # trace + lower + compile, from scratch each time
             jax.clear_caches()  # else a repeated lowering is served from JAX's in-memory executable cache
-            t0 = time.perf_counter()
-            f.lower(scf).compile()
-            ts.append(time.perf_counter() - t0)
+            ts.append(stopwatch(lambda: f.lower(scf).compile())[1])
         comp[str(n)] = float(np.median(ts))
         print(f"forward compile, {n} steps: {comp[str(n)]:.2f} s (median of {len(ts)})", flush=True)
     res["grad_peak_bytes"] = mem
@@ -278,10 +265,8 @@ def main(argv=None):
 
     # 5. baselines (a warm-up call first: the per-sample plant constants are cached, not benchmarked)
     def rate(fn, n_samples, n_steps):
-        fn(1)
-        t0 = time.perf_counter()
-        fn(n_steps)
-        return n_samples * n_steps / (time.perf_counter() - t0)
+        fn(1)  # the warm-up: one step (the per-sample plant constants are cached), then one timed call
+        return n_samples * n_steps / median_time(fn, n_steps, repeats=1, warmup=0)
     Bn = 64 if q else 4096
     n_np = 5 if q else 20
     cx = np.asarray(sample_scenarios(jax.random.PRNGKey(3), Bn).plant.cx0)

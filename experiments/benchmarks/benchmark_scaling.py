@@ -1,6 +1,6 @@
 """Scaling beyond one device: multi-process sweeps and data-parallel tuning, measured.
 
-    python -m experiments.benchmark_scaling [--out docs/figures/scaling] [--samples 1000] [--chunk 250]
+    python -m experiments.benchmarks.benchmark_scaling [--out docs/figures/scaling] [--samples 1000] [--chunk 250]
         [--batch 16] [--steps 6] [--quick]
 
 1. Sweep of ``--samples`` admissible-scenario closed loops (exact laws, float64): one process
@@ -13,7 +13,8 @@
    (``TuneConfig.data_parallel``): the median step time after the first (compiling) step, and
    the largest relative difference between the two runs' tuned gains.
 
-Writes OUT/scaling.json and prints a table. Every run is a fresh subprocess.
+Writes OUT/scaling.json (with the command) and OUT/manifest.json, and prints a table. Every run is a
+fresh subprocess; times are taken by the benchmarks' timer (``experiments.benchmarks._timer``).
 """
 from __future__ import annotations
 
@@ -23,10 +24,13 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from experiments._cli import command_line, finish, horizon_flag, out_flag, quick_flag, setup
+from experiments.benchmarks._timer import stopwatch
+
+ROOT = Path(__file__).resolve().parents[2]
+MODULE = "experiments.benchmarks.benchmark_scaling"
 
 
 def _env(devices):
@@ -38,7 +42,6 @@ def _env(devices):
 
 def _worker_sweep(args):
     import jax
-    jax.config.update("jax_enable_x64", True)
     from scvjax.study import distributed
     group = distributed.from_arguments(args, argparse.ArgumentParser())
     import numpy as np
@@ -57,9 +60,7 @@ def _worker_sweep(args):
         from scvjax.study.uncertainty import take
         warm = take(scen, np.arange(min(args.chunk * group.count, args.samples)))
         sweep(pre.params, warm, resume_dir=Path(args.work) / "warm", **kw)  # compiles the chunk program
-        t0 = time.perf_counter()
-        res = sweep(pre.params, scen, resume_dir=Path(args.work) / "run", **kw)
-        wall = time.perf_counter() - t0
+        res, wall = stopwatch(sweep, pre.params, scen, resume_dir=Path(args.work) / "run", **kw)
         if group.is_writer:
             np.savez(Path(args.work) / "result.npz", diverged=res.diverged,
                      **{f"m_{k}": v for k, v in res.metrics.items()})
@@ -70,7 +71,6 @@ def _worker_sweep(args):
 
 def _worker_tune(args):
     import jax
-    jax.config.update("jax_enable_x64", True)
     import numpy as np
     from tuning.train import TuneConfig, tune
     cfg = TuneConfig(steps=args.steps, batch=args.batch, holdout=4, checkpoint_every=10**6, val_every=10**6,
@@ -96,27 +96,27 @@ def _max_rel(a, b):
 
 def _run(cmd, env, label):
     print(f"running: {label}", flush=True)
-    t0 = time.perf_counter()
-    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+    r, wall = stopwatch(subprocess.run, cmd, cwd=ROOT, env=env, capture_output=True, text=True)
     if r.returncode != 0:
         raise SystemExit(f"{label} failed (exit {r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}")
-    return time.perf_counter() - t0
+    return wall
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m experiments.benchmark_scaling", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("results/scaling"), help="output folder")
+    ap = argparse.ArgumentParser(prog=f"python -m {MODULE}", description=__doc__.split("\n\n")[0],
+                                 parents=[out_flag("results/scaling", help="output folder"),
+                                          horizon_flag(None, help="simulated time, s (default: the scenario's)"),
+                                          quick_flag(help="tiny sizes, for the tests")])
     ap.add_argument("--samples", type=int, default=1000, help="sweep samples (default 1000)")
     ap.add_argument("--chunk", type=int, default=250, help="sweep chunk (default 250)")
     ap.add_argument("--batch", type=int, default=16, help="tuning batch (default 16, the tuner's)")
     ap.add_argument("--steps", type=int, default=6, help="tuning steps per run (default 6)")
-    ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
-    ap.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
     ap.add_argument("--worker", choices=("sweep", "tune"), default=None, help=argparse.SUPPRESS)
     ap.add_argument("--work", default=None, help=argparse.SUPPRESS)
     from scvjax.study import distributed
     distributed.add_arguments(ap)
     args = ap.parse_args(argv)
+    setup(precision="float64", backend=None)  # the workers sweep and tune in float64
     if args.worker == "sweep":
         return _worker_sweep(args)
     if args.worker == "tune":
@@ -126,11 +126,10 @@ def main(argv=None):
     if args.quick:
         args.samples, args.chunk, args.batch, args.steps, args.horizon = 8, 4, 4, 2, 0.05
     import numpy as np
-    me = [sys.executable, "-m", "experiments.benchmark_scaling", "--samples", str(args.samples), "--chunk",
+    me = [sys.executable, "-m", MODULE, "--samples", str(args.samples), "--chunk",
           str(args.chunk), "--batch", str(args.batch), "--steps", str(args.steps)] + (
         ["--horizon", str(args.horizon)] if args.horizon else [])
-    res = dict(command="python -m experiments.benchmark_scaling " + " ".join(sys.argv[1:] if argv is None else argv),
-               samples=args.samples, chunk=args.chunk, cpu_count=os.cpu_count(), sweep={}, tuning={})
+    res = dict(command=command_line(MODULE, argv), samples=args.samples, chunk=args.chunk, cpu_count=os.cpu_count(), sweep={}, tuning={})
     runs = {"1 process, 1 device": (1, 1), "2 processes, 1 device each": (2, 1), "1 process, 2 devices": (1, 2)}
     base = None
     with tempfile.TemporaryDirectory() as tmp:
@@ -167,6 +166,7 @@ def main(argv=None):
     for d in (t1, t2):
         d.pop("params")
     write_json(args.out / "scaling.json", res)
+    finish(args.out, argv, ["scaling.json"])
     print("\n| run | sweep sample-steps/s | speedup | max rel. diff vs 1 process |\n|---|---|---|---|")
     for label, v in res["sweep"].items():
         print(f"| {label} | {v['sample_steps_per_s']:.3g} | {v['speedup_vs_one']:.2f}x | "

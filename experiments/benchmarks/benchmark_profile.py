@@ -1,6 +1,6 @@
 """Where the time of the closed loop goes: kernels per step, bytes per sample-step, top kernels.
 
-    python -m experiments.benchmark_profile [--batch 4096] [--steps 50] [--json results/profile.json]
+    python -m experiments.benchmarks.benchmark_profile [--batch 4096] [--steps 50] [--json results/profile.json]
 
 For the float32 forward of the ``recommended`` preset (the batched path, ``tuning.objective.
 batch_rollout``) and for value_and_grad of the tuning objective (batch 256): counts the
@@ -21,11 +21,11 @@ import re
 import shutil
 import sys
 import tempfile
-from pathlib import Path
 
 import jax
 
 import scvjax as _scvjax
+from experiments._cli import command_line, json_flag, setup
 
 
 def _cast(tree):
@@ -66,14 +66,17 @@ def _analyse(f, args, samples, steps, top):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m experiments.benchmark_profile", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.benchmarks.benchmark_profile",
+                                 description=__doc__.split("\n\n")[0],
+                                 parents=[json_flag("results/profile.json", help="output JSON (default "
+                                                                                 "results/profile.json)")])
     ap.add_argument("--batch", type=int, default=4096, help="samples per rollout (default 4096)")
     ap.add_argument("--steps", type=int, default=50, help="control steps profiled (default 50)")
     ap.add_argument("--top", type=int, default=8, help="most expensive ops listed (default 8)")
-    ap.add_argument("--json", type=Path, default=Path("results/profile.json"), help="output JSON (default results/profile.json)")
     args = ap.parse_args(argv)
     if args.batch < 1 or args.steps < 2:
         ap.error("--batch >= 1 and --steps >= 2")
+    setup(precision="float32", backend=None)  # float32 throughout (x64 left as it is, off in a fresh process)
     import scvjax
     from experiments._common import write_json
     from scvjax.study.uncertainty import sample_scenarios
@@ -85,8 +88,7 @@ def main(argv=None):
     params = _cast(pre.params)
     sc = _cast(sample_scenarios(jax.random.PRNGKey(0), args.batch))
     fwd = jax.jit(lambda s: batch_rollout(params, s, config=pre.config, sim=sim).metrics.ise_z)
-    res = dict(command="python -m experiments.benchmark_profile " + " ".join(argv if argv is not None else sys.argv[1:]),
-               steps=sim.n_steps)
+    res = dict(command=command_line(ap.prog, argv), steps=sim.n_steps)
     res["forward"] = dict(batch=args.batch, **_analyse(fwd, (sc,), args.batch, sim.n_steps, args.top))
 
     Bg = 256

@@ -1,6 +1,7 @@
 """The tuning step at its real size: forward against value-and-grad, and the kernels of each loop.
 
-    python -m experiments.benchmark_tuning_step [--batches 16 32 64] [--calls 9] [--json results/tuning_step.json]
+    python -m experiments.benchmarks.benchmark_tuning_step [--batches 16 32 64] [--calls 9]
+        [--json results/tuning_step.json]
 
 The step ``python -m tuning`` pays 60 times is ``value_and_grad`` of the training loss
 (``tuning.train``) on the default ``TuneConfig``: the admissible scenario, 6000 control steps,
@@ -27,13 +28,14 @@ import collections  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
 import re  # noqa: E402
-import statistics  # noqa: E402
 import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+
+from experiments._cli import command_line, horizon_flag, json_flag, setup  # noqa: E402
+from experiments.benchmarks._timer import median, stopwatch, time_calls  # noqa: E402
+from scvjax.outputs import write_atomic  # noqa: E402
 
 _SKIP = ("parameter", "get-tuple-element", "tuple", "bitcast", "constant")
 
@@ -102,13 +104,8 @@ def loop_kernels(hlo_text: str) -> list:
 
 
 def _median_alternating(fns: dict, calls: int) -> dict:
-    times = {k: [] for k in fns}
-    for _ in range(calls):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(f())
-            times[k].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) for k, v in times.items()}
+    """{name: median s} of ``calls`` rounds, each calling every function once (already compiled: no warm-up)."""
+    return {k: median(v) for k, v in time_calls(fns, repeats=calls, warmup=0).items()}
 
 
 def measure(batches=(16, 32, 64), calls: int = 9, horizon: float | None = None) -> dict:
@@ -137,48 +134,49 @@ def measure(batches=(16, 32, 64), calls: int = 9, horizon: float | None = None) 
                   precision=prob.precision)
         forward = jax.jit(tr.training_loss, static_argnames=tuple(kw))
         print(f"batch {batch}: compiling the forward and the value-and-grad...", file=sys.stderr, flush=True)
-        t0 = time.perf_counter()
-        jax.block_until_ready(forward(*args, **kw))
-        t1 = time.perf_counter()
+        _, forward_compile = stopwatch(forward, *args, **kw)  # the first call: compiles
         vg = jax.jit(jax.value_and_grad(tr.training_loss, has_aux=True), static_argnames=tuple(kw))
-        compiled = vg.lower(*args, **kw).compile()
-        jax.block_until_ready(compiled(*args))
-        t2 = time.perf_counter()
+
+        def build():
+            c = vg.lower(*args, **kw).compile()
+            jax.block_until_ready(c(*args))
+            return c
+        compiled, grad_compile = stopwatch(build)
         med = _median_alternating(dict(forward=lambda: forward(*args, **kw), grad=lambda: compiled(*args)), calls)
         rows.append(dict(batch=batch, devices=1 if prob.mesh is None else sharding.size(prob.mesh),
                          control_steps=prob.train_sim.n_steps, block=prob.train_sim.record_every,
                          forward_s=med["forward"], value_and_grad_s=med["grad"],
-                         ratio=med["grad"] / med["forward"], forward_compile_s=t1 - t0, grad_compile_s=t2 - t1))
+                         ratio=med["grad"] / med["forward"], forward_compile_s=forward_compile,
+                         grad_compile_s=grad_compile))
         print(f"batch {batch}: forward {med['forward']:.4f} s, value_and_grad {med['grad']:.4f} s, "
               f"ratio {med['grad'] / med['forward']:.2f}", flush=True)
         if kernels is None:
             kernels = dict(batch=batch, loops=loop_kernels(compiled.as_text()))
-    return dict(command="python -m experiments.benchmark_tuning_step", calls=calls, dtype=str(jnp.result_type(float)),
-                rows=rows, kernels=kernels)
+    return dict(command="python -m experiments.benchmarks.benchmark_tuning_step", calls=calls,
+                dtype=str(jnp.result_type(float)), rows=rows, kernels=kernels)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m experiments.benchmark_tuning_step",
-                                 description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.benchmarks.benchmark_tuning_step", description=__doc__.split("\n\n")[0],
+        parents=[horizon_flag(None, help="simulated seconds (default: the scenario's, 6 s for the default admissible "
+                                         "scenario)"),
+                 json_flag("results/tuning_step.json", help="output JSON (default results/tuning_step.json)")])
     ap.add_argument("--batches", type=int, nargs="+", default=[16, 32, 64],
                     help="training batch sizes timed (default 16 32 64; the first is the one whose kernels are counted)")
     ap.add_argument("--calls", type=int, default=9, help="timed calls of each function per batch, median (default 9)")
-    ap.add_argument("--horizon", type=float, default=None,
-                    help="simulated seconds (default: the scenario's, 6 s for the default admissible scenario)")
-    ap.add_argument("--json", type=Path, default=Path("results/tuning_step.json"),
-                    help="output JSON (default results/tuning_step.json)")
     args = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
+    setup(precision="float64", backend=None)
     try:
         res = measure(tuple(args.batches), args.calls, args.horizon)
     except ValueError as e:  # checked before anything is compiled
         ap.error(str(e))
+    res["command"] = command_line(ap.prog, argv)
     print(f"kernels per iteration of each loop (batch {res['kernels']['batch']}):")
     for loop in res["kernels"]["loops"]:
         top = ", ".join(f"{v} {k}" for k, v in list(loop["by_kind"].items())[:4])
         print(f"  {loop['path']}: {loop['kernels']} ({top})")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(res, indent=1))
+    write_atomic(args.json, json.dumps(res, indent=1))
     print(f"wrote {args.json}")
     return res
 
