@@ -28,8 +28,9 @@ A study's main reads::
   ``command_line``), ``files`` (the files this run wrote, relative to OUT) and ``extra``. It is how
   ``experiments.regenerate`` finds the command that made a folder.
 
-Nothing here imports JAX, matplotlib or scvjax at import time (``benchmarks/benchmark_grad.py`` loads
-this file from another checkout's path, where only scvjax and tuning may come from that checkout).
+Nothing here imports JAX, matplotlib or scvjax at import time: ``benchmarks/benchmark_grad.py``, run as
+a script with another checkout on PYTHONPATH, loads this file by its path, and only scvjax and tuning
+may come from that checkout.
 """
 from __future__ import annotations
 

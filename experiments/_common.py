@@ -1,5 +1,6 @@
 """Helpers shared by the experiments (output helpers re-exported from ``scvjax.outputs``, where
-``tuning`` uses them too; and checks of flags and scenarios several CLIs share)."""
+``tuning`` uses them too; and checks of flags and scenarios several CLIs share). The command-line kit
+(the shared flags, the start-up switch, the recorded command and manifest) is ``experiments._cli``."""
 from __future__ import annotations
 
 import json
