@@ -26,7 +26,6 @@ from scvjax.model.plant import PlantParams, cavity_geometry
 from scvjax.model.reference import feedforward, reference_at
 from scvjax.sim.metrics import THETA_VALID, W_OVER_V_VALID
 
-NO_FAULT = _fault()  # no fault: t_fault = inf
 INPUTS = ("fin", "cavitator")
 
 
@@ -115,7 +114,7 @@ def authority_of(sc, samples, n: int = 601) -> Authority:
     fault = samples.fault
     if fault is None:
         m = int(jnp.shape(samples.plant.V)[0]) if jnp.ndim(samples.plant.V) else 1
-        fault = jax.tree_util.tree_map(lambda a: jnp.full((m,), a), NO_FAULT)
+        fault = jax.tree_util.tree_map(lambda a: jnp.full((m,), a), _fault())  # no fault: t_fault = inf
     plant = samples.plant
     if jnp.ndim(plant.V) == 0:
         plant = jax.tree_util.tree_map(lambda a: jnp.reshape(a, (1,)), plant)
