@@ -9,60 +9,9 @@ held-out samples (c_x0 and the planing-force disturbance of each sample). Only t
 functions of ``scvjax.model.plant`` are used (``PlantParams``, ``plant_matrices``, ``planing_force``,
 ``cavity_geometry``); their values are converted to NumPy float64 and the loop runs in NumPy.
 
-Manoeuvre (``dive``): z_d(t) = height S((t - t_start)/duration), S(r) = 10 r^3 - 15 r^4 + 6 r^5
-with r clipped to [0, 1], flown at zero angle of attack: w_d = 0, theta_d = -z_d'/V,
-q_d = -z_d''/V with the NOMINAL speed V, so dz/dt = w - V theta holds exactly. The nominal
-feedforward u_ff solves rows 2-3 of eq. (13) of the nominal plant:
-B[2:4] u_ff = [0, dq_d/dt] - A[2:4] x_d - Cg[2:4] (F_p(w_d = 0) = 0); its rate v_ff = du_ff/dt
-is analytic (it needs z_d''''). z_d''' jumps at the start and end of the dive, so u_ff jumps
-there (by 0.0100 rad in delta_f and 3.9e-4 rad in delta_c for the default 20 m in 3 s); the
-actuator cannot follow a jump, so even the nominal plant has a small tracking transient.
-
-Trim and start: x0 = [0, 0, 0, 0]; the actuator starts at the level-flight trim of the TRUE
-plant of each sample, B[2:4] u_trim = -Cg[2:4].
-
-Actuator (per input; the plant sees the position delta): d delta/dt = sat_R((c - delta)/tau),
-i.e. a first-order lag of time constant tau whose rate is limited to R, driven by the command c
-clipped to +-U. Within one control interval the command is held and the position is the exact
-solution (``actuator_position``): with d0 = c - delta_k, a = |d0|, s = sign(d0), the pure lag
-delta(h) = c - d0 exp(-h/tau) when a <= R tau; otherwise a ramp delta_k + s R h up to
-t1 = (a - R tau)/R followed by the lag c - s R tau exp(-(h - t1)/tau). tau = 0 is the pure ramp
-at rate R up to c. The plant is integrated with classical RK4 (dt = 1 ms), the stages seeing
-delta at h = 0, dt/2, dt/2, dt. Since |delta| is monotone within an interval and |d delta/dt|
-is largest at its start, the peaks of |delta| and |d delta/dt| are exact, not sampled.
-
-LQR (``lqr_gain``, designed once, untuned, on the nominal plant linearised at trim where
-F_p = 0 for |w| below the immersion threshold): augmented state xa = [x (4), delta (2),
-int e_z (1)], input the deflection rates v = d delta/dt (2); continuous-time Riccati equation
-(``scipy.linalg.solve_continuous_are``) with Q = diag(1, 100, 1, 1, 1, 1, 0.25), R = I. The
-law is v = v_ff - K (xa - xa_d), xa_d = [x_d, u_ff, 0]; int e_z integrates e_z = z - z_d by
-explicit Euler at dt. In the linear region e = xa - xa_d obeys de/dt = Aa e + Ba (v - v_ff)
-exactly, the dive included.
-
-Rate-to-position conversion (a choice, documented here because the actuator model takes a
-position command): ``command="increment"`` (as specified, and the default of ``simulate_lqr``; the
-command line defaults to "integrated", the variant that flies) sends c = delta_k + v dt,
-clipped to +-U, where delta_k is the actual actuator position, so the actuator's own rate limit
-and lag apply to the commanded increment. With tau = 0 and |v| <= R this ends the interval at
-exactly delta_k + v dt (the same end points as a per-step rate clip); with tau > 0 the lag only
-covers the fraction 1 - exp(-dt/tau) of the increment in one interval (4.9 % for dt = 1 ms,
-tau = 20 ms), so the effective deflection rate is about v dt/tau and depends on dt: in the
-linear range the rate loop then acts with the gain (1 - exp(-dt/tau)) K instead of K, and the
-linearised loop Aa - g Ba K is unstable for g below about 0.25 (tests/test_lqr_anchor.py), so
-with the default dt and tau the increment command diverges.
-``command="integrated"`` (an alternative, not the default) keeps the controller's own
-integrator c_{k+1} = clip(c_k + v dt, -U, U) (started at u_trim), uses it as the delta of xa,
-and sends it to the actuator: the lag and rate limit are then unmodelled actuator dynamics
-between the command and the plant. ``actuator="clip"`` replaces the actuator model by the
-per-step clip delta_{k+1} = clip(delta_k + clip(v, -R, R) dt, -U, U), held over the RK4 step
-(no lag), for comparison with earlier numbers.
-
-Disturbance: the true plant is A x + B delta + Cg + (1 + planing_fraction) Dp F_p(w) with the
-true plant's (c_x0 of the sample) matrices and F_p. A sample diverges when its state becomes
-non-finite or leaves |z| <= 1e3, |theta| <= pi/2, |w| <= 1e3, |q| <= 1e3; it is then frozen
-(its last valid state kept) and ``diverged_step`` is the index k of the first invalid state
-x(k dt). Metrics are taken over the control steps k = 0 .. n-1 (states x(k dt) from which a
-control is computed) while the sample is valid; ``rms_z_settled`` is NaN for a diverged sample.
+The model of the anchor (manoeuvre, trim, servo, LQR design, the rate-to-position conversion and
+why the increment command diverges with a 20 ms lag, the disturbance and divergence) is in
+docs/model.md, "The LQR anchor".
 
 Writes DIR/lqr_anchor.json (settings, gain K, samples, per-sample results, summary) and
 DIR/manifest.json (the command and the files).

@@ -50,6 +50,10 @@ def main(argv=None):
     ap.add_argument("--learning-rate", type=float, default=0.3, help="adam step size (default 0.3)")
     ap.add_argument("--population", type=int, default=1, metavar="K",
                     help="adam members advanced as one vmapped step (default 1: the start alone)")
+    ap.add_argument("--start", choices=("homotopy", "preset"), default="homotopy",
+                    help="where every method starts: homotopy, the tuner's own start (the preset, moved out by the "
+                         "fixed_gain_twin homotopy of python -m tuning when it diverges on every sample of the "
+                         "batch); preset: the preset as it is (default homotopy)")
     ap.add_argument("--jitter", type=float, default=0.1,
                     help="std of the members' start offsets in raw space, member 0 unjittered (default 0.1)")
     args = ap.parse_args(argv)
@@ -88,6 +92,15 @@ def main(argv=None):
     base, raw0, loss_fn, sampler = prob.base, prob.raw0, prob.loss_fn, prob.sampler
     scen = sampler(0)  # one fixed batch for both methods
     scale = jnp.asarray(1.0)
+    start_moved = False
+    if args.start == "homotopy":  # the tuner's start: a dead preset moved out as python -m tuning does
+        from tuning.train import fixed_gain_twin_start
+        if bool(np.all(np.asarray(loss_fn(raw0, scen, scale)[1].diverged))):
+            moved = fixed_gain_twin_start(raw0, base, np.asarray(scen.x0).mean(axis=0), prob.reference)
+            if moved is not None:
+                raw0, start_moved = moved, True
+        print(f"start: {args.preset}" + (", diverged on every sample: moved out by the fixed_gain_twin homotopy"
+                                         if start_moved else ""), flush=True)
     flat0, unravel = jax.flatten_util.ravel_pytree(raw0)
     loss_flat = lambda x: loss_fn(unravel(x), scen, scale)[0]
     print(f"{flat0.size} raw parameters, batch {args.batch}, horizon {args.horizon} s, "
@@ -169,7 +182,7 @@ def main(argv=None):
         speedups[name] = dict(wall=(t_c / g_t["time_s"]) if g_t["reached"] else None,
                               rollouts=(r_c / g_t["rollouts"]) if g_t["reached"] else None,
                               lower_bound=not c["reached"])
-    summary = dict(parameters=int(flat0.size), batch=args.batch, horizon_s=args.horizon, budget_s=args.budget,
+    summary = dict(parameters=int(flat0.size), start=args.start, start_moved_by_homotopy=start_moved, batch=args.batch, horizon_s=args.horizon, budget_s=args.budget,
                    scenario=args.scenario, population=K, jitter=args.jitter, learning_rate=args.learning_rate,
                    start_loss=float(loss_flat(flat0)), cma_best_loss=res.best_loss,
                    grad_best_loss=g_trace[-1]["best_loss"],
