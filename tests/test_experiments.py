@@ -174,17 +174,18 @@ def test_tuning_seeds_collects_runs_and_refuses_mixed_settings(tmp_path, capsys)
     from experiments import tuning_seeds
     src = Path(__file__).resolve().parent.parent / "docs" / "figures" / "tuning_seeds"
     out = tmp_path / "seeds"
-    for s in (3, 7):  # committed runs: collected, not rerun
-        shutil.copytree(src / "default" / f"seed_{s}", out / f"seed_{s}")
-    assert tuning_seeds.main(["--out", str(out), "--seeds", "3", "7"]) == 0
+    for s in (6, 7):  # committed runs (seed 6 of this study failed): collected, not rerun
+        shutil.copytree(src / "continuation" / f"seed_{s}", out / f"seed_{s}")
+    assert tuning_seeds.main(["--out", str(out), "--seeds", "6", "7", "--", "--limit-schedule", "3", "1.5", "1"]) == 0
     res = json.loads((out / "seeds.json").read_text())
-    assert [r["seed"] for r in res["runs"]] == [3, 7]
+    assert [r["seed"] for r in res["runs"]] == [6, 7]
     assert [r["diverged"] for r in res["runs"]] == [256, 0] and res["runs_without_divergence"] == 1
     assert res["runs"][0]["rms_z_settled_median_m"] is None  # undefined for a run with no stable sample
+    assert res["rms_worst_over_best"] is None and res["runs_success_995"] == 1  # the spread is undefined then
     assert res["runs"][1]["validity_rate"] == 1.0 and max(res["runs"][1]["u_peak_rad"]) <= 0.35  # the servo limit
     assert "**1 / 2**" in (out / "seeds.md").read_text()
-    shutil.copytree(src / "continuation" / "seed_0", out / "seed_0")  # other settings: refused
-    assert tuning_seeds.main(["--out", str(out), "--seeds", "3", "0"]) == 2
+    shutil.copytree(src / "default" / "seed_3", out / "seed_3")  # other settings: refused
+    assert tuning_seeds.main(["--out", str(out), "--seeds", "6", "3", "--", "--limit-schedule", "3", "1.5", "1"]) == 2
     assert "other settings" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         tuning_seeds.main(["--out", str(out), "--", "--seed", "4"])
