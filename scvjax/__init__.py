@@ -34,7 +34,7 @@ numerics at the top. Everything public is re-exported here (``__all__``); the en
     sharding, distributed, launch   the sample axis over devices and over processes (jax.distributed)
   riccati      ZOH discretisation and the DARE by doubling, in JAX (LQR and the Kalman filter)
   outputs      checked output folders, JSON, figure writes (for the CLIs); compile_cache: JAX's cache
-  config_checks, _validation, _linalg, _io   validation and private helpers
+  validation   every input check (ValueError naming the parameter) and from_dict; _linalg, _io: private helpers
 """
 from scvjax.model.plant import (CavityGeometry, PlantMatrices, PlantParams, cavity_geometry, dynamics, plant_matrices,
                                 planing_force)

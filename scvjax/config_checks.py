@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from scvjax import _validation as v
+from scvjax import validation as v
 
 
 def _num(x) -> bool:

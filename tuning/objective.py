@@ -39,7 +39,7 @@ from jax.sharding import PartitionSpec as P
 
 from scvjax.sim import closed_loop
 from scvjax.study import sharding
-from scvjax import config_checks as cc
+from scvjax import validation as cc
 from scvjax.model.reference import Reference, paper_reference
 from scvjax.study.uncertainty import Samples
 

@@ -11,7 +11,7 @@ import dataclasses
 
 import optax
 
-from scvjax import config_checks as cc
+from scvjax import validation as cc
 
 SCHEDULES = ("cosine", "constant")
 FIELDS = ("learning_rate", "schedule", "warmup", "clip_norm", "max_nonfinite")

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from scvjax import _linalg as la
-from scvjax import _validation as v
+from scvjax import validation as v
 from scvjax import riccati
 from scvjax.model.plant import PlantParams, plant_matrices, validate_plant_params
 from scvjax.model.trim import Feedforward, feedforward_constants, model_terms_input

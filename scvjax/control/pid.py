@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from scvjax import _linalg as la
-from scvjax import _validation as v
+from scvjax import validation as v
 from scvjax.model.plant import PlantParams, validate_plant_params
 from scvjax.model.trim import Feedforward, feedforward_constants, model_terms_input
 

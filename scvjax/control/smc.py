@@ -64,7 +64,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from scvjax import _linalg as la
-from scvjax import _validation as v
+from scvjax import validation as v
 from scvjax.control import rbf
 from scvjax.model.plant import PlantParams, plant_matrices, planing_constants, planing_force_from, validate_plant_params
 
@@ -111,11 +111,11 @@ class SMCConfig:
                   "freeze_on_saturation"):
             if not isinstance(getattr(self, f), bool):
                 raise ValueError(f"SMCConfig.{f}: must be a bool, got {getattr(self, f)!r}")
-        v.check_choice("SMCConfig.switching", self.switching, SWITCHING)
-        v.check_choice("SMCConfig.rbf_input", self.rbf_input, RBF_INPUTS)
-        v.check_choice("SMCConfig.gain_norm", self.gain_norm, GAIN_NORMS)
-        v.check_choice("SMCConfig.adaptation", self.adaptation, ADAPTATION)
-        v.check_choice("SMCConfig.leakage", self.leakage, LEAKAGE)
+        v.check_option("SMCConfig.switching", self.switching, SWITCHING)
+        v.check_option("SMCConfig.rbf_input", self.rbf_input, RBF_INPUTS)
+        v.check_option("SMCConfig.gain_norm", self.gain_norm, GAIN_NORMS)
+        v.check_option("SMCConfig.adaptation", self.adaptation, ADAPTATION)
+        v.check_option("SMCConfig.leakage", self.leakage, LEAKAGE)
 
     @property
     def robust(self) -> bool:

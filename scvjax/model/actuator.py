@@ -36,7 +36,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from scvjax import _validation as v
+from scvjax import validation as v
 
 # The `admissible` actuator set (docs/model.md, "Actuators"): fins and cavitators of this class
 # saturate near 0.3-0.5 rad and move at 5-15 rad/s; a 20 ms lag is an 8 Hz servo bandwidth.

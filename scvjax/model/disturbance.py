@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from scvjax import _linalg as la
-from scvjax import _validation as v
+from scvjax import validation as v
 
 
 class Disturbance(NamedTuple):

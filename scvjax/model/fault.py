@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scvjax import _validation as v
+from scvjax import validation as v
 from scvjax.model.plant import PlantParams
 
 

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from scvjax import _linalg as la
-from scvjax import _validation as v
+from scvjax import validation as v
 
 
 class PlantParams(NamedTuple):

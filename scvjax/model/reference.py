@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from scvjax import _linalg as la
-from scvjax import _validation as v
+from scvjax import validation as v
 from scvjax.model.plant import PlantParams, plant_matrices
 from scvjax.model.trim import inverse_input
 

@@ -46,8 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from scvjax import _linalg as la
-from scvjax import _validation as v
-from scvjax import config_checks as cc
+from scvjax import validation as v
 from scvjax.model.plant import PlantParams, plant_matrices, planing_constants, planing_force_from, validate_plant_params
 from scvjax.riccati import solve_dare, zoh
 
@@ -72,9 +71,9 @@ class SensingConfig:
     max_latency: int = 0      # length of the delay line: Sensors.latency <= max_latency (control samples)
 
     def __post_init__(self):
-        cc.check_option("SensingConfig.estimator", self.estimator, ESTIMATORS)
-        cc.check_option("SensingConfig.feed", self.feed, FEEDS)
-        cc.check_int("SensingConfig.max_latency", self.max_latency, 0)
+        v.check_option("SensingConfig.estimator", self.estimator, ESTIMATORS)
+        v.check_option("SensingConfig.feed", self.feed, FEEDS)
+        v.check_int("SensingConfig.max_latency", self.max_latency, 0)
 
 
 class Sensors(NamedTuple):
@@ -176,7 +175,7 @@ def by_channel(name: str, a, channels=CHANNELS):
 def control_every_for(rate_hz: float, dt: float) -> int:
     """Plant steps per control sample for a control rate of ``rate_hz`` on the plant step ``dt`` (s);
     refuses a rate that does not divide the plant rate 1/dt."""
-    cc.check_number("control_rate", rate_hz)
+    v.check_number("control_rate", rate_hz)
     ratio = 1.0 / (float(rate_hz) * float(dt))
     r = int(round(ratio))
     if r < 1 or abs(ratio - r) > 1e-9 * ratio:
@@ -188,7 +187,7 @@ def control_every_for(rate_hz: float, dt: float) -> int:
 def latency_samples(latency_s: float, dt_c: float) -> int:
     """A transport delay of ``latency_s`` seconds as control samples of ``dt_c`` s; refuses a delay that
     is not a whole number of samples."""
-    cc.check_number("latency", latency_s, strict=False)
+    v.check_number("latency", latency_s, strict=False)
     ratio = float(latency_s) / float(dt_c)
     d = int(round(ratio))
     if abs(ratio - d) > 1e-9 * max(ratio, 1.0):
@@ -423,15 +422,15 @@ class SensorSpec:
             if isinstance(getattr(self, f), list):
                 object.__setattr__(self, f, tuple(getattr(self, f)))
         for f, n in (("noise_rms", 4), ("bias_sd", 4), ("drift_rms", 4)):
-            cc.check_numbers(f"SensorSpec.{f}", getattr(self, f), n=n, strict=False,
+            v.check_numbers(f"SensorSpec.{f}", getattr(self, f), n=n, strict=False,
                              what="numbers [z, theta, w, q]")
-        cc.check_numbers("SensorSpec.kf_q", self.kf_q, n=4, what="numbers [z, theta, w, q]")
+        v.check_numbers("SensorSpec.kf_q", self.kf_q, n=4, what="numbers [z, theta, w, q]")
         if self.kf_r is not None:
-            cc.check_numbers("SensorSpec.kf_r", self.kf_r, n=3, what="numbers [z, theta, q]")
-        cc.check_int("SensorSpec.latency", self.latency, 0)
-        cc.check_int("SensorSpec.control_every", self.control_every, 1)
-        cc.check_option("SensorSpec.estimator", self.estimator, ESTIMATORS)
-        cc.check_option("SensorSpec.feed", self.feed, FEEDS)
+            v.check_numbers("SensorSpec.kf_r", self.kf_r, n=3, what="numbers [z, theta, q]")
+        v.check_int("SensorSpec.latency", self.latency, 0)
+        v.check_int("SensorSpec.control_every", self.control_every, 1)
+        v.check_option("SensorSpec.estimator", self.estimator, ESTIMATORS)
+        v.check_option("SensorSpec.feed", self.feed, FEEDS)
 
     @property
     def active(self) -> bool:
@@ -456,7 +455,7 @@ class SensorSpec:
         Raises:
           ValueError: ``factor`` not a finite number >= 0.
         """
-        cc.check_number("factor", factor, strict=False)
+        v.check_number("factor", factor, strict=False)
         mul = lambda t: tuple(float(factor) * x for x in t)
         return dataclasses.replace(self, noise_rms=mul(self.noise_rms), bias_sd=mul(self.bias_sd),
                                    drift_rms=mul(self.drift_rms))

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scvjax import _validation as v
+from scvjax import validation as v
 from scvjax.control import control_law
 from scvjax.control import smc as ctl
 from scvjax.sim import layout

@@ -9,6 +9,8 @@ At each control sample t_k = k dt (k = 0..T-1):
      in ``substeps`` sub-steps; with actuators the plant sees the servo position instead.
 The true plant (``plant``) and the controller's model (``params.model``) are separate: the
 paper's model uncertainty is ``plant.cx0`` differing from the controller's ``model.cx0``.
+The scan carries a ``LoopCarry``; each step is ``control_tick`` (measurement and controller),
+``plant_step`` (hold and integration), ``freeze`` (the divergence check) and the metrics' update.
 
 Divergence: if the new state leaves ``SimConfig.state_bound`` or anything becomes
 non-finite, the run is frozen at its last valid state (every later output repeats it), the
@@ -139,6 +141,28 @@ def _not_broadcasts(prim, *_, **__):
     return prim is not jax.lax.broadcast_in_dim_p
 
 
+class LoopCarry(NamedTuple):
+    """What ``simulate``'s scan carries from control step k to k + 1 (leaves end in the batch axes).
+
+    Shapes are per sample; the batch axes follow them. A pytree: the scan carries its leaves, in
+    this field order. Once a sample has diverged, its x, cs, delta, last_out, sensing and seen keep
+    their last valid values (the freeze) and acc adds nothing more. ``sensing`` and ``seen`` are
+    None without sensors.
+    """
+
+    x: jnp.ndarray              # (4,) true plant state at t_k: [z m, theta rad, w m/s, q rad/s]
+    cs: object                  # the controller's state (its family's ``init``/``step`` pytree)
+    delta: jnp.ndarray          # (2,) rad: the servo position at t_k (with an actuator), else the last command
+    diverged: jnp.ndarray       # () bool: the sample is frozen
+    diverged_step: jnp.ndarray  # () int32: the step k whose update failed; -1 if none
+    acc: met.MetricAccumulator  # the metrics' running sums over the valid steps
+    last_out: object            # the controller's output of the last valid step, u = the input applied, rad
+    #                             (what a frozen run keeps recording; zeros and the initial input before step 0)
+    sensing: Optional[sen.SensorState] = None  # noise draws, delay line, drift, estimate (with sensors)
+    seen: Optional[tuple] = None  # (x_seen (4,), out): what the controller saw at its last tick and its
+    #                               output then, held until the next tick (with sensors)
+
+
 def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=None, fault=None, *, config,
              sim: SimConfig, batch_shape: tuple = ()) -> Rollout:
     """The closed loop on inputs whose leaves end in ``batch_shape`` (or size-1 axes: shared).
@@ -192,38 +216,44 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
         u_soft = jnp.minimum(u_soft, actuator.u_max)
     w_hint = reference_at(jnp.zeros((), dtype), reference).x_d[2]
 
-    def one_step(carry, k):
-        x, cs, delta, diverged, div_step, acc, last_out, ss, seen = carry
-        t = k.astype(dtype) * dt
-        rp = reference_at(t, reference)
-        if fault is not None:
-            on = flt.active(t, fault)
-            pm_t, pc_t = _tree_where(on, pm_f, pm), _tree_where(on, pc_f, pc)
-        else:
-            pm_t, pc_t = pm, pc
-        if sensing:
-            # The measurement and the controller run at the control instants only, each in a lax.cond
-            # on the batch's shared tick: the command is held in between (zero-order hold), the
-            # controller's work is done once per control period, and the conditionals' outputs are
-            # materialised, so XLA does not fuse the measurement chain (noise, delay line, filter)
-            # into each of the controller's consumers and recompute it there.
-            x_held, held = seen
-            j = k // every
-            tick = (k - j * every) == 0
-            ss_new, x_seen = jax.lax.cond(
-                tick, lambda ss_, x_: sen.measure(ss_, x_, j, k == 0, w_hint, sensors, est, scfg, dt_c, batch_shape),
-                lambda ss_, x_: (ss_, x_held), ss, x)
-            # (the step's outputs broadcast to the held ones' shapes: a shared quantity, e.g. the
-            # fixed-gain family's gamma, comes out of the step with a size-1 batch axis)
-            cs_new, out = jax.lax.cond(
-                tick, lambda cs_, xs_: _like(config.step(cs_, xs_, rp.x_d, rp.u_d, cparams, consts, dt_c), (cs_, held)),
-                lambda cs_, xs_: (cs_, held), cs, x_seen)
-        else:
-            cs_new, out = config.step(cs, x, rp.x_d, rp.u_d, cparams, consts, dt)
-        dist_Dp = dist_Dp0 if fault is None else disturbance.planing_fraction * pm_t.Dp
+    def plant_at(t):
+        """The true plant's matrices and planing constants at t (after the fault's onset, the faulted ones)."""
+        if fault is None:
+            return pm, pc
+        on = flt.active(t, fault)
+        return _tree_where(on, pm_f, pm), _tree_where(on, pc_f, pc)
 
+    def control_tick(c, k, rp):
+        """The controller's step at t_k: (sensing state, x_seen, tick, controller state, output).
+
+        Without sensors it sees the true state every step (x_seen and tick None)."""
+        if not sensing:
+            cs_new, out = config.step(c.cs, c.x, rp.x_d, rp.u_d, cparams, consts, dt)
+            return c.sensing, None, None, cs_new, out
+        # The measurement and the controller run at the control instants only, each in a lax.cond
+        # on the batch's shared tick: the command is held in between (zero-order hold), the
+        # controller's work is done once per control period, and the conditionals' outputs are
+        # materialised, so XLA does not fuse the measurement chain (noise, delay line, filter)
+        # into each of the controller's consumers and recompute it there.
+        x_held, held = c.seen
+        j = k // every
+        tick = (k - j * every) == 0
+        ss_new, x_seen = jax.lax.cond(
+            tick, lambda ss_, x_: sen.measure(ss_, x_, j, k == 0, w_hint, sensors, est, scfg, dt_c, batch_shape),
+            lambda ss_, x_: (ss_, x_held), c.sensing, c.x)
+        # (the step's outputs broadcast to the held ones' shapes: a shared quantity, e.g. the
+        # fixed-gain family's gamma, comes out of the step with a size-1 batch axis)
+        cs_new, out = jax.lax.cond(
+            tick, lambda cs_, xs_: _like(config.step(cs_, xs_, rp.x_d, rp.u_d, cparams, consts, dt_c), (cs_, held)),
+            lambda cs_, xs_: (cs_, held), c.cs, x_seen)
+        return ss_new, x_seen, tick, cs_new, out
+
+    def plant_step(x, delta, u, t, pm_t, pc_t):
+        """The true plant over [t_k, t_k + dt] under the held input u (with an actuator, the servo's response
+        to the saturated u): (x_new, delta_new, u_applied, servo rate at t_k or None)."""
+        dist_Dp = dist_Dp0 if fault is None else disturbance.planing_fraction * pm_t.Dp
         if servo:
-            c = act.saturate(out.u, actuator, smooth=smooth)
+            c = act.saturate(u, actuator, smooth=smooth)
 
             def f(h, xx):
                 F = planing_force_from(xx[2], pc_t)
@@ -232,43 +262,55 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
 
             x_new = integrate_interval(f, jnp.zeros((), dtype), x, dt, method=sim.integrator,
                                        substeps=sim.substeps)
-            delta_new = act.position(delta, c, dt, actuator)
-            u_applied = delta
-            rate = act.start_rate(delta, c, actuator, dt)
-        else:
-            def f(tt, xx):
-                F = planing_force_from(xx[2], pc_t)
-                # eq. (13) + f(t, x) of eq. (14): extra planing fraction + time signal
-                return plant_rhs(pm_t, xx, out.u, F) + (dist_Dp * F + time_signal(tt, dsig))
+            return x_new, act.position(delta, c, dt, actuator), delta, act.start_rate(delta, c, actuator, dt)
 
-            x_new = integrate_interval(f, t, x, dt, method=sim.integrator, substeps=sim.substeps)
-            delta_new = out.u
-            u_applied = out.u
-            rate = None
-        if sensing:  # the estimator's next input: the servo position (or the command) at the tick
-            ss_new = ss_new._replace(u_prev=jnp.where(tick, u_applied, ss_new.u_prev))
-        e_true = x - rp.x_d if sensing else out.e  # the metrics measure the true state
+        def f(tt, xx):
+            F = planing_force_from(xx[2], pc_t)
+            # eq. (13) + f(t, x) of eq. (14): extra planing fraction + time signal
+            return plant_rhs(pm_t, xx, u, F) + (dist_Dp * F + time_signal(tt, dsig))
+
+        x_new = integrate_interval(f, t, x, dt, method=sim.integrator, substeps=sim.substeps)
+        return x_new, u, u, None
+
+    def freeze(c, k, x_new, cs_new, delta_new, out, u_applied, ss_new, x_seen):
+        """The next carry but its metrics: the step's update, or, once it failed (a non-finite value or a state
+        outside ``state_bound``), the last valid values for good."""
         # the sensing state needs no check of its own: a non-finite estimate reaches the controller's
         # output, which is checked, and the draws, delay line and drift are finite by construction
         ok = all_finite((x_new, cs_new, out, delta_new), nb) & la.lall(jnp.abs(x_new) <= bound)
-        failed_now = (~ok) & (~diverged)
-        div_new = diverged | (~ok)
-        div_step = jnp.where(failed_now, k, div_step).astype(jnp.int32)
-        x_next = jnp.where(div_new, x, x_new)
-        cs_next = _tree_where(div_new, cs, cs_new)
-        delta_next = jnp.where(div_new, delta, delta_new)
-        rec = _tree_where(div_new, last_out, out._replace(u=u_applied))
+        failed_now = (~ok) & (~c.diverged)
+        div_new = c.diverged | (~ok)
+        div_step = jnp.where(failed_now, k, c.diverged_step).astype(jnp.int32)
+        x_next = jnp.where(div_new, c.x, x_new)
+        cs_next = _tree_where(div_new, c.cs, cs_new)
+        delta_next = jnp.where(div_new, c.delta, delta_new)
+        rec = _tree_where(div_new, c.last_out, out._replace(u=u_applied))
         if sensing:
-            ss_next = _tree_where(div_new, ss, ss_new)
-            seen_next = _tree_where(div_new, seen, (x_seen, out))
+            ss_next = _tree_where(div_new, c.sensing, ss_new)
+            seen_next = _tree_where(div_new, c.seen, (x_seen, out))
         else:
-            ss_next, seen_next = ss, seen
-        planing = jnp.abs(x[2]) > pc_t.w_threshold
-        acc = met.accumulate(acc, k, t, e_true, u_applied, dt, ~div_new, reach_tol=mc.reach_tol,
-                             settle_time=mc.settle_time, u_soft_limit=u_soft, x=x, x_soft_limit=x_soft,
+            ss_next, seen_next = c.sensing, c.seen
+        return c._replace(x=x_next, cs=cs_next, delta=delta_next, diverged=div_new, diverged_step=div_step,
+                          last_out=rec, sensing=ss_next, seen=seen_next)
+
+    def one_step(c: LoopCarry, k):
+        """Control step k: (next carry, this step's record (u, u_raw, the controller's record, x_seen))."""
+        t = k.astype(dtype) * dt
+        rp = reference_at(t, reference)
+        pm_t, pc_t = plant_at(t)
+        ss_new, x_seen, tick, cs_new, out = control_tick(c, k, rp)
+        x_new, delta_new, u_applied, rate = plant_step(c.x, c.delta, out.u, t, pm_t, pc_t)
+        if sensing:  # the estimator's next input: the servo position (or the command) at the tick
+            ss_new = ss_new._replace(u_prev=jnp.where(tick, u_applied, ss_new.u_prev))
+        e_true = c.x - rp.x_d if sensing else out.e  # the metrics measure the true state
+        nxt = freeze(c, k, x_new, cs_new, delta_new, out, u_applied, ss_new, x_seen)
+        planing = jnp.abs(c.x[2]) > pc_t.w_threshold
+        acc = met.accumulate(c.acc, k, t, e_true, u_applied, dt, ~nxt.diverged, reach_tol=mc.reach_tol,
+                             settle_time=mc.settle_time, u_soft_limit=u_soft, x=c.x, x_soft_limit=x_soft,
                              u_cmd=out.u_raw, rate=rate, planing=planing, inv_V=pc_t.inv_V)
-        snap = (rec.u, rec.u_raw, config.record(cs, rec), x_seen if sensing else None)
-        return (x_next, cs_next, delta_next, div_new, div_step, acc, rec, ss_next, seen_next), snap
+        rec = nxt.last_out
+        snap = (rec.u, rec.u_raw, config.record(c.cs, rec), x_seen)
+        return nxt._replace(acc=acc), snap
 
     # Reverse mode saves every intermediate of a step for the backward pass (one stacked array,
     # one store per step each) except the outputs of broadcasts (shared, size-1 batch axes
@@ -282,7 +324,7 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
         if K > 1:
             carry, _ = jax.lax.scan(lambda c, k: (one_step(c, k)[0], None), carry, k0 + jnp.arange(1, K),
                                     unroll=min(sim.unroll, K - 1))
-        out = (carry[0], snap) if sim.record else None
+        out = (carry.x, snap) if sim.record else None
         return carry, out
 
     if sim.checkpoint:
@@ -298,11 +340,12 @@ def simulate(plant, cparams, x0, reference, disturbance, actuator=None, sensors=
     zero_out = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape[:s.ndim - nb] + batch_shape, s.dtype), out_shape)
     zero_out = zero_out._replace(u=delta0, u_raw=delta0)
     ss0 = sen.init(sensors, scfg, x0, batch_shape) if sensing else None
-    carry0 = (x0, cs0, delta0, jnp.zeros(batch_shape, bool), jnp.full(batch_shape, -1, jnp.int32),
-              met.init(dtype, batch_shape), zero_out, ss0, (x0, zero_out) if sensing else None)
+    carry0 = LoopCarry(x=x0, cs=cs0, delta=delta0, diverged=jnp.zeros(batch_shape, bool),
+                       diverged_step=jnp.full(batch_shape, -1, jnp.int32), acc=met.init(dtype, batch_shape),
+                       last_out=zero_out, sensing=ss0, seen=(x0, zero_out) if sensing else None)
     carry, outs = jax.lax.scan(block, carry0, jnp.arange(T // K), unroll=min(sim.unroll, T // K) if K == 1 else 1)
-    _, _, _, diverged, div_step, acc, _, _, _ = carry
-    metrics = met.finalize(acc, T, dt, diverged)
+    diverged, div_step = carry.diverged, carry.diverged_step
+    metrics = met.finalize(carry.acc, T, dt, diverged)
     if not sim.record:
         return Rollout(metrics=metrics, diverged=diverged, diverged_step=div_step)
     xs_after, (u, u_raw, internals, x_seen) = outs

@@ -42,7 +42,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from scvjax import _linalg as la
-from scvjax import config_checks as cc
+from scvjax import validation as cc
 
 
 THETA_VALID = 0.35    # rad (20 deg): sin(theta), cos(theta) within 2 %, 6 % of theta, 1

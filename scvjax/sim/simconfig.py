@@ -5,7 +5,7 @@ import dataclasses
 import math
 
 
-from scvjax import config_checks as cc
+from scvjax import validation as cc
 from scvjax.sim.integrators import INTEGRATORS
 from scvjax.sim.metrics import MetricConfig
 from scvjax.model.sensing import SensingConfig

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from scvjax import validation as v
 from scvjax.model import actuator as act
 from scvjax.sim.closed_loop import SimConfig
 from scvjax.sim.metrics import MetricConfig
@@ -49,22 +50,6 @@ from scvjax.study.uncertainty import Samples, UncertaintySpec, check_draw, grid_
 
 MANOEUVRES = ("paper", "dive", "depth_sine")
 INPUTS = ("fin", "cavitator")
-
-
-def _num(name, val, *, lo=None, lo_open=False, allow_inf=False):
-    if isinstance(val, bool) or not isinstance(val, (int, float)):
-        raise ValueError(f"Scenario.{name}: must be a number, got {val!r}")
-    if math.isnan(val) or (not allow_inf and not math.isfinite(val)):
-        raise ValueError(f"Scenario.{name}: must be finite, got {val!r}")
-    if lo is not None and (val <= lo if lo_open else val < lo):
-        raise ValueError(f"Scenario.{name}: must be {'>' if lo_open else '>='} {lo}, got {val!r}")
-
-
-def _pair(name, val, **kw):
-    if not (isinstance(val, (tuple, list)) and len(val) == 2):
-        raise ValueError(f"Scenario.{name}: must be a pair (fin, cavitator), got {val!r}")
-    for i, x in enumerate(val):
-        _num(f"{name}[{i}]", x, **kw)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,24 +91,24 @@ class Scenario:
         if self.manoeuvre not in MANOEUVRES:
             raise ValueError(f"Scenario.manoeuvre: unknown option {self.manoeuvre!r}; expected one of {MANOEUVRES}")
         for f in ("height", "t_start", "offset", "amplitude", "omega"):
-            _num(f, getattr(self, f))
-        _num("t_start", self.t_start, lo=0.0)
-        _num("duration", self.duration, lo=0.0, lo_open=True)
+            v.check_scalar(f"Scenario.{f}", getattr(self, f))
+        v.check_scalar("Scenario.t_start", self.t_start, lo=0.0)
+        v.check_scalar("Scenario.duration", self.duration, lo=0.0, lo_open=True)
         if isinstance(self.x0, list):
             object.__setattr__(self, "x0", tuple(self.x0))
         if self.x0 != "trim":
             if not (isinstance(self.x0, tuple) and len(self.x0) == 4):
                 raise ValueError(f"Scenario.x0: must be 'trim' or 4 numbers [z, theta, w, q], got {self.x0!r}")
             for i, x in enumerate(self.x0):
-                _num(f"x0[{i}]", x)
+                v.check_scalar(f"Scenario.x0[{i}]", x)
         if not isinstance(self.actuators, bool):
             raise ValueError(f"Scenario.actuators: must be a bool, got {self.actuators!r}")
         for f in ("u_max", "rate_max", "tau"):
             if isinstance(getattr(self, f), list):
                 object.__setattr__(self, f, tuple(getattr(self, f)))
-        _pair("u_max", self.u_max, lo=0.0, lo_open=True, allow_inf=True)
-        _pair("rate_max", self.rate_max, lo=0.0, lo_open=True, allow_inf=True)
-        _pair("tau", self.tau, lo=0.0)
+        v.check_pair("Scenario.u_max", self.u_max, lo=0.0, lo_open=True, allow_inf=True)
+        v.check_pair("Scenario.rate_max", self.rate_max, lo=0.0, lo_open=True, allow_inf=True)
+        v.check_pair("Scenario.tau", self.tau, lo=0.0)
         if isinstance(self.uncertainty, dict):
             try:
                 object.__setattr__(self, "uncertainty", UncertaintySpec(
@@ -141,15 +126,15 @@ class Scenario:
                     raise ValueError(f"Scenario.{f}: {e}") from None
             elif not isinstance(val, typ):
                 raise ValueError(f"Scenario.{f}: expected {typ.__name__} fields, got {val!r}")
-        _num("horizon", self.horizon, lo=0.0, lo_open=True)
+        v.check_scalar("Scenario.horizon", self.horizon, lo=0.0, lo_open=True)
         try:
             self.faults.check_horizon(self.horizon)
         except ValueError as e:
             raise ValueError(f"Scenario.faults: {e}") from None
-        _num("dt", self.dt, lo=0.0, lo_open=True)
+        v.check_scalar("Scenario.dt", self.dt, lo=0.0, lo_open=True)
         if self.settle_time is not None:
-            _num("settle_time", self.settle_time, lo=0.0)
-        _num("tol", self.tol, lo=0.0, lo_open=True)
+            v.check_scalar("Scenario.settle_time", self.settle_time, lo=0.0)
+        v.check_scalar("Scenario.tol", self.tol, lo=0.0, lo_open=True)
         try:
             self.sim()
         except ValueError as e:
@@ -408,23 +393,12 @@ class Scenario:
           ValueError: not a dict, an unknown field (with the closest known name) or a value the
             Scenario refuses; the message starts with ``source``.
         """
-        if not isinstance(d, dict):
-            raise ValueError(f"{source}: expected a JSON object of Scenario fields, got {type(d).__name__}")
-        names = [f.name for f in dataclasses.fields(cls)]
-        for k in d:
-            if k not in names:
-                import difflib
-                close = difflib.get_close_matches(str(k), names, n=1)
-                hint = f"; did you mean {close[0]!r}?" if close else ""
-                raise ValueError(f"{source}.{k}: unknown field{hint} (expected some of {names})")
-        d = dict(d)
-        for k in ("u_max", "rate_max"):
-            if isinstance(d.get(k), list):
-                d[k] = [math.inf if x == "inf" else x for x in d[k]]
-        try:
-            return cls(**d)
-        except ValueError as e:
-            raise ValueError(f"{source}: {e}") from None
+        if isinstance(d, dict):
+            d = dict(d)
+            for k in ("u_max", "rate_max"):  # JSON has no inf: written as "inf"
+                if isinstance(d.get(k), list):
+                    d[k] = [math.inf if x == "inf" else x for x in d[k]]
+        return v.from_dict(cls, d, source=source)
 
     def save(self, path) -> None:
         """Write ``to_dict()`` as JSON to ``path`` atomically (parent folders created); read it back

@@ -18,7 +18,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from scvjax import config_checks as cc
+from scvjax import validation as cc
 
 AXIS = "samples"
 

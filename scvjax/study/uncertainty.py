@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scvjax import _validation as v
+from scvjax import validation as v
 from scvjax.model.actuator import Actuator
 from scvjax.model.reference import PAPER_X0
 from scvjax.model.disturbance import Disturbance, band_limited_noise, no_disturbance
