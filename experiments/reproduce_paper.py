@@ -12,7 +12,9 @@ Writes, in --out: one folder of PNG figures per preset (fig04 ... fig12), ``summ
 (``runs`` and ``claims``), ``summary.md`` and ``manifest.json`` (the command and the files it
 wrote); with ``--docs-dir DIR``, small copies of the key figures, ``claims.md`` (and
 ``claims_admissible.md``) in DIR, with a manifest.json of those. Every claim is decided from the
-trajectories by the criterion stated next to it (``CRITERIA``).
+trajectories by the criterion stated next to it (``CRITERIA``). ``main`` parses the command line,
+runs the studies (``run_studies``) and writes the results (``write_results``); the Markdown of
+summary.md and the claims tables, and the prose in them, are ``experiments.paper_report``'s.
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -29,6 +32,8 @@ import scvjax
 from scvjax.control.presets import PRESETS, without_rbf
 from experiments._cli import command_line, finish, gains_flag, horizon_flag, out_flag, setup
 from experiments._common import check_out_dir, save_figure, write_atomic, write_json
+from experiments import paper_report as report
+from experiments.paper_report import MECHANISM, claims_table, explain, fmt, runs_table  # noqa: F401 (their old home)
 from experiments.paper_study import CASES, DISTURBANCE_FRACTION, TRACK_TOL, run_preset
 
 ADMISSIBLE_GAINS = Path(__file__).resolve().parents[1] / "docs" / "figures" / "admissible" / "gains.json"
@@ -269,81 +274,6 @@ def make_figures(folder: Path, name, rbf, fixed):
     return files
 
 
-# ----------------------------------------------------------------------------------------- report
-def explain(name, rbf, fixed, dt, sim):
-    """A paragraph of what happened, computed from the runs."""
-    lines = []
-    for lab, out in (("with the RBF network", rbf), ("with the fixed gamma", fixed)):
-        parts = []
-        for i, (c, _) in enumerate(CASES):
-            if out.diverged[i]:
-                k = int(out.diverged_step[i])
-                x = out.x[i, k]
-                parts.append(f"{c}: diverged at t = {(k + 1) * dt:.3f} s (last valid state z={x[0]:.2f} m, "
-                             f"theta={x[1]:.2f} rad, w={x[2]:.1f} m/s, q={x[3]:.1f} rad/s; |F_p| up to "
-                             f"{np.max(np.abs(out.F_p[i, :k + 1])):.0f} N; |delta_f| up to "
-                             f"{np.max(np.abs(out.u[i, :k + 1, 0])):.1f} rad)")
-            else:
-                m = out.metrics
-                parts.append(f"{c}: no divergence, reach time {float(m.reach_time[i]):.2f} s "
-                             f"({'reached' if m.reached[i] else 'never within tolerance'}), RMS e_z after "
-                             f"{sim.metric_config.settle_time:g} s = {float(m.rms_z_settled[i]):.4f} m, max |delta_f| = "
-                             f"{float(m.u_max_abs[i, 0]):.2f} rad")
-        lines.append(f"- {lab}: " + "; ".join(parts) + ".")
-    return "\n".join(lines)
-
-
-MECHANISM = {
-    "paper": (
-        "Mechanism (checked against points 4-6 of the notes and by `python -m experiments.ablation`): the "
-        "reference model (15) as simulated omits C_g + D_p F_p (point 3), so the large planing force at "
-        "the start (x(0) has w = 2 m/s, above the 1.64 m/s immersion threshold, F_p = -920 N) is left "
-        "to gamma; the RBF input is the raw state, far from the centres -4..4 once z or w grow (point 6), "
-        "so gamma_hat decays to ~0 within 30 ms; the integral term of eq. (19) cancels the damping of "
-        "e_z (point 4); and eq. (35) with the chosen Gamma = 0.01 I moves M1_hat fast while |s1| ~ 110. "
-        "The planing force in this model depends on the nose vertical speed w and feeds it back with "
-        "a positive gain (d3 F_p has the sign of w, linearised eigenvalues ~ +100 1/s, point 9): w and q "
-        "run away and the pitch leaves +-pi/2 within ~55 ms in every case. The divergence time does not "
-        "depend on dt (docs/model.md, dt study)."),
-    "recommended": (
-        "What changed: the deviations listed in docs/model.md (no integral term, feedforward of the "
-        "nominal gravity and planing terms, 'sat' boundary layer, RBF input scaled into the centres' "
-        "range, Gamma = 1e-6 I, xi = 0.1). The ablation runs (`python -m experiments.ablation`) show "
-        "each one is needed in this scenario."),
-}
-
-
-def fmt(v):
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    if isinstance(v, dict):
-        return ", ".join(f"{k}: {fmt(x)}" for k, x in v.items())
-    if isinstance(v, list):
-        return "[" + ", ".join(fmt(x) for x in v) + "]"
-    return str(v)
-
-
-def claims_table(claims):
-    rows = ["| preset | claim | measured | holds |", "|---|---|---|---|"]
-    for c in claims:
-        rows.append(f"| {c['preset']} | {c['claim']} | {fmt(c['measured'])} | {'yes' if c['holds'] else '**no**'} |")
-    return "\n".join(rows)
-
-
-def runs_table(runs):
-    rows = ["| preset | controller | case | diverged (s) | reach (s) | RMS e_z settled (m) | IAE z (m s) | "
-            "max abs delta_f, delta_c (rad) | TV u (rad) |", "|---|---|---|---|---|---|---|---|---|"]
-    for r in runs:
-        m = r["metrics"]
-        rows.append(f"| {r['preset']} | {r['controller']} | {r['case']} | {fmt(r['diverged_at_s'])} | "
-                    f"{fmt(float(m['reach_time'])) if bool(m['reached']) else 'not reached'} | "
-                    f"{fmt(float(m['rms_z_settled']))} | {fmt(float(m['iae_z']))} | "
-                    f"{fmt([float(x) for x in m['u_max_abs']])} | {fmt([float(x) for x in m['u_tv']])} |")
-    return "\n".join(rows)
-
-
 def _check_admissible_gains(path: Path, ap) -> None:
     """--admissible-gains, before any work: it exists, loads, and holds RBF sliding-mode gains (the part
     under admissible actuators flies them against their fixed-gain baseline)."""
@@ -363,7 +293,8 @@ def _check_admissible_gains(path: Path, ap) -> None:
                  "sliding-mode gains (e.g. from python -m tuning), or pass --no-admissible")
 
 
-def main(argv=None):
+def _parse(argv):
+    """The command line, checked before any work (``ap.error`` on a bad value), and the presets to run."""
     ap = argparse.ArgumentParser(
         prog="python -m experiments.reproduce_paper", description=__doc__.split("\n\n")[0],
         parents=[out_flag("results/paper", help="output folder (default results/paper)"),
@@ -403,13 +334,24 @@ def main(argv=None):
             presets.append(load_gains(g))
         except ValueError as e:
             ap.error(f"--gains: {e}")
+    return args, presets
 
-    # here, after the presets and gains are built (in float32, JAX's default: as every committed result of this
-    # command), not before: float64 from the start would change the gains' values and so the numbers
-    setup(precision="float64")
-    t_start = time.perf_counter()
-    sim = scvjax.SimConfig(dt=args.dt, horizon=args.horizon,
-                           metric_config=scvjax.MetricConfig(reach_tol=TRACK_TOL, settle_time=2.0))
+
+class Studies(NamedTuple):
+    """What ``run_studies`` computed and wrote (``summary.json``'s entries; figure paths as str)."""
+
+    runs: list          # run_entries' rows, every preset with and without its RBF network
+    claims: list        # claims_for's entries, every preset
+    paragraphs: dict    # {preset: paper_report.explain's paragraph}
+    figures: dict       # {preset: [the PNG files in --out]}
+    docs: list          # the small copies written in --docs-dir, relative to it
+    adm_claims: list    # the part under admissible actuators (experiments/admissible_claims.py); [] if skipped
+    adm_runs: list
+
+
+def run_studies(args, presets, sim) -> Studies:
+    """Every preset with its RBF network and its fixed-gain baseline (runs, claims, paragraph, figures and their
+    small copies in --docs-dir), then the part under admissible actuators (unless --no-admissible)."""
     x0 = jnp.asarray(scvjax.PAPER_X0)
     dist = scvjax.planing_disturbance(DISTURBANCE_FRACTION)
     runs, claims, paragraphs, figures = [], [], {}, {}
@@ -428,7 +370,7 @@ def main(argv=None):
                   f"{[bool(d) for d in out.diverged]}", flush=True)
             runs += run_entries(pre.name, controller, out, cx0s, args.dt)
         claims += claims_for(pre.name, outs["rbf"], outs["fixed"])
-        paragraphs[pre.name] = explain(pre.name, outs["rbf"], outs["fixed"], args.dt, sim)
+        paragraphs[pre.name] = report.explain(pre.name, outs["rbf"], outs["fixed"], args.dt, sim)
         t0 = time.perf_counter()
         figures[pre.name] = make_figures(args.out / pre.name, pre.name, outs["rbf"], outs["fixed"])
         print(f"      figures for {pre.name} in {time.perf_counter() - t0:.1f} s -> {args.out / pre.name}", flush=True)
@@ -450,61 +392,59 @@ def main(argv=None):
         if args.docs_dir is not None:
             _small_copy(args.out / "admissible" / "admissible_fig.png", args.docs_dir / "admissible_fig.png")
             docs.append("admissible_fig.png")
+    return Studies(runs, claims, paragraphs, figures, docs, adm_claims, adm_runs)
 
-    wall = time.perf_counter() - t_start
+
+def write_results(args, argv, presets, st: Studies, wall):
+    """summary.json and summary.md in --out, the claims tables in --docs-dir; returns (the files this run owns
+    in --out, those in --docs-dir) for their manifests."""
     settings = dict(horizon_s=args.horizon, dt_s=args.dt, x0=list(scvjax.PAPER_X0), reference="z_d = 2 sin t + 20",
                     disturbance=f"{DISTURBANCE_FRACTION:g} F_p through D_p",
                     cases={c: m for c, m in CASES}, track_tol_m=TRACK_TOL, presets=[p.name for p in presets],
                     criteria=CRITERIA)
-    write_json(args.out / "summary.json", dict(settings=settings, runs=runs, claims=claims, wall_s=wall,
-                                              figures=figures, admissible=dict(claims=adm_claims, runs=adm_runs,
-                                                                               gains=str(args.admissible_gains))
-                                              if adm_claims else None))
-    md = ["# Reproduction of the paper's simulation study\n",
-          f"Command: `{command_line('experiments.reproduce_paper', argv)}`"
-          f" (wall time {wall:.0f} s). Horizon {args.horizon:g} s, dt {args.dt * 1e3:g} ms, x(0) = [0, 0, 2, 0], "
-          f"z_d = 2 sin t + 20, c_x0 nominal / +10 % / -10 %, extra {DISTURBANCE_FRACTION:.0%} of F_p through D_p.\n",
-          "## Claims\n", claims_table(claims), "", "Criteria:", ""]
-    md += [f"- {CLAIM_TEXT[k]}: {v}" for k, v in CRITERIA.items()]
-    md += ["", "## Runs\n", runs_table(runs), ""]
-    if adm_claims:
-        md += ["## Under admissible actuators\n",
-               f"The `admissible` scenario (20 m dive over 3 s at zero angle of attack from level trim, servos "
-               f"0.35 rad / 10 rad/s / 20 ms lag, c_x0 nominal / +10 % / -10 %, extra 10 % of F_p) with the tuned "
-               f"gains `{args.admissible_gains}` and their fixed-gain baseline (experiments/admissible_claims.py).\n",
-               claims_table(adm_claims), "", "Criteria:", ""]
-        md += [f"- {c['claim']}: {c['criterion']}" for c in adm_claims]
-        md += ["", f"Figure: `{args.out / 'admissible' / 'admissible_fig.png'}`", ""]
-    md += ["## The claims about the RBF network under fair tuning\n",
-           "Whether the RBF network beats simpler controllers when every controller is tuned with the same budget, "
-           "objective, actuators and samples (the fixed-gain sliding-mode controller, an LQR with integral action, "
-           "a cascade PID) is answered in docs/results.md, section \"Does the RBF network earn its place?\" "
-           "(`python -m experiments.compare_controllers`, `python -m experiments.pareto`).", ""]
-    for pre in presets:
-        md += [f"## {pre.name}\n", paragraphs[pre.name], ""]
-        if pre.name in MECHANISM:
-            md += [MECHANISM[pre.name], ""]
-        md += [f"Figures: `{args.out / pre.name}/`", ""]
-    write_atomic(args.out / "summary.md", "\n".join(md) + "\n")
-    owned = ["summary.json", "summary.md"] + [str(Path(f).relative_to(args.out)) for fs in figures.values() for f in fs]
-    if adm_claims:
+    write_json(args.out / "summary.json", dict(settings=settings, runs=st.runs, claims=st.claims, wall_s=wall,
+                                              figures=st.figures, admissible=dict(claims=st.adm_claims,
+                                                                                  runs=st.adm_runs,
+                                                                                  gains=str(args.admissible_gains))
+                                              if st.adm_claims else None))
+    write_atomic(args.out / "summary.md", report.summary_markdown(
+        command=command_line("experiments.reproduce_paper", argv), wall=wall, horizon=args.horizon, dt=args.dt,
+        criteria={CLAIM_TEXT[k]: v for k, v in CRITERIA.items()}, claims=st.claims, runs=st.runs,
+        presets=[p.name for p in presets], paragraphs=st.paragraphs, out=args.out, adm_claims=st.adm_claims,
+        admissible_gains=args.admissible_gains))
+    owned = ["summary.json", "summary.md"] + [str(Path(f).relative_to(args.out)) for fs in st.figures.values()
+                                              for f in fs]
+    if st.adm_claims:
         owned.append("admissible/admissible_fig.png")
+    docs = list(st.docs)
     if args.docs_dir is not None:
-        write_atomic(args.docs_dir / "claims.md", claims_table(claims) + "\n")
-        docs.append("claims.md")
-        if adm_claims:
-            write_atomic(args.docs_dir / "claims_admissible.md", claims_table(adm_claims) + "\n")
-            docs.append("claims_admissible.md")
+        for name, text in report.docs_tables(st.claims, st.adm_claims).items():
+            write_atomic(args.docs_dir / name, text)
+            docs.append(name)
         if args.docs_dir.resolve() == args.out.resolve():  # one folder: one manifest of both
             owned, docs = owned + docs, []
+    return owned, docs
+
+
+def main(argv=None):
+    args, presets = _parse(argv)
+    # here, after the presets and gains are built (in float32, JAX's default: as every committed result of this
+    # command), not before: float64 from the start would change the gains' values and so the numbers
+    setup(precision="float64")
+    t_start = time.perf_counter()
+    sim = scvjax.SimConfig(dt=args.dt, horizon=args.horizon,
+                           metric_config=scvjax.MetricConfig(reach_tol=TRACK_TOL, settle_time=2.0))
+    st = run_studies(args, presets, sim)
+    wall = time.perf_counter() - t_start
+    owned, docs = write_results(args, argv, presets, st, wall)
     # what this run wrote: folders of presets not run this time (an earlier --preset) are not this run's
     finish(args.out, argv, owned)
     if docs:  # the small figures and the claims tables in --docs-dir: a record of their own (docs/figures)
         finish(args.docs_dir, argv, docs)
     print(f"wrote {args.out / 'summary.json'}, {args.out / 'summary.md'} and the figures in {wall:.1f} s")
-    print(claims_table(claims))
-    if adm_claims:
-        print(claims_table(adm_claims))
+    print(report.claims_table(st.claims))
+    if st.adm_claims:
+        print(report.claims_table(st.adm_claims))
     return 0
 
 
