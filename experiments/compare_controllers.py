@@ -53,7 +53,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from experiments._common import check_grid, read_json
+from experiments._common import check_grid, read_json, write_atomic
 from experiments.families import (COLORS, FAMILY_STARTS, LABELS, add_budget_arguments, check_budget_arguments,
                                   convergence_record, parse_families, start_preset, unconverged)
 from experiments._common import check_scenario_trim
@@ -94,7 +94,7 @@ def build_parser():
                          "the rates within authority beside them")
     ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
     ap.add_argument("--replot", action="store_true",
-                    help="only redraw OUT/stability.png from OUT/compare.json (no tuning)")
+                    help="only redraw OUT/stability.png and rewrite OUT/compare.md from OUT/compare.json (no tuning)")
     ap.add_argument("--quick", action="store_true",
                     help="a smoke run: a guard of 10 steps and patience 1 (equal mode: a 3 s budget), a horizon 0.5 s "
                          "past the start of the RMS window, 32 held-out samples, a 5 x 2 grid")
@@ -370,7 +370,8 @@ def main(argv=None):
     if args.replot:
         result = read_json(args.out / "compare.json", ap, "--replot")
         stability_figure(args.out, result)
-        print(f"wrote {args.out / 'stability.png'}")
+        write_atomic(args.out / "compare.md", markdown(result, result["command"]))
+        print(f"wrote {args.out / 'stability.png'} and {args.out / 'compare.md'}")
         return 0
     fams = parse_families(args.families, ap)
     if args.quick:
