@@ -39,6 +39,10 @@ horizon), from a preset or a gains file (``cfg.gains``, warm start), with
     (``never_escaped``) is run again from the same start with the next training seed;
   * ``tune_population``: K runs (training seeds seed + k) advanced by one jitted, vmapped step,
     each with the rules above; the best member by validation is kept.
+
+The pieces of a run: its state ``TrainState``, one optimiser step ``train_step``, one validation
+``validate`` and its rules ``apply_validation`` (keep-best, backtrack, plateau; per member in
+``tune_population``), the checkpoint's tree ``checkpoint_tree``.
 """
 from __future__ import annotations
 
@@ -770,6 +774,162 @@ def smooth_width(cfg: TuneConfig, step: int) -> float:
     return float(w0 * (w1 / w0) ** frac)
 
 
+class TrainState(NamedTuple):
+    """One tuning run between two steps: what ``train_step`` and ``validate`` read and return (a new
+    state each time; the input is left as it was). ``tune`` runs one; ``tune_population`` one per member.
+
+    The keep-best record (``best_*``, ``lr_scale``) and the parameters are what a checkpoint stores
+    (``checkpoint_tree``); the plateau state is rebuilt from the validations on a resume
+    (``Plateau.replay``), the history and the validations go to the checkpoint's meta.
+    """
+
+    raw: dict                 # the raw parameters (tuning.parameterization; the filter's with tune_estimator)
+    opt_state: object         # the optimiser state (optax; counts the non-finite steps)
+    best_raw: dict            # keep-best: the raw parameters of the best validation so far (the start before any)
+    best_opt: object          # ... and their optimiser state (the backtrack restores both)
+    best_cost: float          # its validation cost (inf: no validation yet)
+    best_div: int             # its number of diverged validation samples (int32 max: no validation yet)
+    best_step: int            # the step it was validated at (-1: no validation yet)
+    lr_scale: float           # the step-size scale: x 0.5 at each backtrack, x plateau_factor at each reduction
+    plateau: Optional[PlateauState]  # the plateau criterion's state (None: plateau_patience 0)
+    validation: tuple = ()    # one dict per validation, in order (TuneResult.validation)
+    history: tuple = ()       # one dict per step, in order (TuneResult.history)
+    step: int = 0             # steps done
+
+
+def initial_state(raw, opt_state, cfg: TuneConfig) -> TrainState:
+    """The state before any step or validation: ``raw`` with ``opt_state``, no best yet (cost inf,
+    step -1), step-size scale 1, the plateau criterion's initial state (None when it is off)."""
+    plateau = plateau_of(cfg)
+    return TrainState(raw=raw, opt_state=opt_state, best_raw=raw, best_opt=opt_state, best_cost=math.inf,
+                      best_div=int(np.iinfo(np.int32).max), best_step=-1, lr_scale=1.0,
+                      plateau=None if plateau is None else plateau.init(), validation=(), history=(), step=0)
+
+
+def checkpoint_tree(state: TrainState) -> dict:
+    """The tree a checkpoint stores (``tuning.checkpoint``): {'raw', 'opt', 'best': {'raw', 'opt', 'cost',
+    'div', 'step', 'lr_scale'}}, the record's scalars as 0-d float64 / int64 arrays (the format of every
+    checkpoint so far: old ones resume)."""
+    return {"raw": state.raw, "opt": state.opt_state,
+            "best": dict(raw=state.best_raw, opt=state.best_opt, cost=np.asarray(state.best_cost),
+                         div=np.asarray(state.best_div), step=np.asarray(state.best_step),
+                         lr_scale=np.asarray(state.lr_scale))}
+
+
+def _from_checkpoint_tree(tree: dict, state: TrainState) -> TrainState:
+    """``state`` with the parameters and the keep-best record of a loaded ``checkpoint_tree``."""
+    arrays = functools.partial(jax.tree_util.tree_map, jnp.asarray)
+    b = tree["best"]
+    return state._replace(raw=arrays(tree["raw"]), opt_state=arrays(tree["opt"]), best_raw=arrays(b["raw"]),
+                          best_opt=arrays(b["opt"]), best_cost=float(b["cost"]), best_div=int(b["div"]),
+                          best_step=int(b["step"]), lr_scale=float(b["lr_scale"]))
+
+
+@functools.lru_cache(maxsize=4)
+def _jit_value_and_grad(loss_fn):
+    return jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+
+
+def _value_and_grad_of(loss_fn):
+    """The compiled value-and-grad of a Problem's loss: its own (make_problem's, shared), else one
+    compiled for it (once per loss function)."""
+    return getattr(loss_fn, "value_and_grad", None) or _jit_value_and_grad(loss_fn)
+
+
+@functools.lru_cache(maxsize=4)
+def _update_of(opt):
+    """The compiled optimiser update of ``opt`` (once per optimiser: one per run)."""
+    @jax.jit
+    def update(g, opt_state, raw, lr_scale):
+        updates, opt_state = opt.update(g, opt_state, raw)
+        updates = jax.tree_util.tree_map(lambda u: u * lr_scale, updates)
+        gnorm = optax.tree.norm(g) if hasattr(optax, "tree") and hasattr(optax.tree, "norm") else optax.global_norm(g)
+        return optax.apply_updates(raw, updates), opt_state, gnorm
+    return update
+
+
+def train_step(state: TrainState, problem: Problem, cfg: TuneConfig, step: int) -> TrainState:
+    """One optimiser step (step index ``step``, from 0): the training batch of the step
+    (``problem.sampler``), the surrogate loss and its gradient under the step's annealed width,
+    continuation factor and saturation width, the optax update scaled by ``state.lr_scale`` (a
+    non-finite step is skipped and counted by the optimiser). Returns the state after it, with the
+    step's history entry appended and ``step + 1`` steps done; ``state`` is left as it was."""
+    t0 = time.perf_counter()
+    scen = problem.sampler(step)
+    lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
+    (loss, terms), g = _value_and_grad_of(problem.loss_fn)(state.raw, scen, jnp.asarray(anneal_scale(cfg, step)),
+                                                           jnp.asarray(lf), jnp.asarray(width))
+    raw, opt_state, gnorm = _update_of(problem.opt)(g, state.opt_state, state.raw, jnp.asarray(float(state.lr_scale)))
+    jax.block_until_ready(raw)
+    skipped = not bool(jnp.isfinite(gnorm)) or not bool(jnp.isfinite(loss))
+    entry = dict(step=step, loss=float(loss) if np.isfinite(float(loss)) else None,
+                 tracking=float(jnp.mean(terms.tracking)), effort=float(jnp.mean(terms.effort)),
+                 chattering=float(jnp.mean(terms.chattering)), excess=float(jnp.mean(terms.excess)),
+                 state=float(jnp.mean(terms.state)), diverged=int(jnp.sum(terms.diverged)),
+                 grad_norm=float(gnorm) if np.isfinite(float(gnorm)) else None,
+                 skipped=skipped, total_skipped=int(opt_state.total_notfinite),
+                 limit_factor=lf, smooth_width=width, step_time_s=time.perf_counter() - t0)
+    return state._replace(raw=raw, opt_state=opt_state, history=state.history + (entry,), step=step + 1)
+
+
+def apply_validation(state: TrainState, cfg: TuneConfig, step_done: int, cost, diverged, **tags) -> TrainState:
+    """The validation rules on one run's record, given the validation of ``state.raw`` after
+    ``step_done`` steps (``cost``: its robust cost, non-finite counted as inf; ``diverged``: its number
+    of diverged samples):
+
+      * the cliff (``backtrack``, in the last continuation segment or at step 0): more divergences
+        than the best so far restore the best raw parameters and optimiser state and halve the step
+        size (the entry is not ``accepted``);
+      * else keep-best: a lower cost than the best (or the first validation) becomes the best (``best``);
+      * the plateau criterion (``plateau_patience`` > 0; not for a tagged validation, e.g. the
+        homotopy's moved start): a reduction multiplies the step size by ``plateau_factor``
+        (``plateau`` 'reduce'), or the run is 'converged'.
+
+    Returns the new state, its validation entry {step, cost, diverged, accepted, best, **tags[, plateau]}
+    appended (``state.validation[-1]``); ``state`` is left as it was. ``tune`` (``validate``) and
+    ``tune_population`` (per member) both apply it.
+    """
+    cost = float(cost)
+    cost = cost if math.isfinite(cost) else math.inf
+    ndiv = int(diverged)
+    entry = dict(step=step_done, cost=cost, diverged=ndiv, accepted=True, best=False, **tags)
+    final_segment = step_done == 0 or limit_factor(cfg, step_done - 1) == 1.0
+    new = {}
+    lr_scale = state.lr_scale
+    if cfg.backtrack and final_segment and state.best_step >= 0 and ndiv > state.best_div:
+        entry["accepted"] = False  # the cliff: back to the best gains, half the step size
+        new.update(raw=state.best_raw, opt_state=state.best_opt)
+        lr_scale = float(lr_scale) * 0.5
+    elif cost < state.best_cost or state.best_step < 0:
+        new.update(best_raw=state.raw, best_opt=state.opt_state, best_cost=cost, best_div=ndiv, best_step=step_done)
+        entry["best"] = True
+    plateau, pstate = plateau_of(cfg), state.plateau
+    if plateau is not None and not tags:
+        pstate = plateau.update(pstate, cost)
+        if pstate.reduce:
+            lr_scale = float(lr_scale) * cfg.plateau_factor
+            entry["plateau"] = "reduce"
+        elif pstate.converged:
+            entry["plateau"] = "converged"
+    return state._replace(lr_scale=lr_scale, plateau=pstate, validation=state.validation + (entry,), **new)
+
+
+def validate(state: TrainState, problem: Problem, cfg: TuneConfig, step_done: int, **tags) -> TrainState:
+    """Validate ``state.raw`` (exact laws, the scenario's limits, the fixed validation batch:
+    ``problem.val_fn``) after ``step_done`` steps and apply the rules (``apply_validation``: keep the
+    best, back off a cliff, watch for a plateau). Returns the new state; ``state`` is left as it was."""
+    cost, ndiv = (float(x) for x in problem.val_fn(state.raw))
+    return apply_validation(state, cfg, step_done, cost, ndiv, **tags)
+
+
+def _with_validation(entry: dict, v: dict) -> dict:
+    """A step's history entry with its validation ``v`` (val_cost, val_diverged, val_accepted[, plateau])."""
+    extra = dict(val_cost=v["cost"], val_diverged=v["diverged"], val_accepted=v["accepted"])
+    if "plateau" in v:
+        extra["plateau"] = v["plateau"]
+    return dict(entry, **extra)
+
+
 def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool = False,
          on_step: Callable[[int], None] | None = None, on_progress: Callable[[dict], None] | None = None,
          processes: dist_.ProcessGroup = dist_.SINGLE) -> TuneResult:
@@ -805,142 +965,87 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
         a checkpoint that is unreadable, of other settings or beyond ``steps``, or a problem
         ``make_problem`` refuses.
     """
+    # the run is a TrainState passed through validate (the start at step 0, and the homotopy's moved start),
+    # then train_step for each step and validate every val_every steps and after the last; here: the
+    # checkpoints, the resume, the progress and the stopping rules
     out_dir = Path(out_dir)
     ck_path = out_dir / "checkpoint.npz"
     prob = make_problem(cfg)
-    base, raw0, loss_fn, opt, sampler = prob.base, prob.raw0, prob.loss_fn, prob.opt, prob.sampler
-    raw = raw0
-    opt_state = opt.init(raw0)
-    history: list = []
-    validation: list = []
+    base, opt = prob.base, prob.opt
+    state = initial_state(prob.raw0, opt.init(prob.raw0), cfg)
     start = 0
     fp = cfg.fingerprint()
     settings = cfg.settings()
-    best = dict(raw=raw0, opt=opt_state, cost=np.asarray(np.inf), div=np.asarray(np.iinfo(np.int32).max),
-                step=np.asarray(-1), lr_scale=np.asarray(1.0))
     if resume:
         if not ck_path.exists():
             raise ValueError(f"--resume: no checkpoint at {ck_path}")
-        tree, start, meta_hist = ckpt.load(ck_path, {"raw": raw, "opt": opt_state, "best": best}, fingerprint=fp,
-                                           settings=settings)
-        raw = jax.tree_util.tree_map(jnp.asarray, tree["raw"])
-        opt_state = jax.tree_util.tree_map(jnp.asarray, tree["opt"])
-        best = dict(tree["best"])
-        best["raw"] = jax.tree_util.tree_map(jnp.asarray, best["raw"])
-        best["opt"] = jax.tree_util.tree_map(jnp.asarray, best["opt"])
+        tree, start, meta_hist = ckpt.load(ck_path, checkpoint_tree(state), fingerprint=fp, settings=settings)
+        state = _from_checkpoint_tree(tree, state)
         if start > cfg.steps:
             raise ValueError(f"--resume: the checkpoint is at step {start}, beyond --steps {cfg.steps}; "
                              f"pass --steps {start} or more")
-        history = [h for h in meta_hist if "validation" not in h]
-        validation = [h["validation"] for h in meta_hist if "validation" in h]
+        validation = tuple(h["validation"] for h in meta_hist if "validation" in h)
+        plateau = plateau_of(cfg)
+        # the homotopy's validation of its moved start is no step of the run: the plateau criterion skips it
+        state = state._replace(
+            history=tuple(h for h in meta_hist if "validation" not in h), validation=validation, step=start,
+            plateau=None if plateau is None else plateau.replay(v["cost"] for v in validation if not v.get("homotopy")))
     elif ck_path.exists():
         raise ValueError(f"{ck_path} exists: pass --resume to continue that run, or choose another --out")
     if prob.mesh is not None:  # parameters and optimiser state whole on every device: one compiled step
         put = lambda t: sharding.replicate(t, prob.mesh)
-        raw, opt_state = put(raw), put(opt_state)
-        best["raw"], best["opt"] = put(best["raw"]), put(best["opt"])
-
-    vg = getattr(loss_fn, "value_and_grad", None) or jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
-
-    @jax.jit
-    def update(g, opt_state, raw, lr_scale):
-        updates, opt_state = opt.update(g, opt_state, raw)
-        updates = jax.tree_util.tree_map(lambda u: u * lr_scale, updates)
-        gnorm = optax.tree.norm(g) if hasattr(optax, "tree") and hasattr(optax.tree, "norm") else optax.global_norm(g)
-        return optax.apply_updates(raw, updates), opt_state, gnorm
+        state = state._replace(raw=put(state.raw), opt_state=put(state.opt_state), best_raw=put(state.best_raw),
+                               best_opt=put(state.best_opt))
 
     bar = None
     if progress:
         from tuning.progress import ProgressBar
         bar = ProgressBar(cfg.steps, initial=start)
 
-    plateau = plateau_of(cfg)
-    # the homotopy's validation of its moved start is no step of the run: the plateau criterion skips it
-    plateau_state = None if plateau is None else plateau.replay(v["cost"] for v in validation if not v.get("homotopy"))
-
-    def validate(step_done, **tags):
-        """Exact laws, target limits, the fixed validation batch: keep the best; back off a cliff;
-        watch for a plateau (a reduction of the step size, or convergence)."""
-        nonlocal raw, opt_state, plateau_state
-        cost, ndiv = (float(x) for x in prob.val_fn(raw))
-        cost = cost if math.isfinite(cost) else math.inf
-        entry = dict(step=step_done, cost=cost, diverged=int(ndiv), accepted=True, best=False, **tags)
-        final_segment = step_done == 0 or limit_factor(cfg, step_done - 1) == 1.0
-        if cfg.backtrack and final_segment and int(best["step"]) >= 0 and int(ndiv) > int(best["div"]):
-            entry["accepted"] = False  # the cliff: back to the best gains, half the step size
-            raw, opt_state = best["raw"], best["opt"]
-            best["lr_scale"] = np.asarray(float(best["lr_scale"]) * 0.5)
-        elif cost < float(best["cost"]) or int(best["step"]) < 0:
-            best.update(raw=raw, opt=opt_state, cost=np.asarray(cost), div=np.asarray(int(ndiv)),
-                        step=np.asarray(step_done))
-            entry["best"] = True
-        if plateau is not None and not tags:
-            plateau_state = plateau.update(plateau_state, cost)
-            if plateau_state.reduce:
-                best["lr_scale"] = np.asarray(float(best["lr_scale"]) * cfg.plateau_factor)
-                entry["plateau"] = "reduce"
-            elif plateau_state.converged:
-                entry["plateau"] = "converged"
-        validation.append(entry)
-        return entry
-
     if cfg.keep_best and start == 0:
-        v0 = validate(0)  # the starting gains are a candidate too
-        if cfg.homotopy != "none" and v0["diverged"] >= cfg.val_batch:  # a dead start: move it out first
-            moved = fixed_gain_twin_start(raw, base, np.asarray(prob.val_samples.x0).mean(axis=0), prob.reference)
+        state = validate(state, prob, cfg, 0)  # the starting gains are a candidate too
+        if cfg.homotopy != "none" and state.validation[-1]["diverged"] >= cfg.val_batch:  # a dead start: move it out
+            moved = fixed_gain_twin_start(state.raw, base, np.asarray(prob.val_samples.x0).mean(axis=0), prob.reference)
             if moved is not None:
                 raw = moved if prob.mesh is None else sharding.replicate(moved, prob.mesh)
                 opt_state = opt.init(raw) if prob.mesh is None else sharding.replicate(opt.init(moved), prob.mesh)
-                validate(0, homotopy=cfg.homotopy)
-                raw, opt_state = best["raw"], best["opt"]  # the better of the two starts
+                state = validate(state._replace(raw=raw, opt_state=opt_state), prob, cfg, 0, homotopy=cfg.homotopy)
+                state = state._replace(raw=state.best_raw, opt_state=state.best_opt)  # the better of the two starts
 
     stopped = None
-    converged_step = next((v["step"] for v in validation if v.get("plateau") == "converged"), None)
+    converged_step = next((v["step"] for v in state.validation if v.get("plateau") == "converged"), None)
     for step in range(start, cfg.steps if converged_step is None else start):
-        t0 = time.perf_counter()
-        scen = sampler(step)
-        lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
-        (loss, terms), g = vg(raw, scen, jnp.asarray(anneal_scale(cfg, step)), jnp.asarray(lf), jnp.asarray(width))
-        raw, opt_state, gnorm = update(g, opt_state, raw, jnp.asarray(float(best["lr_scale"])))
-        jax.block_until_ready(raw)
-        skipped = not bool(jnp.isfinite(gnorm)) or not bool(jnp.isfinite(loss))
-        entry = dict(step=step, loss=float(loss) if np.isfinite(float(loss)) else None,
-                     tracking=float(jnp.mean(terms.tracking)), effort=float(jnp.mean(terms.effort)),
-                     chattering=float(jnp.mean(terms.chattering)), excess=float(jnp.mean(terms.excess)),
-                     state=float(jnp.mean(terms.state)), diverged=int(jnp.sum(terms.diverged)),
-                     grad_norm=float(gnorm) if np.isfinite(float(gnorm)) else None,
-                     skipped=skipped, total_skipped=int(opt_state.total_notfinite),
-                     limit_factor=lf, smooth_width=width, step_time_s=time.perf_counter() - t0)
+        state = train_step(state, prob, cfg, step)
         done = step + 1
         if cfg.keep_best and (done % cfg.val_every == 0 or done == cfg.steps):
-            v = validate(done)
-            entry.update(val_cost=v["cost"], val_diverged=v["diverged"], val_accepted=v["accepted"])
-            if "plateau" in v:
-                entry["plateau"] = v["plateau"]
-                if v["plateau"] == "converged":
-                    converged_step = done
-        history.append(entry)
+            state = validate(state, prob, cfg, done)
+            v = state.validation[-1]
+            state = state._replace(history=state.history[:-1] + (_with_validation(state.history[-1], v),))
+            if v.get("plateau") == "converged":
+                converged_step = done
+        entry = state.history[-1]
         if bar is not None:
             bar(entry)
         if on_progress is not None:
             on_progress(entry)
-        if int(opt_state.notfinite_count) >= cfg.optimizer.max_nonfinite:
+        if int(state.opt_state.notfinite_count) >= cfg.optimizer.max_nonfinite:
             stopped = (f"stopped at step {done}: {cfg.optimizer.max_nonfinite} consecutive non-finite gradients; "
                        + ("the best validated gains are kept" if cfg.keep_best else "the last good gains are kept"))
         finished = stopped or converged_step is not None
         if (done % cfg.checkpoint_every == 0 or done == cfg.steps or finished) and processes.is_writer:
-            ckpt.save(ck_path, {"raw": raw, "opt": opt_state, "best": best}, step=done, fingerprint=fp,
-                      history=history + [dict(validation=v) for v in validation], settings=settings)
+            ckpt.save(ck_path, checkpoint_tree(state), step=done, fingerprint=fp,
+                      history=list(state.history) + [dict(validation=v) for v in state.validation], settings=settings)
         if on_step is not None:
             on_step(done)
         if finished:
             break
     if bar is not None:
         bar.close()
+    history, validation = list(state.history), list(state.validation)
     # never worse than the start: with keep-best the returned gains are the best validated ones (the
     # start, validated at step 0, when nothing beat it), also after an early stop
-    use_best = cfg.keep_best and int(best["step"]) >= 0
-    final = best["raw"] if use_best else raw
+    use_best = cfg.keep_best and state.best_step >= 0
+    final = state.best_raw if use_best else state.raw
     if prob.mesh is not None:  # host values (replicated on every device, so each process can read them)
         final = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)), final)
     final, est = split_estimator(final)
@@ -948,7 +1053,7 @@ def tune(cfg: TuneConfig, out_dir: Path, *, resume: bool = False, progress: bool
     # the start itself, bit for bit (from_raw(to_raw(p)) rounds in the last ulps)
     params = base.params if back_to_start and not cfg.start_jitter else from_raw(final, base.params)
     return TuneResult(params=params, start=base.params, config=base.config,
-                      history=history, stopped=stopped, best_step=int(best["step"]) if use_best else None,
+                      history=history, stopped=stopped, best_step=state.best_step if use_best else None,
                       validation=validation,
                       estimator=None if est is None else dict(kf_q=[float(x) for x in np.asarray(
                           estimator_from_raw(est))]),
@@ -1140,57 +1245,32 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
     val_all = jax.jit(jax.vmap(lambda raw, samples: validation_cost(
         raw, base.params, samples, p0.reference, config=base.config, sim=p0.eval_sim, obj=p0.objective)))
     val_samples = stack([p.val_samples for p in probs])
-    plateau = plateau_of(cfg)
 
-    raws = [p.raw0 for p in probs]
-    opts = [opt.init(r) for r in raws]
-    bests = [dict(raw=r, opt=o, cost=math.inf, div=np.iinfo(np.int32).max, step=-1, lr_scale=1.0)
-             for r, o in zip(raws, opts)]
-    pstates = [None if plateau is None else plateau.init() for _ in range(K)]
-    validations = [[] for _ in range(K)]
-    histories = [[] for _ in range(K)]
+    states = [initial_state(p.raw0, opt.init(p.raw0), c) for p, c in zip(probs, cfgs)]  # one TrainState per member
     active = [True] * K
     stopped = [None] * K
     conv_step = [None] * K
 
-    def validate(members, step_done, **tags):
-        out = val_all(stack(raws), val_samples)
+    def validate_members(members, step_done, **tags):
+        out = val_all(stack([s.raw for s in states]), val_samples)
         costs, divs = np.asarray(out[0]), np.asarray(out[1])
-        for k in members:  # the same rules as tune's validate, per member
-            cost = float(costs[k]) if math.isfinite(float(costs[k])) else math.inf
-            ndiv, b = int(divs[k]), bests[k]
-            entry = dict(step=step_done, cost=cost, diverged=ndiv, accepted=True, best=False, **tags)
-            final_segment = step_done == 0 or limit_factor(cfg, step_done - 1) == 1.0
-            if cfg.backtrack and final_segment and b["step"] >= 0 and ndiv > b["div"]:
-                entry["accepted"] = False
-                raws[k], opts[k] = b["raw"], b["opt"]
-                b["lr_scale"] *= 0.5
-            elif cost < b["cost"] or b["step"] < 0:
-                b.update(raw=raws[k], opt=opts[k], cost=cost, div=ndiv, step=step_done)
-                entry["best"] = True
-            if plateau is not None and not tags:
-                pstates[k] = plateau.update(pstates[k], cost)
-                if pstates[k].reduce:
-                    b["lr_scale"] *= cfg.plateau_factor
-                    entry["plateau"] = "reduce"
-                elif pstates[k].converged:
-                    entry["plateau"] = "converged"
-            validations[k].append(entry)
+        for k in members:  # tune's validation rules, per member
+            states[k] = apply_validation(states[k], cfgs[k], step_done, costs[k], divs[k], **tags)
 
     if cfg.keep_best:
-        validate(range(K), 0)
-        dead = [k for k in range(K) if cfg.homotopy != "none" and validations[k][0]["diverged"] >= cfg.val_batch]
-        moved = {k: fixed_gain_twin_start(raws[k], base, np.asarray(probs[k].val_samples.x0).mean(axis=0),
+        validate_members(range(K), 0)
+        dead = [k for k in range(K) if cfg.homotopy != "none" and states[k].validation[0]["diverged"] >= cfg.val_batch]
+        moved = {k: fixed_gain_twin_start(states[k].raw, base, np.asarray(probs[k].val_samples.x0).mean(axis=0),
                                           p0.reference) for k in dead}
         moved = {k: m for k, m in moved.items() if m is not None}
         if moved:
             for k, m in moved.items():
-                raws[k], opts[k] = m, opt.init(m)
-            validate(sorted(moved), 0, homotopy=cfg.homotopy)
+                states[k] = states[k]._replace(raw=m, opt_state=opt.init(m))
+            validate_members(sorted(moved), 0, homotopy=cfg.homotopy)
             for k in moved:
-                raws[k], opts[k] = bests[k]["raw"], bests[k]["opt"]
+                states[k] = states[k]._replace(raw=states[k].best_raw, opt_state=states[k].best_opt)
         for k in range(K):  # converged at the start already (a plateau of patience 1 on an infinite cost)
-            if any(v.get("plateau") == "converged" for v in validations[k]):
+            if any(v.get("plateau") == "converged" for v in states[k].validation):
                 conv_step[k], active[k] = 0, False
 
     for step in range(cfg.steps):
@@ -1199,9 +1279,9 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
         t0 = time.perf_counter()
         lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
         new_raw, new_opt, gnorm, loss, terms = step_all(
-            stack(raws), stack([p.sampler(step) for p in probs]), stack(opts),
-            jnp.asarray([b["lr_scale"] for b in bests]), jnp.asarray(anneal_scale(cfg, step)), jnp.asarray(lf),
-            jnp.asarray(width))
+            stack([s.raw for s in states]), stack([p.sampler(step) for p in probs]),
+            stack([s.opt_state for s in states]), jnp.asarray([s.lr_scale for s in states]),
+            jnp.asarray(anneal_scale(cfg, step)), jnp.asarray(lf), jnp.asarray(width))
         jax.block_until_ready(new_raw)
         dt = time.perf_counter() - t0
         new_raw, new_opt = _unstack(new_raw, K), _unstack(new_opt, K)
@@ -1209,58 +1289,59 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
         done = step + 1
         members = [k for k in range(K) if active[k]]
         for k in members:
-            raws[k], opts[k] = new_raw[k], new_opt[k]
             g, l_ = float(gnorm[k]), float(loss[k])
             t = jax.tree_util.tree_map(lambda x: x[k], terms)
-            histories[k].append(dict(step=step, loss=l_ if np.isfinite(l_) else None,
-                                     tracking=float(jnp.mean(t.tracking)), effort=float(jnp.mean(t.effort)),
-                                     chattering=float(jnp.mean(t.chattering)), excess=float(jnp.mean(t.excess)),
-                                     state=float(jnp.mean(t.state)), diverged=int(jnp.sum(t.diverged)),
-                                     grad_norm=g if np.isfinite(g) else None,
-                                     skipped=not (np.isfinite(g) and np.isfinite(l_)),
-                                     total_skipped=int(opts[k].total_notfinite), limit_factor=lf, smooth_width=width,
-                                     step_time_s=dt))
+            entry = dict(step=step, loss=l_ if np.isfinite(l_) else None,
+                         tracking=float(jnp.mean(t.tracking)), effort=float(jnp.mean(t.effort)),
+                         chattering=float(jnp.mean(t.chattering)), excess=float(jnp.mean(t.excess)),
+                         state=float(jnp.mean(t.state)), diverged=int(jnp.sum(t.diverged)),
+                         grad_norm=g if np.isfinite(g) else None,
+                         skipped=not (np.isfinite(g) and np.isfinite(l_)),
+                         total_skipped=int(new_opt[k].total_notfinite), limit_factor=lf, smooth_width=width,
+                         step_time_s=dt)
+            states[k] = states[k]._replace(raw=new_raw[k], opt_state=new_opt[k], history=states[k].history + (entry,),
+                                           step=done)
         if cfg.keep_best and (done % cfg.val_every == 0 or done == cfg.steps):
-            validate(members, done)
+            validate_members(members, done)
             for k in members:
-                v = validations[k][-1]
-                histories[k][-1].update(val_cost=v["cost"], val_diverged=v["diverged"], val_accepted=v["accepted"])
-                if "plateau" in v:
-                    histories[k][-1]["plateau"] = v["plateau"]
-                    if v["plateau"] == "converged":
-                        conv_step[k], active[k] = done, False
+                v = states[k].validation[-1]
+                states[k] = states[k]._replace(history=states[k].history[:-1] + (
+                    _with_validation(states[k].history[-1], v),))
+                if v.get("plateau") == "converged":
+                    conv_step[k], active[k] = done, False
         for k in members:
-            if int(opts[k].notfinite_count) >= cfg.optimizer.max_nonfinite:
+            if int(states[k].opt_state.notfinite_count) >= cfg.optimizer.max_nonfinite:
                 stopped[k] = (f"stopped at step {done}: {cfg.optimizer.max_nonfinite} consecutive non-finite "
                               f"gradients; " + ("the best validated gains are kept" if cfg.keep_best
                                                 else "the last good gains are kept"))
                 active[k] = False
             if on_progress is not None:
-                on_progress(k, histories[k][-1])
+                on_progress(k, states[k].history[-1])
 
     results = []
-    for k in range(K):
-        use_best = cfg.keep_best and bests[k]["step"] >= 0
-        final, est = split_estimator(bests[k]["raw"] if use_best else raws[k])
-        back = returned_start(validations[k]) if use_best else None
+    for k, s in enumerate(states):
+        use_best = cfg.keep_best and s.best_step >= 0
+        final, est = split_estimator(s.best_raw if use_best else s.raw)
+        validation = list(s.validation)
+        back = returned_start(validation) if use_best else None
         results.append(TuneResult(
             params=base.params if back and not cfgs[k].start_jitter else from_raw(final, base.params),
             start=base.params, config=base.config,
-            history=histories[k], stopped=stopped[k], best_step=bests[k]["step"] if use_best else None,
-            validation=validations[k],
+            history=list(s.history), stopped=stopped[k], best_step=s.best_step if use_best else None,
+            validation=validation,
             estimator=None if est is None else dict(kf_q=[float(x) for x in np.asarray(estimator_from_raw(est))]),
             converged=conv_step[k] is not None, converged_step=conv_step[k], returned_start=back,
-            homotopy=homotopy_record(validations[k], cfgs[k])))
+            homotopy=homotopy_record(validation, cfgs[k])))
     if not cfg.keep_best:
         return PopulationResult(members=results, configs=cfgs, best=0, spread=None, selection_costs=None,
                                 start_cost=None)
     # the members' validation batches differ (val_seed + their seed): they are compared, and the start with
     # them, on one batch, the first member's (the base seed's), under the exact laws
     common = stack([p0.val_samples] * K)
-    costs = np.asarray(val_all(stack([b["raw"] for b in bests]), common)[0])
+    costs = np.asarray(val_all(stack([s.best_raw for s in states]), common)[0])
     score = [float(c) if math.isfinite(float(c)) else math.inf for c in costs]
     best = int(np.argmin(score))
-    start_cost = validations[0][0]["cost"]  # the start on that batch: the first member's step-0 validation
+    start_cost = results[0].validation[0]["cost"]  # the start on that batch: the first member's step-0 validation
     if not score[best] < start_cost:  # never worse than the start: no member beat it
         r = results[best]
         first = base.params if not cfgs[0].start_jitter else from_raw(split_estimator(probs[0].raw0)[0], base.params)
