@@ -62,7 +62,7 @@ import numpy as np
 import optax
 
 import scvjax
-from scvjax import config_checks as cc
+from scvjax import validation as cc
 from scvjax.study import distributed as dist_
 from scvjax.study import sharding
 from scvjax.study.scenario import Scenario, get_scenario
