@@ -302,9 +302,8 @@ def test_the_same_command_twice_gives_identical_gains_and_history(tmp_path):
     cfg = _cli_config(tmp_path)
     outs = [tmp_path / "one", tmp_path / "two"]
     for out in outs:
-        # a population, as the default command runs (of 2 here, to keep the test short)
         assert main(["--out", str(out), "--config", str(cfg), "--no-progress", "--patience", "1",
-                     "--population", "2", "--allow-worse"]) in (0, 3)
+                     "--allow-worse"]) in (0, 3)
     for f in ("gains.json", "history.json"):
         assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes(), f
     hist = json.loads((outs[0] / "history.json").read_text())
@@ -373,6 +372,7 @@ def test_cli_population(tmp_path, capsys):
     assert "--start-jitter: jitters the members 1..K-1 of a population" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # 13 s; test_a_population_of_k_equals_k_separate_runs covers populations in the default suite
 def test_a_population_never_returns_worse_than_the_start(tmp_path, monkeypatch):
     """Steps so large that every member ends worse than the start on the common batch: the best
     member's result is the start, bit for bit."""

@@ -46,6 +46,7 @@ def _same_as_reference(out_dir, ref):
         np.testing.assert_allclose(got[f"m_{k}"].astype(float), v.astype(float), rtol=1e-12, atol=0, err_msg=k)
 
 
+@pytest.mark.slow  # 34 s (two processes); test_one_process_killed_mid_sweep_resumes_to_the_same_result covers resume in the default suite
 def test_two_process_sweep_equals_one_process_then_a_killed_process_is_named_and_the_rerun_resumes(tmp_path):
     ref = _one_process_reference()
     r = _launch(2, tmp_path / "a")

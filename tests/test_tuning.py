@@ -417,6 +417,7 @@ def test_keep_best_returns_the_best_validation_gains_despite_a_poisoned_step(tmp
     assert np.max(np.abs(np.asarray(res.params.G[:, :2]))) < 1e3  # not the wrecked G (|G_left| ~ 5e3-7.5e4)
 
 
+@pytest.mark.slow  # 21 s; test_cli_end_to_end_and_gains_file_loads covers the report in the default suite
 def test_admissible_tuning_reports_its_scenario(tmp_path):
     from tuning.report import compare
     cfg = _short_admissible_cfg(steps=2)
