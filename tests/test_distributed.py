@@ -191,6 +191,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow  # 30 s; test_data_parallel_tuning_on_two_devices_equals_one_device (slow) checks the sharded path end to end
 def test_sharded_training_gradient_equals_one_device():
     r = subprocess.run([sys.executable, "-c", GRADIENT], cwd=ROOT, capture_output=True, text=True, timeout=600,
                        env=dict(os.environ, PYTHONPATH=str(ROOT)))

@@ -197,6 +197,7 @@ def test_bad_checkpoints_are_refused_and_kept(tmp_path):
         tune(cfg, tmp_path / "empty", resume=True, progress=False)
 
 
+@pytest.mark.slow  # 11 s: float32 training is an option, not the default
 def test_float32_training_runs_the_rollout_in_float32_and_returns_float64_gradients():
     from tuning.train import make_problem
     probs = {p: make_problem(TuneConfig(**dict(TINY, precision=p))) for p in ("float64", "float32")}
