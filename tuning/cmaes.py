@@ -74,14 +74,26 @@ def run_cmaes(loss_flat: Callable, x0: np.ndarray, *, sigma0: float = 0.3, popsi
         f_cma = np.where(np.isfinite(f), f, 1e30)
         es.tell(list(X), f_cma.tolist())
         rollouts += lam * samples_per_eval
-        i = int(np.argmin(f_cma))
-        if f_cma[i] < best_loss:
-            best_loss, best_x = float(f_cma[i]), X[i].copy()
-        entry = dict(generation=gen + 1, wall_s=time.perf_counter() - start, rollouts=rollouts,
-                     best_loss=best_loss, mean_loss=float(np.mean(f_cma)), compile_s=compile_s if gen == 0 else None)
-        trace.append(entry)
-        if progress is not None:
-            progress(entry)
-        if entry["wall_s"] >= budget_s:
+        best_loss, best_x, done = record_generation(trace, gen, X, f_cma, best_loss, best_x, start=start,
+                                                    rollouts=rollouts, compile_s=compile_s, budget_s=budget_s,
+                                                    progress=progress)
+        if done:
             break
     return CMAResult(best_x=best_x, best_loss=best_loss, trace=trace)
+
+
+def record_generation(trace: list, gen: int, X, f, best_loss: float, best_x, *, start: float, rollouts: int,
+                      compile_s: float, budget_s: float, progress=None):
+    """One generation's bookkeeping, shared by the CMA-ES runners: the best so far updated from the
+    population ``X`` (lam, d) and its losses ``f`` (lam,), the trace entry appended (and passed to
+    ``progress``). Returns (best_loss, best_x, whether the wall-clock budget is spent)."""
+    X, f = np.asarray(X, float), np.asarray(f, float)
+    i = int(np.argmin(f))
+    if f[i] < best_loss:
+        best_loss, best_x = float(f[i]), X[i].copy()
+    entry = dict(generation=gen + 1, wall_s=time.perf_counter() - start, rollouts=rollouts,
+                 best_loss=best_loss, mean_loss=float(np.mean(f)), compile_s=compile_s if gen == 0 else None)
+    trace.append(entry)
+    if progress is not None:
+        progress(entry)
+    return best_loss, best_x, entry["wall_s"] >= budget_s

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tuning.cmaes import CMAResult
+from tuning.cmaes import CMAResult, record_generation
 
 # losses that are not finite rank last, as in run_cmaes (pycma is told 1e30 for them)
 _WORST = 1e30
@@ -103,16 +103,10 @@ def run_cmaes_jax(loss_flat: Callable, x0: np.ndarray, *, sigma0: float = 0.3, p
     for gen in range(max_generations):
         key, k_tell, X, state = ask(key, state)
         state, f = tell(k_tell, X, evaluate(X), state)
-        f = np.asarray(f, float)
         rollouts += lam * samples_per_eval
-        i = int(np.argmin(f))
-        if f[i] < best_loss:
-            best_loss, best_x = float(f[i]), np.array(X, float)[i]
-        entry = dict(generation=gen + 1, wall_s=time.perf_counter() - start, rollouts=rollouts,
-                     best_loss=best_loss, mean_loss=float(np.mean(f)), compile_s=compile_s if gen == 0 else None)
-        trace.append(entry)
-        if progress is not None:
-            progress(entry)
-        if entry["wall_s"] >= budget_s:
+        best_loss, best_x, done = record_generation(trace, gen, X, f, best_loss, best_x, start=start,
+                                                    rollouts=rollouts, compile_s=compile_s, budget_s=budget_s,
+                                                    progress=progress)
+        if done:
             break
     return CMAResult(best_x=best_x, best_loss=best_loss, trace=trace)
