@@ -1,5 +1,6 @@
 """python -m experiments.pareto --out DIR [--scenario admissible] [--families rbf,fixed,lqr,pid]
-                               [--factors 0.1 100 5] [--max-steps 300] [--patience 3] [--holdout 256] [--quick]
+                               [--factors 0.1 100 5] [--trade effort|servo] [--within-authority]
+                               [--max-steps 300] [--patience 3] [--holdout 256] [--quick]
                                [--budget-mode equal [--steps 30]]
 
 The trade-off between tracking and control effort of every controller family, each traced in
@@ -20,7 +21,10 @@ without one it is converged and frozen while the others go on), with ``--max-ste
 gets the same ``--steps`` (default 30), the convergence test off. Each weighting's best validated
 gains are then evaluated under the exact laws on the same held-out samples: RMS depth error
 after settling (median over stable samples) against
-control effort above trim (mean int (u - u(0))^2 dt over stable samples). The objective is the
+control effort above trim (mean int (u - u(0))^2 dt over stable samples). With ``--trade servo``
+the factors multiply the servo-activity term instead (the objective's w_rate int rate^2 dt; a
+scenario with sensors in the loop, such as ``sensed``, weighs it), and the front is RMS against
+the median fin servo-rate RMS after settling: what noise and servo wear cost. The objective is the
 scenario's with ``effort_about_start`` on: under gravity int u^2 dt is dominated by the trim
 deflection every controller must hold, so its weight would trade tracking against a constant.
 
@@ -50,6 +54,12 @@ from experiments.families import (COLORS, FAMILY_STARTS, LABELS, add_budget_argu
 from scvjax.outputs import check_out_dir, save_figure, write_json
 
 
+TRADES = ("effort", "servo")
+X_KEY = {"effort": "effort_mean", "servo": "servo_rate_rms_median"}
+X_LABEL = {"effort": "control effort above trim: mean int (u - u(0))^2 dt (rad^2 s)",
+           "servo": "fin servo-rate RMS after settling, median (rad/s)"}
+
+
 def build_parser():
     ap = argparse.ArgumentParser(prog="python -m experiments.pareto",
                                  description="Tracking-effort Pareto fronts of the controller families, each traced "
@@ -65,7 +75,15 @@ def build_parser():
     ap.add_argument("--families", default="rbf,fixed,lqr,pid",
                     help=f"comma-separated families among {','.join(FAMILY_STARTS)} (default all)")
     ap.add_argument("--factors", type=float, nargs=3, default=(0.1, 100.0, 5), metavar=("LO", "HI", "K"),
-                    help="K multipliers of the effort weight, geometric from LO to HI (default 0.1 100 5)")
+                    help="K multipliers of the weight --trade names, geometric from LO to HI (default 0.1 100 5)")
+    ap.add_argument("--trade", choices=TRADES, default="effort",
+                    help="the term the factors multiply, traded against tracking: effort (control effort above "
+                         "trim, the default) or servo (servo activity, the objective's w_rate int rate^2 dt: needs a "
+                         "scenario whose objective has w_rate > 0, such as sensed); the front's x axis follows: "
+                         "effort above trim, or the median fin servo-rate RMS after settling")
+    ap.add_argument("--within-authority", action="store_true",
+                    help="train on samples whose true plant can fly the path within the servo limits (python -m "
+                         "tuning --within-authority); the held-out points cover every sample")
     add_budget_arguments(ap, equal_budget="the same --steps steps for every family and weighting")
     ap.add_argument("--steps", type=int, default=None,
                     help="with --budget-mode equal: tuning steps of every weighting (default 30)")
@@ -126,6 +144,11 @@ def main(argv=None):
     # gravity int u^2 is dominated by the trim every controller must hold, so weighting it would
     # trade tracking against a constant
     obj = dataclasses.replace(TuneConfig(scenario=sc.to_dict(), holdout=1).objective_config, effort_about_start=True)
+    if args.trade == "servo":
+        if not obj.w_rate > 0:
+            ap.error(f"--trade servo: scenario {sc.name!r} has no servo-activity term in its objective (w_rate = "
+                     f"{obj.w_rate}); use a scenario whose objective weighs it, e.g. sensed")
+        obj = dataclasses.replace(obj, scaled_term="servo")
     obj_dict = {k_: (list(v) if isinstance(v, tuple) else v) for k_, v in dataclasses.asdict(obj).items()}
     scen = sc.samples(jax.random.PRNGKey(args.holdout_seed), args.holdout, sc.uncertainty)
     command = command_line("experiments.pareto", argv)
@@ -133,7 +156,8 @@ def main(argv=None):
     budget = (dict(budget_mode="converged", max_steps=args.max_steps, patience=args.patience, unconverged=[])
               if converged_mode else dict(budget_mode="equal", steps=args.steps))
     steps = args.max_steps if converged_mode else args.steps
-    result = dict(command=command, scenario=sc.to_dict(), factors=factors, **budget, batch=args.batch,
+    result = dict(command=command, scenario=sc.to_dict(), factors=factors, trade=args.trade,
+                  within_authority=bool(args.within_authority), **budget, batch=args.batch,
                   start_from=None if args.start_from is None else str(args.start_from),
                   seed=args.seed, holdout=args.holdout, holdout_seed=args.holdout_seed,
                   objective=dataclasses.asdict(obj), families={})
@@ -152,6 +176,7 @@ def main(argv=None):
         save_gains(fam_dir / "start.json", start, base_preset=FAMILY_STARTS[fam])
         cfg = TuneConfig(scenario=sc.to_dict(), gains=str(fam_dir / "start.json"), steps=steps,
                          batch=args.batch, seed=args.seed, holdout=1, objective=obj_dict,
+                         within_authority=bool(args.within_authority),
                          plateau_patience=args.patience if converged_mode else 0)
         print(f"== {fam}: {len(factors)} weightings x " + (f"up to {steps} steps (to convergence)" if converged_mode
                                                             else f"{steps} steps") + " in one jitted step", flush=True)
@@ -159,7 +184,7 @@ def main(argv=None):
         for j, p in enumerate(res.params):
             save_gains(fam_dir / f"gains_factor_{j}.json", start._replace(name=f"{fam}_pareto_{j}", params=p),
                        base_preset=FAMILY_STARTS[fam])
-        points = evaluate_points(res.params, res.config, factors, res.best_step, sc, scen, obj)
+        points = evaluate_points(res.params, res.config, factors, res.best_step, sc, scen, obj, args.trade)
         for q, c, cs in zip(points, res.converged, res.converged_step):
             q.update(converged=bool(c), converged_step=cs, plateau_patience=cfg.plateau_patience,
                      steps_used=cs if c else res.steps_used)  # a converged weighting is frozen from its step on
@@ -172,6 +197,7 @@ def main(argv=None):
         if converged_mode:
             result["unconverged"] = [f for f, r in result["families"].items() if r["unconverged_factors"]]
         print("   " + "; ".join(f"x{q['factor']:.3g}: RMS {q['rms_z_settled_median']} m, effort {q['effort_mean']}, "
+                                f"fin rate RMS {q['servo_rate_rms_median']} rad/s, "
                                 f"{q['status']}" for q in points) + f" ({res.steps_used} steps, {res.wall_s:.0f} s)",
               flush=True)
         write_json(args.out / "pareto.json", result)
@@ -197,7 +223,7 @@ def convergence_note(result) -> str:
     if not bad:
         return f"Every weighting of every family converged before the guard of {result['max_steps']} steps."
     return ("**Not converged (budget, not converged): " + "; ".join(
-        f"{LABELS.get(f, f)} at effort factors {', '.join(f'x{x:.3g}' for x in xs)}" for f, xs in bad.items())
+        f"{LABELS.get(f, f)} at {result.get('trade', 'effort')} factors {', '.join(f'x{x:.3g}' for x in xs)}" for f, xs in bad.items())
         + f" reached the guard of {result['max_steps']} steps without converging: those points are budget-limited.**")
 
 
@@ -210,12 +236,20 @@ def markdown(result) -> str:
                   f"{result['max_steps']} steps")
     else:
         budget = f"equal budget: {result['steps']} steps for every weighting, the convergence test off"
-    lines = [f"# Tracking-effort fronts on `{sc['name']}`\n", f"Command: `{result['command']}`\n",
+    trade = result.get("trade", "effort")
+    title = "Tracking-effort" if trade == "effort" else "Tracking-servo-activity"
+    lines = [f"# {title} fronts on `{sc['name']}`\n", f"Command: `{result['command']}`\n",
              f"Budget: {budget}; batch {result['batch']}, seed {result['seed']}; held-out {result['holdout']} samples "
              f"(seed {result['holdout_seed']}), exact laws. RMS: median RMS e_z after settling over stable samples; "
-             f"effort: mean int (u - u(0))^2 dt over stable samples.\n",
-             "| family | effort factor | RMS e_z median (mm) | effort above trim (rad^2 s) | stable | dominated "
-             "| converged | steps | tuning time (s) |", "|---|---|---|---|---|---|---|---|---|"]
+             f"effort: mean int (u - u(0))^2 dt over stable samples; fin rate RMS: median over stable samples of the "
+             f"fin servo rate's RMS after settling. The factor multiplies the weight of the "
+             f"{'effort' if trade == 'effort' else 'servo-activity term (w_rate int rate^2 dt)'}; dominated: in "
+             f"RMS and {'effort' if trade == 'effort' else 'fin rate RMS'}"
+             + ("; trained on samples within the servos' authority" if result.get("within_authority") else "")
+             + ".\n",
+             f"| family | {trade} factor | RMS e_z median (mm) | effort above trim (rad^2 s) | fin rate RMS (rad/s) "
+             "| stable | success | dominated | converged | steps | tuning time (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for fam, r in result["families"].items():
         for q in r["points"]:
             rms = q["rms_z_settled_median"]
@@ -223,20 +257,26 @@ def markdown(result) -> str:
             rms = "n/a" if rms is None else f"{1e3 * rms:.3g}"
             lines.append(f"| {LABELS.get(fam, fam)} | x{q['factor']:.3g} | {rms} "
                          f"| {'n/a' if q['effort_mean'] is None else format(q['effort_mean'], '.3g')} "
-                         f"| {q['stable_rate']:.1%} | {'yes' if q['dominated'] else 'no'} "
+                         f"| {'n/a' if q.get('servo_rate_rms_median') is None else format(q['servo_rate_rms_median'], '.3g')} "
+                         f"| {q['stable_rate']:.1%} "
+                         f"| {'n/a' if q.get('success_rate') is None else format(q['success_rate'], '.1%')} "
+                         f"| {'yes' if q['dominated'] else 'no'} "
                          f"| {f'**{status}**' if status == 'budget, not converged' else status} "
                          f"| {q.get('steps_used', result.get('steps'))} | {r['wall_s']:.1f} |")
     return "\n".join(lines) + "\n\n" + convergence_note(result) + "\n"
 
 
-def evaluate_points(params, config, factors, best_steps, sc, scen, obj) -> list:
+def evaluate_points(params, config, factors, best_steps, sc, scen, obj, trade="effort") -> list:
     """One point per weighting on the held-out samples (exact laws): tracking, effort above trim,
-    and what the gains command against the actuator limits and the model's validity range."""
+    fin servo-rate RMS after settling, success (stable and RMS e_z after settling within the
+    scenario's tolerance), and what the gains command against the actuator limits and the model's
+    validity range. Dominance is in (RMS, the ``trade`` axis: effort or fin rate RMS)."""
     from tuning.pareto import dominated
-    from tuning.report import evaluate
+    from tuning.report import evaluate, summarize
     points = []
     for fac, step, p in zip(factors, best_steps, params):
-        out, _, _ = evaluate(p, config, scen, sc.sim(record=False), obj, reference=sc.reference())
+        out, terms, robust = evaluate(p, config, scen, sc.sim(record=False), obj, reference=sc.reference())
+        summary = summarize(out, terms, robust, tol=sc.tol)
         m = out.metrics
         ok = ~np.asarray(out.diverged, bool)
         rms = np.asarray(m.rms_z_settled, float)[ok]
@@ -246,12 +286,15 @@ def evaluate_points(params, config, factors, best_steps, sc, scen, obj) -> list:
         points.append(dict(factor=fac, best_step=step, stable_rate=float(ok.mean()),
                            rms_z_settled_median=float(np.median(rms)) if rms.size else None,
                            effort_mean=float(eff.mean()) if eff.size else None,
+                           # the fin's (tuning.report.INPUTS[0]); None where no stable sample has a window
+                           servo_rate_rms_median=summary["per_input"]["rate_rms_settled"][0]["median"],
+                           success_rate=summary.get("success_rate"),
                            u_max_abs_per_input=peak(m.u_max_abs), rate_max_abs_per_input=peak(m.rate_max_abs),
                            validity_rate=float((np.asarray(m.in_validity, bool) & ok).mean()),
                            planing_fraction_max=float(np.asarray(m.planing_time, float)[ok].max()) if ok.any()
                            else None))
     xy = [(np.nan if q["rms_z_settled_median"] is None else q["rms_z_settled_median"],
-           np.nan if q["effort_mean"] is None else q["effort_mean"]) for q in points]
+           np.nan if q[X_KEY[trade]] is None else q[X_KEY[trade]]) for q in points]
     for q, d in zip(points, dominated(xy)):
         q["dominated"] = bool(d)
     return points
@@ -274,7 +317,7 @@ def _reevaluate(args, ap):
         except ValueError as e:
             ap.error(f"--reevaluate: {e}")
         new = evaluate_points([q.params for q in pres], pres[0].config, result["factors"],
-                              [q["best_step"] for q in r["points"]], sc, scen, obj)
+                              [q["best_step"] for q in r["points"]], sc, scen, obj, result.get("trade", "effort"))
         for old, q in zip(r["points"], new):  # the tuning's record (convergence) stays
             q.update({k: old[k] for k in ("converged", "converged_step", "plateau_patience", "status", "steps_used")
                       if k in old})
@@ -291,10 +334,11 @@ def _figures(out_dir, result):
     import matplotlib.pyplot as plt
     fams = list(result["families"])
     name = result["scenario"]["name"]
+    trade = result.get("trade", "effort")
 
     def draw(ax, fam, annotate):
         pts = result["families"][fam]["points"]
-        xs = [p["effort_mean"] for p in pts]
+        xs = [p.get(X_KEY[trade]) for p in pts]
         ys = [p["rms_z_settled_median"] for p in pts]
         good = [(x, y, p) for x, y, p in zip(xs, ys, pts) if x is not None and y is not None]
         if not good:
@@ -311,9 +355,9 @@ def _figures(out_dir, result):
     for fam in fams:
         draw(ax, fam, False)
     ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 2), useOffset=False)
-    ax.set(yscale="log", xlabel="control effort above trim: mean int (u - u(0))^2 dt (rad^2 s)",
-           ylabel="RMS depth error after settling, median (m)",
-           title=f"{name}: tracking-effort fronts (each tuned in one run; hollow = dominated)")
+    ax.set(yscale="log", xlabel=X_LABEL[trade], ylabel="RMS depth error after settling, median (m)",
+           title=f"{name}: tracking-{'effort' if trade == 'effort' else 'servo activity'} fronts (each tuned in one "
+                 f"run; hollow = dominated)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, which="both")
     save_figure(fig, out_dir / "pareto.png")
@@ -322,7 +366,8 @@ def _figures(out_dir, result):
     for a, fam in zip(axs[0], fams):
         draw(a, fam, True)
         a.ticklabel_format(axis="x", style="sci", scilimits=(-2, 2), useOffset=False)
-        a.set(yscale="log", title=LABELS[fam], xlabel="effort above trim (rad^2 s)")
+        a.set(yscale="log", title=LABELS[fam],
+              xlabel="effort above trim (rad^2 s)" if trade == "effort" else "fin rate RMS (rad/s)")
         a.grid(alpha=0.3, which="both")
     axs[0][0].set_ylabel("RMS e_z median (m)")
     save_figure(fig, out_dir / "pareto_by_family.png")

@@ -173,11 +173,12 @@ def test_pareto_front_converges_each_weighting_on_its_own_and_freezes_it(monkeyp
     class Terms(NamedTuple):  # the aux output of the loss: a pytree
         tracking: object
         effort: object
+        servo: object
         diverged: object
 
     def loss(raw, base, samples, ref, scale, lf, width, lam, **kw):
         c = (raw["a"] - 1.0) ** 2
-        return c, Terms(tracking=c, effort=0.0 * c, diverged=jnp.zeros((), bool))
+        return c, Terms(tracking=c, effort=0.0 * c, servo=0.0 * c, diverged=jnp.zeros((), bool))
 
     def val(raw, base, samples, ref, lam, **kw):
         return jnp.maximum((raw["a"] - 1.0) ** 2, jnp.where(lam < 1.0, 0.5, 0.0)), jnp.zeros((), int)
@@ -225,8 +226,9 @@ def _fake_pareto_front(converge):
     return front
 
 
-def _fake_points(params, config, factors, best_steps, sc, scen, obj):
+def _fake_points(params, config, factors, best_steps, sc, scen, obj, trade="effort"):
     return [dict(factor=f, best_step=s, stable_rate=1.0, rms_z_settled_median=1e-4 * (i + 1), effort_mean=0.1 / (i + 1),
+                 servo_rate_rms_median=1.0 / (i + 1), success_rate=1.0,
                  u_max_abs_per_input=None, rate_max_abs_per_input=None, validity_rate=1.0, planing_fraction_max=0.0,
                  dominated=False) for i, (f, s) in enumerate(zip(factors, best_steps))]
 
@@ -257,6 +259,30 @@ def test_pareto_cli_records_convergence_per_point_and_names_the_cut_weightings(t
     assert res["budget_mode"] == "equal" and res["steps"] == 7 and "unconverged" not in res
     assert [q["status"] for q in res["families"]["lqr"]["points"]] == ["not tested (equal budget)"] * 3
     assert "Equal budget (7 steps for every weighting)" in (eq / "pareto.md").read_text()
+
+
+def test_pareto_servo_trade_scales_the_servo_term_and_is_refused_without_one(tmp_path, monkeypatch, capsys):
+    import tuning.pareto
+    from experiments import pareto
+    seen = []
+
+    def front(cfg, factors, **kw):
+        seen.append(cfg.objective_config)
+        return _fake_pareto_front([5, 5])(cfg, factors, **kw)
+    monkeypatch.setattr(tuning.pareto, "pareto_front", front)
+    monkeypatch.setattr(pareto, "evaluate_points", _fake_points)
+    monkeypatch.setattr(pareto, "_figures", lambda *a: None)
+    out = tmp_path / "s"
+    assert pareto.main(["--out", str(out), "--scenario", "sensed", "--families", "lqr", "--factors", "1", "10", "2",
+                        "--holdout", "2", "--trade", "servo", "--within-authority", "--max-steps", "20"]) == 0
+    assert seen[0].scaled_term == "servo" and seen[0].w_rate > 0
+    res = json.loads((out / "pareto.json").read_text())
+    assert res["trade"] == "servo" and res["within_authority"] is True
+    md = (out / "pareto.md").read_text()
+    assert md.startswith("# Tracking-servo-activity fronts on `sensed`") and "| servo factor |" in md
+    with pytest.raises(SystemExit):  # admissible's objective has no servo term (w_rate = 0)
+        pareto.main(["--out", str(tmp_path / "a"), "--families", "lqr", "--trade", "servo"])
+    assert "--trade servo" in capsys.readouterr().err
 
 
 # ---- frontier ---------------------------------------------------------------------------------------------

@@ -467,3 +467,23 @@ def test_a_run_that_never_leaves_the_diverged_region_is_restarted_with_the_next_
         tune_with_restarts(cfg, tmp_path, restarts=-1)
     # no validations (keep_best off): never judged as not escaped, never restarted
     assert not never_escaped(TuneResult(None, None, None, [], None, validation=[]), cfg)
+
+
+def test_scaled_term_moves_the_pareto_factor_from_the_effort_to_the_servo_term():
+    import types
+    from tuning.objective import sample_costs
+    m = types.SimpleNamespace(ise_z=jnp.array([1.0, 2.0]), ise_theta=jnp.zeros(2), iae_z=jnp.zeros(2),
+                              u_sq_int=jnp.array([[0.5, 0.5], [1.0, 0.0]]), u_dev_sq_int=jnp.zeros((2, 2)),
+                              u_tv=jnp.zeros((2, 2)), u_excess_sq=jnp.zeros((2, 2)), x_excess_sq=jnp.zeros(2),
+                              u_rate_sq_int=jnp.array([[3.0, 1.0], [2.0, 0.0]]))
+    out = types.SimpleNamespace(metrics=m, diverged=jnp.zeros(2, bool), diverged_step=jnp.zeros(2, jnp.int32))
+    effort = ObjectiveConfig(w_rate=0.1)
+    servo = ObjectiveConfig(w_rate=0.1, scaled_term="servo")
+    a, b = sample_costs(out, effort, 10, 4.0), sample_costs(out, servo, 10, 4.0)
+    np.testing.assert_allclose(a.effort, [4.0, 4.0]) and np.testing.assert_allclose(a.servo, [0.4, 0.2])
+    np.testing.assert_allclose(b.effort, [1.0, 1.0]) and np.testing.assert_allclose(b.servo, [1.6, 0.8])
+    np.testing.assert_allclose(b.cost, [1.0 + 1.0 + 1.6, 2.0 + 1.0 + 0.8])
+    with pytest.raises(ValueError, match="ObjectiveConfig.scaled_term"):
+        ObjectiveConfig(scaled_term="servo")  # w_rate = 0: no servo term to scale
+    with pytest.raises(ValueError, match="ObjectiveConfig.scaled_term"):
+        ObjectiveConfig(w_rate=0.1, scaled_term="tracking")

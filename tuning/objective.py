@@ -44,6 +44,7 @@ from scvjax.model.reference import Reference, paper_reference
 from scvjax.study.uncertainty import Samples
 
 AGGREGATIONS = ("mean", "cvar", "smooth_max")
+SCALED_TERMS = ("effort", "servo")  # the term a Pareto weighting's factor multiplies
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,12 +73,17 @@ class ObjectiveConfig:
     smooth_max_tau: float = 1.0   # smooth_max: temperature tau of tau logsumexp(c / tau) - tau log n
     log_loss: bool = False        # minimise log(aggregate) instead
     effort_about_start: bool = False  # effort of u - u(0) (above the trim the servos start at), not of u
+    scaled_term: str = "effort"   # what a Pareto factor (``effort_scale``) multiplies: 'effort' or 'servo' (w_rate)
 
     def __post_init__(self):
         for f in ("w_ise_z", "w_ise_theta", "w_iae_z", "w_effort", "w_tv", "w_rate", "w_excess", "w_state"):
             cc.check_number(f"ObjectiveConfig.{f}", getattr(self, f), strict=False)
         cc.check_number("ObjectiveConfig.divergence_penalty", self.divergence_penalty)
         cc.check_option("ObjectiveConfig.aggregation", self.aggregation, AGGREGATIONS)
+        cc.check_option("ObjectiveConfig.scaled_term", self.scaled_term, SCALED_TERMS)
+        if self.scaled_term == "servo" and not self.w_rate > 0:
+            raise ValueError("ObjectiveConfig.scaled_term: 'servo' scales the servo-activity term, which needs "
+                             f"w_rate > 0, got w_rate={self.w_rate!r}")
         if not (isinstance(self.cvar_alpha, (int, float)) and 0 < self.cvar_alpha <= 1):
             raise ValueError(f"ObjectiveConfig.cvar_alpha: must lie in (0, 1], got {self.cvar_alpha!r}")
         cc.check_number("ObjectiveConfig.smooth_max_tau", self.smooth_max_tau)
@@ -120,14 +126,16 @@ class CostTerms(NamedTuple):
 
 
 def sample_costs(out: closed_loop.Rollout, obj: ObjectiveConfig, n_steps: int, effort_scale=None) -> CostTerms:
-    """Per-sample costs; ``effort_scale`` (traced, optional) multiplies the effort weight (Pareto fronts).
+    """Per-sample costs; ``effort_scale`` (traced, optional) multiplies the weight of the term
+    ``obj.scaled_term`` names (the effort, or the servo activity: Pareto fronts).
 
     Arguments:
       out: a batched ``Rollout`` (metrics (n,) / (n, 2), diverged and diverged_step (n,)), run with
         ``sim_for(obj, sim)`` so that the soft-limit metrics are measured.
       obj: the objective.
       n_steps: T, the rollout's number of steps (the divergence penalty's time weight).
-      effort_scale: a factor on the effort term (None: 1).
+      effort_scale: a factor on the effort term, or on the servo term with
+        ``obj.scaled_term == 'servo'`` (None: 1).
 
     Returns:
       ``CostTerms`` of (n,) arrays.
@@ -135,13 +143,15 @@ def sample_costs(out: closed_loop.Rollout, obj: ObjectiveConfig, n_steps: int, e
     m = out.metrics
     tracking = obj.w_ise_z * m.ise_z + obj.w_ise_theta * m.ise_theta + obj.w_iae_z * m.iae_z
     effort = obj.w_effort * jnp.sum(m.u_dev_sq_int if obj.effort_about_start else m.u_sq_int, axis=-1)
-    if effort_scale is not None:
+    if effort_scale is not None and obj.scaled_term == "effort":
         effort = effort * effort_scale
     chatter = obj.w_tv * jnp.sum(m.u_tv, axis=-1)
     excess = obj.w_excess * jnp.sum(m.u_excess_sq, axis=-1)
     state = obj.w_state * m.x_excess_sq
     normal = tracking + effort + chatter + excess
     servo = obj.w_rate * jnp.sum(m.u_rate_sq_int, axis=-1)
+    if effort_scale is not None and obj.scaled_term == "servo":
+        servo = servo * effort_scale
     if obj.w_rate:  # a Python-level switch: with w_rate = 0 the cost is exactly what it was
         normal = normal + servo
     remaining = (n_steps - out.diverged_step.astype(normal.dtype)) / n_steps
@@ -218,7 +228,8 @@ def robust_loss(params, scenarios: Samples, *, config, sim: closed_loop.SimConfi
       sim: ``SimConfig`` (static; the objective's soft limits are added, ``sim_for``).
       obj: the objective (static).
       reference: default ``paper_reference()``.
-      effort_scale: a factor on the effort term (``tuning.pareto``); None: 1.
+      effort_scale: a factor on the effort term, or on the servo term (``obj.scaled_term``;
+        ``tuning.pareto``); None: 1.
       mesh: a 1-D device mesh to split the samples over, or None (one device).
 
     Returns:

@@ -3,7 +3,10 @@ tuned at once.
 
 For weighting k the objective of ``tuning.objective`` has its effort weight multiplied by
 lambda_k (``factors``): J_k = aggregate_i [tracking_i + lambda_k effort_i + chattering_i +
-excess_i] (+ the divergence penalty and the state barrier, unchanged). The K raw parameter
+excess_i + servo_i] (+ the divergence penalty and the state barrier, unchanged). With the
+objective's ``scaled_term = 'servo'`` lambda_k multiplies the servo-activity term instead
+(w_rate int rate^2 dt): a front of tracking against servo activity, the price of sensor noise
+and of servo wear. The K raw parameter
 sets and their optimiser states are stacked along a leading axis and advanced together by
 ``jax.vmap`` of (value-and-gradient, optax update) inside one ``jax.jit``: one compilation, one
 dispatch per step, the K x batch rollouts in one batched program. Every weighting sees the
@@ -44,7 +47,7 @@ class ParetoResult(NamedTuple):
     factors: np.ndarray        # (K,) multipliers of the effort weight
     params: list               # K tuned parameter sets (the best validation gains of each weighting)
     best_step: list            # K steps whose gains are returned
-    history: list              # per step: {step, loss (K,), tracking (K,), effort (K,), diverged (K,)}
+    history: list              # per step: {step, loss (K,), tracking (K,), effort (K,), servo (K,), diverged (K,)}
     config: object             # the exact structure of the family (evaluation)
     wall_s: float              # wall time of the steps (compilation included)
     converged: Optional[list] = None       # K bools: the plateau criterion declared the weighting converged
@@ -59,7 +62,8 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
     Arguments:
       cfg: the run's settings (``TuneConfig``: scenario, start, budget, keep-best, plateau, ...;
         ``backtrack`` is not used). No checkpoint is written.
-      factors: K multipliers lambda_k > 0 of the effort weight (``geometric_factors``).
+      factors: K multipliers lambda_k > 0 of the effort weight, or of the servo weight with
+        ``cfg``'s objective ``scaled_term='servo'`` (``geometric_factors``).
       on_progress: ``on_progress(entry)`` with each step's history entry (lists of K values).
 
     Returns:
@@ -89,7 +93,7 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
         # a converged weighting is frozen: its gains and optimiser state stay as they were
         keep = lambda new, old: jnp.where(active_k, new, old)
         return (jax.tree_util.tree_map(keep, new_raw, raw), jax.tree_util.tree_map(keep, new_state, state), loss,
-                jnp.mean(terms.tracking), jnp.mean(terms.effort), jnp.sum(terms.diverged))
+                jnp.mean(terms.tracking), jnp.mean(terms.effort), jnp.mean(terms.servo), jnp.sum(terms.diverged))
 
     step_fn = jax.jit(jax.vmap(one, in_axes=(0, 0, None, None, None, None, 0, 0, 0)))
     val_fn = jax.jit(jax.vmap(lambda raw, lam_k: train.validation_cost(
@@ -133,14 +137,14 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
         samples = prob.sampler(step)
         lf, width = train.limit_factor(cfg, step), train.smooth_width(cfg, step)
         active = np.asarray([c is None for c in conv_step])
-        raws, states, loss, track, eff, ndiv = step_fn(raws, states, samples, jnp.asarray(train.anneal_scale(cfg, step)),
+        raws, states, loss, track, eff, servo, ndiv = step_fn(raws, states, samples, jnp.asarray(train.anneal_scale(cfg, step)),
                                                        jnp.asarray(lf), jnp.asarray(width), lam,
                                                        jnp.asarray(lr_scale), jnp.asarray(active))
         done = step + 1
         if done % cfg.val_every == 0 or done == cfg.steps:
             validate(done)
         entry = dict(step=step, loss=np.asarray(loss).tolist(), tracking=np.asarray(track).tolist(),
-                     effort=np.asarray(eff).tolist(), diverged=np.asarray(ndiv).tolist(),
+                     effort=np.asarray(eff).tolist(), servo=np.asarray(servo).tolist(), diverged=np.asarray(ndiv).tolist(),
                      active=active.tolist(), lr_scale=lr_scale.tolist())
         history.append(entry)
         if on_progress is not None:
