@@ -388,7 +388,12 @@ def test_a_population_never_returns_worse_than_the_start(tmp_path, monkeypatch):
 def test_a_jittered_start_is_drawn_from_the_seed_and_returned_as_the_start(tmp_path, monkeypatch):
     import tuning.train as tr
     from tuning.train import make_problem
-    base = make_problem(TuneConfig(**TINY)).raw0
+    prob = make_problem(TuneConfig(**TINY))
+    base = prob.raw0
+    # the sampler: redraw 0 is the block's batch (as before), redraw r a fresh one (after r skipped steps)
+    x0, x00, x1 = (np.asarray(prob.sampler(0, r).x0) for r in (0, 0, 1))
+    assert np.array_equal(x0, x00) and np.array_equal(x0, np.asarray(prob.sampler(1).x0))
+    assert not np.array_equal(x0, x1)
     a, b = (make_problem(TuneConfig(**dict(TINY, start_jitter=0.1, seed=s))).raw0 for s in (3, 3))
     c = make_problem(TuneConfig(**dict(TINY, start_jitter=0.1, seed=4))).raw0
     la, lb, lc, l0 = (jax.flatten_util.ravel_pytree(r)[0] for r in (a, b, c, base))

@@ -148,3 +148,32 @@ def test_the_checkpoint_tree_keeps_its_format(tmp_path):
     with pytest.raises(ValueError, match="parameter structure does not match"):
         ckpt.load(tmp_path / "c.npz", checkpoint_tree(s._replace(raw={"a": jnp.zeros(4), "b": jnp.asarray(2.0)})),
                   fingerprint="f")
+
+
+def test_a_skipped_step_redraws_the_batch_for_the_rest_of_its_block():
+    """Batch 0 of the block has a non-finite loss: the step is skipped, and the next steps train on
+    the block's first fresh batch (not on batch 0 again until max_nonfinite stops the run)."""
+    from tuning.train import redraws_in_block
+    calls = []
+
+    @jax.jit
+    def vg(raw, samples, scale, lf, width):
+        def f(r):
+            loss = 0.1 * sum(jnp.sum((x - 1.0) ** 2) for x in jax.tree_util.tree_leaves(r))
+            z = jnp.zeros(CFG.batch)
+            return loss + jnp.where(samples == 0, jnp.nan, 0.0), CostTerms(z, z, z, z, z, z, z > 0)
+        return jax.value_and_grad(f, has_aux=True)(raw)
+
+    def sampler(step, redraw=0):
+        calls.append((step, redraw))
+        return jnp.asarray(float(redraw))
+    prob = _problem()._replace(sampler=sampler)
+    prob.loss_fn.value_and_grad = vg
+    s = initial_state(prob.raw0, prob.opt.init(prob.raw0), CFG)
+    for k in range(3):
+        s = train_step(s, prob, CFG, k)
+    assert calls == [(0, 0), (1, 1), (2, 1)]
+    assert [e["skipped"] for e in s.history] == [True, False, False]
+    assert redraws_in_block(s.history, 3, CFG.resample_every) == 1
+    assert redraws_in_block(s.history, CFG.resample_every, CFG.resample_every) == 0  # a new block: its own batch
+    assert redraws_in_block((), 0, CFG.resample_every) == 0

@@ -13,7 +13,11 @@ horizon), from a preset or a gains file (``cfg.gains``, warm start), with
     in a row stop the run, which returns its best validated gains, its last good ones without
     keep-best), a warm-up + cosine schedule;
   * training samples redrawn every ``resample_every`` steps from fold_in(seed, step // k), so a
-    resumed run sees exactly the samples an uninterrupted one would;
+    resumed run sees exactly the samples an uninterrupted one would; after the r-th skipped
+    (non-finite) step of a block the rest of the block uses a fresh batch, from
+    fold_in(fold_in(seed, step // k), r) (``redraws_in_block``): a batch whose gradient is not
+    finite is not retried until ``max_nonfinite`` stops the run, and a run without a skip sees
+    the same samples as before;
   * an atomic, checksummed checkpoint every ``checkpoint_every`` steps (``tuning.checkpoint``);
   * under actuator limits: the smooth saturation surrogate (``scvjax.model.actuator.softclip``) of
     width annealed geometrically from ``smooth_width[0]`` to ``smooth_width[1]`` rad, and a
@@ -525,7 +529,7 @@ class Problem(NamedTuple):
     raw0: dict                   # raw parameters of the start
     loss_fn: Callable            # (raw, samples, scale, limit_factor, width) -> (loss, CostTerms)
     opt: optax.GradientTransformation  # the optimiser (OptimizerConfig.build(steps))
-    sampler: Callable            # step -> training Samples
+    sampler: Callable            # (step, redraw=0) -> training Samples (redraw r: the block's r-th fresh batch)
     scenario: Scenario           # the resolved scenario (cfg.resolved_scenario)
     reference: scvjax.Reference  # its path (scenario.reference())
     val_samples: object          # fixed validation Samples (exact laws, target limits)
@@ -733,12 +737,13 @@ def make_problem(cfg: TuneConfig) -> Problem:
     draw = (lambda k, n: within_authority_samples(sc, k, n, spec)) if cfg.within_authority else \
         (lambda k, n: sc.samples(k, n, spec))
 
-    def sampler(step):
+    def sampler(step, redraw=0):
         block = step // cfg.resample_every
-        if block not in drawn:
+        if (block, redraw) not in drawn:
             drawn.clear()
-            drawn[block] = place(draw(jax.random.fold_in(key, block), cfg.batch))
-        return drawn[block]
+            k = jax.random.fold_in(key, block)
+            drawn[(block, redraw)] = place(draw(k if redraw == 0 else jax.random.fold_in(k, redraw), cfg.batch))
+        return drawn[(block, redraw)]
 
     val_samples = draw(jax.random.PRNGKey(cfg.val_seed + cfg.seed), cfg.val_batch)
     val_mesh = data_mesh(cfg, cfg.val_batch, "val_batch")
@@ -848,14 +853,41 @@ def _update_of(opt):
     return update
 
 
+def redraws_in_block(history, step: int, resample_every: int) -> int:
+    """How many steps of ``step``'s resampling block were skipped (non-finite) so far: the batch
+    ``step`` trains on is the block's batch after that many redraws (``make_problem``'s sampler).
+
+    Arguments:
+      history: the run's per-step entries so far (``TrainState.history``: dicts with step, skipped).
+      step: the step about to run.
+      resample_every: the block length (``TuneConfig.resample_every``).
+
+    Returns:
+      int >= 0 (0 in a run without a skip in this block).
+    """
+    block, r = step // resample_every, 0
+    for e in reversed(history):
+        if e["step"] // resample_every != block:
+            break
+        r += bool(e.get("skipped"))
+    return r
+
+
+def _batch(problem: Problem, state: TrainState, cfg: TuneConfig, step: int):
+    """The training batch of ``step`` for a run in ``state`` (a fresh one after a skipped step of its block)."""
+    r = redraws_in_block(state.history, step, cfg.resample_every)
+    return problem.sampler(step) if r == 0 else problem.sampler(step, r)
+
+
 def train_step(state: TrainState, problem: Problem, cfg: TuneConfig, step: int) -> TrainState:
     """One optimiser step (step index ``step``, from 0): the training batch of the step
-    (``problem.sampler``), the surrogate loss and its gradient under the step's annealed width,
+    (``problem.sampler``; after a skipped step of the block, a fresh batch: ``redraws_in_block``),
+    the surrogate loss and its gradient under the step's annealed width,
     continuation factor and saturation width, the optax update scaled by ``state.lr_scale`` (a
     non-finite step is skipped and counted by the optimiser). Returns the state after it, with the
     step's history entry appended and ``step + 1`` steps done; ``state`` is left as it was."""
     t0 = time.perf_counter()
-    scen = problem.sampler(step)
+    scen = _batch(problem, state, cfg, step)
     lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
     (loss, terms), g = _value_and_grad_of(problem.loss_fn)(state.raw, scen, jnp.asarray(anneal_scale(cfg, step)),
                                                            jnp.asarray(lf), jnp.asarray(width))
@@ -1279,7 +1311,7 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
         t0 = time.perf_counter()
         lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
         new_raw, new_opt, gnorm, loss, terms = step_all(
-            stack([s.raw for s in states]), stack([p.sampler(step) for p in probs]),
+            stack([s.raw for s in states]), stack([_batch(p, s, cfg, step) for p, s in zip(probs, states)]),
             stack([s.opt_state for s in states]), jnp.asarray([s.lr_scale for s in states]),
             jnp.asarray(anneal_scale(cfg, step)), jnp.asarray(lf), jnp.asarray(width))
         jax.block_until_ready(new_raw)
