@@ -136,8 +136,9 @@ import re  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
-STUDIES = {"ablation", "dt_study", "frontier", "lqr_anchor", "noise_frontier", "pareto", "reproduce_paper",
-           "robustness", "tuning_race", "uncertainty_classes", "compare_controllers", "tuning_seeds"}
+STUDIES = {"ablation", "authority", "dt_study", "frontier", "lqr_anchor", "noise_frontier", "pareto",
+           "planing_recovery", "reproduce_paper", "robustness", "tuning_race", "uncertainty_classes",
+           "compare_controllers", "tuning_seeds"}
 BENCHMARKS = {"benchmark", "benchmark_grad", "benchmark_layout", "benchmark_population", "benchmark_profile",
               "benchmark_scaling", "benchmark_sweep", "benchmark_tuning_step"}
 # converted to the kit once the long studies they were running had finished (they record a command by hand)
