@@ -132,6 +132,7 @@ def main(argv=None):
     from scvjax.control.gains_io import save_gains
     from scvjax.study.scenario import get_scenario
     from tuning.pareto import geometric_factors, pareto_front
+    from tuning.progress import ProgressBar
     from tuning.train import TuneConfig
     try:
         sc = get_scenario(args.scenario)
@@ -180,7 +181,11 @@ def main(argv=None):
                          plateau_patience=args.patience if converged_mode else 0)
         print(f"== {fam}: {len(factors)} weightings x " + (f"up to {steps} steps (to convergence)" if converged_mode
                                                             else f"{steps} steps") + " in one jitted step", flush=True)
-        res = pareto_front(cfg, factors)
+        bar = ProgressBar(total=steps, desc=f"{fam} ({len(factors)} weightings)")
+        try:
+            res = pareto_front(cfg, factors, on_progress=bar)
+        finally:
+            bar.close()
         for j, p in enumerate(res.params):
             save_gains(fam_dir / f"gains_factor_{j}.json", start._replace(name=f"{fam}_pareto_{j}", params=p),
                        base_preset=FAMILY_STARTS[fam])

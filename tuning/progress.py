@@ -14,7 +14,8 @@ class ProgressBar:
     """A tqdm bar over a run's steps, called with each history entry (``tune(..., on_progress=bar)``).
 
     Its postfix shows the loss, the gradient norm and the diverged samples of the step (and the
-    validation's with one). Needs ``tqdm``.
+    validation's with one); for an entry of several runs (``tuning.pareto``: lists of K values) the
+    best loss, the diverged samples summed and the runs still active. Needs ``tqdm``.
 
     Arguments:
       total: the run's steps (``cfg.steps``).
@@ -33,6 +34,14 @@ class ProgressBar:
         if self._first:
             self._bar.set_description(self._desc)
             self._first = False
+        if isinstance(entry.get("loss"), list):  # several runs in one step (tuning.pareto): the best, the sums
+            losses = [x for x in entry["loss"] if x is not None and x == x]
+            post = dict(best_loss=f"{min(losses):.4g}" if losses else "n/a", div=sum(entry.get("diverged") or []))
+            if "active" in entry:
+                post["active"] = f"{sum(entry['active'])}/{len(entry['active'])}"
+            self._bar.set_postfix(**post)
+            self._bar.update(1)
+            return
         post = dict(loss="n/a" if entry.get("loss") is None else f"{entry['loss']:.4g}",
                     gnorm="n/a" if entry.get("grad_norm") is None else f"{entry['grad_norm']:.3g}",
                     div=entry.get("diverged"))
