@@ -12,6 +12,9 @@ control rate and estimator unchanged, so 0x is the sensed loop without noise). E
 under the exact laws. Per entry and scale: stable rate, success rate (stable and RMS e_z after
 the dive <= the scenario's tolerance), validity rate, median RMS e_z and the median servo-rate
 RMS after the dive. An entry *flies* a scale when its success rate is >= ``--fly`` (default 0.99).
+The same rates are given over the held-out samples within the servos' authority
+(``Scenario.authority``: the others cannot be tracked by any controller), with their own *flies up
+to*.
 
 Default entries: the committed gains of the controller comparison on ``admissible``
 (``docs/figures/controllers/admissible/{fixed,rbf,lqr,pid}/gains.json``: tuned without sensing),
@@ -123,6 +126,8 @@ def main(argv=None):
     rows = []
     t0 = time.perf_counter()
     total = len(entries) * len(args.scales)
+    # which held-out samples the servos can fly at all (the sensors are not part of the check: one mask)
+    within = np.asarray(sc.authority(sc.samples(jax.random.PRNGKey(args.seed), args.samples)).within, bool)
     for i, (name, path, law) in enumerate(entries):
         pre = presets[name]
         for j, scale in enumerate(args.scales):
@@ -130,12 +135,14 @@ def main(argv=None):
             samples = s.samples(jax.random.PRNGKey(args.seed), args.samples)
             out, terms, robust = evaluate(pre.params, pre.config, samples, s.sim(record=False), obj,
                                           reference=s.reference())
-            d = summarize(out, terms, robust, tol=s.tol)
+            d = summarize(out, terms, robust, tol=s.tol, within=within)
             rate = np.asarray(out.metrics.rate_rms_settled, float)
             ok = ~np.asarray(out.diverged, bool) & np.all(np.isfinite(rate), axis=-1)
             row = dict(entry=name, gains=str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path),
                        law=law, scale=scale, samples=args.samples, stable_rate=d["stable_rate"],
                        success_rate=d.get("success_rate"), validity_rate=d["validity_rate"],
+                       authority_rate=float(within.mean()),
+                       success_rate_within_authority=d.get("success_rate_within_authority", d.get("success_rate")),
                        rms_z_median_m=d["rms_z_settled"]["median"],
                        servo_rate_rms_median=[float(np.median(rate[ok, k])) if ok.any() else None for k in range(2)],
                        fin_peak_rad=d.get("u_max_abs_per_input", [None])[0])
@@ -145,12 +152,14 @@ def main(argv=None):
                   f"{row['stable_rate']:.1%}, success "
                   f"{'n/a' if row['success_rate'] is None else format(row['success_rate'], '.1%')}, RMS e_z "
                   f"{'n/a' if row['rms_z_median_m'] is None else format(row['rms_z_median_m'], '.3g')} m", flush=True)
-    flies = {}
+    flies, flies_within = {}, {}
     for name in names:
-        ok = [r["scale"] for r in rows if r["entry"] == name and (r["success_rate"] or 0) >= args.fly]
-        flies[name] = max(ok) if ok else None
+        for key, into in (("success_rate", flies), ("success_rate_within_authority", flies_within)):
+            ok = [r["scale"] for r in rows if r["entry"] == name and r[key] is not None and r[key] >= args.fly]
+            into[name] = max(ok) if ok else None
     res = dict(command=command_line("experiments.noise_frontier", argv), scenario=sc.to_dict(), seed=args.seed, samples=args.samples, scales=args.scales,
-               fly_threshold=args.fly, rows=rows, flies_up_to=flies, wall_s=time.perf_counter() - t0,
+               fly_threshold=args.fly, rows=rows, flies_up_to=flies, flies_up_to_within_authority=flies_within,
+               authority_rate=float(within.mean()), wall_s=time.perf_counter() - t0,
                note="success = stable and RMS e_z after the dive <= the scenario's tolerance; the suite's noise, bias "
                     "and drift scaled together; exact laws")
     write_json(args.out / "frontier.json", res)
@@ -177,6 +186,15 @@ def markdown(res):
         cells = [_pct(next(r["success_rate"] for r in res["rows"] if r["entry"] == name and r["scale"] == s))
                  for s in scales]
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {'none' if up is None else f'{up:g}x'} |")
+    if "flies_up_to_within_authority" in res and res.get("authority_rate", 1.0) < 1.0:
+        lines += ["", f"Over the {res['authority_rate']:.1%} of the held-out samples within the servos' authority "
+                      f"(`Scenario.authority`: the others cannot be tracked by any controller):", "",
+                  "| entry | " + " | ".join(f"{s:g}x" for s in scales) + " | flies up to |",
+                  "|---|" + "---|" * len(scales) + "---|"]
+        for name, up in res["flies_up_to_within_authority"].items():
+            cells = [_pct(next(r["success_rate_within_authority"] for r in res["rows"]
+                               if r["entry"] == name and r["scale"] == s)) for s in scales]
+            lines.append(f"| {name} | " + " | ".join(cells) + f" | {'none' if up is None else f'{up:g}x'} |")
     lines += ["", "Median RMS e_z (m) and median servo-rate RMS after the dive (fin, cavitator; rad/s) at 1x:", "",
               "| entry | stable | RMS e_z | servo rate RMS |", "|---|---|---|---|"]
     for r in res["rows"]:

@@ -27,7 +27,9 @@ def test_noise_frontier_schema_and_refusals(short, tmp_path, capsys):
     assert noise_frontier.main(argv) == 0
     res = json.loads((out / "frontier.json").read_text())
     assert [r["entry"] for r in res["rows"]] == ["rbf", "rbf", "rbf_dz", "rbf_dz"]
-    assert set(res["flies_up_to"]) == {"rbf", "rbf_dz"}
+    assert set(res["flies_up_to"]) == {"rbf", "rbf_dz"} == set(res["flies_up_to_within_authority"])
+    assert 0.0 < res["authority_rate"] <= 1.0
+    assert all(r["success_rate_within_authority"] is not None for r in res["rows"])
     for r in res["rows"]:
         assert 0.0 <= r["stable_rate"] <= 1.0 and r["samples"] == 2
     assert (out / "frontier.png").exists() and "| entry |" in (out / "frontier.md").read_text()
