@@ -180,6 +180,9 @@ def evaluate_family(pre, sc, obj, scen, grid, tol, within=None) -> dict:
         ise_z_median=s["ise_z"]["median"], rms_z_settled_median=s["rms_z_settled"]["median"],
         rms_z_settled_p95=s["rms_z_settled"]["p95"], effort_mean=s["control_effort_mean"],
         effort_above_start_mean=s["u_dev_sq_int"]["mean"], tv_median=s["u_tv"]["median"],
+        # the fin's servo rate after settling (RMS over the window; median and p95 over stable samples)
+        fin_rate_rms_settled_median=s["per_input"]["rate_rms_settled"][0]["median"],
+        fin_rate_rms_settled_p95=s["per_input"]["rate_rms_settled"][0]["p95"],
         u_max_abs_per_input=s.get("u_max_abs_per_input"), rate_max_abs_per_input=s.get("rate_max_abs_per_input"),
         planing_fraction_median=float(np.median(planing)) if planing.size else None,
         planing_fraction_p95=float(np.percentile(planing, 95)) if planing.size else None,
@@ -250,12 +253,14 @@ def markdown(result, command) -> str:
              f"{result['grid']['cx0_rel'][-1]:+.0%} x planing disturbance {result['grid']['planing_fraction']}.\n",
              "Effort: the mean over stable samples of int u^2 dt (summed over the two inputs), and of int (u - u(0))^2 dt, "
              "the part above the trim deflection the servos start at (every controller must hold the trim). "
-             "TV: total variation of the applied deflections (rad), median.\n",
+             "TV: total variation of the applied deflections (rad), median. Fin rate RMS: the RMS of the fin's servo "
+             "rate after settling, median / p95 over the stable samples (servo wear and the price of noise).\n",
              "| family | start/tuned | success | stable | RMS e_z median (mm) | RMS p95 (mm) | ISE_z median (m^2 s) "
-             "| effort (rad^2 s) | effort above trim (rad^2 s) | TV (rad) | peak abs u (rad) | peak rate (rad/s) "
+             "| effort (rad^2 s) | effort above trim (rad^2 s) | TV (rad) | fin rate RMS (rad/s) | peak abs u (rad) "
+             "| peak rate (rad/s) "
              "| stable c_x0 range | planing fraction median / p95 | in validity | budget | converged | steps "
              "| tuning time (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for fam, r in result["families"].items():
         for which in ("start", "tuned"):
             s = r[which]
@@ -272,6 +277,7 @@ def markdown(result, command) -> str:
             lines.append(f"| {LABELS[fam]} | {which} | {_rate(s['success_rate'])} | {s['stable_rate']:.1%} | "
                          f"{_fmt(rms)} | {_fmt(rms95)} | {_fmt(s['ise_z_median'])} | {_fmt(s['effort_mean'])} | "
                          f"{_fmt(s['effort_above_start_mean'])} | {_fmt(s['tv_median'])} | "
+                         f"{_fmt(s.get('fin_rate_rms_settled_median'))} / {_fmt(s.get('fin_rate_rms_settled_p95'))} | "
                          f"{_fmt(peak_u)} | {_fmt(peak_r)} | {rng} | {pl} | {s['validity_rate']:.1%} | {budget} | "
                          f"{conv} | {steps} | {wall} |")
     return "\n".join(lines) + "\n\n" + authority_note(result) + convergence_note(result) + "\n"

@@ -154,6 +154,7 @@ def test_quick_compare_controllers_writes_its_table(tmp_path):
     assert set(res["families"]) == {"rbf", "fixed", "lqr", "pid"}
     for r in res["families"].values():
         assert r["steps"] >= 5 and r["tuned"]["stable_rate"] is not None
+        assert "fin_rate_rms_settled_median" in r["tuned"]
     for f in ("compare.md", "tradeoff.png", "stability.png", "nominal.png"):
         assert (tmp_path / f).exists()
 
