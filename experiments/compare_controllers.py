@@ -53,6 +53,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from experiments._cli import command_line, finish, out_flag, scenario_flag, seed_flag, setup
 from experiments._common import check_grid, read_json, write_atomic
 from experiments.families import (COLORS, FAMILY_STARTS, LABELS, add_budget_arguments, check_budget_arguments,
                                   convergence_record, parse_families, start_preset, unconverged)
@@ -67,12 +68,14 @@ def build_parser():
                                  description="Tune every controller family the same way (by default to convergence, "
                                              "with a step budget as a guard; --budget-mode equal: the same wall-clock "
                                              "budget) and compare them on the same held-out samples and robustness "
-                                             "grid.")
-    ap.add_argument("--out", type=Path, default=Path("results/compare"), help="output folder (default results/compare)")
-    ap.add_argument("--scenario", default="admissible",
-                    help="scenario name (admissible, paper) or JSON file (default admissible)")
+                                             "grid.",
+                                 parents=[out_flag("results/compare", help="output folder (default results/compare)"),
+                                          scenario_flag("admissible", help="scenario name (admissible, paper, sensed, "
+                                                                           "sensed_faults) or JSON file (default "
+                                                                           "admissible)"),
+                                          seed_flag(0, help="seed of the training samples (default 0)")])
     ap.add_argument("--families", default="rbf,fixed,lqr,pid",
-                    help=f"comma-separated families among {','.join(FAMILY_STARTS)} (default all)")
+                    help=f"comma-separated families among {','.join(FAMILY_STARTS)} (default rbf,fixed,lqr,pid)")
     add_budget_arguments(ap, equal_budget="the same --budget-s seconds of tuning steps for every family (after "
                                           "compilation)")
     ap.add_argument("--budget-s", type=float, default=None,
@@ -82,7 +85,6 @@ def build_parser():
                     help="with --budget-mode equal: take each family's number of steps from an earlier compare.json "
                          "of the equal mode (exact rerun)")
     ap.add_argument("--batch", type=int, default=16, help="training samples per step (default 16)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the training samples (default 0)")
     ap.add_argument("--holdout", type=int, default=1000, help="held-out evaluation samples (default 1000)")
     ap.add_argument("--holdout-seed", type=int, default=7_000_003, help="seed of the held-out samples")
     ap.add_argument("--grid", type=float, nargs=6, default=(-0.3, 0.5, 33, 0.0, 0.2, 3),
@@ -304,8 +306,6 @@ def authority_note(result) -> str:
 
 def stability_figure(out_dir, result):
     """DIR/stability.png from compare.json alone (``--replot``)."""
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fams = list(result["families"])
     name = result["scenario"]["name"]
@@ -326,8 +326,6 @@ def stability_figure(out_dir, result):
 
 
 def figures(out_dir, result, per_sample, grid, nominal):
-    import matplotlib
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fams = list(result["families"])
     name = result["scenario"]["name"]
@@ -375,6 +373,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.replot:
         result = read_json(args.out / "compare.json", ap, "--replot")
+        setup(precision=None)
         stability_figure(args.out, result)
         write_atomic(args.out / "compare.md", markdown(result, result["command"]))
         print(f"wrote {args.out / 'stability.png'} and {args.out / 'compare.md'}")
@@ -408,7 +407,7 @@ def main(argv=None):
             ap.error(f"--steps-from: {args.steps_from} is a converged-mode run (its steps followed from the "
                      f"convergence test); rerun that with its own command instead")
     check_out_dir(args.out, ap)
-    jax.config.update("jax_enable_x64", True)
+    setup(precision="float64")
     import scvjax
     try:
         sc = _scenario(args)
@@ -425,7 +424,7 @@ def main(argv=None):
     cx = np.linspace(g[0], g[1], int(g[2]))
     fr = np.linspace(g[3], g[4], int(g[5]))
     grid = (cx, fr, sc.grid(cx, fr))
-    command = "python -m experiments.compare_controllers " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = command_line("experiments.compare_controllers", argv)
     budget = (dict(budget_mode="converged", max_steps=args.max_steps, patience=args.patience, unconverged=[])
               if args.budget_mode == "converged" else dict(budget_mode="equal", budget_s=args.budget_s))
     result = dict(command=command, scenario=sc.to_dict(), **budget, within_authority=args.within_authority,
@@ -466,9 +465,8 @@ def main(argv=None):
     write_json(args.out / "compare.json", result)
     (args.out / "compare.md").write_text(markdown(result, command))
     figures(args.out, result, per_sample, grid, nominal)
-    write_json(args.out / "manifest.json", dict(command=command, files=[
-        "compare.json", "compare.md", "tradeoff.png", "stability.png", "nominal.png"] +
-        [f"{f}/{n}" for f in fams for n in ("start.json", "gains.json", "history.json", "checkpoint.npz")]))
+    finish(args.out, argv, ["compare.json", "compare.md", "tradeoff.png", "stability.png", "nominal.png"] +
+           [f"{f}/{n}" for f in fams for n in ("start.json", "gains.json", "history.json", "checkpoint.npz")])
     print(convergence_note(result).replace("**", "").replace("`", ""))
     print(f"wrote {args.out} in {result['total_wall_s']:.0f} s")
     return 0

@@ -73,7 +73,7 @@ def build_parser():
                                                           "3 steps), 3 weightings, 16 held-out samples, a horizon 0.5 s "
                                                           "past the RMS window's start")])
     ap.add_argument("--families", default="rbf,fixed,lqr,pid",
-                    help=f"comma-separated families among {','.join(FAMILY_STARTS)} (default all)")
+                    help=f"comma-separated families among {','.join(FAMILY_STARTS)} (default rbf,fixed,lqr,pid)")
     ap.add_argument("--factors", type=float, nargs=3, default=(0.1, 100.0, 5), metavar=("LO", "HI", "K"),
                     help="K multipliers of the weight --trade names, geometric from LO to HI (default 0.1 100 5)")
     ap.add_argument("--trade", choices=TRADES, default="effort",

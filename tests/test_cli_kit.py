@@ -142,7 +142,7 @@ STUDIES = {"ablation", "authority", "dt_study", "frontier", "lqr_anchor", "noise
 BENCHMARKS = {"benchmark", "benchmark_grad", "benchmark_layout", "benchmark_population", "benchmark_profile",
               "benchmark_scaling", "benchmark_sweep", "benchmark_tuning_step"}
 # converted to the kit once the long studies they were running had finished (they record a command by hand)
-PENDING = {"compare_controllers", "tuning_seeds"}
+PENDING = {"tuning_seeds"}
 
 
 def _commands():
