@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments._cli import command_line, finish, out_flag
 from scvjax.outputs import check_out_dir, write_atomic, write_json
 
 
@@ -32,8 +33,8 @@ def main(argv=None):
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
     own = argv[:argv.index("--")] if "--" in argv else argv
     ap = argparse.ArgumentParser(prog="python -m experiments.tuning_seeds", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--out", type=Path, default=Path("results/tuning_seeds"), help="output folder")
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                                 parents=[out_flag("results/tuning_seeds", help="output folder")])
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(8)), help="training seeds (--seed of each run)")
     args = ap.parse_args(own)
     if any(s < 0 for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):
@@ -86,7 +87,7 @@ def main(argv=None):
     rms_all = [r["rms_z_settled_median_m"] for r in rows]
     spread = (max(rms_all) / min(rms_all)) if rms_all and all(x is not None and x > 0 for x in rms_all) else None
     walls = [r["tune_wall_s"] for r in rows if r["tune_wall_s"] is not None]
-    res = dict(command="python -m experiments.tuning_seeds " + " ".join(argv), tuning_flags=extra,
+    res = dict(command=command_line("experiments.tuning_seeds", argv), tuning_flags=extra,
                runs=rows, runs_without_divergence=clean, runs_converged=converged, runs_success_995=ok995,
                rms_worst_over_best=spread, tune_wall_s_median=float(np.median(walls)) if walls else None,
                n_runs=len(rows))
@@ -110,6 +111,8 @@ def main(argv=None):
                      f"{r['validity_rate']:.1%} | {peak} | {r['robust_cost']:.3g} | {rms} | {r['best_step']} | "
                      f"{conv} | {wall} |")
     write_atomic(args.out / "seeds.md", "\n".join(lines) + "\n")
+    finish(args.out, argv, ["seeds.json", "seeds.md"] + [f"seed_{r['seed']}/{f}" for r in rows
+                                                          for f in ("gains.json", "history.json", "report.json")])
     print("\n".join(lines[2:]))
     return 0
 

@@ -142,7 +142,7 @@ STUDIES = {"ablation", "authority", "dt_study", "frontier", "lqr_anchor", "noise
 BENCHMARKS = {"benchmark", "benchmark_grad", "benchmark_layout", "benchmark_population", "benchmark_profile",
               "benchmark_scaling", "benchmark_sweep", "benchmark_tuning_step"}
 # converted to the kit once the long studies they were running had finished (they record a command by hand)
-PENDING = {"tuning_seeds"}
+PENDING = set()
 
 
 def _commands():
@@ -194,7 +194,9 @@ def test_x64_and_the_backend_are_switched_only_by_setup():
         src = f.read_text()
         assert "jax_enable_x64" not in src and "matplotlib.use(" not in src, f"{f}: call experiments._cli.setup"
     for name, (f, src, tree) in _commands().items():
-        if name in STUDIES - PENDING and ("jax" in src or "matplotlib" in src):
+        # a command that uses JAX or matplotlib itself (scvjax.outputs alone is neither)
+        if name in STUDIES - PENDING and re.search(r"^\s*(import jax|from jax|import matplotlib|from matplotlib)",
+                                                   src, re.M):
             assert "setup" in _called(tree), f"{f}: main does not call setup()"
 
 
