@@ -407,3 +407,21 @@ def test_without_sensors_the_rollouts_are_those_before_sensing_existed():
     assert got == {"admissible_ise": "81e36971f1852032", "admissible_u": "df1e68114f15ff30",
                    "admissible_x": "ec9583b77f416c20", "paper_ise": "61d1a5082677a36e",
                    "paper_u": "5dc0701e9c769534", "paper_x": "a8f714129ae5ea9d"}
+
+
+def test_a_scaled_suite_keeps_its_filter_design():
+    """The noise frontier's scale changes the noise, bias and drift, not the Kalman filter's design
+    (a default kf_r is pinned to the suite's white-noise variances)."""
+    suite = SCENARIOS["sensed"].sensing
+    assert suite.kf_r is None
+    key = jax.random.PRNGKey(3)
+    base = suite.draw(key, 2)
+    for f in (0.0, 0.5, 2.0):
+        d = suite.scaled(f).draw(key, 2)
+        np.testing.assert_array_equal(np.asarray(d.kf_r), np.asarray(base.kf_r))
+        np.testing.assert_allclose(np.asarray(d.noise_rms), f * np.asarray(base.noise_rms))
+    same = suite.scaled(1.0).draw(key, 2)  # 1x: the suite itself, bit for bit
+    for a, b in zip(jax.tree_util.tree_leaves(same), jax.tree_util.tree_leaves(base)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    pinned = dataclasses.replace(suite, kf_r=(1.0, 2.0, 3.0)).scaled(0.0)
+    assert pinned.kf_r == (1.0, 2.0, 3.0)

@@ -450,15 +450,20 @@ class SensorSpec:
           factor: the multiplier (a finite number >= 0).
 
         Returns:
-          ``SensorSpec`` (latency, control rate, estimator and filter design unchanged).
+          ``SensorSpec`` (latency, control rate, estimator and filter design unchanged: a default
+          ``kf_r`` is pinned to this suite's white-noise variances).
 
         Raises:
           ValueError: ``factor`` not a finite number >= 0.
         """
         v.check_number("factor", factor, strict=False)
         mul = lambda t: tuple(float(factor) * x for x in t)
+        # the filter stays designed on this suite's noise: a kf_r left to default (None: the white-noise
+        # variances) is pinned to this suite's, or the scaled noise would redesign the estimator too
+        kf_r = self.kf_r if self.kf_r is not None else tuple(
+            float(max(self.noise_rms[i] ** 2, KF_R_FLOOR)) for i in MEASURED)
         return dataclasses.replace(self, noise_rms=mul(self.noise_rms), bias_sd=mul(self.bias_sd),
-                                   drift_rms=mul(self.drift_rms))
+                                   drift_rms=mul(self.drift_rms), kf_r=kf_r)
 
     def draw(self, key, n: int, model: PlantParams = PlantParams()) -> Sensors:
         """``n`` samples' Sensors (leaves with a leading (n,)): a noise key and a bias each.
