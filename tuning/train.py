@@ -666,8 +666,21 @@ AUTHORITY_OVERDRAW = 4  # candidates drawn per sample kept by within_authority_s
 def within_authority_samples(sc: Scenario, key, n: int, spec: UncertaintySpec) -> Samples:
     """``n`` samples of ``spec`` conditioned on lying within the servos' authority (``Scenario.authority``):
     of ``AUTHORITY_OVERDRAW * n`` candidates drawn from ``key``, the first ``n`` within, in draw order
-    (reproducible). Raises ValueError when fewer than ``n`` of them are within (the set lies mostly
-    beyond what the servos can fly: narrow it, or train on all samples)."""
+    (reproducible).
+
+    Arguments:
+      sc: the scenario (its ``authority`` check and its ``samples``).
+      key: a ``jax.random.PRNGKey``.
+      n: the number of samples wanted.
+      spec: the uncertainty set to draw from.
+
+    Returns:
+      ``Samples`` of ``n``.
+
+    Raises:
+      ValueError: fewer than ``n`` candidates within (the set lies mostly beyond what the servos can
+        fly: narrow it, or train on all samples).
+    """
     cand = sc.samples(key, AUTHORITY_OVERDRAW * n, spec)
     ok = sc.authority(cand).within
     if int(ok.sum()) < n:
@@ -804,7 +817,16 @@ class TrainState(NamedTuple):
 
 def initial_state(raw, opt_state, cfg: TuneConfig) -> TrainState:
     """The state before any step or validation: ``raw`` with ``opt_state``, no best yet (cost inf,
-    step -1), step-size scale 1, the plateau criterion's initial state (None when it is off)."""
+    step -1), step-size scale 1, the plateau criterion's initial state (None when it is off).
+
+    Arguments:
+      raw: the raw parameters (``tuning.parameterization.to_raw``; ``Problem.raw0``).
+      opt_state: their optimiser state (``Problem.opt.init(raw)``).
+      cfg: the run's ``TuneConfig`` (its plateau settings).
+
+    Returns:
+      ``TrainState``.
+    """
     plateau = plateau_of(cfg)
     return TrainState(raw=raw, opt_state=opt_state, best_raw=raw, best_opt=opt_state, best_cost=math.inf,
                       best_div=int(np.iinfo(np.int32).max), best_step=-1, lr_scale=1.0,
@@ -884,8 +906,18 @@ def train_step(state: TrainState, problem: Problem, cfg: TuneConfig, step: int) 
     (``problem.sampler``; after a skipped step of the block, a fresh batch: ``redraws_in_block``),
     the surrogate loss and its gradient under the step's annealed width,
     continuation factor and saturation width, the optax update scaled by ``state.lr_scale`` (a
-    non-finite step is skipped and counted by the optimiser). Returns the state after it, with the
-    step's history entry appended and ``step + 1`` steps done; ``state`` is left as it was."""
+    non-finite step is skipped and counted by the optimiser).
+
+    Arguments:
+      state: the run before the step.
+      problem: what ``make_problem`` built for ``cfg``.
+      cfg: the run's ``TuneConfig``.
+      step: the step's index.
+
+    Returns:
+      The ``TrainState`` after it, with the step's history entry appended and ``step + 1`` steps
+      done; ``state`` is left as it was.
+    """
     t0 = time.perf_counter()
     scen = _batch(problem, state, cfg, step)
     lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
@@ -917,9 +949,19 @@ def apply_validation(state: TrainState, cfg: TuneConfig, step_done: int, cost, d
         homotopy's moved start): a reduction multiplies the step size by ``plateau_factor``
         (``plateau`` 'reduce'), or the run is 'converged'.
 
-    Returns the new state, its validation entry {step, cost, diverged, accepted, best, **tags[, plateau]}
-    appended (``state.validation[-1]``); ``state`` is left as it was. ``tune`` (``validate``) and
-    ``tune_population`` (per member) both apply it.
+    ``tune`` (``validate``) and ``tune_population`` (per member) both apply it.
+
+    Arguments:
+      state: the run whose ``raw`` was validated.
+      cfg: the run's ``TuneConfig``.
+      step_done: the steps done so far.
+      cost: the validation's robust cost.
+      diverged: its number of diverged samples.
+      **tags: extra fields of the validation entry.
+
+    Returns:
+      The new state, its validation entry {step, cost, diverged, accepted, best, **tags[, plateau]}
+      appended (``state.validation[-1]``); ``state`` is left as it was.
     """
     cost = float(cost)
     cost = cost if math.isfinite(cost) else math.inf
@@ -949,7 +991,18 @@ def apply_validation(state: TrainState, cfg: TuneConfig, step_done: int, cost, d
 def validate(state: TrainState, problem: Problem, cfg: TuneConfig, step_done: int, **tags) -> TrainState:
     """Validate ``state.raw`` (exact laws, the scenario's limits, the fixed validation batch:
     ``problem.val_fn``) after ``step_done`` steps and apply the rules (``apply_validation``: keep the
-    best, back off a cliff, watch for a plateau). Returns the new state; ``state`` is left as it was."""
+    best, back off a cliff, watch for a plateau).
+
+    Arguments:
+      state: the run to validate.
+      problem: what ``make_problem`` built for ``cfg`` (its ``val_fn``).
+      cfg: the run's ``TuneConfig``.
+      step_done: the steps done so far.
+      **tags: extra fields of the validation entry (e.g. the homotopy's ``homotopy=True``).
+
+    Returns:
+      The new ``TrainState``; ``state`` is left as it was.
+    """
     cost, ndiv = (float(x) for x in problem.val_fn(state.raw))
     return apply_validation(state, cfg, step_done, cost, ndiv, **tags)
 
@@ -1216,7 +1269,14 @@ def member_configs(cfg: TuneConfig, population: int, start_jitter: float = 0.0) 
 
 def member_mesh(population: int):
     """A 1-D mesh over the local devices for a population's member axis: the largest device count that
-    divides ``population``; None when that is one device (the members then run on the default device)."""
+    divides ``population``; None when that is one device (the members then run on the default device).
+
+    Arguments:
+      population: the number of members K.
+
+    Returns:
+      a ``jax.sharding.Mesh`` or None.
+    """
     devs = jax.local_devices()
     n = max(d for d in range(1, len(devs) + 1) if population % d == 0)
     return None if n == 1 else sharding.sample_mesh(devs[:n])
