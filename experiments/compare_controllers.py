@@ -85,6 +85,9 @@ def build_parser():
                     help="with --budget-mode equal: take each family's number of steps from an earlier compare.json "
                          "of the equal mode (exact rerun)")
     ap.add_argument("--batch", type=int, default=16, help="training samples per step (default 16)")
+    ap.add_argument("--val-batch", type=int, default=32,
+                    help="validation samples of every family's run (keep-best and the plateau criterion read their "
+                         "cost; a larger set sees a rarer failure; default 32, as python -m tuning)")
     ap.add_argument("--holdout", type=int, default=1000, help="held-out evaluation samples (default 1000)")
     ap.add_argument("--holdout-seed", type=int, default=7_000_003, help="seed of the held-out samples")
     ap.add_argument("--grid", type=float, nargs=6, default=(-0.3, 0.5, 33, 0.0, 0.2, 3),
@@ -114,7 +117,8 @@ def _scenario(args):
 def _tune_cfg(args, sc, gains_path, steps, patience=0):
     from tuning.train import TuneConfig
     return TuneConfig(scenario=sc.to_dict(), gains=str(gains_path), steps=steps, batch=args.batch, seed=args.seed,
-                      holdout=1, plateau_patience=patience, within_authority=args.within_authority)
+                      holdout=1, plateau_patience=patience, within_authority=args.within_authority,
+                      val_batch=args.val_batch)
 
 
 def tune_family(family, args, sc, fam_dir: Path, steps_given=None) -> dict:
@@ -391,9 +395,9 @@ def main(argv=None):
         args.budget_s = 60.0 if args.budget_s is None else args.budget_s
         if not (math.isfinite(args.budget_s) and args.budget_s > 0):
             ap.error(f"--budget-s: must be > 0, got {args.budget_s}")
-    for f in ("batch", "holdout"):
+    for f in ("batch", "val_batch", "holdout"):
         if getattr(args, f) < 1:
-            ap.error(f"--{f}: must be >= 1, got {getattr(args, f)}")
+            ap.error(f"--{f.replace('_', '-')}: must be >= 1, got {getattr(args, f)}")
     g = args.grid
     check_grid(g, ap)
     steps_given = {}

@@ -132,6 +132,7 @@ def test_compare_and_pareto_reject_bad_flags_before_any_work(tmp_path, capsys):
     from experiments import compare_controllers, pareto
     for mod, argv, msg in ((compare_controllers, ["--families", "rbf,bogus"], "--families"),
                            (compare_controllers, ["--budget-mode", "equal", "--budget-s", "0"], "--budget-s"),
+                           (compare_controllers, ["--val-batch", "0"], "--val-batch"),
                            (compare_controllers, ["--budget-mode", "equal", "--steps-from",
                                                   str(tmp_path / "none.json")], "--steps-from"),
                            (pareto, ["--factors", "1", "0.1", "3"], "--factors"),

@@ -284,6 +284,9 @@ def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--out", str(tmp_path / "x"), "--restarts", "-1"])
     assert "--restarts: must be an int >= 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # --val-batch reaches TuneConfig.val_batch, checked before any work
+        main(["--out", str(tmp_path / "x"), "--val-batch", "0"])
+    assert "TuneConfig.val_batch" in capsys.readouterr().err
     cfgfile.write_text("{not json")
     with pytest.raises(SystemExit):
         main(["--out", str(tmp_path / "x"), "--config", str(cfgfile)])

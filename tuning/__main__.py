@@ -70,7 +70,7 @@ def build_config(args, ap):
         d["adaptive_law"] = args.adaptive_law
     if args.within_authority:
         d["within_authority"] = True
-    for k in ("scenario", "preset", "gains", "steps", "batch", "horizon", "seed", "holdout", "precision",
+    for k in ("scenario", "preset", "gains", "steps", "batch", "val_batch", "horizon", "seed", "holdout", "precision",
               "limit_schedule"):
         val = getattr(args, k)
         if val is not None:
@@ -168,6 +168,9 @@ def main(argv=None, host_devices=False):
     ap.add_argument("--allow-worse", action="store_true",
                     help="exit 0 even when the tuned gains are not better than the start (otherwise exit status 3)")
     ap.add_argument("--batch", type=int, default=None, help="training samples per step (default 16)")
+    ap.add_argument("--val-batch", type=int, default=None, metavar="N",
+                    help="validation samples (exact laws, drawn once; keep-best and the plateau criterion read "
+                         "their cost): a larger set sees a rarer failure (default 32)")
     ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
     ap.add_argument("--seed", type=int, default=None, help="seed of the training samples (default 0)")
     ap.add_argument("--holdout", type=int, default=None, help="held-out samples of the report (default 256)")
