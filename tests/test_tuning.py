@@ -1,6 +1,7 @@
 """Tuning layer: parameterisation, objective gradient, recovery, resume, bad files."""
 import dataclasses
 import json
+import math
 
 import jax
 import jax.numpy as jnp
@@ -490,3 +491,10 @@ def test_scaled_term_moves_the_pareto_factor_from_the_effort_to_the_servo_term()
         ObjectiveConfig(scaled_term="servo")  # w_rate = 0: no servo term to scale
     with pytest.raises(ValueError, match="ObjectiveConfig.scaled_term"):
         ObjectiveConfig(w_rate=0.1, scaled_term="tracking")
+
+
+def test_objective_soft_limits_take_inf_as_text_like_scenario_files():
+    o = ObjectiveConfig(u_soft_limit=["inf", "inf"], x_soft_limit=["inf", 0.3, 10.0, 2.0])
+    assert o.u_soft_limit == (math.inf, math.inf) and o.x_soft_limit == (math.inf, 0.3, 10.0, 2.0)
+    with pytest.raises(ValueError, match="ObjectiveConfig.u_soft_limit"):
+        ObjectiveConfig(u_soft_limit=["infinite", 1.0])

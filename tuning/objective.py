@@ -53,7 +53,8 @@ class ObjectiveConfig:
 
     Static (hashable: part of the compiled loss). Checked on construction (``ValueError`` naming
     the field: finite weights >= 0, a penalty > 0, a known aggregation, cvar_alpha in (0, 1],
-    tau > 0, soft limits of 2 and 4 numbers > 0 or inf). ``TuneConfig.objective_config`` picks
+    tau > 0, soft limits of 2 and 4 numbers > 0 or inf, written "inf" in JSON as in scenario
+    files). ``TuneConfig.objective_config`` picks
     the scenario's weights when none are given.
     """
 
@@ -88,8 +89,8 @@ class ObjectiveConfig:
             raise ValueError(f"ObjectiveConfig.cvar_alpha: must lie in (0, 1], got {self.cvar_alpha!r}")
         cc.check_number("ObjectiveConfig.smooth_max_tau", self.smooth_max_tau)
         for f, n in (("u_soft_limit", 2), ("x_soft_limit", 4)):
-            if isinstance(getattr(self, f), list):
-                object.__setattr__(self, f, tuple(getattr(self, f)))
+            if isinstance(getattr(self, f), (list, tuple)):  # "inf" as in scenario files: JSON has no infinity
+                object.__setattr__(self, f, tuple(math.inf if x == "inf" else x for x in getattr(self, f)))
             cc.check_numbers(f"ObjectiveConfig.{f}", getattr(self, f), n=n, allow_inf=True)
         for f in ("log_loss", "effort_about_start"):
             cc.check_bool(f"ObjectiveConfig.{f}", getattr(self, f))
