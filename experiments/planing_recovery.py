@@ -92,9 +92,7 @@ def growth_rate(sc, w0) -> float:
     """The largest real part of the eigenvalues of d(dx/dt)/dx (1/s) of the nominal plant at its trim with w
     offset by ``w0`` (the trim's input held): the open-loop instability the planing region adds."""
     import scvjax
-    from scvjax.study.uncertainty import UncertaintySpec
-    s = sc.samples(jax.random.PRNGKey(0), 1, UncertaintySpec(cx0_rel=(0.0, 0.0), planing_fraction=(0.0, 0.0)))
-    p = jax.tree_util.tree_map(lambda a: a[0], s.plant)
+    p = _nominal_plant(sc)
     x0, u0 = sc.initial_state(p)
     x = jnp.asarray(x0, float).reshape(4).at[2].add(w0)
     J = jax.jacfwd(lambda y: scvjax.dynamics(0.0, y, jnp.asarray(u0, float).reshape(2), p))(x)
@@ -197,11 +195,14 @@ def main(argv=None):
     return 0
 
 
+def _nominal_plant(sc):
+    """``sc``'s nominal plant (``Scenario.nominal``), unbatched."""
+    return jax.tree_util.tree_map(lambda a: a[0], sc.nominal().plant)
+
+
 def _threshold(sc):
     import scvjax
-    from scvjax.study.uncertainty import UncertaintySpec
-    s = sc.samples(jax.random.PRNGKey(0), 1, UncertaintySpec(cx0_rel=(0.0, 0.0), planing_fraction=(0.0, 0.0)))
-    return scvjax.cavity_geometry(jax.tree_util.tree_map(lambda a: a[0], s.plant)).w_threshold
+    return scvjax.cavity_geometry(_nominal_plant(sc)).w_threshold
 
 
 def _label(path) -> str:
