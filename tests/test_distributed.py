@@ -244,3 +244,51 @@ def test_use_host_cores_sets_one_device_per_core_unless_a_count_is_set(monkeypat
     assert sharding.use_host_cores() == 2
     monkeypatch.undo()
     assert sharding.host_cores() >= 1
+
+
+POPULATION = """
+import os, json
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+import jax
+jax.config.update("jax_enable_x64", True)
+import dataclasses
+import jax.numpy as jnp
+import numpy as np
+from scvjax.study import sharding
+from tuning.train import (DEFAULT_TUNE_SPEC, TuneConfig, jittered, make_problem, population_training_loss,
+                          training_loss)
+cfg = TuneConfig(scenario="paper", preset="paper_no_rbf", spec=dict(DEFAULT_TUNE_SPEC), batch=2, horizon=0.05,
+                 remat=False, data_parallel=False)
+probs = [make_problem(dataclasses.replace(cfg, seed=k)) for k in range(2)]
+p0 = probs[0]
+raws = [p0.raw0, jittered(p0.raw0, 0.1, 1)]
+batches = [p.sampler(0) for p in probs]
+kw = dict(config=p0.train_config, sim=p0.train_sim, obj=p0.objective)
+args = (p0.base.params, jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *batches), p0.reference, 1.0, 1.0, 0.01)
+stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *raws)
+out = {}
+for name, mesh in (("two", sharding.sample_mesh()), ("one", None)):
+    s = args[1] if mesh is None else sharding.shard_batch(args[1], mesh)
+    f = lambda r: jnp.sum(population_training_loss(r, args[0], s, *args[2:], members=2, mesh=mesh, **kw)[0])
+    losses = population_training_loss(stacked, args[0], s, *args[2:], members=2, mesh=mesh, **kw)[0]
+    g = jax.grad(f)(stacked)
+    out[name] = dict(loss=np.asarray(losses).tolist(), grad=[np.asarray(x).ravel().tolist() for x in jax.tree_util.tree_leaves(g)])
+sep = [jax.value_and_grad(lambda r: training_loss(r, args[0], b, *args[2:], **kw)[0])(r) for r, b in zip(raws, batches)]
+out["separate"] = dict(loss=[float(v) for v, _ in sep],
+                       grad=[np.stack([np.asarray(a) for a in xs]).ravel().tolist()
+                             for xs in zip(*[jax.tree_util.tree_leaves(g) for _, g in sep])])
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow  # 30 s; tests/test_convergence.py checks a population against separate runs on one device
+def test_a_population_batch_on_two_devices_equals_one_device_and_separate_members():
+    r = subprocess.run([sys.executable, "-c", POPULATION], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    for name in ("two", "separate"):
+        np.testing.assert_allclose(out[name]["loss"], out["one"]["loss"], rtol=1e-12)
+        for a, b in zip(out[name]["grad"], out["one"]["grad"]):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-300)
+    assert out["one"]["loss"][0] != out["one"]["loss"][1]  # two members, two different losses

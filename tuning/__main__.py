@@ -12,7 +12,7 @@ scenario, exact laws), checkpoint.npz. On a CPU it gives XLA one host device per
 largest count <= cores that divides the batches; not when XLA_FLAGS sets a count) and splits
 every batch over them. A single member (the default) checkpoints, resumes, and restarts a run that
 never leaves the diverged region (``--restarts``, default 1); ``--population K`` tunes K members
-(training seeds seed, seed + 1, ...) in one vmapped program, its members split over the devices, and
+(training seeds seed, seed + 1, ...) in one program, their closed loops one batch split over the devices, and
 keeps the best by validation.
 
 The run stops on convergence (``--patience``: a plateau of the validation cost, after step-size
@@ -92,7 +92,7 @@ def build_config(args, ap):
 
 # members of the default run: one. Over training seeds 0-15 the single-member run converged with no
 # held-out divergence every time (docs/figures/tuning_seeds/default); on this 2-core machine a population
-# costs about K times one member per step (8.5x for 8: docs/BENCHMARKS.md) for no measured gain in reliability
+# of 8 costs 4.1x one member per step (docs/BENCHMARKS.md) for no measured gain in reliability
 DEFAULT_POPULATION = 1
 DEFAULT_PATIENCE = 3  # validations (every val_every = 5 steps: 15 steps) without a 0.1 % improvement
 # the budget (--steps) of this command: a guard, the run stops on convergence before it. Measured on
@@ -158,8 +158,8 @@ def main(argv=None, host_devices=False):
                          "the RBF's initial weights so that its switching gain starts at the fixed-gain twin's "
                          "(default fixed_gain_twin; none: tune from the dead start)")
     ap.add_argument("--population", type=int, default=None, metavar="K",
-                    help=f"tune K members at once (training seeds seed, seed + 1, ...; one vmapped program per step, "
-                         f"its members split over the devices, not checkpointed) and keep the best member by validation; history.json "
+                    help=f"tune K members at once (training seeds seed, seed + 1, ...; one program per step, "
+                         f"their closed loops one batch split over the devices, not checkpointed) and keep the best member by validation; history.json "
                          f"and report.json give the spread; replaces --restarts (default {DEFAULT_POPULATION}; 1 "
                          f"when --resume or --restarts is given: a single member checkpoints)")
     ap.add_argument("--start-jitter", type=float, default=0.0, metavar="S",

@@ -237,6 +237,44 @@ def robust_loss(params, scenarios: Samples, *, config, sim: closed_loop.SimConfi
       (loss, ``CostTerms``): the aggregate () and the per-sample terms (n,). Differentiable in
       ``params`` (``jax.grad`` with ``has_aux=True``).
     """
+    return _aggregated(params, scenarios, lambda c: aggregate(c, obj), config=config, sim=sim, obj=obj,
+                       reference=reference, effort_scale=effort_scale, mesh=mesh, params_per_sample=False)
+
+
+def population_loss(params, scenarios: Samples, *, members: int, config, sim: closed_loop.SimConfig,
+                    obj: ObjectiveConfig, reference: Reference | None = None, mesh=None):
+    """(per-member losses (K,), CostTerms (K B,)) of K members' parameters, member k flown on its own
+    block of B samples (samples k B .. (k + 1) B - 1), as one flat batch of K B closed loops.
+
+    The same numbers as K calls of ``robust_loss`` (member k's parameters on its block), to rounding,
+    in one batched rollout whose controller parameters are per sample (each member's repeated over
+    its block): a flat batch keeps the samples on the batch's minor axis (``scvjax.rollout_batch``),
+    which on CPU is about twice as fast as a vmap over members of a vmap over samples
+    (docs/BENCHMARKS.md). The gradient of ``sum(losses)`` in ``params`` is every member's own.
+
+    Arguments:
+      params: the members' controller parameters, every leaf with a leading (K,).
+      scenarios: ``Samples`` of K B (leaves (K B, ...)), member after member.
+      members: K (static).
+      config, sim, obj, reference: as ``robust_loss`` (one structure and objective for every member).
+      mesh: a 1-D device mesh to split the K B samples over, or None (one device).
+
+    Returns:
+      (losses, ``CostTerms``): the K aggregates (K,) and the per-sample terms (K B,).
+    """
+    n = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    if n % members:
+        raise ValueError(f"population_loss: the {n} samples must be {members} (members) blocks of equal size")
+    block = n // members
+    per_sample = jax.tree_util.tree_map(lambda a: jnp.repeat(a, block, axis=0), params)
+    by_member = jax.vmap(lambda c: aggregate(c, obj))
+    return _aggregated(per_sample, scenarios, lambda c: by_member(c.reshape(members, block)), config=config,
+                       sim=sim, obj=obj, reference=reference, effort_scale=None, mesh=mesh, params_per_sample=True)
+
+
+def _aggregated(params, scenarios, agg, *, config, sim, obj, reference, effort_scale, mesh, params_per_sample):
+    """(agg(per-sample costs), CostTerms) of one batched rollout; with a mesh the samples (and with
+    ``params_per_sample`` the parameters) are split over its devices and ``agg`` runs on every device."""
     sim = sim_for(obj, sim)
 
     def local(params, scenarios, reference, effort_scale):
@@ -245,13 +283,14 @@ def robust_loss(params, scenarios: Samples, *, config, sim: closed_loop.SimConfi
 
     if mesh is None:
         terms = local(params, scenarios, reference, effort_scale)
-        return aggregate(terms.cost, obj), terms
+        return agg(terms.cost), terms
 
     def sharded(params, scenarios, reference, effort_scale):
         terms = local(params, scenarios, reference, effort_scale)
         terms = jax.tree_util.tree_map(lambda a: jax.lax.all_gather(a, sharding.AXIS, tiled=True), terms)
-        return aggregate(terms.cost, obj), terms
+        return agg(terms.cost), terms
 
-    return jax.shard_map(sharded, mesh=mesh, in_specs=(P(), P(sharding.AXIS), P(), P()), out_specs=(P(), P()),
-                         check_vma=False)(
+    return jax.shard_map(sharded, mesh=mesh, in_specs=(P(sharding.AXIS) if params_per_sample else P(),
+                                                       P(sharding.AXIS), P(), P()),
+                         out_specs=(P(), P()), check_vma=False)(
         params, scenarios, reference, effort_scale)

@@ -41,7 +41,7 @@ horizon), from a preset or a gains file (``cfg.gains``, warm start), with
     as its fixed-gain twin, ``fixed_gain_twin_start``);
   * ``tune_with_restarts``: a run that never leaves the diverged region its start may sit in
     (``never_escaped``) is run again from the same start with the next training seed;
-  * ``tune_population``: K runs (training seeds seed + k) advanced by one jitted, vmapped step,
+  * ``tune_population``: K runs (training seeds seed + k) advanced by one jitted step (one flat batch),
     each with the rules above; the best member by validation is kept.
 
 The pieces of a run: its state ``TrainState``, one optimiser step ``train_step``, one validation
@@ -72,7 +72,7 @@ from scvjax.study import sharding
 from scvjax.study.scenario import Scenario, get_scenario
 from scvjax.study.uncertainty import TUNING_SPEC, Samples, UncertaintySpec, take
 from tuning import checkpoint as ckpt
-from tuning.objective import ObjectiveConfig, robust_loss
+from tuning.objective import ObjectiveConfig, population_loss, robust_loss
 from tuning.optimizer import FIELDS as OPTIMIZER_FIELDS
 from tuning.optimizer import OptimizerConfig
 from tuning.parameterization import (DEFAULT_MASK, RAW_CLIP, TUNABLE, from_raw, to_raw, tunable_fields,
@@ -644,6 +644,63 @@ def training_loss(raw, base_params, samples, reference, scale, limit_factor, wid
         p = p._replace(boundary_layer=p.boundary_layer * scale)
     return robust_loss(p, _with_limits(samples, limit_factor, width), config=config, sim=sim, obj=obj,
                        reference=reference, effort_scale=effort_scale, mesh=mesh)
+
+
+def population_training_loss(raws, base_params, samples, reference, scale, limit_factor, width, *, members, config,
+                             sim, obj, mesh=None, precision=None):
+    """``training_loss`` of K members at once: (losses (K,), CostTerms (K B,)). ``raws``: the members'
+    raw parameters (leaves (K, ...)); ``samples``: their training batches, member after member (K B);
+    member k's loss is ``training_loss(raws[k], ..., samples of block k)`` to rounding, and the gradient
+    of ``sum(losses)`` is every member's own gradient. One flat batch of K B closed loops
+    (``tuning.objective.population_loss``). Not with a tuned estimator (its filter design differs
+    between members, and one batch flies one design: ``tune_population`` then vmaps over members).
+
+    Arguments:
+      raws: the members' raw parameters, every leaf (K, ...).
+      base_params: the start's parameters (the fields not tuned), shared.
+      samples: ``Samples`` of K B, member after member.
+      reference, scale, limit_factor, width: as ``training_loss`` (shared by the members).
+      members: K (static).
+      config, sim, obj, mesh, precision: as ``training_loss`` (static); ``mesh`` splits the K B samples.
+
+    Returns:
+      (losses (K,), ``CostTerms`` of (K B,)).
+
+    Raises:
+      ValueError: ``raws`` holds a tuned estimator.
+    """
+    if precision is not None:
+        (raws, base_params, samples, reference, scale, limit_factor, width) = scvjax.cast_floats(
+            (raws, base_params, samples, reference, scale, limit_factor, width), jnp.dtype(precision))
+    if ESTIMATOR in raws:
+        raise ValueError("population_training_loss: a tuned estimator (tune_estimator) cannot be flown as one "
+                         "flat batch; vmap training_loss over the members instead")
+    p = jax.vmap(from_raw, in_axes=(0, None))(raws, base_params)
+    if isinstance(p, scvjax.SMCParams):  # the annealed width of the switching surrogate
+        p = p._replace(boundary_layer=p.boundary_layer * scale)
+    return population_loss(p, _with_limits(samples, limit_factor, width), members=members, config=config, sim=sim,
+                           obj=obj, reference=reference, mesh=mesh)
+
+
+def population_validation_cost(raws, base_params, samples, reference, *, members, config, sim, obj, mesh=None):
+    """``validation_cost`` of K members at once, member k on block k of ``samples``: (costs (K,),
+    numbers diverged (K,)), under the exact laws, as one flat batch (``population_training_loss``).
+
+    Arguments:
+      raws: the members' raw parameters, every leaf (K, ...) (no tuned estimator).
+      base_params: the start's parameters, shared.
+      samples: ``Samples`` of K B, member after member.
+      reference: the reference, shared.
+      members: K (static).
+      config, sim, obj, mesh: as ``validation_cost`` (static).
+
+    Returns:
+      (costs (K,), diverged (K,) ints).
+    """
+    p = jax.vmap(from_raw, in_axes=(0, None))(raws, base_params)
+    costs, terms = population_loss(p, samples, members=members, config=config, sim=sim, obj=obj,
+                                   reference=reference, mesh=mesh)
+    return costs, jnp.sum(terms.diverged.reshape(members, -1), axis=1)
 
 
 _loss_vg = jax.jit(jax.value_and_grad(training_loss, has_aux=True),
@@ -1277,9 +1334,14 @@ def member_mesh(population: int):
     Returns:
       a ``jax.sharding.Mesh`` or None.
     """
+    return _mesh_dividing(population)
+
+
+def _mesh_dividing(n: int):
+    """A 1-D mesh over the largest number of local devices that divides ``n``; None for one device."""
     devs = jax.local_devices()
-    n = max(d for d in range(1, len(devs) + 1) if population % d == 0)
-    return None if n == 1 else sharding.sample_mesh(devs[:n])
+    d = max(d for d in range(1, len(devs) + 1) if n % d == 0)
+    return None if d == 1 else sharding.sample_mesh(devs[:d])
 
 
 def _stack(trees):
@@ -1293,15 +1355,19 @@ def _unstack(tree, n):
 def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0.0,
                     on_progress: Callable[[int, dict], None] | None = None) -> PopulationResult:
     """K = ``population`` members (training seeds cfg.seed + k, their own training and validation
-    batches) advanced together: one jitted, vmapped program per step computes every member's
-    loss, gradient and optimiser update, and one vmapped program validates them all. Each member
+    batches) advanced together: one jitted program per step computes every member's loss, gradient
+    and optimiser update, and one program validates them all. The members' closed loops run as one
+    flat batch of K x batch samples with per-sample controller parameters, split over the local
+    devices (``population_training_loss``; with ``tune_estimator``, whose filter design differs per
+    member, a vmap over the members, split over the devices by ``member_mesh``). Each member
     keeps its own keep-best, backtrack, plateau and homotopy bookkeeping exactly as ``tune`` does,
     so member k's result equals ``tune(member_configs(cfg, K)[k], ...)`` up to rounding; a member
     that converged or stopped is frozen while the others go on. The members' validation batches
     differ, so their returned gains are compared on one batch, the first member's (``selection_costs``),
     and so is the start: never worse than the start, when no member beats it there the best member's
-    result is the start. Returns every member, the best and the spread of the selection costs. The members are split over the local devices (``member_mesh``; ``data_parallel`` is not used)
-    and writes no checkpoint (a population is not resumable).
+    result is the start. Returns every member, the best and the spread of the selection costs.
+    ``data_parallel`` is not used (the samples are always split over the devices that divide them),
+    and a population writes no checkpoint (it is not resumable).
 
     Arguments:
       cfg: the population's settings (member k: ``member_configs(cfg, population, start_jitter)[k]``).
@@ -1317,26 +1383,56 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
     """
     cfgs = member_configs(cfg, population, start_jitter)
     K = len(cfgs)
-    mesh = member_mesh(K)  # the members split over the local devices (one XLA CPU device runs on one core)
-    stack = _stack if mesh is None else (lambda trees: sharding.shard_batch(
-        jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees), mesh))
     probs = [make_problem(dataclasses.replace(c, data_parallel=False)) for c in cfgs]
     p0 = probs[0]
     base, opt = p0.base, p0.opt
-    statics = dict(config=p0.train_config, sim=p0.train_sim, obj=p0.objective, mesh=None, precision=p0.precision)
 
-    def member_step(raw, samples, opt_state, lr_scale, scale, lf, width):
-        (loss, terms), g = jax.value_and_grad(training_loss, has_aux=True)(
-            raw, base.params, samples, p0.reference, scale, lf, width, **statics)
+    def update(g, opt_state, raw, lr_scale):
         updates, opt_state = opt.update(g, opt_state, raw)
         updates = jax.tree_util.tree_map(lambda u: u * lr_scale, updates)
         gnorm = optax.tree.norm(g) if hasattr(optax, "tree") and hasattr(optax.tree, "norm") else optax.global_norm(g)
-        return optax.apply_updates(raw, updates), opt_state, gnorm, loss, terms
+        return optax.apply_updates(raw, updates), opt_state, gnorm
 
-    step_all = jax.jit(jax.vmap(member_step, in_axes=(0, 0, 0, 0, None, None, None)))
-    val_all = jax.jit(jax.vmap(lambda raw, samples: validation_cost(
-        raw, base.params, samples, p0.reference, config=base.config, sim=p0.eval_sim, obj=p0.objective)))
-    val_samples = stack([p.val_samples for p in probs])
+    if ESTIMATOR not in p0.raw0:
+        # one flat batch of K x batch closed loops, the samples split over the devices (population_training_loss)
+        t_mesh, v_mesh = _mesh_dividing(K * cfg.batch), _mesh_dividing(K * cfg.val_batch)
+        statics = dict(config=p0.train_config, sim=p0.train_sim, obj=p0.objective, precision=p0.precision)
+
+        def flat(trees, mesh):
+            cat = jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *trees)
+            return cat if mesh is None else sharding.shard_batch(cat, mesh)
+
+        def step_fn(raws, samples, opt_states, lr_scales, scale, lf, width):
+            def total(raws):
+                losses, terms = population_training_loss(raws, base.params, samples, p0.reference, scale, lf, width,
+                                                          members=K, mesh=t_mesh, **statics)
+                return jnp.sum(losses), (losses, terms)
+            (_, (losses, terms)), g = jax.value_and_grad(total, has_aux=True)(raws)
+            new_raw, new_opt, gnorm = jax.vmap(update)(g, opt_states, raws, lr_scales)
+            return new_raw, new_opt, gnorm, losses, jax.tree_util.tree_map(
+                lambda a: a.reshape((K, -1) + a.shape[1:]), terms)
+
+        step_all = jax.jit(step_fn)
+        val_all = jax.jit(lambda raws, samples: population_validation_cost(
+            raws, base.params, samples, p0.reference, members=K, config=base.config, sim=p0.eval_sim,
+            obj=p0.objective, mesh=v_mesh))
+        stack_params, stack_batches, stack_val = _stack, (lambda t: flat(t, t_mesh)), (lambda t: flat(t, v_mesh))
+    else:  # a tuned estimator: one filter design per member, so a vmap over members (split over the devices)
+        mesh = member_mesh(K)
+        stack = _stack if mesh is None else (lambda trees: sharding.shard_batch(
+            jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees), mesh))
+        statics = dict(config=p0.train_config, sim=p0.train_sim, obj=p0.objective, mesh=None, precision=p0.precision)
+
+        def member_step(raw, samples, opt_state, lr_scale, scale, lf, width):
+            (loss, terms), g = jax.value_and_grad(training_loss, has_aux=True)(
+                raw, base.params, samples, p0.reference, scale, lf, width, **statics)
+            return update(g, opt_state, raw, lr_scale) + (loss, terms)
+
+        step_all = jax.jit(jax.vmap(member_step, in_axes=(0, 0, 0, 0, None, None, None)))
+        val_all = jax.jit(jax.vmap(lambda raw, samples: validation_cost(
+            raw, base.params, samples, p0.reference, config=base.config, sim=p0.eval_sim, obj=p0.objective)))
+        stack_params = stack_batches = stack_val = stack
+    val_samples = stack_val([p.val_samples for p in probs])
 
     states = [initial_state(p.raw0, opt.init(p.raw0), c) for p, c in zip(probs, cfgs)]  # one TrainState per member
     active = [True] * K
@@ -1344,7 +1440,7 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
     conv_step = [None] * K
 
     def validate_members(members, step_done, **tags):
-        out = val_all(stack([s.raw for s in states]), val_samples)
+        out = val_all(stack_params([s.raw for s in states]), val_samples)
         costs, divs = np.asarray(out[0]), np.asarray(out[1])
         for k in members:  # tune's validation rules, per member
             states[k] = apply_validation(states[k], cfgs[k], step_done, costs[k], divs[k], **tags)
@@ -1371,8 +1467,8 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
         t0 = time.perf_counter()
         lf, width = limit_factor(cfg, step), smooth_width(cfg, step)
         new_raw, new_opt, gnorm, loss, terms = step_all(
-            stack([s.raw for s in states]), stack([_batch(p, s, cfg, step) for p, s in zip(probs, states)]),
-            stack([s.opt_state for s in states]), jnp.asarray([s.lr_scale for s in states]),
+            stack_params([s.raw for s in states]), stack_batches([_batch(p, s, cfg, step) for p, s in zip(probs, states)]),
+            stack_params([s.opt_state for s in states]), jnp.asarray([s.lr_scale for s in states]),
             jnp.asarray(anneal_scale(cfg, step)), jnp.asarray(lf), jnp.asarray(width))
         jax.block_until_ready(new_raw)
         dt = time.perf_counter() - t0
@@ -1429,8 +1525,8 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
                                 start_cost=None)
     # the members' validation batches differ (val_seed + their seed): they are compared, and the start with
     # them, on one batch, the first member's (the base seed's), under the exact laws
-    common = stack([p0.val_samples] * K)
-    costs = np.asarray(val_all(stack([s.best_raw for s in states]), common)[0])
+    common = stack_val([p0.val_samples] * K)
+    costs = np.asarray(val_all(stack_params([s.best_raw for s in states]), common)[0])
     score = [float(c) if math.isfinite(float(c)) else math.inf for c in costs]
     best = int(np.argmin(score))
     start_cost = results[0].validation[0]["cost"]  # the start on that batch: the first member's step-0 validation

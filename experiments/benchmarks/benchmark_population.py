@@ -1,7 +1,7 @@
 """The cost of a population per step: K members in one vmapped program against one member.
 
     python -m experiments.benchmarks.benchmark_population [--populations 1 2 4 8] [--steps 8]
-        [--json results/population.json]
+        [--rounds R] [--batch-reference] [--json results/population.json]
 
 One member is the default ``python -m tuning`` step (``tuning.train.tune``: the batch of 16 split over
 one XLA host device per core); a population of K is ``tuning.train.tune_population`` (K members of 16
@@ -10,7 +10,9 @@ samples each, one vmapped step, the members split over the same devices). Both r
 validation (keep-best off), for ``--steps`` steps; the time of a step is the median of the steps
 after the first (which compiles), as each run records it (``step_time_s``: the step waited for).
 The runs alternate in one process, so that a change of the machine's load hits all of them.
-Reported per K: the median step time, its ratio to one member's, and the cost per member.
+Reported per K: the median step time, its ratio to one member's, and the cost per member. With
+``--batch-reference``, also one member with a batch of K x 16 (its samples share one set of gains):
+the same rollouts as the population without a member axis, what no population can undercut.
 The target: a population of 8 costs <= 3x one member per step.
 """
 from __future__ import annotations
@@ -33,10 +35,13 @@ from experiments.benchmarks._timer import median  # noqa: E402
 from scvjax.outputs import write_json  # noqa: E402
 
 
-def step_times(cfg, population: int) -> list:
-    """The step times (s) of one run: ``tune`` for one member, ``tune_population`` for several."""
+def step_times(cfg, population: int, batch_reference: bool = False) -> list:
+    """The step times (s) of one run: ``tune`` for one member, ``tune_population`` for several;
+    ``batch_reference``: ``tune`` of one member with ``population`` times the batch."""
     from tuning.train import tune, tune_population
-    if population == 1:
+    if batch_reference:
+        cfg = dataclasses.replace(cfg, batch=cfg.batch * population)
+    if population == 1 or batch_reference:
         with tempfile.TemporaryDirectory() as tmp:
             res = tune(cfg, Path(tmp))
         return [h["step_time_s"] for h in res.history]
@@ -53,6 +58,9 @@ def main(argv=None):
                     help="population sizes K to time (1: the default single-member run; default 1 8)")
     ap.add_argument("--steps", type=int, default=8, help="optimiser steps per run (the first compiles; default 8)")
     ap.add_argument("--rounds", type=int, default=1, help="times each size is run, alternating (default 1)")
+    ap.add_argument("--batch-reference", action="store_true",
+                    help="also time one member with K x the batch for every K > 1 (the same rollouts with one set "
+                         "of gains: the floor of a population's cost on this machine)")
     args = ap.parse_args(argv)
     if any(k < 1 for k in args.populations) or 1 not in args.populations:
         ap.error(f"--populations: sizes >= 1, including 1 (the reference), got {args.populations}")
@@ -64,22 +72,35 @@ def main(argv=None):
     from tuning.train import TuneConfig
     cfg = dataclasses.replace(TuneConfig(), steps=args.steps, keep_best=False, checkpoint_every=10**6)
     times = {k: [] for k in args.populations}
+    refs = {k: [] for k in args.populations if k > 1 and args.batch_reference}
     for r in range(args.rounds):
         for k in args.populations:
             t = step_times(cfg, k)
             times[k] += t[1:]
             print(f"round {r + 1}: K={k}: median step {median(t[1:]):.3f} s (first, compiling: {t[0]:.1f} s)",
                   flush=True)
+            if k in refs:
+                t = step_times(cfg, k, batch_reference=True)
+                refs[k] += t[1:]
+                print(f"round {r + 1}: one member, batch {k * cfg.batch}: median step {median(t[1:]):.3f} s",
+                      flush=True)
     one = median(times[1])
     rows = [dict(population=k, step_s_median=median(times[k]), ratio_to_one=median(times[k]) / one,
-                 per_member_s=median(times[k]) / k, step_times_s=times[k]) for k in args.populations]
+                 per_member_s=median(times[k]) / k, step_times_s=times[k],
+                 **({} if k not in refs else dict(one_member_same_batch_s_median=median(refs[k]),
+                                                  one_member_same_batch_ratio_to_one=median(refs[k]) / one,
+                                                  one_member_same_batch_step_times_s=refs[k])))
+            for k in args.populations]
     out = dict(command=command_line("experiments.benchmarks.benchmark_population", argv), devices=len(jax.devices()),
                batch_per_member=cfg.batch, steps=args.steps, rounds=args.rounds, rows=rows,
                target="population of 8 <= 3x one member per step")
     write_json(Path(args.json), out)
     for row in rows:
         print(f"K={row['population']}: {row['step_s_median']:.3f} s/step, {row['ratio_to_one']:.2f}x one member, "
-              f"{row['per_member_s']:.3f} s per member")
+              f"{row['per_member_s']:.3f} s per member" + (
+                  "" if "one_member_same_batch_s_median" not in row else
+                  f"; one member with the same {row['population'] * cfg.batch} rollouts: "
+                  f"{row['one_member_same_batch_ratio_to_one']:.2f}x"))
     print(f"wrote {args.json}")
     return 0
 
