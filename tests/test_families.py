@@ -168,7 +168,7 @@ def test_gains_file_and_parameterisation_round_trip(name, tmp_path):
 
 def test_version_1_gains_file_still_loads():
     from scvjax.control.gains_io import load_gains
-    pre = load_gains("docs/figures/admissible/gains.json")
+    pre = load_gains("tests/data/gains_version1.json")
     assert isinstance(pre.config, scvjax.SMCConfig)
 
 

@@ -365,7 +365,7 @@ def test_gains_files_without_the_new_fields_still_load():
     assert not any(k in old["params"] for k in ctl.ROBUST_FIELDS)
     back = gains_from_dict(old)
     assert not back.config.robust and float(back.params.leak) == 0.0 and np.all(np.isinf(_np(back.params.adapt_limit)))
-    committed = load_gains("docs/figures/admissible/gains.json")  # a version 1 file
+    committed = load_gains("tests/data/gains_version1.json")  # a version 1 file
     assert not committed.config.robust
     # every law at once (the written file has the fields; combined laws compose)
     pre = scvjax.get_preset("recommended")

@@ -365,7 +365,7 @@ import scvjax
 from scvjax.study.scenario import get_scenario
 from scvjax.control.gains_io import load_gains
 out = {}
-for scn, g in [("admissible", "docs/figures/admissible/gains.json"), ("paper", None)]:
+for scn, g in [("admissible", "tests/data/gains_version1.json"), ("paper", None)]:
     sc = get_scenario(scn)
     pre = load_gains(g) if g else scvjax.get_preset("recommended")
     s = sc.samples(jax.random.PRNGKey(3), 4)
@@ -381,7 +381,8 @@ BEFORE_SENSING_CPU = "AMD EPYC"
 
 
 def test_without_sensors_the_rollouts_are_those_before_sensing_existed():
-    # digests of 2 s rollouts (4 samples, admissible with its tuned gains and paper with recommended),
+    # digests of 2 s rollouts (4 samples, admissible with the gains tuned then, tests/data/gains_version1.json,
+    # and paper with recommended),
     # computed by the code before sensing, faults and the servo-rate metrics were added (commit 27eb51c),
     # under the library's compiler settings (a subprocess without the suite's fast-compile flags)
     # XLA's code, and so the last bits, depend on the processor: the digests hold for the processor
