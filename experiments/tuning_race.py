@@ -66,6 +66,7 @@ def main(argv=None):
     if not (math.isfinite(args.jitter) and args.jitter >= 0):
         ap.error("--jitter: must be >= 0")
     check_out_dir(args.out, ap)
+    t_command = time.perf_counter()
     try:
         import cma  # noqa: F401  (checked before the gradient half runs)
     except ImportError:
@@ -199,7 +200,8 @@ def main(argv=None):
                    speedup_rollouts_vs_evosax=speedups["evosax"]["rollouts"],
                    speedup_vs_pycma_lower_bound=speedups["pycma"]["lower_bound"],
                    speedup_vs_evosax_lower_bound=speedups["evosax"]["lower_bound"],
-                   gradient=g_trace, cmaes=res.trace, evosax=res_jax.trace)
+                   gradient=g_trace, cmaes=res.trace, evosax=res_jax.trace,
+                   total_wall_s=time.perf_counter() - t_command)  # the whole race, compilations included
     write_json(args.out / "race.json", summary)
 
     import matplotlib.pyplot as plt

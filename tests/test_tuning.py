@@ -310,6 +310,7 @@ def test_tuning_race_runs(tmp_path):
     assert main(["--out", str(tmp_path), "--budget", "2", "--horizon", "0.1", "--batch", "2"]) == 0
     d = json.loads((tmp_path / "race.json").read_text())
     assert set(d) >= {"cma_best_loss", "grad_best_loss", "speedup_wall", "gradient", "cmaes", "evosax", "to_target"}
+    assert d["total_wall_s"] >= max(e["wall_s"] for e in d["gradient"])  # the whole race, for regenerate's listing
     assert (tmp_path / "race.png").exists()
 
 
