@@ -37,7 +37,7 @@ compared with the new one leaf by leaf: numbers (absolute and relative differenc
 keys missing from or new in the new file; other files bit for bit. The scratch path in the new
 files (the command they record) is first written back to the recorded output path, so a report.md
 that only records its command is identical. Numbers under a key naming a wall-clock or compile
-time (``wall``, ``compile``, ``step_time``) are reported apart and do not make a result "moved"
+time (``wall``, ``compile``, ``step_time``, ``per_step``) are reported apart and do not make a result "moved"
 (nor, with ``--rtol R``, numbers whose relative change is at most R; they are still listed). A
 result is *identical* when nothing else differs, *moved* otherwise, *failed* when its command
 exits non-zero (its exit status and the tail of its stderr are reported and the next command
@@ -80,7 +80,7 @@ OUT_FLAGS = DIR_FLAGS + FILE_FLAGS
 # writes them into the scratch folder too, never over the committed files; a manifest.json in such a
 # folder records the files the command wrote there (a result of kind "file" whose files it lists)
 EXTRA_DIR_FLAGS = ("--docs-dir",)
-TIMING_KEYS = ("wall", "compile", "step_time")  # a number under a key holding one of these is a timing
+TIMING_KEYS = ("wall", "compile", "step_time", "per_step")  # a number under a key holding one of these is a timing
 _MD_HEAD = re.compile(r"^#\s*(python3?\s+-m\s+\S.*?)\s*$")
 _MD_LINE = re.compile(r"^Command:\s*`(python3?\s+-m\s+[^`]+)`")
 _ENV = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*=")

@@ -237,3 +237,11 @@ def test_list_over_the_real_figures_finds_the_tuned_results(capsys):
 
 def test_module_docstring_names_the_command():
     assert textwrap.dedent(rg.__doc__).splitlines()[3].strip().startswith("python -m experiments.regenerate")
+
+
+def test_timing_keys_are_wall_clock_times_not_physical_ones():
+    from experiments.regenerate import is_timing
+    for key in ("total_wall_s", "families/lqr/per_step_s", "history[3]/step_time_s", "grad_compile_s"):
+        assert is_timing(key), key
+    for key in ("reach_time_s", "t_reach_19m_s", "rms_z_settled", "families/lqr/tuned/fin_rate_rms_settled_median"):
+        assert not is_timing(key), key
