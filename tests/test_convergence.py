@@ -412,3 +412,15 @@ def test_a_jittered_start_is_drawn_from_the_seed_and_returned_as_the_start(tmp_p
     want = tr.from_raw(a, res.start)
     for x, y in zip(jax.tree_util.tree_leaves(res.params), jax.tree_util.tree_leaves(want)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_population_loss_refuses_bad_blocks_before_any_rollout():
+    from tuning.objective import ObjectiveConfig, population_loss
+    from tuning.train import population_validation_cost
+    kw = dict(config=None, sim=None, obj=ObjectiveConfig())
+    with pytest.raises(ValueError, match=r"population_loss.members"):
+        population_loss({}, {"x0": np.zeros((4, 4))}, members=0, **kw)
+    with pytest.raises(ValueError, match=r"the 3 samples must be 2 \(members\) blocks"):
+        population_loss({}, {"x0": np.zeros((3, 4))}, members=2, **kw)
+    with pytest.raises(ValueError, match=r"population_validation_cost: a tuned estimator"):
+        population_validation_cost({"estimator": {}}, None, None, None, members=1, **kw)

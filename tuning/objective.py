@@ -261,7 +261,11 @@ def population_loss(params, scenarios: Samples, *, members: int, config, sim: cl
 
     Returns:
       (losses, ``CostTerms``): the K aggregates (K,) and the per-sample terms (K B,).
+
+    Raises:
+      ValueError: ``members`` not an int >= 1, or the samples not ``members`` blocks of equal size.
     """
+    cc.check_int("population_loss.members", members, 1)
     n = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
     if n % members:
         raise ValueError(f"population_loss: the {n} samples must be {members} (members) blocks of equal size")

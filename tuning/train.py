@@ -627,6 +627,20 @@ def with_estimator(samples, est):
     return samples._replace(sensors=samples.sensors._replace(kf_q=jnp.broadcast_to(q, samples.sensors.kf_q.shape)))
 
 
+def _annealed(p, scale):
+    """``p`` with the switching surrogate's width x ``scale`` (SMC families; others unchanged)."""
+    return p._replace(boundary_layer=p.boundary_layer * scale) if isinstance(p, scvjax.SMCParams) else p
+
+
+def _members_params(raws, base_params, name: str):
+    """The controller parameters of K members (leaves (K, ...)) from their raw parameters; a tuned
+    estimator is refused (one flat batch flies one filter design)."""
+    if ESTIMATOR in raws:
+        raise ValueError(f"{name}: a tuned estimator (tune_estimator) cannot be flown as one flat batch; vmap "
+                         "training_loss over the members instead")
+    return jax.vmap(from_raw, in_axes=(0, None))(raws, base_params)
+
+
 def training_loss(raw, base_params, samples, reference, scale, limit_factor, width, effort_scale=None, *, config, sim,
                   obj, mesh=None, precision=None):
     """Training loss: surrogate switching width x ``scale``, limits x ``limit_factor``, surrogate clip
@@ -639,9 +653,7 @@ def training_loss(raw, base_params, samples, reference, scale, limit_factor, wid
             (raw, base_params, samples, reference, scale, limit_factor, width, effort_scale), jnp.dtype(precision))
     raw, est = split_estimator(raw)
     samples = with_estimator(samples, est)
-    p = from_raw(raw, base_params)
-    if isinstance(p, scvjax.SMCParams):  # the annealed width of the switching surrogate
-        p = p._replace(boundary_layer=p.boundary_layer * scale)
+    p = _annealed(from_raw(raw, base_params), scale)
     return robust_loss(p, _with_limits(samples, limit_factor, width), config=config, sim=sim, obj=obj,
                        reference=reference, effort_scale=effort_scale, mesh=mesh)
 
@@ -672,12 +684,7 @@ def population_training_loss(raws, base_params, samples, reference, scale, limit
     if precision is not None:
         (raws, base_params, samples, reference, scale, limit_factor, width) = scvjax.cast_floats(
             (raws, base_params, samples, reference, scale, limit_factor, width), jnp.dtype(precision))
-    if ESTIMATOR in raws:
-        raise ValueError("population_training_loss: a tuned estimator (tune_estimator) cannot be flown as one "
-                         "flat batch; vmap training_loss over the members instead")
-    p = jax.vmap(from_raw, in_axes=(0, None))(raws, base_params)
-    if isinstance(p, scvjax.SMCParams):  # the annealed width of the switching surrogate
-        p = p._replace(boundary_layer=p.boundary_layer * scale)
+    p = _annealed(_members_params(raws, base_params, "population_training_loss"), scale)
     return population_loss(p, _with_limits(samples, limit_factor, width), members=members, config=config, sim=sim,
                            obj=obj, reference=reference, mesh=mesh)
 
@@ -696,8 +703,11 @@ def population_validation_cost(raws, base_params, samples, reference, *, members
 
     Returns:
       (costs (K,), diverged (K,) ints).
+
+    Raises:
+      ValueError: ``raws`` holds a tuned estimator.
     """
-    p = jax.vmap(from_raw, in_axes=(0, None))(raws, base_params)
+    p = _members_params(raws, base_params, "population_validation_cost")
     costs, terms = population_loss(p, samples, members=members, config=config, sim=sim, obj=obj,
                                    reference=reference, mesh=mesh)
     return costs, jnp.sum(terms.diverged.reshape(members, -1), axis=1)

@@ -1,11 +1,11 @@
-"""The cost of a population per step: K members in one vmapped program against one member.
+"""The cost of a population per step: K members in one program against one member.
 
     python -m experiments.benchmarks.benchmark_population [--populations 1 2 4 8] [--steps 8]
         [--rounds R] [--batch-reference] [--json results/population.json]
 
 One member is the default ``python -m tuning`` step (``tuning.train.tune``: the batch of 16 split over
 one XLA host device per core); a population of K is ``tuning.train.tune_population`` (K members of 16
-samples each, one vmapped step, the members split over the same devices). Both run the default
+samples each, one step, their closed loops one flat batch split over the same devices). Both run the default
 ``TuneConfig`` on the admissible scenario (6000 control steps, the sqrt(T) block checkpoint) without
 validation (keep-best off), for ``--steps`` steps; the time of a step is the median of the steps
 after the first (which compiles), as each run records it (``step_time_s``: the step waited for).
