@@ -434,7 +434,7 @@ def main(argv=None):
     result = dict(command=command, scenario=sc.to_dict(), **budget, within_authority=args.within_authority,
                   authority_rate=float(within.mean()), batch=args.batch, seed=args.seed,
                   holdout=args.holdout, holdout_seed=args.holdout_seed, rms_window_start_s=sc.window_start,
-                  objective=dataclasses.asdict(obj), grid=dict(cx0_rel=cx.tolist(), planing_fraction=fr.tolist()),
+                  objective=obj.to_dict(), grid=dict(cx0_rel=cx.tolist(), planing_fraction=fr.tolist()),
                   families={})
     per_sample, nominal = {}, {}
     t_all = time.perf_counter()

@@ -150,7 +150,7 @@ def main(argv=None):
             ap.error(f"--trade servo: scenario {sc.name!r} has no servo-activity term in its objective (w_rate = "
                      f"{obj.w_rate}); use a scenario whose objective weighs it, e.g. sensed")
         obj = dataclasses.replace(obj, scaled_term="servo")
-    obj_dict = {k_: (list(v) if isinstance(v, tuple) else v) for k_, v in dataclasses.asdict(obj).items()}
+    obj_dict = {k_: (list(v) if isinstance(v, tuple) else v) for k_, v in obj.to_dict().items()}
     scen = sc.samples(jax.random.PRNGKey(args.holdout_seed), args.holdout, sc.uncertainty)
     command = command_line("experiments.pareto", argv)
     converged_mode = args.budget_mode == "converged"
@@ -161,7 +161,7 @@ def main(argv=None):
                   within_authority=bool(args.within_authority), **budget, batch=args.batch,
                   start_from=None if args.start_from is None else str(args.start_from),
                   seed=args.seed, holdout=args.holdout, holdout_seed=args.holdout_seed,
-                  objective=dataclasses.asdict(obj), families={})
+                  objective=obj.to_dict(), families={})
     t_all = time.perf_counter()
     for fam in fams:
         fam_dir = args.out / fam

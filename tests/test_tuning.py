@@ -499,3 +499,35 @@ def test_objective_soft_limits_take_inf_as_text_like_scenario_files():
     assert o.u_soft_limit == (math.inf, math.inf) and o.x_soft_limit == (math.inf, 0.3, 10.0, 2.0)
     with pytest.raises(ValueError, match="ObjectiveConfig.u_soft_limit"):
         ObjectiveConfig(u_soft_limit=["infinite", 1.0])
+
+
+def test_settled_ise_term_weighs_the_rms_window_and_is_absent_at_zero():
+    from scvjax.sim.metrics import MetricConfig
+    from scvjax.study.uncertainty import grid_scenarios
+    from tuning.objective import sample_costs, sim_for
+    sc = grid_scenarios([0.0, 0.05], [0.1])
+    x0 = np.asarray(sc.x0).copy()
+    x0[1, 3] = 900.0  # the second sample diverges at once, before the window
+    bad = sc._replace(x0=jnp.asarray(x0))
+    sim = dataclasses.replace(sim_for(OBJ, SIM), metric_config=dataclasses.replace(
+        sim_for(OBJ, SIM).metric_config, settle_time=0.05))
+    on = dataclasses.replace(OBJ, w_ise_z_settled=1.0e4)
+
+    def settled(G):
+        out = batch_rollout(BASE.params._replace(G=G), bad, config=SMOOTH, sim=sim)
+        return out, sample_costs(out, OBJ, sim.n_steps), sample_costs(out, on, sim.n_steps)
+    out, off_c, on_c = jax.jit(settled)(BASE.params.G)
+    m = out.metrics
+    n_window = sum(1 for k in range(sim.n_steps) if k * sim.dt >= 0.05 - 1e-9 * sim.dt)
+    assert bool(out.diverged[1]) and not bool(out.diverged[0]) and 0 < n_window < sim.n_steps
+    np.testing.assert_allclose(m.ise_z_settled[0], m.rms_z_settled[0] ** 2 * n_window * sim.dt, rtol=1e-12)
+    assert float(m.ise_z_settled[1]) == 0.0 and np.isnan(m.rms_z_settled[1])  # defined where the RMS is not
+    np.testing.assert_allclose(on_c.tracking - off_c.tracking, 1.0e4 * m.ise_z_settled, rtol=1e-12, atol=0)
+    g = jax.grad(lambda G: jnp.sum(settled(G)[2].cost))(BASE.params.G)
+    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
+    # the weight at 0 leaves the dict, the config and the run's fingerprint as they were before the term
+    assert "w_ise_z_settled" not in OBJ.to_dict() and on.to_dict()["w_ise_z_settled"] == 1.0e4
+    assert ObjectiveConfig(**OBJ.to_dict()) == OBJ and ObjectiveConfig(**on.to_dict()) == on
+    assert "w_ise_z_settled" not in TuneConfig(objective=OBJ, holdout=1).settings()["objective"]
+    with pytest.raises(ValueError, match="ObjectiveConfig.w_ise_z_settled"):
+        ObjectiveConfig(w_ise_z_settled=-1.0)

@@ -3,6 +3,9 @@
 Per sample i (metrics from ``scvjax.sim.metrics``, accumulated over the horizon H):
 
   c_i = w_ise_z ISE_z + w_ise_theta ISE_theta + w_iae_z IAE_z          (tracking)
+      + w_ise_z_settled ISE_z(t >= settle_time)                         (settled tracking: the
+                                                                        error in the RMS window
+                                                                        that success is judged on)
       + w_effort sum_j int u_j^2 dt                                     (control effort; with
                                                                         effort_about_start, of
                                                                         u_j - u_j(0): above trim)
@@ -61,6 +64,7 @@ class ObjectiveConfig:
     w_ise_z: float = 1.0          # 1/(m^2 s)
     w_ise_theta: float = 0.0      # 1/(rad^2 s)
     w_iae_z: float = 0.0          # 1/(m s)
+    w_ise_z_settled: float = 0.0  # 1/(m^2 s): weight of the ISE of e_z in the RMS window (t >= settle_time)
     w_effort: float = 1.0         # 1/(rad^2 s)
     w_tv: float = 0.0             # 1/rad
     w_rate: float = 0.0           # s/rad^2: weight of the integrated squared servo rate
@@ -77,7 +81,7 @@ class ObjectiveConfig:
     scaled_term: str = "effort"   # what a Pareto factor (``effort_scale``) multiplies: 'effort' or 'servo' (w_rate)
 
     def __post_init__(self):
-        for f in ("w_ise_z", "w_ise_theta", "w_iae_z", "w_effort", "w_tv", "w_rate", "w_excess", "w_state"):
+        for f in ("w_ise_z", "w_ise_theta", "w_iae_z", "w_ise_z_settled", "w_effort", "w_tv", "w_rate", "w_excess", "w_state"):
             cc.check_number(f"ObjectiveConfig.{f}", getattr(self, f), strict=False)
         cc.check_number("ObjectiveConfig.divergence_penalty", self.divergence_penalty)
         cc.check_option("ObjectiveConfig.aggregation", self.aggregation, AGGREGATIONS)
@@ -94,6 +98,15 @@ class ObjectiveConfig:
             cc.check_numbers(f"ObjectiveConfig.{f}", getattr(self, f), n=n, allow_inf=True)
         for f in ("log_loss", "effort_about_start"):
             cc.check_bool(f"ObjectiveConfig.{f}", getattr(self, f))
+
+    def to_dict(self) -> dict:
+        """The fields as a dict (``ObjectiveConfig(**d)`` reads it back), less ``w_ise_z_settled`` at
+        its default 0: the dict, and a tuning run's fingerprint, of an objective without that term
+        are those of objectives before the field existed."""
+        d = dataclasses.asdict(self)
+        if not d["w_ise_z_settled"]:
+            d.pop("w_ise_z_settled")
+        return d
 
 
 def sim_for(obj: ObjectiveConfig, sim: closed_loop.SimConfig) -> closed_loop.SimConfig:
@@ -143,6 +156,8 @@ def sample_costs(out: closed_loop.Rollout, obj: ObjectiveConfig, n_steps: int, e
     """
     m = out.metrics
     tracking = obj.w_ise_z * m.ise_z + obj.w_ise_theta * m.ise_theta + obj.w_iae_z * m.iae_z
+    if obj.w_ise_z_settled:  # a Python-level switch, as w_rate's: with 0 the cost is exactly what it was
+        tracking = tracking + obj.w_ise_z_settled * m.ise_z_settled
     effort = obj.w_effort * jnp.sum(m.u_dev_sq_int if obj.effort_about_start else m.u_sq_int, axis=-1)
     if effort_scale is not None and obj.scaled_term == "effort":
         effort = effort * effort_scale

@@ -92,13 +92,21 @@ DEFAULT_TUNE_SPEC = dataclasses.asdict(TUNING_SPEC)
 # admissible: depth errors are cm and deflections ~0.13 rad of trim, so the tracking weight is
 # raised to make 1 cm of RMS error cost about as much as the trim effort; the soft limit on the
 # command sits at the actuator limit (the excess is measured before the clip).
-# sensed, sensed_faults: the same, plus the servo activity: w_rate makes a servo rate of 1 rad/s RMS on
-# both inputs over the 6 s cost about as much as 1 cm of RMS depth error (1e3 x 1e-4 m^2 x 6 s = 0.6).
+# The admissible objective also weighs the settled error, the ISE of e_z in the RMS window (3-6 s) that
+# success is judged on: w_ise_z_settled = 1e5 makes 0.1 mm of settled RMS cost 0.003 (1e5 x 1e-8 m^2 x 3 s),
+# under 2 % of a converged run's robust cost, so it does not move the trade between tracking and effort, but
+# enough to separate, at validation, gains that settle to 0.02 mm from gains that settle to 0.16 mm (without
+# it the robust cost is blind to the difference, and 16 training seeds settled 0.030-0.16 mm apart:
+# docs/figures/tuning_seeds).
+# sensed, sensed_faults: the admissible weights without the settled term, plus the servo activity: w_rate
+# makes a servo rate of 1 rad/s RMS on both inputs over the 6 s cost about as much as 1 cm of RMS depth
+# error (1e3 x 1e-4 m^2 x 6 s = 0.6). (Their settled error is the sensor noise's; the term is not measured there.)
+_ADMISSIBLE_BASE = dict(w_ise_z=1.0e3, w_effort=1.0, w_tv=0.0, w_excess=1.0e2, w_state=10.0,
+                        x_soft_limit=(math.inf, 0.3, 10.0, 2.0))
 SCENARIO_OBJECTIVES = {
-    "admissible": dict(w_ise_z=1.0e3, w_effort=1.0, w_tv=0.0, w_excess=1.0e2, w_state=10.0,
-                       x_soft_limit=(math.inf, 0.3, 10.0, 2.0)),
+    "admissible": dict(_ADMISSIBLE_BASE, w_ise_z_settled=1.0e5),
 }
-SCENARIO_OBJECTIVES["sensed"] = dict(SCENARIO_OBJECTIVES["admissible"], w_rate=0.05)
+SCENARIO_OBJECTIVES["sensed"] = dict(_ADMISSIBLE_BASE, w_rate=0.05)
 SCENARIO_OBJECTIVES["sensed_faults"] = SCENARIO_OBJECTIVES["sensed"]
 
 
@@ -270,9 +278,11 @@ class TuneConfig:
         """
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["scenario"] = self.resolved_scenario.to_dict()
-        for k in ("spec", "objective", "optimizer"):
+        for k in ("spec", "optimizer"):
             if d[k] is not None:
                 d[k] = dataclasses.asdict(d[k])
+        if d["objective"] is not None:
+            d["objective"] = d["objective"].to_dict()
         for k in ("fields", "anneal", "limit_schedule", "smooth_width"):
             d[k] = list(getattr(self, k))
         if not d["within_authority"]:  # the default: the dict (and fingerprint) of runs before the field existed

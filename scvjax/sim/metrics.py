@@ -29,6 +29,9 @@ divergence count (a diverged run is flagged, its metrics cover the valid part).
               noise and of servo wear)
   rate_rms_settled: RMS of that rate over t >= settle_time (per input, rad/s); NaN when undefined
               (as rms_z_settled)
+  ise_z_settled = sum_{t >= settle_time} e_z^2 dt (m^2 s): the ISE of the settling window, defined
+              (finite, 0 for an empty window) for every run, so that an objective can weigh it and
+              differentiate it where rms_z_settled is NaN
   x_excess_sq = sum_j sum relu(|x_j| - x_soft_limit_j)^2 / x_soft_limit_j^2 dt (s): a smooth
               barrier on the state approaching the divergence bounds; it counts the valid
               part of a diverging run too, so it gives a gradient away from divergence
@@ -102,6 +105,7 @@ class Metrics(NamedTuple):
     u_dev_sq_int: jnp.ndarray   # (2,) rad^2 s, effort above the starting input
     u_rate_sq_int: jnp.ndarray  # (2,) rad^2/s, integrated squared servo rate
     rate_rms_settled: jnp.ndarray  # (2,) rad/s, RMS servo rate in the settling window
+    ise_z_settled: jnp.ndarray  # m^2 s, ISE of e_z in the settling window (valid steps)
 
 
 class MetricAccumulator(NamedTuple):
@@ -215,4 +219,5 @@ def finalize(acc: MetricAccumulator, n_steps: int, dt, diverged) -> Metrics:
         u_rate_sq_int=acc.u_rate_sq,
         rate_rms_settled=jnp.where(defined, jnp.sqrt(acc.settled_rate_sq / jnp.maximum(acc.settled_n * dt, dt)),
                                    jnp.nan),
+        ise_z_settled=acc.settled_sq * dt,
     )
