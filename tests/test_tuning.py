@@ -347,9 +347,12 @@ def test_gradients_of_the_others_unaffected_by_a_diverging_sample():
     bad = sc._replace(x0=jnp.asarray(x0))
     sim = sim_for(OBJ, SIM)
 
+    obj = dataclasses.replace(OBJ, w_ise_z_settled=1.0e4)  # the settled term too (ISE from t = 0.05 s)
+    sim = dataclasses.replace(sim, metric_config=dataclasses.replace(sim.metric_config, settle_time=0.05))
+
     def costs(G, scen):
         out = batch_rollout(BASE.params._replace(G=G), scen, config=SMOOTH, sim=sim)
-        return sample_costs(out, OBJ, sim.n_steps).cost
+        return sample_costs(out, obj, sim.n_steps).cost
     J = jax.jacrev(costs)(BASE.params.G, bad)           # (2, 2, 4): per-sample gradients
     J_alone = jax.jacrev(costs)(BASE.params.G, take(sc, np.array([0])))
     assert bool(batch_rollout(BASE.params, bad, config=SMOOTH, sim=sim).diverged[1])
@@ -523,8 +526,7 @@ def test_settled_ise_term_weighs_the_rms_window_and_is_absent_at_zero():
     np.testing.assert_allclose(m.ise_z_settled[0], m.rms_z_settled[0] ** 2 * n_window * sim.dt, rtol=1e-12)
     assert float(m.ise_z_settled[1]) == 0.0 and np.isnan(m.rms_z_settled[1])  # defined where the RMS is not
     np.testing.assert_allclose(on_c.tracking - off_c.tracking, 1.0e4 * m.ise_z_settled, rtol=1e-12, atol=0)
-    g = jax.grad(lambda G: jnp.sum(settled(G)[2].cost))(BASE.params.G)
-    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
+    # (its gradient through a sample diverging before the window: the slow test of diverging samples)
     # the weight at 0 leaves the dict, the config and the run's fingerprint as they were before the term
     assert "w_ise_z_settled" not in OBJ.to_dict() and on.to_dict()["w_ise_z_settled"] == 1.0e4
     assert ObjectiveConfig(**OBJ.to_dict()) == OBJ and ObjectiveConfig(**on.to_dict()) == on
