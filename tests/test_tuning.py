@@ -265,6 +265,10 @@ def test_cli_end_to_end_and_gains_file_loads(tmp_path, capsys):
     rep = json.loads((out / "report.json").read_text())
     assert set(rep) >= {"before", "after", "improvement", "holdout_samples"}
     assert rep["holdout_samples"] == 4 and rep["switching"] == "sat"
+    # the objective the costs were measured with, in the JSON and as a line of the Markdown
+    assert rep["objective"] == json.loads(json.dumps(TuneConfig.from_dict(dict(TINY, steps=2)).objective_config.to_dict()),
+                                          parse_constant=lambda c: None)
+    assert "Per-sample cost: " in (out / "report.md").read_text()
     hist_file = json.loads((out / "history.json").read_text())
     hist = hist_file["history"]
     assert set(hist[0]) >= {"loss", "tracking", "effort", "grad_norm"}

@@ -138,7 +138,7 @@ def compare(start, tuned, config, cfg, obj, estimator=None):
 
     Returns:
       dict: scenario (its dict), holdout_samples, holdout_seed, switching, saturation, horizon_s, dt_s,
-      rms_window_start_s, aggregation, before and after (``summarize``), improvement (robust cost
+      rms_window_start_s, aggregation, objective (the ``ObjectiveConfig``'s dict), before and after (``summarize``), improvement (robust cost
       before / after), estimator, effort_ratio (mean effort after / before). ``report_markdown``
       formats it.
     """
@@ -161,7 +161,7 @@ def compare(start, tuned, config, cfg, obj, estimator=None):
     eff_b, eff_a = before["control_effort_mean"], after["control_effort_mean"]
     return dict(scenario=sc.to_dict(), holdout_samples=cfg.holdout, holdout_seed=seed, switching=getattr(config, "switching", "none"),
                 saturation="exact", horizon_s=sc.horizon, dt_s=sc.dt, rms_window_start_s=sc.window_start,
-                aggregation=obj.aggregation, before=before, after=after, improvement=improvement, estimator=estimator,
+                aggregation=obj.aggregation, objective=obj.to_dict(), before=before, after=after, improvement=improvement, estimator=estimator,
                 effort_ratio=(eff_a / eff_b) if (eff_a is not None and eff_b) else None)
 
 
@@ -186,6 +186,23 @@ def _cell(text) -> str:
 
 def _row(*cells) -> str:
     return "| " + " | ".join(_cell(c) for c in cells) + " |"
+
+
+# the weights of the per-sample cost (tuning.objective) and the term each multiplies, in the report's text
+WEIGHTED_TERMS = (("w_ise_z", "ISE_z"), ("w_ise_theta", "ISE_theta"), ("w_iae_z", "IAE_z"),
+                  ("w_ise_z_settled", "ISE_z in the RMS window"), ("w_effort", "int u^2"), ("w_tv", "TV(u)"),
+                  ("w_rate", "int rate^2"), ("w_excess", "excess over the soft limit"),
+                  ("w_state", "state barrier"))
+
+
+def _objective_lines(obj):
+    """The robust cost's terms with their weights (nonzero only), or nothing for a report without them."""
+    if not obj:
+        return []
+    terms = " + ".join(f"{obj[w]:.3g} {name}" for w, name in WEIGHTED_TERMS if obj.get(w))
+    above = " (effort above the starting input)" if obj.get("effort_about_start") else ""
+    return [f"Per-sample cost: {terms or '0'}{above}; a diverged sample costs "
+            f"{obj['divergence_penalty']:.4g} (1 + the remaining fraction of the run).\n"]
 
 
 def _per_input_text(v):
@@ -248,6 +265,7 @@ def report_markdown(rep, command):
               f"{sc['tol']:.4g} m.\n",
               f"Held-out: {rep['holdout_samples']} samples (seed {rep['holdout_seed']}), exact switching law "
               f"'{rep['switching']}', exact actuator clip, robust aggregation '{rep['aggregation']}'.\n",
+              *_objective_lines(rep.get("objective")),
               f"**improvement** (robust cost before / after) = **{rep['improvement']:.3g}**; divergences "
               f"{b['diverged']} -> {a['diverged']}; success {_pct(b.get('success_rate'))} -> "
               f"{_pct(a.get('success_rate'))}; in validity {b['validity_rate']:.1%} -> {a['validity_rate']:.1%}; "

@@ -339,6 +339,9 @@ class TuneConfig:
           dict.
         """
         d = self.to_dict()
+        if d["objective"] is None:  # the scenario's default objective, resolved: a checkpoint written under
+            # another default (SCENARIO_OBJECTIVES changed) is refused rather than resumed under this one
+            d["objective"] = json.loads(json.dumps(self.objective_config.to_dict()))
         # steps is left out so that --resume with a larger --steps extends a finished run (the
         # learning-rate schedule and the continuation then follow the new total from there on)
         # data_parallel changes where the samples run, not the result (up to the summation order)
