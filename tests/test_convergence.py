@@ -232,6 +232,17 @@ def test_the_cli_default_patience_and_old_checkpoints():
     assert TuneConfig(homotopy="none").settings()["homotopy"] == "none"
 
 
+def test_the_validation_batch_defaults_to_the_scenarios():
+    from tuning.train import DEFAULT_VAL_BATCH, SCENARIO_VAL_BATCH
+    assert TuneConfig().val_batch == SCENARIO_VAL_BATCH["admissible"] == 128
+    assert TuneConfig(scenario="sensed").val_batch == TuneConfig(scenario="paper").val_batch == DEFAULT_VAL_BATCH
+    assert TuneConfig(val_batch=8).val_batch == 8  # an explicit value wins
+    cfg = TuneConfig()  # resolved on construction: the dict (and a resumed run) carries the number
+    assert cfg.to_dict()["val_batch"] == 128 and TuneConfig.from_dict(cfg.to_dict()).settings() == cfg.settings()
+    with pytest.raises(ValueError, match="TuneConfig.val_batch"):
+        TuneConfig(val_batch=0)
+
+
 def test_a_start_that_diverges_on_every_sample_is_moved_out_by_the_homotopy(tmp_path, monkeypatch):
     """``recommended`` on ``admissible`` cut at 3 s: its adapted switching gain stays far below the
     fixed-gain twin's and all 4 validation samples diverge (at 1.6-2.6 s); started as its twin it does

@@ -170,7 +170,8 @@ def main(argv=None, host_devices=False):
     ap.add_argument("--batch", type=int, default=None, help="training samples per step (default 16)")
     ap.add_argument("--val-batch", type=int, default=None, metavar="N",
                     help="validation samples (exact laws, drawn once; keep-best and the plateau criterion read "
-                         "their cost): a larger set sees a rarer failure (default 32)")
+                         "their cost): a larger set sees a rarer failure (default: the scenario's, 128 for admissible, "
+                         "else 32)")
     ap.add_argument("--horizon", type=float, default=None, help="simulated time, s (default: the scenario's)")
     ap.add_argument("--seed", type=int, default=None, help="seed of the training samples (default 0)")
     ap.add_argument("--holdout", type=int, default=None, help="held-out samples of the report (default 256)")

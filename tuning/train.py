@@ -107,6 +107,13 @@ SCENARIO_OBJECTIVES = {
     "admissible": dict(_ADMISSIBLE_BASE, w_ise_z_settled=1.0e5),
 }
 SCENARIO_OBJECTIVES["sensed"] = dict(_ADMISSIBLE_BASE, w_rate=0.05)
+# Validation samples per scenario when TuneConfig.val_batch gives none (DEFAULT_VAL_BATCH otherwise).
+# admissible: 128. Its tuned gains sit at a stability cliff at the top of the c_x0 range (+9 to +10 %): with
+# 32 samples, one training seed of 16 (seed 2) kept gains that validated clean and diverged on 15 of 256
+# held-out samples, all at c_x0 0.897-0.902; with 128 (or 256) the same seed keeps gains that diverge on none
+# (docs/results.md). A validation costs a forward batch, about 1 s here, every 5 steps.
+DEFAULT_VAL_BATCH = 32
+SCENARIO_VAL_BATCH = {"admissible": 128}
 SCENARIO_OBJECTIVES["sensed_faults"] = SCENARIO_OBJECTIVES["sensed"]
 
 
@@ -148,7 +155,8 @@ class TuneConfig:
     remat: bool = True            # jax.checkpoint on sqrt(T)-step blocks (memory ~ sqrt(T))
     limit_schedule: tuple = (1.0,)        # continuation factors on u_max, rate_max (>= 1, last 1)
     smooth_width: tuple = (0.05, 0.002)   # rad, saturation surrogate width, start -> end
-    val_batch: int = 32               # validation samples (exact laws, the scenario's limits), drawn once
+    val_batch: Optional[int] = None   # validation samples (exact laws, the scenario's limits), drawn once; None:
+    #                                   the scenario's (SCENARIO_VAL_BATCH, else 32), resolved on construction
     val_every: int = 5                # steps between validations (and after the last step)
     val_seed: int = 2_000_003         # the validation batch's seed is val_seed + seed
     keep_best: bool = True            # return the best validated gains (the start is validated too), not the last
@@ -171,6 +179,12 @@ class TuneConfig:
     #                                 the servo limits (Scenario.authority); the held-out report covers all
 
     def __post_init__(self):
+        if self.val_batch is None:  # the scenario's validation batch (an unknown scenario is refused below)
+            try:
+                name = self.resolved_scenario.name
+            except (ValueError, TypeError, OSError):
+                name = None
+            object.__setattr__(self, "val_batch", SCENARIO_VAL_BATCH.get(name, DEFAULT_VAL_BATCH))
         for f in ("steps", "batch", "resample_every", "checkpoint_every", "holdout", "val_batch", "val_every"):
             cc.check_int(f"TuneConfig.{f}", getattr(self, f), 1)
         for f in ("val_seed", "seed", "holdout_seed"):
