@@ -111,7 +111,7 @@ SCENARIO_OBJECTIVES["sensed"] = dict(_ADMISSIBLE_BASE, w_rate=0.05)
 # admissible: 128. Its tuned gains sit at a stability cliff at the top of the c_x0 range (+9 to +10 %): with
 # 32 samples, one training seed of 16 (seed 2) kept gains that validated clean and diverged on 15 of 256
 # held-out samples, all at c_x0 0.897-0.902; with 128 (or 256) the same seed keeps gains that diverge on none
-# (docs/results.md). A validation costs a forward batch, about 1 s here, every 5 steps.
+# (docs/results.md). A validation is a forward batch of that size, every 5 steps.
 DEFAULT_VAL_BATCH = 32
 SCENARIO_VAL_BATCH = {"admissible": 128}
 SCENARIO_OBJECTIVES["sensed_faults"] = SCENARIO_OBJECTIVES["sensed"]
