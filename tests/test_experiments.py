@@ -176,8 +176,12 @@ def test_tuning_seeds_collects_runs_and_refuses_mixed_settings(tmp_path, capsys)
     from experiments import tuning_seeds
     src = Path(__file__).resolve().parent.parent / "docs" / "figures" / "tuning_seeds"
     out = tmp_path / "seeds"
-    for s in (6, 7):  # committed runs (seed 6 of this study failed): collected, not rerun
+    for s in (6, 7):  # committed runs: collected, not rerun
         shutil.copytree(src / "continuation" / f"seed_{s}", out / f"seed_{s}")
+    # seed 6 made a failed run: its report's tuned gains replaced by its start, which diverges on every sample
+    rep6 = json.loads((out / "seed_6" / "report.json").read_text())
+    assert rep6["before"]["diverged"] == rep6["before"]["samples"] == 256
+    (out / "seed_6" / "report.json").write_text(json.dumps(dict(rep6, after=rep6["before"])))
     assert tuning_seeds.main(["--out", str(out), "--seeds", "6", "7", "--", "--limit-schedule", "3", "1.5", "1"]) == 0
     res = json.loads((out / "seeds.json").read_text())
     assert [r["seed"] for r in res["runs"]] == [6, 7]
