@@ -81,7 +81,7 @@ class ObjectiveConfig:
     scaled_term: str = "effort"   # what a Pareto factor (``effort_scale``) multiplies: 'effort' or 'servo' (w_rate)
 
     def __post_init__(self):
-        for f in ("w_ise_z", "w_ise_theta", "w_iae_z", "w_ise_z_settled", "w_effort", "w_tv", "w_rate", "w_excess", "w_state"):
+        for f in WEIGHTS:
             cc.check_number(f"ObjectiveConfig.{f}", getattr(self, f), strict=False)
         cc.check_number("ObjectiveConfig.divergence_penalty", self.divergence_penalty)
         cc.check_option("ObjectiveConfig.aggregation", self.aggregation, AGGREGATIONS)
@@ -107,6 +107,10 @@ class ObjectiveConfig:
         if not d["w_ise_z_settled"]:
             d.pop("w_ise_z_settled")
         return d
+
+
+WEIGHTS = tuple(f.name for f in dataclasses.fields(ObjectiveConfig) if f.name.startswith("w_"))
+"""The weight fields of ``ObjectiveConfig`` (each >= 0), in the order of the cost's terms."""
 
 
 def sim_for(obj: ObjectiveConfig, sim: closed_loop.SimConfig) -> closed_loop.SimConfig:

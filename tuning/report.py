@@ -19,7 +19,7 @@ import numpy as np
 from scvjax.study import sharding
 from scvjax.study.sweep import pad_rows
 from scvjax.study.uncertainty import take
-from tuning.objective import aggregate, batch_rollout, sample_costs, sim_for
+from tuning.objective import WEIGHTS, aggregate, batch_rollout, sample_costs, sim_for
 
 CHUNK = 64
 
@@ -188,18 +188,17 @@ def _row(*cells) -> str:
     return "| " + " | ".join(_cell(c) for c in cells) + " |"
 
 
-# the weights of the per-sample cost (tuning.objective) and the term each multiplies, in the report's text
-WEIGHTED_TERMS = (("w_ise_z", "ISE_z"), ("w_ise_theta", "ISE_theta"), ("w_iae_z", "IAE_z"),
-                  ("w_ise_z_settled", "ISE_z in the RMS window"), ("w_effort", "int u^2"), ("w_tv", "TV(u)"),
-                  ("w_rate", "int rate^2"), ("w_excess", "excess over the soft limit"),
-                  ("w_state", "state barrier"))
+# the term each weight of the per-sample cost multiplies (tuning.objective.WEIGHTS), in the report's text
+TERM_LABELS = dict(w_ise_z="ISE_z", w_ise_theta="ISE_theta", w_iae_z="IAE_z", w_ise_z_settled="ISE_z in the RMS window",
+                   w_effort="int u^2", w_tv="TV(u)", w_rate="int rate^2", w_excess="excess over the soft limit",
+                   w_state="state barrier")
 
 
 def _objective_lines(obj):
     """The robust cost's terms with their weights (nonzero only), or nothing for a report without them."""
     if not obj:
         return []
-    terms = " + ".join(f"{obj[w]:.3g} {name}" for w, name in WEIGHTED_TERMS if obj.get(w))
+    terms = " + ".join(f"{obj[w]:.3g} {TERM_LABELS.get(w, w)}" for w in WEIGHTS if obj.get(w))
     above = " (effort above the starting input)" if obj.get("effort_about_start") else ""
     return [f"Per-sample cost: {terms or '0'}{above}; a diverged sample costs "
             f"{obj['divergence_penalty']:.4g} (1 + the remaining fraction of the run).\n"]

@@ -107,6 +107,7 @@ SCENARIO_OBJECTIVES = {
     "admissible": dict(_ADMISSIBLE_BASE, w_ise_z_settled=1.0e5),
 }
 SCENARIO_OBJECTIVES["sensed"] = dict(_ADMISSIBLE_BASE, w_rate=0.05)
+SCENARIO_OBJECTIVES["sensed_faults"] = SCENARIO_OBJECTIVES["sensed"]
 # Validation samples per scenario when TuneConfig.val_batch gives none (DEFAULT_VAL_BATCH otherwise).
 # admissible: 128. Its tuned gains sit at a stability cliff at the top of the c_x0 range (+9 to +10 %): with
 # 32 samples, one training seed of 16 (seed 2) kept gains that validated clean and diverged on 15 of 256
@@ -114,7 +115,6 @@ SCENARIO_OBJECTIVES["sensed"] = dict(_ADMISSIBLE_BASE, w_rate=0.05)
 # (docs/results.md). A validation is a forward batch of that size, every 5 steps.
 DEFAULT_VAL_BATCH = 32
 SCENARIO_VAL_BATCH = {"admissible": 128}
-SCENARIO_OBJECTIVES["sensed_faults"] = SCENARIO_OBJECTIVES["sensed"]
 
 
 def _tuplify(d):
