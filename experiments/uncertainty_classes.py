@@ -38,7 +38,8 @@ from experiments._common import check_out_dir, save_figure, write_atomic, write_
 from scvjax.study.sweep import interval_around_zero  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_GAINS = ROOT / "docs" / "figures" / "controllers" / "admissible" / "rbf" / "gains.json"
+# the RBF SMC tuned on admissible without sensors that starts the sensed studies (docs/configs/README.md)
+DEFAULT_GAINS = ROOT / "docs" / "configs" / "sensed_start_rbf.json"
 # class -> (unit, half-width of the grid): relative changes unless the unit says otherwise
 CLASSES = {
     "cx0_rel": ("relative", 0.4), "V_rel": ("relative", 0.2), "sigma_rel": ("relative", 0.4),
@@ -85,7 +86,9 @@ def main(argv=None):
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                                  parents=[scenario_flag("sensed", help="scenario (name or JSON file); its sensors "
                                                                        "stay in the loop"),
-                                          gains_flag(DEFAULT_GAINS, help="gains file to fly"),
+                                          gains_flag(DEFAULT_GAINS, help="gains file to fly (default: the RBF SMC tuned on "
+                                                                           "admissible without sensors that starts the "
+                                                                           "sensed studies)"),
                                           out_flag("results/uncertainty_classes", help="output folder"),
                                           seed_flag(8_000_003, help="seed of the sensor realisations"),
                                           overwrite_flag(help="replace an earlier classes.json in --out")])

@@ -9,7 +9,7 @@ import pytest
 from scvjax.study.scenario import get_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-RBF = ROOT / "docs/figures/controllers/admissible/rbf/gains.json"
+RBF = ROOT / "docs/configs/sensed_start_rbf.json"  # flies the nominal sensed plant
 
 
 @pytest.fixture(scope="module")
