@@ -245,3 +245,28 @@ def test_timing_keys_are_wall_clock_times_not_physical_ones():
         assert is_timing(key), key
     for key in ("reach_time_s", "t_reach_19m_s", "rms_z_settled", "families/lqr/tuned/fin_rate_rms_settled_median"):
         assert not is_timing(key), key
+
+
+def test_committed_equal_budget_studies_record_the_budget_mode():
+    """The comparison, Pareto and frontier studies tune to convergence by default: a committed result
+    tuned at an equal budget must say so in its recorded command, or a rerun of that command
+    (experiments.regenerate) would tune it to convergence instead."""
+    figures = rg.REPO / "docs" / "figures"
+    studies = tuple(f"python -m experiments.{m} " for m in ("compare_controllers", "pareto", "frontier"))
+    checked = 0
+    for name in ("compare.json", "pareto.json", "frontier.json"):
+        for f in sorted(figures.rglob(name)):
+            rec = json.loads(f.read_text())
+            # a record from before the converged mode existed has no budget_mode: it was tuned at an equal budget
+            mode = rec.get("budget_mode") or rec.get("settings", {}).get("budget_mode") or "equal"
+            if mode != "equal":
+                continue
+            man = f.parent / "manifest.json"
+            command = rec.get("command") or (json.loads(man.read_text()).get("command") if man.exists() else None)
+            if command is None:
+                continue  # records no command at all: regenerate lists it apart ("no recorded command")
+            if not command.startswith(studies):
+                continue  # another study's file of that name (experiments.noise_frontier writes frontier.json)
+            assert "--budget-mode equal" in command, (f, command)
+            checked += 1
+    assert checked >= 3  # the equal-budget comparisons on admissible and paper, and the equal-budget front
