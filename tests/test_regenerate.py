@@ -231,7 +231,7 @@ def test_list_over_the_real_figures_finds_the_tuned_results(capsys):
     assert "admissible/" in names and "admissible/robustness/" in names
     assert any(n.startswith("sensed/") for n in names)
     assert "python -m tuning --out docs/figures/admissible" in out
-    assert "no recorded command" in out
+    assert "python -m experiments.frontier --budget-mode equal --steps 12 --out docs/figures/frontier" in out
     assert not any(n.startswith("tuning_seeds/batch32/seed_") for n in names)  # subruns: the parent only
 
 
