@@ -86,9 +86,9 @@ def main(argv=None):
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                                  parents=[scenario_flag("sensed", help="scenario (name or JSON file); its sensors "
                                                                        "stay in the loop"),
-                                          gains_flag(DEFAULT_GAINS, help="gains file to fly (default: the RBF SMC tuned on "
-                                                                           "admissible without sensors that starts the "
-                                                                           "sensed studies)"),
+                                          gains_flag(DEFAULT_GAINS, help="gains file to fly; by default the RBF SMC "
+                                                     "tuned on admissible without sensors that starts the sensed "
+                                                     "studies"),
                                           out_flag("results/uncertainty_classes", help="output folder"),
                                           seed_flag(8_000_003, help="seed of the sensor realisations"),
                                           overwrite_flag(help="replace an earlier classes.json in --out")])
