@@ -249,24 +249,20 @@ def test_timing_keys_are_wall_clock_times_not_physical_ones():
 
 def test_committed_equal_budget_studies_record_the_budget_mode():
     """The comparison, Pareto and frontier studies tune to convergence by default: a committed result
-    tuned at an equal budget must say so in its recorded command, or a rerun of that command
-    (experiments.regenerate) would tune it to convergence instead."""
+    tuned at an equal budget must say so in the command regenerate reruns, or that rerun would tune
+    it to convergence instead."""
     figures = rg.REPO / "docs" / "figures"
-    studies = tuple(f"python -m experiments.{m} " for m in ("compare_controllers", "pareto", "frontier"))
+    studies = {f"python -m experiments.{m} ": f for m, f in
+               (("compare_controllers", "compare.json"), ("pareto", "pareto.json"), ("frontier", "frontier.json"))}
     checked = 0
-    for name in ("compare.json", "pareto.json", "frontier.json"):
-        for f in sorted(figures.rglob(name)):
-            rec = json.loads(f.read_text())
-            # a record from before the converged mode existed has no budget_mode: it was tuned at an equal budget
-            mode = rec.get("budget_mode") or rec.get("settings", {}).get("budget_mode") or "equal"
-            if mode != "equal":
-                continue
-            man = f.parent / "manifest.json"
-            command = rec.get("command") or (json.loads(man.read_text()).get("command") if man.exists() else None)
-            if command is None:
-                continue  # records no command at all: regenerate lists it apart ("no recorded command")
-            if not command.startswith(studies):
-                continue  # another study's file of that name (experiments.noise_frontier writes frontier.json)
-            assert "--budget-mode equal" in command, (f, command)
+    for r in rg.discover(figures).records:
+        study = next((f for m, f in studies.items() if r.command.startswith(m)), None)
+        if study is None:
+            continue
+        rec = json.loads((figures / r.name / study).read_text())
+        # a record from before the converged mode existed has no budget_mode: it was tuned at an equal budget
+        mode = rec.get("budget_mode") or rec.get("settings", {}).get("budget_mode") or "equal"
+        if mode == "equal":
+            assert "--budget-mode equal" in r.command, (r.name, r.command)
             checked += 1
-    assert checked >= 3  # the equal-budget comparisons on admissible and paper, and the equal-budget front
+    assert checked >= 5  # the equal-budget comparisons on admissible, paper and sensed, the front and the frontier
