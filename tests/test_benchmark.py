@@ -66,6 +66,7 @@ def test_loop_kernels_names_every_loop_of_a_nested_scan_and_its_gradient():
     (["--batches", "0"], "--batches: every batch must be >= 1"),
     (["--calls", "0"], "--calls: must be >= 1"),
     (["--horizon", "-1"], "--horizon: must be > 0"),
+    (["--devices", "0"], "--devices: must be an int >= 1"),
 ])
 def test_tuning_step_benchmark_refuses_bad_arguments(argv, match, capsys):
     from experiments.benchmarks.benchmark_tuning_step import main as step_main

@@ -227,6 +227,20 @@ def test_two_process_data_parallel_tuning_equals_one_process(tmp_path):
     np.testing.assert_allclose([h["loss"] for h in h2], [h["loss"] for h in h1], rtol=1e-12)
 
 
+def test_use_host_devices_sets_the_count_and_refuses_a_conflicting_one(monkeypatch):
+    from scvjax.study import sharding
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    sharding.use_host_devices(1)
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false --xla_force_host_platform_device_count=1"
+    sharding.use_host_devices(1)  # the same count again: nothing to change
+    assert os.environ["XLA_FLAGS"].count("device_count") == 1
+    with pytest.raises(ValueError, match="devices: XLA_FLAGS already sets"):
+        sharding.use_host_devices(2)
+    for bad in (0, 1.0, True):
+        with pytest.raises(ValueError, match="devices: must be an int >= 1"):
+            sharding.use_host_devices(bad)
+
+
 def test_use_host_cores_sets_one_device_per_core_unless_a_count_is_set(monkeypatch):
     from scvjax.study import sharding
     monkeypatch.setattr(sharding, "host_cores", lambda: 8)

@@ -1,12 +1,12 @@
 """The tuning step at its real size: forward against value-and-grad, and the kernels of each loop.
 
     python -m experiments.benchmarks.benchmark_tuning_step [--batches 16 32 64] [--calls 9]
-        [--json results/tuning_step.json]
+        [--devices D] [--json results/tuning_step.json]
 
 The step ``python -m tuning`` pays 60 times is ``value_and_grad`` of the training loss
 (``tuning.train``) on the default ``TuneConfig``: the admissible scenario, 6000 control steps,
 batch 16, the sqrt(T) block checkpoint, split over one XLA host device per core as that command
-does. For each batch this times the loss alone (forward) and its value-and-grad, medians of
+does (``--devices D`` times it on D host devices instead). For each batch this times the loss alone (forward) and its value-and-grad, medians of
 ``--calls`` calls in one process, alternating the two so that both see the same machine state.
 
 It then counts, for the default batch, the kernels in the body of every while loop of the
@@ -18,24 +18,19 @@ the rest. A loop's count is per iteration; the loops nest (blocks of steps). It 
 """
 from __future__ import annotations
 
-from scvjax.study.sharding import use_host_cores  # imports JAX, whose backend starts later
+import argparse
+import collections
+import dataclasses
+import json
+import re
+import sys
 
-if __name__ == "__main__":
-    use_host_cores()
+import jax
+import jax.numpy as jnp
 
-import argparse  # noqa: E402  (after the device count is fixed, before JAX starts)
-import collections  # noqa: E402
-import dataclasses  # noqa: E402
-import json  # noqa: E402
-import re  # noqa: E402
-import sys  # noqa: E402
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-
-from experiments._cli import command_line, horizon_flag, json_flag, setup  # noqa: E402
-from experiments.benchmarks._timer import median, stopwatch, time_calls  # noqa: E402
-from scvjax.outputs import write_atomic  # noqa: E402
+from experiments._cli import command_line, horizon_flag, json_flag, setup
+from experiments.benchmarks._timer import median, stopwatch, time_calls
+from scvjax.outputs import write_atomic
 
 _SKIP = ("parameter", "get-tuple-element", "tuple", "bitcast", "constant")
 
@@ -165,7 +160,15 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="+", default=[16, 32, 64],
                     help="training batch sizes timed (default 16 32 64; the first is the one whose kernels are counted)")
     ap.add_argument("--calls", type=int, default=9, help="timed calls of each function per batch, median (default 9)")
+    ap.add_argument("--devices", type=int, default=None,
+                    help="XLA host devices the batch is split over (default: one per CPU core, as python -m tuning "
+                         "does; 1 times the unsplit step)")
     args = ap.parse_args(argv)
+    from scvjax.study import sharding  # before JAX starts its backend: the device count is fixed here
+    try:
+        sharding.use_host_cores() if args.devices is None else sharding.use_host_devices(args.devices)
+    except ValueError as e:
+        ap.error(f"--{e}")
     setup(precision="float64", backend=None)
     try:
         res = measure(tuple(args.batches), args.calls, args.horizon)

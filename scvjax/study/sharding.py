@@ -58,6 +58,19 @@ def use_host_cores(divides: int | None = None) -> int | None:
     return n
 
 
+def use_host_devices(count: int) -> None:
+    """Exactly ``count`` XLA host devices (``count`` >= 1), before JAX starts its backend: a command's
+    ``--devices`` flag. Sets the flag of ``use_host_cores`` to ``count``; refuses an XLA_FLAGS that
+    already sets another count, since the two cannot both hold."""
+    cc.check_int("devices", count)
+    flags = os.environ.get("XLA_FLAGS", "")
+    for tok in flags.split():
+        if tok.startswith(FLAG + "=") and tok != f"{FLAG}={count}":
+            raise ValueError(f"devices: XLA_FLAGS already sets {tok}; unset it or pass the same count")
+    if f"{FLAG}={count}" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {FLAG}={count}".strip()
+
+
 def sample_mesh(devices=None) -> Mesh:
     """A 1-D mesh over ``devices`` (default: every device of every process)."""
     devs = list(jax.devices() if devices is None else devices)
