@@ -3,6 +3,7 @@
 (the shared flags, the start-up switch, the recorded command and manifest) is ``experiments._cli``."""
 from __future__ import annotations
 
+import gc
 import json
 import math
 
@@ -37,3 +38,18 @@ def check_scenario_trim(sc, parser) -> None:
     msg = trim_limit_message(sc, u0, "the nominal plant")
     if msg is not None:
         parser.error(msg)
+
+
+def release_compiled() -> None:
+    """Drop the compiled programs this process holds (``jax.clear_caches``), between the
+    independent parts of a long study (one family of a comparison).
+
+    XLA's CPU backend maps the code of every executable it compiles into the process, and a
+    process that keeps compiling exhausts Linux's per-process map limit (``vm.max_map_count``,
+    65,530 by default): LLVM then fails with "Cannot allocate memory" and the process dies, with
+    gigabytes of RAM still free. A comparison on ``sensed`` adds about 8,500 maps per family, so
+    its ninth family died there. Programs needed again come back from the persistent compilation
+    cache (``scvjax.compile_cache``) in well under their compile time."""
+    import jax
+    jax.clear_caches()
+    gc.collect()

@@ -54,7 +54,7 @@ import jax
 import numpy as np
 
 from experiments._cli import command_line, finish, out_flag, scenario_flag, seed_flag, setup
-from experiments._common import check_grid, read_json, write_atomic
+from experiments._common import check_grid, read_json, release_compiled, write_atomic
 from experiments.families import (COLORS, FAMILY_STARTS, LABELS, add_budget_arguments, check_budget_arguments,
                                   convergence_record, parse_families, start_preset, unconverged)
 from experiments._common import check_scenario_trim
@@ -465,6 +465,7 @@ def main(argv=None):
             nom.plant, pre.params, nom.x0, reference=sc.reference(), disturbance=nom.disturbance,
             actuator=nom.actuator, config=pre.config, sim=sc.sim()))
         write_json(args.out / "compare.json", result)  # after every family: an interrupted run keeps what it did
+        release_compiled()  # each family compiles its own programs: keep the process under the map limit
     result["total_wall_s"] = time.perf_counter() - t_all
     write_json(args.out / "compare.json", result)
     (args.out / "compare.md").write_text(markdown(result, command))

@@ -48,7 +48,7 @@ import jax
 import numpy as np
 
 from experiments._cli import command_line, finish, out_flag, quick_flag, scenario_flag, seed_flag, setup
-from experiments._common import read_json
+from experiments._common import read_json, release_compiled
 from experiments.families import (COLORS, FAMILY_STARTS, LABELS, add_budget_arguments, check_budget_arguments,
                                   parse_families, start_preset, status_text)
 from scvjax.outputs import check_out_dir, save_figure, write_json
@@ -206,6 +206,7 @@ def main(argv=None):
                                 f"{q['status']}" for q in points) + f" ({res.steps_used} steps, {res.wall_s:.0f} s)",
               flush=True)
         write_json(args.out / "pareto.json", result)
+        release_compiled()  # each family compiles its own programs: keep the process under the map limit
     result["total_wall_s"] = time.perf_counter() - t_all
     write_json(args.out / "pareto.json", result)
     _figures(args.out, result)

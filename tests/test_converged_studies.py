@@ -349,3 +349,26 @@ def test_compare_with_the_real_tuner_reports_a_run_cut_by_its_guard(tmp_path):
     assert (r["converged"], r["steps_used"], r["status"]) == (False, 5, "budget, not converged")
     assert res["unconverged"] == ["lqr"]
     assert "**budget, not converged**" in (out / "compare.md").read_text()
+
+
+def test_release_compiled_drops_the_executables_and_the_comparison_calls_it_after_every_family(tmp_path,
+                                                                                              fake_compare,
+                                                                                              monkeypatch):
+    # each family's compiled programs are dropped before the next compiles its own: a comparison of
+    # nine families on `sensed` otherwise exhausts the process's map limit (vm.max_map_count) and dies
+    import jax
+    import jax.numpy as jnp
+    from experiments import compare_controllers as cc
+    from experiments._common import release_compiled
+    f = jax.jit(lambda x: x + 1.0)
+    f(jnp.ones(3))
+    assert f._cache_size() == 1
+    release_compiled()
+    assert f._cache_size() == 0
+    fake_compare({"lqr": 40, "pid": 40})
+    released = []
+    record = tmp_path / "c" / "compare.json"
+    monkeypatch.setattr(cc, "release_compiled", lambda: released.append(sorted(json.loads(record.read_text())["families"])))
+    assert cc.main(["--out", str(tmp_path / "c"), "--families", "lqr,pid", "--holdout", "2", "--horizon", "0.05"]
+                   + TINY_GRID) == 0
+    assert released == [["lqr"], ["lqr", "pid"]]  # after each family's record is written
