@@ -45,7 +45,10 @@ def _free_compiled_programs_after_each_module():
     """Drop the compiled programs of a test module once it is done: the suite compiles hundreds of
     closed loops, and holding them all made XLA's compiler crash late in a full run (a segfault
     in backend_compile, seen once on this 2-core / 24 GB machine, never in a module run alone).
-    A later module that needs one of them again reads it from the run's persistent cache."""
+    The likely cause is the limit that stopped a nine-family comparison: every compiled program
+    maps its code into the process, and the maps reach ``vm.max_map_count``; the long studies
+    release their programs the same way (``experiments._common.release_compiled``). A later
+    module that needs one of them again reads it from the run's persistent cache."""
     yield
     jax.clear_caches()
     gc.collect()
