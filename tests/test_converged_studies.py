@@ -240,7 +240,11 @@ def test_pareto_cli_records_convergence_per_point_and_names_the_cut_weightings(t
     monkeypatch.setattr(pareto, "evaluate_points", _fake_points)
     monkeypatch.setattr(pareto, "_figures", lambda *a: None)
     out = tmp_path / "p"
+    released = []  # each family's programs are dropped once its record is written (release_compiled)
+    monkeypatch.setattr(pareto, "release_compiled",
+                        lambda: released.append(sorted(json.loads((out / "pareto.json").read_text())["families"])))
     assert pareto.main(["--out", str(out), "--families", "lqr", "--factors", "0.1", "10", "3", "--holdout", "2"]) == 0
+    assert released == [["lqr"]]
     res = json.loads((out / "pareto.json").read_text())
     assert res["budget_mode"] == "converged" and res["max_steps"] == 300 and res["unconverged"] == ["lqr"]
     fam = res["families"]["lqr"]

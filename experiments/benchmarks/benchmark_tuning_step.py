@@ -6,8 +6,9 @@
 The step ``python -m tuning`` pays 60 times is ``value_and_grad`` of the training loss
 (``tuning.train``) on the default ``TuneConfig``: the admissible scenario, 6000 control steps,
 batch 16, the sqrt(T) block checkpoint, split over one XLA host device per core as that command
-does (``--devices D`` times it on D host devices instead). For each batch this times the loss alone (forward) and its value-and-grad, medians of
-``--calls`` calls in one process, alternating the two so that both see the same machine state.
+does (``--devices D`` times it on D host devices instead). For each batch this times the loss
+alone (forward) and its value-and-grad, medians of ``--calls`` calls in one process, alternating
+the two so that both see the same machine state.
 
 It then counts, for the default batch, the kernels in the body of every while loop of the
 compiled value-and-grad (the HLO text, one loop per ``lax.scan``), by kind: fusions that store
