@@ -18,7 +18,8 @@ The target is the better (lower) of the two CMA-ES best losses; writes ``race.js
 traces, each method's time and rollouts to the target, the gradient's wall-time speed-up over
 each CMA-ES; a CMA-ES that never reaches the target counts its whole run, so its speed-up is a
 lower bound, flagged; the fields against pycma's own best are kept), ``race.png`` (loss
-against wall time and against rollouts) and ``manifest.json`` (the command and the files). Needs
+against wall time and against rollouts, as the relative excess over the lowest loss any
+method reached) and ``manifest.json`` (the command and the files). Needs
 the ``bench`` extra (cma, evosax).
 """
 from __future__ import annotations
@@ -35,6 +36,9 @@ import optax
 
 from experiments._cli import finish, horizon_flag, out_flag, scenario_flag, seed_flag, setup
 from experiments._common import check_out_dir, save_figure, write_json
+
+
+GAP_FLOOR = 1e-7  # race.png's floor of the relative excess over the lowest loss when no excess is > 0
 
 
 def main(argv=None):
@@ -206,12 +210,24 @@ def main(argv=None):
 
     import matplotlib.pyplot as plt
     labels = {"gradient": f"gradient (adam, population {K})", "pycma": "CMA-ES (pycma)", "evosax": "CMA-ES (evosax)"}
+    # The y axis is each method's best loss relative to the lowest loss any method reached, minus 1,
+    # floored at a third of the smallest non-zero excess (GAP_FLOOR when there is none) so the winner's
+    # last point stays on the log axis: a race decided in the last per cent of the loss (a start near
+    # the optimum) is as legible as one that falls by decades.
+    floor = min(min(e["best_loss"] for e in tr) for tr in traces.values())
+    scale = abs(floor) if floor else 1.0
+    excess = [(e["best_loss"] - floor) / scale for tr in traces.values() for e in tr]
+    lowest = min([v for v in excess if v > 0], default=3 * GAP_FLOOR) / 3
+
+    def gap(v):
+        return max((v - floor) / scale, lowest)
+
     fig, ax = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
     for key, a, lab in (("wall_s", ax[0], "wall time (s, after compilation)"), ("rollouts", ax[1], "closed-loop rollouts")):
         for name, tr in traces.items():
-            a.semilogy([e[key] for e in tr], [e["best_loss"] for e in tr], label=labels[name])
-        a.axhline(target, color="gray", ls=":", lw=1, label=f"target: best CMA-ES ({target_from})")
-        a.set(xlabel=lab, ylabel="best training loss")
+            a.semilogy([e[key] for e in tr], [gap(e["best_loss"]) for e in tr], label=labels[name])
+        a.axhline(gap(target), color="gray", ls=":", lw=1, label=f"target: best CMA-ES ({target_from})")
+        a.set(xlabel=lab, ylabel=f"best loss / lowest of all ({floor:.6g}) - 1")
         a.grid(alpha=0.3, which="both")
         a.legend(fontsize=8)
 
