@@ -306,3 +306,36 @@ def test_a_population_batch_on_two_devices_equals_one_device_and_separate_member
         for a, b in zip(out[name]["grad"], out["one"]["grad"]):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-300)
     assert out["one"]["loss"][0] != out["one"]["loss"][1]  # two members, two different losses
+
+
+POPULATION_COMPILES = """
+import os, logging
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_log_compiles", True)
+from tuning.train import DEFAULT_TUNE_SPEC, TuneConfig, tune_population
+compiled = []
+class Log(logging.Handler):
+    def emit(self, record):
+        compiled.append(record.getMessage().split(" with ")[0])
+logging.getLogger("jax").addHandler(Log())
+cfg = TuneConfig(scenario="paper", preset="paper_no_rbf", spec=dict(DEFAULT_TUNE_SPEC), batch=2, horizon=0.05,
+                 remat=False, data_parallel=True, steps=3, val_batch=2, val_every=1, holdout=2,
+                 plateau_patience=3, optimizer=dict(learning_rate=0.01, warmup=1))
+pop = tune_population(cfg, 2)
+assert len(jax.devices()) == 2 and len(pop.members[0].history) == 3
+print(compiled.count("Compiling jit(step_fn)"))
+"""
+
+
+@pytest.mark.slow  # 15 s (a subprocess with two devices, as every multi-device tuning test here)
+def test_a_population_on_two_devices_compiles_its_step_once():
+    """The members' parameters go back into the step as host arrays: fed back as the step's outputs,
+    committed to the mesh, they changed its input shardings and jit compiled the step a second time at
+    step 2 (about 25 s on the admissible defaults)."""
+    r = subprocess.run([sys.executable, "-c", POPULATION_COMPILES], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert r.returncode == 0, r.stderr[-3000:]
+    step = int(r.stdout.strip().splitlines()[-1])
+    assert step == 1, f"the population step compiled {step} times in 3 steps"

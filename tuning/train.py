@@ -1381,12 +1381,18 @@ def _mesh_dividing(n: int):
     return None if d == 1 else sharding.sample_mesh(devs[:d])
 
 
+# The members' parameters and optimiser states cross the step as host (NumPy) arrays, stacked and
+# unstacked on the host: the step's outputs are arrays committed to the device mesh, and fed back as they
+# are they would change the step's input shardings after the first step, so that jit compiled the step
+# (and the validation) a second time, at step 2 (about 25 s on the admissible defaults). Host arrays
+# give every call the same, unspecified, input shardings, and the values are the same to the bit.
 def _stack(trees):
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
 
 
 def _unstack(tree, n):
-    return [jax.tree_util.tree_map(lambda x: x[k], tree) for k in range(n)]
+    host = jax.tree_util.tree_map(np.asarray, tree)
+    return [jax.tree_util.tree_map(lambda x: x[k], host) for k in range(n)]
 
 
 def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0.0,
