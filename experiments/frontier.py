@@ -2,7 +2,7 @@
 
     python -m experiments.frontier [--out results/frontier] [--quick] [--u-max ...] [--rate-max ...]
         [--durations ...] [--max-steps 300] [--patience 3] [--batch 8] [--holdout 64] [--seed 0]
-        [--no-baseline] [--resume] [--budget-mode equal [--steps 12]]
+        [--no-baseline] [--resume] [--budget-mode equal [--steps 12]] [--objective FILE]
 
 A grid over the amplitude limit U (rad, both inputs), the rate limit R (rad/s) and the
 manoeuvre (a 20 m quintic dive over T s, flown at zero angle of attack from level trim, 20 ms
@@ -14,6 +14,10 @@ first cell of each (R, T) from ``recommended``). Then it is evaluated on ``--hol
 samples from a seed the tuning never saw, under the exact laws; the same is done for its
 fixed-gain baseline (``use_rbf=False``, tuned the same way from the same start) unless
 ``--no-baseline``.
+
+Every cell is tuned against ``ObjectiveConfig``'s defaults (ISE_z + int u^2 + 10 x the state barrier,
+CVaR 25 %), or against the fields of ``--objective FILE`` (docs/configs/admissible_objective.json: the
+admissible scenario's weights, which weigh the depth error at the cells' centimetre tolerance).
 
 The budget of a cell (``--budget-mode``): by default (converged) it is tuned until the tuner's
 plateau criterion declares convergence (``--patience P``: P validations, every 5 steps, without a
@@ -78,7 +82,7 @@ def cell_key(U, R, T, family):
 def build_parser():
     doc = __doc__.replace("``", "").split("\n\n")
     ap = argparse.ArgumentParser(
-        prog="python -m experiments.frontier", description=doc[0] + " " + doc[3],
+        prog="python -m experiments.frontier", description=doc[0] + " " + doc[4],
         parents=[out_flag("results/frontier", help="output folder"),
                  scenario_flag("admissible", help="base scenario (name or JSON file) whose U, rate limit and dive "
                                                   "duration the grid replaces (default admissible)"),
@@ -99,6 +103,10 @@ def build_parser():
     ap.add_argument("--holdout", type=int, default=64, help="held-out samples per cell (default 64)")
     ap.add_argument("--horizon-pad", type=float, default=3.0,
                     help="simulated time after the end of the dive, s (default 3)")
+    ap.add_argument("--objective", type=Path, default=None, metavar="FILE",
+                    help="JSON of the ObjectiveConfig fields every cell is tuned against, bare or as the "
+                         "'objective' entry of a python -m tuning --config file (docs/configs/*_objective.json); "
+                         "default: ObjectiveConfig's defaults")
     ap.add_argument("--no-baseline", action="store_true", help="skip the fixed-gain baseline")
     ap.add_argument("--resume", action="store_true", help="keep finished cells in OUT/cells (default: start afresh)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -107,6 +115,30 @@ def build_parser():
                          "(family, T, rate) and runs on one XLA device")
     ap.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
     return ap
+
+
+def read_objective(path: Path | None, ap) -> dict:
+    """--objective FILE as a JSON-ready dict of ObjectiveConfig fields, checked by constructing the config
+    (refused in one line naming the flag); {} without the flag (ObjectiveConfig's defaults)."""
+    if path is None:
+        return {}
+    from tuning.objective import ObjectiveConfig
+    try:
+        d = json.loads(Path(path).read_text())
+    except OSError as e:
+        ap.error(f"--objective: cannot read {path} ({e.strerror})")
+    except ValueError as e:
+        ap.error(f"--objective: {path} is not valid JSON ({e})")
+    if isinstance(d, dict) and set(d) == {"objective"}:
+        d = d["objective"]
+    if not isinstance(d, dict):
+        ap.error(f"--objective: {path} must hold a JSON object of ObjectiveConfig fields, got a {type(d).__name__}")
+    try:
+        cfg = ObjectiveConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    except (TypeError, ValueError) as e:
+        ap.error(f"--objective: {path}: {e}")
+    return {k: [("inf" if x == math.inf else x) for x in v] if isinstance(v, tuple) else v
+            for k, v in cfg.to_dict().items()}  # JSON has no infinity: "inf", as ObjectiveConfig reads it
 
 
 def _cell_scenario(base, U, R, T, pad):
@@ -133,8 +165,8 @@ def run_cell(sc, start_gains: Path | None, start_preset: str, args, work: Path):
     from tuning.report import evaluate, summarize
     from tuning.optimizer import OptimizerConfig
     from tuning.train import TuneConfig, tune
-    # objective={}: ObjectiveConfig's defaults, stated explicitly (the cells are renamed scenarios, so the
-    # per-name SCENARIO_OBJECTIVES of the admissible scenario do not apply to them)
+    # objective: --objective's fields, else {}: ObjectiveConfig's defaults, stated explicitly (the cells are renamed
+    # scenarios, so the per-name SCENARIO_OBJECTIVES of the admissible scenario do not apply to them)
     if getattr(args, "budget_mode", "equal") == "converged":
         # the tuner's defaults (a validation every 5 steps, samples redrawn every 10, 5 warm-up steps) but a smaller
         # validation batch; the quick run validates every step so that its 3 steps can see a plateau
@@ -145,7 +177,8 @@ def run_cell(sc, start_gains: Path | None, start_preset: str, args, work: Path):
     else:  # the former fixed budget (12 steps): 3 validations, samples redrawn every 4 steps, 2 warm-up steps
         budget = dict(steps=args.steps, val_every=max(1, args.steps // 3), checkpoint_every=max(args.steps, 1),
                       resample_every=4, optimizer=OptimizerConfig(warmup=min(2, args.steps - 1)))
-    cfg = TuneConfig(scenario=sc.to_dict(), objective={}, preset=start_preset, gains=None if start_gains is None else str(start_gains),
+    cfg = TuneConfig(scenario=sc.to_dict(), objective=dict(getattr(args, "objective_fields", None) or {}),
+                     preset=start_preset, gains=None if start_gains is None else str(start_gains),
                      batch=args.batch, holdout=args.holdout, seed=args.seed,
                      val_batch=max(4, min(16, args.holdout)), **budget)
     t0 = time.perf_counter()
@@ -176,10 +209,13 @@ def run_cell(sc, start_gains: Path | None, start_preset: str, args, work: Path):
 
 
 def _budget(args) -> dict:
-    """The budget of the run's cells (recorded in each cell; a --resume keeps only cells of the same budget)."""
+    """The budget of the run's cells (recorded in each cell; a --resume keeps only cells of the same budget), with
+    the --objective's fields when one is given (so that a resume never mixes cells of two objectives)."""
+    objective = getattr(args, "objective_fields", None)
+    extra = dict(objective=objective) if objective else {}
     if getattr(args, "budget_mode", "equal") == "converged":
-        return dict(budget_mode="converged", max_steps=args.max_steps, patience=args.patience)
-    return dict(budget_mode="equal", steps=args.steps)
+        return dict(budget_mode="converged", max_steps=args.max_steps, patience=args.patience, **extra)
+    return dict(budget_mode="equal", steps=args.steps, **extra)
 
 
 def _check_resume(cells_dir: Path, args, ap) -> None:
@@ -220,6 +256,7 @@ def main(argv=None):
             ap.error(f"--{name}: must be >= 1, got {getattr(args, name)}")
     if not (math.isfinite(args.horizon_pad) and args.horizon_pad > 0):
         ap.error(f"--horizon-pad: must be > 0, got {args.horizon_pad}")
+    args.objective_fields = read_objective(args.objective, ap)
     check_out_dir(args.out, ap)
     setup(precision="float64")
     from scvjax.study.scenario import get_scenario

@@ -7,6 +7,7 @@ the studies' bookkeeping is checked in seconds; the plateau loop of ``tuning.par
 problem; one slow test runs the real tuner end to end.
 """
 import json
+import math
 import time
 import types
 from pathlib import Path
@@ -337,6 +338,60 @@ def test_frontier_cells_record_convergence_and_the_cut_cells_are_named(tmp_path,
     s = json.loads((eq / "frontier.json").read_text())
     assert s["convergence"]["unconverged_cells"] == [] and s["settings"]["steps"] == frontier.QUICK_EQUAL_STEPS
     assert "not tested (equal budget)" in (eq / "frontier.md").read_text()
+
+
+def test_frontier_objective_file_reaches_every_cell_and_bad_files_are_refused(tmp_path, monkeypatch, capsys):
+    import tuning.report
+    import tuning.train
+    from experiments import frontier
+    from tuning.objective import ObjectiveConfig
+    seen = []
+    fake = _fake_tune({"recommended": 2, "recommended_no_rbf": 2}, [], family=lambda cfg: cfg.preset)
+
+    def tune(cfg, out_dir, **kw):
+        seen.append(cfg.objective_config)
+        return fake(cfg, out_dir, **kw)
+    monkeypatch.setattr(tuning.train, "tune", tune)
+
+    def evaluate(params, config, hold, sim, obj, reference=None):
+        m = types.SimpleNamespace(rms_z_settled=np.full(4, 1e-3), in_validity=np.ones(4, bool), planing_time=np.zeros(4))
+        return types.SimpleNamespace(diverged=np.zeros(4, bool), metrics=m), None, None
+    monkeypatch.setattr(tuning.report, "evaluate", evaluate)
+    monkeypatch.setattr(tuning.report, "summarize", lambda *a, **k: dict(
+        validity_rate=1.0, success_rate=1.0, rms_z_settled=dict(median=1e-3, p95=2e-3)))
+    monkeypatch.setattr(frontier, "_plots", lambda *a: None)
+    f = tmp_path / "obj.json"  # the python -m tuning --config form, "inf" for infinity
+    f.write_text(json.dumps({"objective": {"w_ise_z": 1000.0, "w_ise_z_settled": 1e5,
+                                           "x_soft_limit": ["inf", 0.3, 10.0, 2.0]}}))
+    out = tmp_path / "f"
+    assert frontier.main(["--quick", "--out", str(out), "--no-progress", "--objective", str(f)]) == 0
+    want = ObjectiveConfig(w_ise_z=1000.0, w_ise_z_settled=1e5, x_soft_limit=(math.inf, 0.3, 10.0, 2.0))
+    assert len(seen) == 4 and all(o == want for o in seen)
+    s = json.loads((out / "frontier.json").read_text())
+    assert s["settings"]["objective"]["w_ise_z"] == 1000.0 and s["settings"]["objective"]["x_soft_limit"][0] == "inf"
+    assert all(c["budget"]["objective"] == s["settings"]["objective"] for c in s["cells"])
+    # a resume without the file would mix two objectives: refused before any cell
+    with pytest.raises(SystemExit):
+        frontier.main(["--quick", "--out", str(out), "--no-progress", "--resume"])
+    assert "--resume" in capsys.readouterr().err
+    # without the flag: ObjectiveConfig's defaults, and no objective entry (the records of earlier runs)
+    seen.clear()
+    assert frontier.main(["--quick", "--out", str(tmp_path / "d"), "--no-progress"]) == 0
+    assert seen and all(o == ObjectiveConfig() for o in seen)
+    assert "objective" not in json.loads((tmp_path / "d" / "frontier.json").read_text())["settings"]
+    # bad files: refused naming the flag, before any cell
+    seen.clear()
+    for body, msg in ((json.dumps({"w_ise_z": -1.0}), "ObjectiveConfig.w_ise_z"), (json.dumps({"w_bogus": 1.0}), "w_bogus"),
+                      ("[1, 2]", "must hold a JSON object"), ("{", "not valid JSON")):
+        f.write_text(body)
+        with pytest.raises(SystemExit):
+            frontier.main(["--quick", "--out", str(tmp_path / "bad"), "--no-progress", "--objective", str(f)])
+        err = capsys.readouterr().err
+        assert "--objective" in err and msg in err, err
+    with pytest.raises(SystemExit):
+        frontier.main(["--quick", "--out", str(tmp_path / "bad"), "--no-progress", "--objective", str(tmp_path / "no")])
+    assert "--objective: cannot read" in capsys.readouterr().err
+    assert seen == []
 
 
 # ---- end to end, the real tuner ---------------------------------------------------------------------------
