@@ -134,7 +134,7 @@ def read_objective(path: Path | None, ap) -> dict:
     if not isinstance(d, dict):
         ap.error(f"--objective: {path} must hold a JSON object of ObjectiveConfig fields, got a {type(d).__name__}")
     try:
-        cfg = ObjectiveConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        cfg = ObjectiveConfig(**d)  # it reads the soft limits as JSON lists, "inf" for infinity
     except (TypeError, ValueError) as e:
         ap.error(f"--objective: {path}: {e}")
     return {k: [("inf" if x == math.inf else x) for x in v] if isinstance(v, tuple) else v
