@@ -67,6 +67,8 @@ def test_loop_kernels_names_every_loop_of_a_nested_scan_and_its_gradient():
     (["--calls", "0"], "--calls: must be >= 1"),
     (["--horizon", "-1"], "--horizon: must be > 0"),
     (["--devices", "0"], "--devices: must be an int >= 1"),
+    (["--blocks", "0"], "--blocks: every block must be >= 1"),
+    (["--blocks", "7", "--horizon", "0.05"], "--blocks: every block must divide the 50 control steps, got [7]"),
 ])
 def test_tuning_step_benchmark_refuses_bad_arguments(argv, match, capsys):
     from experiments.benchmarks.benchmark_tuning_step import main as step_main
@@ -79,9 +81,10 @@ def test_tuning_step_benchmark_refuses_bad_arguments(argv, match, capsys):
 def test_tuning_step_benchmark_writes_times_and_kernel_counts(tmp_path):
     from experiments.benchmarks.benchmark_tuning_step import main as step_main
     out = tmp_path / "t.json"
-    step_main(["--batches", "2", "--calls", "1", "--horizon", "0.05", "--json", str(out)])
+    step_main(["--batches", "2", "--calls", "1", "--horizon", "0.05", "--blocks", "10", "--json", str(out)])
     d = json.loads(out.read_text())
-    (row,) = d["rows"]
+    row, other = d["rows"]
+    assert row["tuner_block"] and not other["tuner_block"] and other["block"] == 10 and other["value_and_grad_s"] > 0
     assert row["batch"] == 2 and row["control_steps"] == 50 and row["forward_s"] > 0 and row["value_and_grad_s"] > 0
     assert d["kernels"]["batch"] == 2 and len(d["kernels"]["loops"]) >= 3
     assert any(lp["by_kind"].get("in-place store fusion") for lp in d["kernels"]["loops"])

@@ -323,12 +323,27 @@ def test_the_same_command_twice_gives_identical_gains_and_history(tmp_path):
     assert (outs[0] / "timing.json").read_bytes() != (outs[1] / "timing.json").read_bytes()
 
 
-def test_a_population_of_k_equals_k_separate_runs(tmp_path):
-    """K members in one vmapped program against K runs of tune, same seeds, same starts: 1e-12."""
+def test_a_population_of_k_equals_k_separate_runs(tmp_path, monkeypatch):
+    """K members in one vmapped program against K runs of tune, same seeds, same starts: 1e-12.
+    The flat batch's block is capped (block_size, thresholds lowered here) and the single runs' is not:
+    the block changes the rounding only."""
+    import tuning.train as tr
     from tuning.train import member_configs, tune, tune_population
+    monkeypatch.setattr(tr, "SHORT_BLOCKS_ABOVE", 2)
+    monkeypatch.setattr(tr, "SHORT_BLOCK", 4)
+    blocks, training_sim = [], tr.training_sim
+
+    def spy(*a):
+        sim = training_sim(*a)
+        blocks.append(sim.record_every)
+        return sim
+    monkeypatch.setattr(tr, "training_sim", spy)
     cfg = TuneConfig(**dict(TINY, steps=4, val_every=2, data_parallel=False, plateau_patience=1,
                             plateau_reductions=0, optimizer=dict(learning_rate=0.05, warmup=1)))
     pop = tune_population(cfg, 3, start_jitter=0.05)  # members 1 and 2 from jittered starts
+    devices = max(d for d in range(1, len(jax.local_devices()) + 1) if 3 * cfg.batch % d == 0)  # as it splits
+    n_steps, per_device = training_sim(cfg).n_steps, 3 * cfg.batch // devices
+    assert blocks[-1] == tr.block_size(n_steps, per_device) < tr.block_size(n_steps, cfg.batch) == blocks[0]
     assert len(pop.members) == 3 and [c.seed for c in pop.configs] == [0, 1, 2]
     assert [c.start_jitter for c in pop.configs] == [0.0, 0.05, 0.05]
     assert any(m.homotopy is not None and m.homotopy["applied"] for m in pop.members)  # member 1 starts dead

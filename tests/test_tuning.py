@@ -89,6 +89,17 @@ def test_gradient_through_checkpointed_scan_equals_plain():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-14)
 
 
+def test_block_size_is_sqrt_t_up_to_the_threshold_and_short_above():
+    from tuning.train import SHORT_BLOCK, SHORT_BLOCKS_ABOVE, block_size
+    assert block_size(6000) == block_size(6000, SHORT_BLOCKS_ABOVE) == block_size(6000, 8) == 75  # the default size
+    for per_device in (SHORT_BLOCKS_ABOVE + 1, 64, 10_000):
+        assert block_size(6000, per_device) == SHORT_BLOCK == 30
+    assert block_size(3000, 64) == 30 and block_size(3000) == 50
+    assert block_size(400, 64) == 20  # sqrt(T) below SHORT_BLOCK: kept
+    assert block_size(7, 64) == block_size(7) == 1  # a prime horizon: blocks of one step
+    assert block_size(1) == 1
+
+
 @pytest.mark.slow  # 30 s
 def test_parameter_recovery():
     """Gains that generated a target trajectory are recovered from a perturbed start."""

@@ -152,7 +152,7 @@ class TuneConfig:
     objective: Optional[ObjectiveConfig] = None  # (or a dict of its fields) None: SCENARIO_OBJECTIVES or defaults
     holdout: int = 256                # held-out samples of the report (tuning.report.compare)
     holdout_seed: int = 1_000_003     # their seed is holdout_seed + seed (never a training or validation one)
-    remat: bool = True            # jax.checkpoint on sqrt(T)-step blocks (memory ~ sqrt(T))
+    remat: bool = True            # jax.checkpoint on blocks of the scan (block_size: sqrt(T) steps, fewer at large batches)
     limit_schedule: tuple = (1.0,)        # continuation factors on u_max, rate_max (>= 1, last 1)
     smooth_width: tuple = (0.05, 0.002)   # rad, saturation surrogate width, start -> end
     val_batch: Optional[int] = None   # validation samples (exact laws, the scenario's limits), drawn once; None:
@@ -386,10 +386,26 @@ class TuneConfig:
         return hashlib.sha256(json.dumps(self.settings(), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def block_size(n_steps: int) -> int:
-    """The divisor of n_steps closest to sqrt(n_steps): memory ~ T/b + b is smallest there."""
+# Above SHORT_BLOCKS_ABOVE training samples per device the block is the divisor closest to SHORT_BLOCK
+# steps instead (when sqrt(T) is longer). Measured on the admissible defaults (6000 steps), 2 devices
+# (docs/BENCHMARKS.md, "The checkpoint block"): at 64 samples per device, a population of 8 x 16 takes
+# a median 1.88 s a step with blocks of 30 steps and 2.45 s with the sqrt(T) block of 75 (3 rounds
+# alternating in one process; 150 steps: 1.85 s); at 8 and 32 samples per device 30 steps is within
+# 12 % of 75 either way. At or below the threshold the block stays sqrt(T), so the runs of that size
+# keep their rounding to the bit.
+SHORT_BLOCKS_ABOVE = 32
+SHORT_BLOCK = 30
+
+
+def block_size(n_steps: int, samples_per_device: int | None = None) -> int:
+    """The block of the training scan's checkpoint (``SimConfig.record_every``): the divisor of
+    ``n_steps`` closest to sqrt(n_steps), where memory ~ T/b + b is smallest; with more than
+    ``SHORT_BLOCKS_ABOVE`` samples per device, the divisor closest to min(sqrt(n_steps),
+    ``SHORT_BLOCK``) (faster there; T/b carries are stored instead of sqrt(T))."""
     r = math.sqrt(n_steps)
-    divs = [d for d in range(1, int(r) + 2) if n_steps % d == 0]
+    if samples_per_device is not None and samples_per_device > SHORT_BLOCKS_ABOVE:
+        r = min(r, SHORT_BLOCK)
+    divs = [d for d in range(1, int(math.sqrt(n_steps)) + 2) if n_steps % d == 0]
     divs += [n_steps // d for d in divs]
     return min(divs, key=lambda d: abs(d - r))
 
@@ -583,10 +599,17 @@ def data_mesh(cfg: TuneConfig, batch: int | None = None, name: str = "batch"):
     return sharding.sample_mesh()
 
 
-def training_sim(cfg: TuneConfig) -> scvjax.SimConfig:
+def training_sim(cfg: TuneConfig, samples_per_device: int | None = None) -> scvjax.SimConfig:
+    """The training SimConfig of ``cfg`` (no record, the block checkpoint when ``cfg.remat``, the
+    smooth saturation where there are actuators); ``samples_per_device``: the training rollouts each
+    device runs a step (default: ``cfg.batch`` over ``data_mesh(cfg)``'s devices), which sets the
+    block (``block_size``)."""
     sc = cfg.resolved_scenario
     n = sc.sim().n_steps
-    return sc.sim(record=False, checkpoint=cfg.remat, record_every=block_size(n),
+    if samples_per_device is None:
+        n_dev = len(jax.devices())  # as data_mesh splits the batch (without its warning)
+        samples_per_device = cfg.batch // n_dev if cfg.data_parallel and cfg.batch % n_dev == 0 else cfg.batch
+    return sc.sim(record=False, checkpoint=cfg.remat, record_every=block_size(n, samples_per_device),
                   saturation="smooth" if sc.actuators else "exact")
 
 
@@ -1439,7 +1462,9 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
     if ESTIMATOR not in p0.raw0:
         # one flat batch of K x batch closed loops, the samples split over the devices (population_training_loss)
         t_mesh, v_mesh = _mesh_dividing(K * cfg.batch), _mesh_dividing(K * cfg.val_batch)
-        statics = dict(config=p0.train_config, sim=p0.train_sim, obj=p0.objective, precision=p0.precision)
+        # the flat batch's block: K x batch rollouts over t_mesh's devices (block_size)
+        train_sim = training_sim(cfgs[0], K * cfg.batch // (1 if t_mesh is None else sharding.size(t_mesh)))
+        statics = dict(config=p0.train_config, sim=train_sim, obj=p0.objective, precision=p0.precision)
 
         def flat(trees, mesh):
             cat = jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *trees)

@@ -6,7 +6,8 @@
 One member is the default ``python -m tuning`` step (``tuning.train.tune``: the batch of 16 split over
 one XLA host device per core); a population of K is ``tuning.train.tune_population`` (K members of 16
 samples each, one step, their closed loops one flat batch split over the same devices). Both run the default
-``TuneConfig`` on the admissible scenario (6000 control steps, the sqrt(T) block checkpoint) without
+``TuneConfig`` on the admissible scenario (6000 control steps, the block checkpoint of
+``tuning.train.block_size``, recorded per row as ``block_steps``) without
 validation (keep-best off), for ``--steps`` steps; the time of a step is the median of the steps
 after the first (which compiles), as each run records it (``step_time_s``: the step waited for).
 The runs alternate in one process, so that a change of the machine's load hits all of them.
@@ -69,7 +70,7 @@ def main(argv=None):
     if args.rounds < 1:
         ap.error(f"--rounds: must be >= 1, got {args.rounds}")
     setup("float64")
-    from tuning.train import TuneConfig
+    from tuning.train import TuneConfig, training_sim
     cfg = dataclasses.replace(TuneConfig(), steps=args.steps, keep_best=False, checkpoint_every=10**6)
     times = {k: [] for k in args.populations}
     refs = {k: [] for k in args.populations if k > 1 and args.batch_reference}
@@ -85,7 +86,12 @@ def main(argv=None):
                 print(f"round {r + 1}: one member, batch {k * cfg.batch}: median step {median(t[1:]):.3f} s",
                       flush=True)
     one = median(times[1])
+    n_dev = len(jax.devices())
+    # the checkpoint block each run's training scan uses (tuning.train.block_size of its rollouts per device)
+    block = {k: training_sim(cfg, k * cfg.batch // (n_dev if k * cfg.batch % n_dev == 0 else 1)).record_every
+             for k in args.populations}
     rows = [dict(population=k, step_s_median=median(times[k]), ratio_to_one=median(times[k]) / one,
+                 block_steps=block[k],
                  per_member_s=median(times[k]) / k, step_times_s=times[k],
                  **({} if k not in refs else dict(one_member_same_batch_s_median=median(refs[k]),
                                                   one_member_same_batch_ratio_to_one=median(refs[k]) / one,

@@ -1,7 +1,7 @@
 """The tuning step at its real size: forward against value-and-grad, and the kernels of each loop.
 
     python -m experiments.benchmarks.benchmark_tuning_step [--batches 16 32 64] [--calls 9]
-        [--devices D] [--json results/tuning_step.json]
+        [--blocks B ...] [--devices D] [--json results/tuning_step.json]
 
 The step ``python -m tuning`` pays 60 times is ``value_and_grad`` of the training loss
 (``tuning.train``) on the default ``TuneConfig``: the admissible scenario, 6000 control steps,
@@ -10,7 +10,11 @@ does (``--devices D`` times it on D host devices instead). For each batch this t
 alone (forward) and its value-and-grad, medians of ``--calls`` calls in one process, alternating
 the two so that both see the same machine state.
 
-It then counts, for the default batch, the kernels in the body of every while loop of the
+With ``--blocks``, the value-and-grad is also timed with those checkpoint blocks at every batch
+(the rows name their ``block``; ``tuner_block`` marks the one ``tuning.train.block_size`` picks for
+that batch), to measure the block rule.
+
+It then counts, for the first batch, the kernels in the body of every while loop of the
 compiled value-and-grad (the HLO text, one loop per ``lax.scan``), by kind: fusions that store
 into a loop buffer in place (``dynamic-update-slice``: the residuals the backward pass reads and
 the block carries), ``pad`` fusions (transposes of slices), reductions, other fusions, copies and
@@ -104,13 +108,17 @@ def _median_alternating(fns: dict, calls: int) -> dict:
     return {k: median(v) for k, v in time_calls(fns, repeats=calls, warmup=0).items()}
 
 
-def measure(batches=(16, 32, 64), calls: int = 9, horizon: float | None = None) -> dict:
+def measure(batches=(16, 32, 64), calls: int = 9, horizon: float | None = None, blocks=None) -> dict:
     """Times and kernel counts (the JSON ``main`` writes); the value-and-grad is the tuner's own
     function (``jax.value_and_grad(tuning.train.training_loss)`` with the problem's static settings).
     ``batches``: training batch sizes, each >= 1; ``calls`` >= 1; ``horizon``: simulated s, > 0, or
-    None for the scenario's."""
+    None for the scenario's; ``blocks``: checkpoint blocks (control steps, each dividing the horizon's
+    steps) to time the value-and-grad with besides the tuner's own (``tuning.train.block_size``), one
+    row each, all alternating with the forward; None: the tuner's block only."""
     if not batches or min(batches) < 1:
         raise ValueError(f"--batches: every batch must be >= 1, got {list(batches)}")
+    if blocks is not None and (not blocks or min(blocks) < 1):
+        raise ValueError(f"--blocks: every block must be >= 1, got {list(blocks)}")
     if calls < 1:
         raise ValueError(f"--calls: must be >= 1, got {calls}")
     if horizon is not None and not horizon > 0:
@@ -119,6 +127,10 @@ def measure(batches=(16, 32, 64), calls: int = 9, horizon: float | None = None) 
     from tuning import train as tr
 
     base = tr.TuneConfig() if horizon is None else tr.TuneConfig(horizon=horizon)
+    n_steps = tr.training_sim(base).n_steps
+    bad = [b for b in (blocks or ()) if n_steps % b]
+    if bad:
+        raise ValueError(f"--blocks: every block must divide the {n_steps} control steps, got {bad}")
     rows, kernels = [], None
     for batch in batches:
         cfg = dataclasses.replace(base, batch=batch)
@@ -132,22 +144,32 @@ def measure(batches=(16, 32, 64), calls: int = 9, horizon: float | None = None) 
         print(f"batch {batch}: compiling the forward and the value-and-grad...", file=sys.stderr, flush=True)
         _, forward_compile = stopwatch(forward, *args, **kw)  # the first call: compiles
         vg = jax.jit(jax.value_and_grad(tr.training_loss, has_aux=True), static_argnames=tuple(kw))
+        own = prob.train_sim.record_every
+        timed = [own] + sorted(set(blocks or ()) - {own})
+        compiled, grad_compile = {}, {}
+        for b in timed:
+            kw_b = dict(kw, sim=dataclasses.replace(prob.train_sim, record_every=b))
+            print(f"batch {batch}: compiling the value-and-grad, block {b}...", file=sys.stderr, flush=True)
 
-        def build():
-            c = vg.lower(*args, **kw).compile()
-            jax.block_until_ready(c(*args))
-            return c
-        compiled, grad_compile = stopwatch(build)
-        med = _median_alternating(dict(forward=lambda: forward(*args, **kw), grad=lambda: compiled(*args)), calls)
-        rows.append(dict(batch=batch, devices=1 if prob.mesh is None else sharding.size(prob.mesh),
-                         control_steps=prob.train_sim.n_steps, block=prob.train_sim.record_every,
-                         forward_s=med["forward"], value_and_grad_s=med["grad"],
-                         ratio=med["grad"] / med["forward"], forward_compile_s=forward_compile,
-                         grad_compile_s=grad_compile))
-        print(f"batch {batch}: forward {med['forward']:.4f} s, value_and_grad {med['grad']:.4f} s, "
-              f"ratio {med['grad'] / med['forward']:.2f}", flush=True)
+            def build():
+                c = vg.lower(*args, **kw_b).compile()
+                jax.block_until_ready(c(*args))
+                return c
+            compiled[b], grad_compile[b] = stopwatch(build)
+        fns = dict(forward=lambda: forward(*args, **kw))
+        fns.update({b: (lambda c=compiled[b]: c(*args)) for b in timed})
+        med = _median_alternating(fns, calls)
+        for b in timed:
+            rows.append(dict(batch=batch, devices=1 if prob.mesh is None else sharding.size(prob.mesh),
+                             control_steps=n_steps, block=b, tuner_block=b == own,
+                             forward_s=med["forward"], value_and_grad_s=med[b],
+                             ratio=med[b] / med["forward"], forward_compile_s=forward_compile,
+                             grad_compile_s=grad_compile[b]))
+            tag = " (the tuner's)" if b == own else ""
+            print(f"batch {batch}, block {b}{tag}: forward {med['forward']:.4f} s, "
+                  f"value_and_grad {med[b]:.4f} s, ratio {med[b] / med['forward']:.2f}", flush=True)
         if kernels is None:
-            kernels = dict(batch=batch, loops=loop_kernels(compiled.as_text()))
+            kernels = dict(batch=batch, loops=loop_kernels(compiled[own].as_text()))
     return dict(command="python -m experiments.benchmarks.benchmark_tuning_step", calls=calls,
                 dtype=str(jnp.result_type(float)), rows=rows, kernels=kernels)
 
@@ -160,6 +182,9 @@ def main(argv=None):
                  json_flag("results/tuning_step.json", help="output JSON (default results/tuning_step.json)")])
     ap.add_argument("--batches", type=int, nargs="+", default=[16, 32, 64],
                     help="training batch sizes timed (default 16 32 64; the first is the one whose kernels are counted)")
+    ap.add_argument("--blocks", type=int, nargs="+", default=None, metavar="B",
+                    help="also time the value-and-grad with these checkpoint blocks (control steps, each dividing the "
+                         "horizon's steps), alternating with the tuner's own block (default: the tuner's block only)")
     ap.add_argument("--calls", type=int, default=9, help="timed calls of each function per batch, median (default 9)")
     ap.add_argument("--devices", type=int, default=None,
                     help="XLA host devices the batch is split over (default: one per CPU core, as python -m tuning "
@@ -172,7 +197,7 @@ def main(argv=None):
         ap.error(f"--{e}")
     setup(precision="float64", backend=None)
     try:
-        res = measure(tuple(args.batches), args.calls, args.horizon)
+        res = measure(tuple(args.batches), args.calls, args.horizon, args.blocks)
     except ValueError as e:  # checked before anything is compiled
         ap.error(str(e))
     res["command"] = command_line(ap.prog, argv)
