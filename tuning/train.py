@@ -585,30 +585,36 @@ class Problem(NamedTuple):
     precision: object = None     # dtype name the training loss casts to (None: the inputs' own, float64)
 
 
+def data_devices(cfg: TuneConfig, batch: int | None = None) -> int:
+    """The devices ``data_mesh`` splits ``batch`` (default ``cfg.batch``) over: every device when
+    ``cfg.data_parallel``, there are several and the batch is a multiple of their count, else 1."""
+    n = len(jax.devices())
+    batch = cfg.batch if batch is None else batch
+    return n if cfg.data_parallel and n > 1 and batch % n == 0 else 1
+
+
 def data_mesh(cfg: TuneConfig, batch: int | None = None, name: str = "batch"):
     """The mesh of every device when ``cfg.data_parallel`` and there are several, else None. A
     batch that is not a multiple of the device count runs on one device (with a warning)."""
-    n = len(jax.devices())
-    if not cfg.data_parallel or n == 1:
-        return None
     batch = cfg.batch if batch is None else batch
-    if batch % n:
+    if data_devices(cfg, batch) > 1:
+        return sharding.sample_mesh()
+    n = len(jax.devices())
+    if cfg.data_parallel and n > 1:
         warnings.warn(f"TuneConfig.{name} {batch} is not a multiple of the {n} devices: it runs on one device",
                       stacklevel=2)
-        return None
-    return sharding.sample_mesh()
+    return None
 
 
 def training_sim(cfg: TuneConfig, samples_per_device: int | None = None) -> scvjax.SimConfig:
     """The training SimConfig of ``cfg`` (no record, the block checkpoint when ``cfg.remat``, the
     smooth saturation where there are actuators); ``samples_per_device``: the training rollouts each
-    device runs a step (default: ``cfg.batch`` over ``data_mesh(cfg)``'s devices), which sets the
-    block (``block_size``)."""
+    device runs a step (default: ``cfg.batch`` over ``data_devices(cfg)``), which sets the block
+    (``block_size``)."""
     sc = cfg.resolved_scenario
     n = sc.sim().n_steps
     if samples_per_device is None:
-        n_dev = len(jax.devices())  # as data_mesh splits the batch (without its warning)
-        samples_per_device = cfg.batch // n_dev if cfg.data_parallel and cfg.batch % n_dev == 0 else cfg.batch
+        samples_per_device = cfg.batch // data_devices(cfg)
     return sc.sim(record=False, checkpoint=cfg.remat, record_every=block_size(n, samples_per_device),
                   saturation="smooth" if sc.actuators else "exact")
 

@@ -70,7 +70,7 @@ def main(argv=None):
     if args.rounds < 1:
         ap.error(f"--rounds: must be >= 1, got {args.rounds}")
     setup("float64")
-    from tuning.train import TuneConfig, training_sim
+    from tuning.train import TuneConfig, data_devices, training_sim
     cfg = dataclasses.replace(TuneConfig(), steps=args.steps, keep_best=False, checkpoint_every=10**6)
     times = {k: [] for k in args.populations}
     refs = {k: [] for k in args.populations if k > 1 and args.batch_reference}
@@ -86,9 +86,8 @@ def main(argv=None):
                 print(f"round {r + 1}: one member, batch {k * cfg.batch}: median step {median(t[1:]):.3f} s",
                       flush=True)
     one = median(times[1])
-    n_dev = len(jax.devices())
-    # the checkpoint block each run's training scan uses (tuning.train.block_size of its rollouts per device)
-    block = {k: training_sim(cfg, k * cfg.batch // (n_dev if k * cfg.batch % n_dev == 0 else 1)).record_every
+    # the checkpoint block of each run's training scan (tuning.train.block_size of its rollouts per device)
+    block = {k: training_sim(cfg, k * cfg.batch // data_devices(cfg, k * cfg.batch)).record_every
              for k in args.populations}
     rows = [dict(population=k, step_s_median=median(times[k]), ratio_to_one=median(times[k]) / one,
                  block_steps=block[k],
