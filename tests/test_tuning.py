@@ -98,6 +98,9 @@ def test_block_size_is_sqrt_t_up_to_the_threshold_and_short_above():
     assert block_size(400, 64) == 20  # sqrt(T) below SHORT_BLOCK: kept
     assert block_size(7, 64) == block_size(7) == 1  # a prime horizon: blocks of one step
     assert block_size(1) == 1
+    for bad in ((0, None), (6000, 0)):
+        with pytest.raises(ValueError, match="block_size: n_steps and samples_per_device must be >= 1"):
+            block_size(*bad)
 
 
 @pytest.mark.slow  # 30 s

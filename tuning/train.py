@@ -402,6 +402,9 @@ def block_size(n_steps: int, samples_per_device: int | None = None) -> int:
     ``n_steps`` closest to sqrt(n_steps), where memory ~ T/b + b is smallest; with more than
     ``SHORT_BLOCKS_ABOVE`` samples per device, the divisor closest to min(sqrt(n_steps),
     ``SHORT_BLOCK``) (faster there; T/b carries are stored instead of sqrt(T))."""
+    if n_steps < 1 or (samples_per_device is not None and samples_per_device < 1):
+        raise ValueError(f"block_size: n_steps and samples_per_device must be >= 1, got {n_steps}, "
+                         f"{samples_per_device}")
     r = math.sqrt(n_steps)
     if samples_per_device is not None and samples_per_device > SHORT_BLOCKS_ABOVE:
         r = min(r, SHORT_BLOCK)
