@@ -3,14 +3,20 @@
     python -m experiments.tuning_race [--out results/tuning_race] [--budget 120] [--scenario paper]
                                       [--horizon 3] [--batch 32] [--preset recommended] [--seed 0]
                                       [--learning-rate 0.3] [--population 1] [--jitter 0.1]
+                                      [--optimizer adam]
 
 All three optimise the full tunable set (``tuning.parameterization.FULL_MASK``) from the preset's
 gains, on one fixed batch of training samples, with the training surrogate law. Each gets
 ``--budget`` seconds of wall time after compilation (remat off: the horizon is short).
 
-  * gradient: a population of ``--population`` adam members (member 0 at the start, the others
-    at the start plus N(0, ``--jitter``^2) in raw space) advanced by one jitted, vmapped step;
-    its trace is the best member's best loss;
+  * gradient, ``--optimizer adam`` (the default): a population of ``--population`` adam members
+    (member 0 at the start, the others at the start plus N(0, ``--jitter``^2) in raw space)
+    advanced by one jitted, vmapped step; its trace is the best member's best loss;
+  * gradient, ``--optimizer lbfgs``: one member, ``optax.lbfgs`` with its defaults (memory 10, the
+    zoom line search of at most 20 trials, each a value and gradient on the batch); a step the
+    search ends without a decrease on is rejected for a backtracking steepest-descent step and a
+    fresh curvature memory; its trace is the loss at each iteration's point, its rollouts count
+    every evaluation;
   * pycma (``tuning.cmaes.run_cmaes``) and evosax (``tuning.cmaes_jax.run_cmaes_jax``): CMA-ES with
     population 4 + floor(3 ln n) and sigma0 = 0.3 in raw space, each population one vmapped call.
 
@@ -60,6 +66,10 @@ def main(argv=None):
                          "batch); preset: the preset as it is (default homotopy)")
     ap.add_argument("--jitter", type=float, default=0.1,
                     help="std of the members' start offsets in raw space, member 0 unjittered (default 0.1)")
+    ap.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam",
+                    help="the gradient method: adam (members of --population, step --learning-rate, global-norm "
+                         "clipping at 1) or lbfgs (optax.lbfgs with its defaults and its zoom line search, one "
+                         "member: --population 1; --learning-rate unused) (default adam)")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.budget) and args.budget > 0):
         ap.error("--budget: must be > 0")
@@ -69,6 +79,8 @@ def main(argv=None):
         ap.error("--population: must be >= 1")
     if not (math.isfinite(args.jitter) and args.jitter >= 0):
         ap.error("--jitter: must be >= 0")
+    if args.optimizer == "lbfgs" and args.population != 1:
+        ap.error("--population: must be 1 with --optimizer lbfgs (its line search is one member's)")
     check_out_dir(args.out, ap)
     t_command = time.perf_counter()
     try:
@@ -111,42 +123,11 @@ def main(argv=None):
     print(f"{flat0.size} raw parameters, batch {args.batch}, horizon {args.horizon} s, "
           f"gradient population {args.population}", flush=True)
 
-    # --- gradient: K adam members (clipped), one jitted vmapped step ---
     K = args.population
-    rng = np.random.default_rng(args.seed)
-    X0 = np.tile(np.asarray(flat0), (K, 1))
-    X0[1:] += args.jitter * rng.standard_normal((K - 1, flat0.size))
-    X0 = jnp.asarray(X0, flat0.dtype)
-    opt = optax.chain(optax.clip_by_global_norm(cfg.optimizer.clip_norm), optax.adam(args.learning_rate))
-
-    def member_step(x, s):
-        val, g = jax.value_and_grad(loss_flat)(x)
-        u, s = opt.update(g, s, x)
-        return val, optax.apply_updates(x, u), s
-
-    step = jax.jit(jax.vmap(member_step))
-    st0 = jax.vmap(opt.init)(X0)
-    t0 = time.perf_counter()
-    jax.block_until_ready(step(X0, st0))
-    grad_compile = time.perf_counter() - t0
-    X, st = X0, st0
-    g_trace, best = [], np.inf
-    start = time.perf_counter()
-    it = 0
-    while True:
-        vals, X, st = step(X, st)
-        vals = np.asarray(vals, float)  # the members' losses at the point before the step
-        it += 1
-        finite = vals[np.isfinite(vals)]
-        cur = float(finite.min()) if finite.size else float("nan")
-        if finite.size:
-            best = min(best, cur)
-        g_trace.append(dict(step=it, wall_s=time.perf_counter() - start, rollouts=it * K * args.batch, loss=cur,
-                            best_loss=best))
-        if it % 20 == 0:
-            print(f"  gradient step {it}: best member {cur:.4g} ({g_trace[-1]['wall_s']:.0f} s)", flush=True)
-        if g_trace[-1]["wall_s"] >= args.budget:
-            break
+    if args.optimizer == "adam":
+        g_trace, grad_compile = _adam_members(loss_flat, flat0, K, args, cfg.optimizer.clip_norm)
+    else:
+        g_trace, grad_compile = _lbfgs_member(loss_flat, flat0, args)
 
     # --- CMA-ES, pycma and evosax ---
     def prog(name):
@@ -187,7 +168,7 @@ def main(argv=None):
         speedups[name] = dict(wall=(t_c / g_t["time_s"]) if g_t["reached"] else None,
                               rollouts=(r_c / g_t["rollouts"]) if g_t["reached"] else None,
                               lower_bound=not c["reached"])
-    summary = dict(parameters=int(flat0.size), start=args.start, start_moved_by_homotopy=start_moved, batch=args.batch, horizon_s=args.horizon, budget_s=args.budget,
+    summary = dict(parameters=int(flat0.size), optimizer=args.optimizer, start=args.start, start_moved_by_homotopy=start_moved, batch=args.batch, horizon_s=args.horizon, budget_s=args.budget,
                    scenario=args.scenario, population=K, jitter=args.jitter, learning_rate=args.learning_rate,
                    start_loss=float(loss_flat(flat0)), cma_best_loss=res.best_loss,
                    grad_best_loss=g_trace[-1]["best_loss"],
@@ -209,7 +190,7 @@ def main(argv=None):
     write_json(args.out / "race.json", summary)
 
     import matplotlib.pyplot as plt
-    labels = {"gradient": f"gradient (adam, population {K})", "pycma": "CMA-ES (pycma)", "evosax": "CMA-ES (evosax)"}
+    labels = {"gradient": f"gradient (adam, population {K})" if args.optimizer == "adam" else "gradient (L-BFGS)", "pycma": "CMA-ES (pycma)", "evosax": "CMA-ES (evosax)"}
     # The y axis is each method's best loss relative to the lowest loss any method reached, minus 1,
     # floored at a third of the smallest non-zero excess (GAP_FLOOR when there is none) so the winner's
     # last point stays on the log axis: a race decided in the last per cent of the loss (a start near
@@ -248,6 +229,115 @@ def main(argv=None):
         print(f"  gradient vs {name}: " + (f"{ge}{sp['wall']:.3g}x sooner in wall time, {ge}{sp['rollouts']:.3g}x fewer "
                                            "rollouts" if g_t["reached"] else "no ratio (the gradient missed the target)"))
     return 0
+
+
+def _adam_members(loss_flat, flat0, K, args, clip_norm):
+    """K adam members (clipped) advanced by one jitted, vmapped step until ``args.budget`` wall seconds."""
+    rng = np.random.default_rng(args.seed)
+    X0 = np.tile(np.asarray(flat0), (K, 1))
+    X0[1:] += args.jitter * rng.standard_normal((K - 1, flat0.size))
+    X0 = jnp.asarray(X0, flat0.dtype)
+    opt = optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(args.learning_rate))
+
+    def member_step(x, s):
+        val, g = jax.value_and_grad(loss_flat)(x)
+        u, s = opt.update(g, s, x)
+        return val, optax.apply_updates(x, u), s
+
+    step = jax.jit(jax.vmap(member_step))
+    st0 = jax.vmap(opt.init)(X0)
+    t0 = time.perf_counter()
+    jax.block_until_ready(step(X0, st0))
+    grad_compile = time.perf_counter() - t0
+    X, st = X0, st0
+    g_trace, best = [], np.inf
+    start = time.perf_counter()
+    it = 0
+    while True:
+        vals, X, st = step(X, st)
+        vals = np.asarray(vals, float)  # the members' losses at the point before the step
+        it += 1
+        finite = vals[np.isfinite(vals)]
+        cur = float(finite.min()) if finite.size else float("nan")
+        if finite.size:
+            best = min(best, cur)
+        g_trace.append(dict(step=it, wall_s=time.perf_counter() - start, rollouts=it * K * args.batch, loss=cur,
+                            best_loss=best))
+        if it % 20 == 0:
+            print(f"  gradient step {it}: best member {cur:.4g} ({g_trace[-1]['wall_s']:.0f} s)", flush=True)
+        if g_trace[-1]["wall_s"] >= args.budget:
+            return g_trace, grad_compile
+
+
+FALLBACK_HALVINGS = 30  # L-BFGS fallback: the most halvings of the steepest-descent step (from 1 in raw space)
+
+
+def _lbfgs_member(loss_flat, flat0, args):
+    """One ``optax.lbfgs`` member (its defaults, zoom line search) until ``args.budget`` wall seconds.
+
+    A safeguard optax does not have: when the zoom search ends without a decrease (it failed within
+    its 20 trials, and optax takes its last trial however bad), the step is rejected; the member
+    instead backtracks along the steepest descent (a unit step in raw space, halved until the loss
+    falls by 1e-4 of the first-order decrease, forward rollouts only, at most ``FALLBACK_HALVINGS``
+    halvings) and restarts the curvature memory there. Each iteration's trace entry is the loss at
+    the point it ends on and the rollouts of every evaluation so far: one value-and-gradient of the
+    batch per zoom trial, plus the first point's and one per restart, and one forward batch per
+    fallback trial."""
+    opt = optax.lbfgs()
+    value_and_grad = optax.value_and_grad_from_state(loss_flat)
+
+    def steepest_descent(x, v, g):
+        gnorm = jnp.sqrt(jnp.sum(g * g))
+        d = -g / jnp.maximum(gnorm, jnp.finfo(g.dtype).tiny)
+
+        def armijo(c):
+            t, f, n = c
+            return ~(jnp.isfinite(f) & (f <= v - 1e-4 * t * gnorm)) & (n <= FALLBACK_HALVINGS)
+
+        def halve(c):
+            t, _, n = c
+            return t / 2, loss_flat(x + (t / 2) * d), n + 1
+
+        t, f, n = jax.lax.while_loop(armijo, halve, (jnp.asarray(1.0, x.dtype), loss_flat(x + d), jnp.asarray(1)))
+        moved = jnp.isfinite(f) & (f <= v - 1e-4 * t * gnorm)
+        return jnp.where(moved, x + t * d, x), jnp.where(moved, f, v), n
+
+    @jax.jit
+    def step(x, s):
+        v, g = value_and_grad(x, state=s)
+        u, s_new = opt.update(g, s, x, value=v, grad=g, value_fn=loss_flat)
+        v_new = optax.tree.get(s_new, "value")
+        ok = jnp.isfinite(v_new) & (v_new < v)
+        x_out, v_out, n_fallback = jax.lax.cond(
+            ok, lambda: (optax.apply_updates(x, u), v_new, jnp.asarray(0)), lambda: steepest_descent(x, v, g))
+        reset = optax.tree.cast_like(opt.init(x_out), s_new)  # its value is inf: the next step evaluates x_out
+        s_out = jax.tree.map(lambda a, b: jnp.where(ok, a, b), s_new, reset)
+        return x_out, s_out, v_out, optax.tree.get(s_new, "num_linesearch_steps"), ok, n_fallback
+
+    s0 = opt.init(flat0)
+    t0 = time.perf_counter()
+    x1, s1, *_ = step(flat0, s0)
+    jax.block_until_ready(step(x1, s1))  # the state's second iteration has its own signature: compile it too
+    grad_compile = time.perf_counter() - t0
+    x, s = flat0, s0
+    g_trace, best, evals, restarts = [], np.inf, 1, 0
+    start = time.perf_counter()
+    it = 0
+    while True:
+        x, s, val, trials, ok, n_fallback = step(x, s)
+        val, ok, n_fallback = float(val), bool(ok), int(n_fallback)
+        evals += int(trials) + (0 if ok else 1 + n_fallback)  # a restart evaluates its point again
+        restarts += not ok
+        it += 1
+        if math.isfinite(val):
+            best = min(best, val)
+        g_trace.append(dict(step=it, wall_s=time.perf_counter() - start, rollouts=evals * args.batch, loss=val,
+                            best_loss=best, linesearch_trials=int(trials), accepted=ok, fallback_trials=n_fallback))
+        if it % 10 == 0:
+            print(f"  L-BFGS iteration {it}: loss {val:.6g} ({g_trace[-1]['wall_s']:.0f} s, {evals} evaluations, "
+                  f"{restarts} restarts)", flush=True)
+        if g_trace[-1]["wall_s"] >= args.budget:
+            return g_trace, grad_compile
 
 
 if __name__ == "__main__":

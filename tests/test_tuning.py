@@ -332,6 +332,45 @@ def test_tuning_race_runs(tmp_path):
     assert (tmp_path / "race.png").exists()
 
 
+@pytest.mark.slow
+def test_tuning_race_lbfgs_counts_every_line_search_trial(tmp_path):
+    pytest.importorskip("cma")
+    pytest.importorskip("evosax")
+    from experiments.tuning_race import main
+    assert main(["--out", str(tmp_path), "--budget", "2", "--horizon", "0.1", "--batch", "2",
+                 "--optimizer", "lbfgs"]) == 0
+    d = json.loads((tmp_path / "race.json").read_text())
+    assert d["optimizer"] == "lbfgs"
+    g = d["gradient"]
+    evals = np.cumsum([e["linesearch_trials"] + (0 if e["accepted"] else 1 + e["fallback_trials"]) for e in g])
+    assert [e["rollouts"] for e in g] == [int(2 * (1 + n)) for n in evals]  # the first point, trials, restarts
+    losses = [e["loss"] for e in g]
+    assert all(b <= a for a, b in zip([d["start_loss"]] + losses, losses))  # a step without a decrease is rejected
+    best = np.minimum.accumulate([e["loss"] for e in g])
+    np.testing.assert_array_equal([e["best_loss"] for e in g], best)
+    assert g[-1]["best_loss"] <= d["start_loss"]
+
+
+def test_tuning_race_lbfgs_rejects_a_failed_line_search():
+    # a cliff the minimum sits on: optax's zoom search fails there and takes its last trial, over the
+    # cliff (loss > 1000); the race's safeguard rejects that step for a backtracking steepest descent
+    import types
+    from experiments.tuning_race import _lbfgs_member
+    cliff = lambda x: jnp.where(jnp.sum(x ** 2) < 0.5, jnp.sum((x - 2.0) ** 2), 1e3 + jnp.sum(x ** 2))
+    trace, _ = _lbfgs_member(cliff, jnp.zeros(3, jnp.float64), types.SimpleNamespace(budget=0.3, batch=1))
+    losses = [e["loss"] for e in trace]
+    assert any(not e["accepted"] for e in trace)
+    assert all(b <= a for a, b in zip(losses, losses[1:])) and max(losses) < 9.0
+    assert losses[-1] == pytest.approx(3 * (2 - 0.5 ** 0.5 / 3 ** 0.5) ** 2, rel=1e-3)  # the ball's nearest point
+
+
+def test_tuning_race_refuses_an_lbfgs_population(capsys):
+    from experiments.tuning_race import main
+    with pytest.raises(SystemExit):
+        main(["--optimizer", "lbfgs", "--population", "4"])
+    assert "--population: must be 1 with --optimizer lbfgs" in capsys.readouterr().err
+
+
 @pytest.mark.slow  # 35 s; the keep-best test poisons a step with a non-finite gradient too
 def test_non_finite_gradients_are_skipped_counted_and_stop_the_run(tmp_path, monkeypatch):
     import tuning.train as tr
