@@ -377,27 +377,46 @@ print(json.dumps(out))
 """
 
 
-BEFORE_SENSING_CPU = "AMD EPYC"
+# digests of the BEFORE_SENSING rollouts as 27eb51c's code computes them (its module paths), per processor:
+# XLA compiles for the host's instruction set, so the last bits, and the paper rollout's digests with them,
+# differ between an AVX2 and an AVX-512 host of the same model name. Key: (model name, AVX-512 or not).
+BEFORE_SENSING_DIGESTS = {
+    ("AMD EPYC", False): {"admissible_ise": "81e36971f1852032", "admissible_u": "df1e68114f15ff30",
+                          "admissible_x": "ec9583b77f416c20", "paper_ise": "61d1a5082677a36e",
+                          "paper_u": "5dc0701e9c769534", "paper_x": "a8f714129ae5ea9d"},
+    # recorded on an AMD EPYC of CPU family 26, model 2
+    ("AMD EPYC", True): {"admissible_ise": "81e36971f1852032", "admissible_u": "df1e68114f15ff30",
+                         "admissible_x": "ec9583b77f416c20", "paper_ise": "04dc40aaf71b49a5",
+                         "paper_u": "f3bbfb3759f41a30", "paper_x": "1a85067f71b6c504"},
+}
+
+
+def _processor():
+    """(model name, whether the CPU has AVX-512F) from /proc/cpuinfo, or None where it cannot be read."""
+    from pathlib import Path
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        model = next(ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name"))
+        flags = next(ln.split(":", 1)[1].split() for ln in lines if ln.startswith("flags"))
+    except (OSError, StopIteration):
+        return None
+    return model, "avx512f" in flags
 
 
 def test_without_sensors_the_rollouts_are_those_before_sensing_existed():
     # digests of 2 s rollouts (4 samples, admissible with the gains tuned then, tests/data/gains_version1.json,
     # and paper with recommended),
     # computed by the code before sensing, faults and the servo-rate metrics were added (commit 27eb51c),
-    # under the library's compiler settings (a subprocess without the suite's fast-compile flags)
-    # XLA's code, and so the last bits, depend on the processor: the digests hold for the processor
-    # they were recorded on (``BEFORE_SENSING_CPU``); elsewhere the test says so and skips
+    # under the library's compiler settings (a subprocess without the suite's fast-compile flags);
+    # they hold for the processors they were recorded on (BEFORE_SENSING_DIGESTS); elsewhere the test
+    # says so and skips
     import os
     import subprocess
     import sys
     from pathlib import Path
-    try:
-        model = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                     if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        model = None
-    if model != BEFORE_SENSING_CPU:
-        pytest.skip(f"digests recorded on {BEFORE_SENSING_CPU!r}, this processor is {model!r}")
+    proc = _processor()
+    if proc not in BEFORE_SENSING_DIGESTS:
+        pytest.skip(f"digests recorded on {sorted(BEFORE_SENSING_DIGESTS)}, this processor is {proc!r}")
     root = Path(__file__).resolve().parents[1]
     test_flags = os.environ["SCVJAX_TEST_XLA_FLAGS"].split()
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in test_flags)
@@ -405,9 +424,7 @@ def test_without_sensors_the_rollouts_are_those_before_sensing_existed():
                        env=dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(root)))
     assert r.returncode == 0, r.stderr[-2000:]
     got = json.loads(r.stdout.strip().splitlines()[-1])
-    assert got == {"admissible_ise": "81e36971f1852032", "admissible_u": "df1e68114f15ff30",
-                   "admissible_x": "ec9583b77f416c20", "paper_ise": "61d1a5082677a36e",
-                   "paper_u": "5dc0701e9c769534", "paper_x": "a8f714129ae5ea9d"}
+    assert got == BEFORE_SENSING_DIGESTS[proc]
 
 
 def test_a_scaled_suite_keeps_its_filter_design():
