@@ -279,10 +279,11 @@ def _lbfgs_member(loss_flat, flat0, args):
     its 20 trials, and optax takes its last trial however bad), the step is rejected; the member
     instead backtracks along the steepest descent (a unit step in raw space, halved until the loss
     falls by 1e-4 of the first-order decrease, forward rollouts only, at most ``FALLBACK_HALVINGS``
-    halvings) and restarts the curvature memory there. Each iteration's trace entry is the loss at
-    the point it ends on and the rollouts of every evaluation so far: one value-and-gradient of the
-    batch per zoom trial, plus the first point's and one per restart, and one forward batch per
-    fallback trial."""
+    halvings) and restarts the curvature memory there. The decrease is judged on the loss at the new
+    point itself, one forward batch (the search's own value was at a point that rounds otherwise).
+    Each iteration's trace entry is the loss at the point it ends on and the rollouts of every
+    evaluation so far: one value-and-gradient of the batch per zoom trial, plus the first point's
+    and one per restart, and one forward batch for each new point and each fallback trial."""
     opt = optax.lbfgs()
     value_and_grad = optax.value_and_grad_from_state(loss_flat)
 
@@ -306,12 +307,16 @@ def _lbfgs_member(loss_flat, flat0, args):
     def step(x, s):
         v, g = value_and_grad(x, state=s)
         u, s_new = opt.update(g, s, x, value=v, grad=g, value_fn=loss_flat)
-        v_new = optax.tree.get(s_new, "value")
+        x_new = optax.apply_updates(x, u)
+        # the loss at the new point itself: the search evaluated x + t d, which rounds otherwise, and on
+        # a chattering rollout that moves the loss by up to 1e-8 relative
+        v_new = loss_flat(x_new)
         ok = jnp.isfinite(v_new) & (v_new < v)
         x_out, v_out, n_fallback = jax.lax.cond(
-            ok, lambda: (optax.apply_updates(x, u), v_new, jnp.asarray(0)), lambda: steepest_descent(x, v, g))
+            ok, lambda: (x_new, v_new, jnp.asarray(0)), lambda: steepest_descent(x, v, g))
         reset = optax.tree.cast_like(opt.init(x_out), s_new)  # its value is inf: the next step evaluates x_out
-        s_out = jax.tree.map(lambda a, b: jnp.where(ok, a, b), s_new, reset)
+        kept = optax.tree.set(s_new, value=v_new)  # the next search starts from the point's own loss
+        s_out = jax.tree.map(lambda a, b: jnp.where(ok, a, b), kept, reset)
         return x_out, s_out, v_out, optax.tree.get(s_new, "num_linesearch_steps"), ok, n_fallback
 
     s0 = opt.init(flat0)
@@ -326,7 +331,7 @@ def _lbfgs_member(loss_flat, flat0, args):
     while True:
         x, s, val, trials, ok, n_fallback = step(x, s)
         val, ok, n_fallback = float(val), bool(ok), int(n_fallback)
-        evals += int(trials) + (0 if ok else 1 + n_fallback)  # a restart evaluates its point again
+        evals += int(trials) + 1 + (0 if ok else 1 + n_fallback)  # the new point's loss; a restart evaluates again
         restarts += not ok
         it += 1
         if math.isfinite(val):

@@ -342,10 +342,13 @@ def test_tuning_race_lbfgs_counts_every_line_search_trial(tmp_path):
     d = json.loads((tmp_path / "race.json").read_text())
     assert d["optimizer"] == "lbfgs"
     g = d["gradient"]
-    evals = np.cumsum([e["linesearch_trials"] + (0 if e["accepted"] else 1 + e["fallback_trials"]) for e in g])
+    evals = np.cumsum([e["linesearch_trials"] + 1 + (0 if e["accepted"] else 1 + e["fallback_trials"]) for e in g])
     assert [e["rollouts"] for e in g] == [int(2 * (1 + n)) for n in evals]  # the first point, trials, restarts
     losses = [e["loss"] for e in g]
-    assert all(b <= a for a, b in zip([d["start_loss"]] + losses, losses))  # a step without a decrease is rejected
+    # a step without a decrease is rejected: the losses never rise, to the rounding between the loss
+    # compiled alone and inside the value-and-gradient (a restart's), which on a chattering rollout is
+    # up to about 1e-7 relative under the suite's compiler flags
+    assert all(b <= a * (1 + 1e-6) for a, b in zip([d["start_loss"]] + losses, losses))
     best = np.minimum.accumulate([e["loss"] for e in g])
     np.testing.assert_array_equal([e["best_loss"] for e in g], best)
     assert g[-1]["best_loss"] <= d["start_loss"]
