@@ -291,16 +291,16 @@ def _lbfgs_member(loss_flat, flat0, args):
         gnorm = jnp.sqrt(jnp.sum(g * g))
         d = -g / jnp.maximum(gnorm, jnp.finfo(g.dtype).tiny)
 
-        def armijo(c):
-            t, f, n = c
-            return ~(jnp.isfinite(f) & (f <= v - 1e-4 * t * gnorm)) & (n <= FALLBACK_HALVINGS)
+        def sufficient(t, f):  # Armijo: the loss falls by 1e-4 of the first-order decrease t |g|
+            return jnp.isfinite(f) & (f <= v - 1e-4 * t * gnorm)
 
         def halve(c):
             t, _, n = c
             return t / 2, loss_flat(x + (t / 2) * d), n + 1
 
-        t, f, n = jax.lax.while_loop(armijo, halve, (jnp.asarray(1.0, x.dtype), loss_flat(x + d), jnp.asarray(1)))
-        moved = jnp.isfinite(f) & (f <= v - 1e-4 * t * gnorm)
+        t, f, n = jax.lax.while_loop(lambda c: ~sufficient(c[0], c[1]) & (c[2] <= FALLBACK_HALVINGS), halve,
+                                     (jnp.asarray(1.0, x.dtype), loss_flat(x + d), jnp.asarray(1)))
+        moved = sufficient(t, f)
         return jnp.where(moved, x + t * d, x), jnp.where(moved, f, v), n
 
     @jax.jit
@@ -330,14 +330,14 @@ def _lbfgs_member(loss_flat, flat0, args):
     it = 0
     while True:
         x, s, val, trials, ok, n_fallback = step(x, s)
-        val, ok, n_fallback = float(val), bool(ok), int(n_fallback)
-        evals += int(trials) + 1 + (0 if ok else 1 + n_fallback)  # the new point's loss; a restart evaluates again
+        val, trials, ok, n_fallback = float(val), int(trials), bool(ok), int(n_fallback)
+        evals += trials + 1 + (0 if ok else 1 + n_fallback)  # the new point's loss; a restart evaluates again
         restarts += not ok
         it += 1
         if math.isfinite(val):
             best = min(best, val)
         g_trace.append(dict(step=it, wall_s=time.perf_counter() - start, rollouts=evals * args.batch, loss=val,
-                            best_loss=best, linesearch_trials=int(trials), accepted=ok, fallback_trials=n_fallback))
+                            best_loss=best, linesearch_trials=trials, accepted=ok, fallback_trials=n_fallback))
         if it % 10 == 0:
             print(f"  L-BFGS iteration {it}: loss {val:.6g} ({g_trace[-1]['wall_s']:.0f} s, {evals} evaluations, "
                   f"{restarts} restarts)", flush=True)
