@@ -3,7 +3,7 @@
     python -m experiments.tuning_race [--out results/tuning_race] [--budget 120] [--scenario paper]
                                       [--horizon 3] [--batch 32] [--preset recommended] [--seed 0]
                                       [--learning-rate 0.3] [--population 1] [--jitter 0.1]
-                                      [--optimizer adam]
+                                      [--optimizer adam] [--linesearch zoom]
 
 All three optimise the full tunable set (``tuning.parameterization.FULL_MASK``) from the preset's
 gains, on one fixed batch of training samples, with the training surrogate law. Each gets
@@ -12,11 +12,12 @@ gains, on one fixed batch of training samples, with the training surrogate law. 
   * gradient, ``--optimizer adam`` (the default): a population of ``--population`` adam members
     (member 0 at the start, the others at the start plus N(0, ``--jitter``^2) in raw space)
     advanced by one jitted, vmapped step; its trace is the best member's best loss;
-  * gradient, ``--optimizer lbfgs``: one member, ``optax.lbfgs`` with its defaults (memory 10, the
-    zoom line search of at most 20 trials, each a value and gradient on the batch); a step the
-    search ends without a decrease on is rejected for a backtracking steepest-descent step and a
-    fresh curvature memory; its trace is the loss at each iteration's point, its rollouts count
-    every evaluation;
+  * gradient, ``--optimizer lbfgs``: one member, ``optax.lbfgs`` (memory 10) with the line search
+    ``--linesearch``: zoom (optax's default, at most 20 trials, each a value and gradient on the
+    batch) or backtracking (the Armijo condition alone, the unit step halved, each trial one
+    forward batch, one value and gradient per iteration); a step the search ends without a
+    decrease on is rejected for a backtracking steepest-descent step and a fresh curvature
+    memory; its trace is the loss at each iteration's point, its rollouts count every evaluation;
   * pycma (``tuning.cmaes.run_cmaes``) and evosax (``tuning.cmaes_jax.run_cmaes_jax``): CMA-ES with
     population 4 + floor(3 ln n) and sigma0 = 0.3 in raw space, each population one vmapped call.
 
@@ -70,6 +71,11 @@ def main(argv=None):
                     help="the gradient method: adam (members of --population, step --learning-rate, global-norm "
                          "clipping at 1) or lbfgs (optax.lbfgs with its defaults and its zoom line search, one "
                          "member: --population 1; --learning-rate unused) (default adam)")
+    ap.add_argument("--linesearch", choices=("zoom", "backtracking"), default="zoom",
+                    help="with --optimizer lbfgs, its line search: zoom (optax's default, the strong Wolfe "
+                         "conditions, at most 20 value-and-gradient trials) or backtracking (the Armijo "
+                         "condition alone, the unit step halved at most 20 times, forward trials; a pair of "
+                         "non-positive curvature restarts the memory) (default zoom)")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.budget) and args.budget > 0):
         ap.error("--budget: must be > 0")
@@ -79,6 +85,8 @@ def main(argv=None):
         ap.error("--population: must be >= 1")
     if not (math.isfinite(args.jitter) and args.jitter >= 0):
         ap.error("--jitter: must be >= 0")
+    if args.optimizer != "lbfgs" and args.linesearch != "zoom":
+        ap.error("--linesearch: only with --optimizer lbfgs (adam takes no line search)")
     if args.optimizer == "lbfgs" and args.population != 1:
         ap.error("--population: must be 1 with --optimizer lbfgs (its line search is one member's)")
     check_out_dir(args.out, ap)
@@ -168,7 +176,8 @@ def main(argv=None):
         speedups[name] = dict(wall=(t_c / g_t["time_s"]) if g_t["reached"] else None,
                               rollouts=(r_c / g_t["rollouts"]) if g_t["reached"] else None,
                               lower_bound=not c["reached"])
-    summary = dict(parameters=int(flat0.size), optimizer=args.optimizer, start=args.start, start_moved_by_homotopy=start_moved, batch=args.batch, horizon_s=args.horizon, budget_s=args.budget,
+    summary = dict(parameters=int(flat0.size), optimizer=args.optimizer,
+                   linesearch=args.linesearch if args.optimizer == "lbfgs" else None, start=args.start, start_moved_by_homotopy=start_moved, batch=args.batch, horizon_s=args.horizon, budget_s=args.budget,
                    scenario=args.scenario, population=K, jitter=args.jitter, learning_rate=args.learning_rate,
                    start_loss=float(loss_flat(flat0)), cma_best_loss=res.best_loss,
                    grad_best_loss=g_trace[-1]["best_loss"],
@@ -190,7 +199,7 @@ def main(argv=None):
     write_json(args.out / "race.json", summary)
 
     import matplotlib.pyplot as plt
-    labels = {"gradient": f"gradient (adam, population {K})" if args.optimizer == "adam" else "gradient (L-BFGS)", "pycma": "CMA-ES (pycma)", "evosax": "CMA-ES (evosax)"}
+    labels = {"gradient": f"gradient (adam, population {K})" if args.optimizer == "adam" else f"gradient (L-BFGS, {args.linesearch})", "pycma": "CMA-ES (pycma)", "evosax": "CMA-ES (evosax)"}
     # The y axis is each method's best loss relative to the lowest loss any method reached, minus 1,
     # floored at a third of the smallest non-zero excess (GAP_FLOOR when there is none) so the winner's
     # last point stays on the log axis: a race decided in the last per cent of the loss (a start near
@@ -269,42 +278,55 @@ def _adam_members(loss_flat, flat0, K, args, clip_norm):
             return g_trace, grad_compile
 
 
+BACKTRACKING_HALVINGS = 20  # L-BFGS, --linesearch backtracking: the most halvings of the unit step (21 trials)
 FALLBACK_HALVINGS = 30  # L-BFGS fallback: the most halvings of the steepest-descent step (from 1 in raw space)
 
 
 def _lbfgs_member(loss_flat, flat0, args):
-    """One ``optax.lbfgs`` member (its defaults, zoom line search) until ``args.budget`` wall seconds.
+    """One ``optax.lbfgs`` member (memory 10) until ``args.budget`` wall seconds, with the line search
+    ``args.linesearch`` (default "zoom"):
 
-    A safeguard optax does not have: when the zoom search ends without a decrease (it failed within
-    its 20 trials, and optax takes its last trial however bad), the step is rejected; the member
-    instead backtracks along the steepest descent (a unit step in raw space, halved until the loss
-    falls by 1e-4 of the first-order decrease, forward rollouts only, at most ``FALLBACK_HALVINGS``
-    halvings) and restarts the curvature memory there. The decrease is judged on the loss at the new
-    point itself, one forward batch (the search's own value was at a point that rounds otherwise).
-    Each iteration's trace entry is the loss at the point it ends on and the rollouts of every
-    evaluation so far: one value-and-gradient of the batch per zoom trial, plus the first point's
-    and one per restart, and one forward batch for each new point and each fallback trial."""
-    opt = optax.lbfgs()
+    * "zoom": optax's default, the zoom search for the strong Wolfe conditions, at most 20 trials,
+      each a value and gradient of the batch. A safeguard optax does not have: when the search ends
+      without a decrease (it failed within its 20 trials, and optax takes its last trial however
+      bad), the step is rejected; the member instead backtracks along the steepest descent
+      (``_steepest_descent``) and restarts the curvature memory there. The decrease is judged on
+      the loss at the new point itself, one forward batch (the search's own value was at a point
+      that rounds otherwise). Each iteration's trace entry is the loss at the point it ends on; its
+      rollouts count one value-and-gradient per zoom trial, plus the first point's and one per
+      restart, and one forward batch for each new point and each fallback trial.
+    * "backtracking": the Armijo condition alone (slope 1e-4; ``_backtrack``), the unit step first
+      at every iteration, halved at most ``BACKTRACKING_HALVINGS`` times, each trial one forward
+      batch, along the direction of ``optax.scale_by_lbfgs`` (memory 10, as ``optax.lbfgs``); one
+      value and gradient per iteration, at its start point, whose loss the test takes from the
+      forward of the trial accepted there (the first point's: one forward batch), since the
+      value-and-gradient's compiled loss rounds otherwise, on this chattering rollout up to 5e-6
+      relative at horizon 0.1 s. Near the stability cliff the loss
+      steepens towards it, so no point before the cliff meets the strong Wolfe curvature condition
+      and the zoom spends its 20 trials at the cliff's edge; the Armijo condition alone is met there
+      at once. A pair (s, y) of the new iteration with s . y <= 0 (possible without the curvature
+      condition) would make the inverse-Hessian estimate indefinite: the curvature memory is
+      restarted instead. A search that ends without the Armijo decrease is rejected for the
+      steepest-descent fallback, as with zoom. The search is the race's own, not
+      ``optax.scale_by_backtracking_linesearch``: optax's searches return the step, and x + t d
+      recomputed outside the search rounds to a point whose loss, on this chattering rollout, is up
+      to 2e-5 relative from the one the search accepted; ``_backtrack`` returns the point it
+      evaluated. Each iteration's trace entry is the loss at the point it ends on, exact, so the
+      trace never rises; its rollouts count the first point's forward batch, one value-and-gradient
+      per iteration, one forward batch per trial and per fallback trial.
+    """
+    backtracking = getattr(args, "linesearch", "zoom") == "backtracking"
+    opt = optax.scale_by_lbfgs() if backtracking else optax.lbfgs()
     value_and_grad = optax.value_and_grad_from_state(loss_flat)
 
-    def steepest_descent(x, v, g):
-        gnorm = jnp.sqrt(jnp.sum(g * g))
-        d = -g / jnp.maximum(gnorm, jnp.finfo(g.dtype).tiny)
+    def fresh(x, like):  # a fresh curvature memory at x (zoom's: its value is inf, the next step evaluates x)
+        return optax.tree.cast_like(opt.init(x), like)
 
-        def sufficient(t, f):  # Armijo: the loss falls by 1e-4 of the first-order decrease t |g|
-            return jnp.isfinite(f) & (f <= v - 1e-4 * t * gnorm)
-
-        def halve(c):
-            t, _, n = c
-            return t / 2, loss_flat(x + (t / 2) * d), n + 1
-
-        t, f, n = jax.lax.while_loop(lambda c: ~sufficient(c[0], c[1]) & (c[2] <= FALLBACK_HALVINGS), halve,
-                                     (jnp.asarray(1.0, x.dtype), loss_flat(x + d), jnp.asarray(1)))
-        moved = sufficient(t, f)
-        return jnp.where(moved, x + t * d, x), jnp.where(moved, f, v), n
+    def pick(ok, a, b):
+        return jax.tree.map(lambda u, v: jnp.where(ok, u, v), a, b)
 
     @jax.jit
-    def step(x, s):
+    def step_zoom(x, s, f):  # f unused: the search starts from the state's value
         v, g = value_and_grad(x, state=s)
         u, s_new = opt.update(g, s, x, value=v, grad=g, value_fn=loss_flat)
         x_new = optax.apply_updates(x, u)
@@ -313,36 +335,111 @@ def _lbfgs_member(loss_flat, flat0, args):
         v_new = loss_flat(x_new)
         ok = jnp.isfinite(v_new) & (v_new < v)
         x_out, v_out, n_fallback = jax.lax.cond(
-            ok, lambda: (x_new, v_new, jnp.asarray(0)), lambda: steepest_descent(x, v, g))
-        reset = optax.tree.cast_like(opt.init(x_out), s_new)  # its value is inf: the next step evaluates x_out
+            ok, lambda: (x_new, v_new, jnp.asarray(0)), lambda: _steepest_descent(loss_flat, x, v, g))
         kept = optax.tree.set(s_new, value=v_new)  # the next search starts from the point's own loss
-        s_out = jax.tree.map(lambda a, b: jnp.where(ok, a, b), kept, reset)
-        return x_out, s_out, v_out, optax.tree.get(s_new, "num_linesearch_steps"), ok, n_fallback
+        s_out = pick(ok, kept, fresh(x_out, s_new))
+        return x_out, s_out, v_out, optax.tree.get(s_new, "num_linesearch_steps"), ok, n_fallback, jnp.asarray(False)
 
+    @jax.jit
+    def step_backtracking(x, s, v):  # v: the loss at x, forward (the value-and-gradient's rounds otherwise)
+        g = jax.grad(loss_flat)(x)  # counted as a value-and-gradient: the reverse pass needs the forward
+        # the pair this iteration adds to the memory: restart instead when its curvature is not positive
+        curvature_restart = (s.count > 0) & ~(jnp.vdot(x - s.params, g - s.updates) > 0)
+        s = pick(curvature_restart, fresh(x, s), s)
+        p, s_new = opt.update(g, s, x)
+        d = -p  # the L-BFGS direction, a descent direction while every pair in the memory has s . y > 0
+        x_new, v_new, ok, trials = _backtrack(loss_flat, x, v, d, jnp.vdot(g, d), BACKTRACKING_HALVINGS)
+
+        def fallback():
+            x_f, v_f, _, n = _steepest_descent_exact(loss_flat, x, v, g)
+            return x_f, v_f, n
+        x_out, v_out, n_fallback = jax.lax.cond(ok, lambda: (x_new, v_new, jnp.asarray(0)), fallback)
+        s_out = pick(ok, s_new, fresh(x_out, s_new))
+        return x_out, s_out, v_out, trials, ok, n_fallback, curvature_restart
+
+    step = step_backtracking if backtracking else step_zoom
+    forward = jax.jit(loss_flat)
     s0 = opt.init(flat0)
     t0 = time.perf_counter()
-    x1, s1, *_ = step(flat0, s0)
-    jax.block_until_ready(step(x1, s1))  # the state's second iteration has its own signature: compile it too
+    f0 = forward(flat0)
+    x1, s1, f1, *_ = step(flat0, s0, f0)
+    jax.block_until_ready(step(x1, s1, f1))  # the state's second iteration has its own signature: compile it too
     grad_compile = time.perf_counter() - t0
-    x, s = flat0, s0
-    g_trace, best, evals, restarts = [], np.inf, 1, 0
     start = time.perf_counter()
+    # evals: zoom, its first point's value and gradient; backtracking, the first point's forward loss,
+    # the Armijo test's reference (each iteration's accepted trial is the next one's; f0 for zoom: unused)
+    x, s, f = flat0, s0, forward(flat0) if backtracking else f0
+    g_trace, best, evals, restarts = [], np.inf, 1, 0
     it = 0
     while True:
-        x, s, val, trials, ok, n_fallback = step(x, s)
-        val, trials, ok, n_fallback = float(val), int(trials), bool(ok), int(n_fallback)
-        evals += trials + 1 + (0 if ok else 1 + n_fallback)  # the new point's loss; a restart evaluates again
-        restarts += not ok
+        x, s, f, trials, ok, n_fallback, curvature_restart = step(x, s, f)
+        val, trials, ok, n_fallback = float(f), int(trials), bool(ok), int(n_fallback)
+        if backtracking:  # the gradient, the trials, the fallback's trials
+            evals += 1 + trials + (0 if ok else n_fallback)
+        else:  # the new point's loss; a restart evaluates again
+            evals += trials + 1 + (0 if ok else 1 + n_fallback)
+        restarts += (not ok) + bool(curvature_restart)
         it += 1
         if math.isfinite(val):
             best = min(best, val)
         g_trace.append(dict(step=it, wall_s=time.perf_counter() - start, rollouts=evals * args.batch, loss=val,
-                            best_loss=best, linesearch_trials=trials, accepted=ok, fallback_trials=n_fallback))
+                            best_loss=best, linesearch_trials=trials, accepted=ok, fallback_trials=n_fallback,
+                            curvature_restart=bool(curvature_restart)))
         if it % 10 == 0:
             print(f"  L-BFGS iteration {it}: loss {val:.6g} ({g_trace[-1]['wall_s']:.0f} s, {evals} evaluations, "
                   f"{restarts} restarts)", flush=True)
         if g_trace[-1]["wall_s"] >= args.budget:
             return g_trace, grad_compile
+
+
+def _steepest_descent(loss_flat, x, v, g):
+    """The zoom member's fallback: from x (loss v, gradient g) a unit step in raw space along -g,
+    halved until the loss falls by 1e-4 of the first-order decrease t |g| (forward rollouts only, at
+    most ``FALLBACK_HALVINGS`` halvings). Returns the new point (x when none was found), its loss and
+    the number of trials. The point is x + t d recomputed after the search (the committed zoom races
+    ran so); the backtracking member's fallback is ``_backtrack``, which returns the point it evaluated."""
+    gnorm = jnp.sqrt(jnp.sum(g * g))
+    d = -g / jnp.maximum(gnorm, jnp.finfo(g.dtype).tiny)
+
+    def sufficient(t, f):  # Armijo: the loss falls by 1e-4 of the first-order decrease t |g|
+        return jnp.isfinite(f) & (f <= v - 1e-4 * t * gnorm)
+
+    def halve(c):
+        t, _, n = c
+        return t / 2, loss_flat(x + (t / 2) * d), n + 1
+
+    t, f, n = jax.lax.while_loop(lambda c: ~sufficient(c[0], c[1]) & (c[2] <= FALLBACK_HALVINGS), halve,
+                                 (jnp.asarray(1.0, x.dtype), loss_flat(x + d), jnp.asarray(1)))
+    moved = sufficient(t, f)
+    return jnp.where(moved, x + t * d, x), jnp.where(moved, f, v), n
+
+
+def _steepest_descent_exact(loss_flat, x, v, g):
+    """The backtracking member's fallback: ``_steepest_descent``'s search by ``_backtrack``."""
+    gnorm = jnp.sqrt(jnp.sum(g * g))
+    d = -g / jnp.maximum(gnorm, jnp.finfo(g.dtype).tiny)
+    return _backtrack(loss_flat, x, v, d, -gnorm, FALLBACK_HALVINGS)
+
+
+def _backtrack(loss_flat, x, v, d, slope, halvings):
+    """Armijo backtracking from x (loss v) along d (``slope`` = g . d): the step t = 1, halved until
+    loss(x + t d) <= v + 1e-4 t slope, at most ``halvings`` halvings. The candidate point is carried
+    through the loop and returned as evaluated, never recomputed (see ``_lbfgs_member``). Returns the
+    point (x when no trial passed, or when d is not a descent direction: ``slope`` >= 0), its loss,
+    whether it moved and the number of trials (forward batches)."""
+    def sufficient(t, f):
+        return jnp.isfinite(f) & (f <= v + 1e-4 * t * slope) & (slope < 0)
+
+    def halve(c):
+        t, _, _, n = c
+        xt = x + (t / 2) * d
+        return t / 2, xt, loss_flat(xt), n + 1
+
+    x1 = x + d
+    t, xt, f, n = jax.lax.while_loop(lambda c: ~sufficient(c[0], c[2]) & (c[3] <= halvings), halve,
+                                     (jnp.asarray(1.0, x.dtype), x1, loss_flat(x1), jnp.asarray(1)))
+    moved = sufficient(t, f)
+    return jnp.where(moved, xt, x), jnp.where(moved, f, v), moved, n
 
 
 if __name__ == "__main__":

@@ -333,38 +333,63 @@ def test_tuning_race_runs(tmp_path):
 
 
 @pytest.mark.slow
-def test_tuning_race_lbfgs_counts_every_line_search_trial(tmp_path):
+@pytest.mark.parametrize("linesearch", ["zoom", "backtracking"])
+def test_tuning_race_lbfgs_counts_every_line_search_trial(tmp_path, linesearch):
     pytest.importorskip("cma")
     pytest.importorskip("evosax")
     from experiments.tuning_race import main
     assert main(["--out", str(tmp_path), "--budget", "2", "--horizon", "0.1", "--batch", "2",
-                 "--optimizer", "lbfgs"]) == 0
+                 "--optimizer", "lbfgs", "--linesearch", linesearch]) == 0
     d = json.loads((tmp_path / "race.json").read_text())
-    assert d["optimizer"] == "lbfgs"
+    assert d["optimizer"] == "lbfgs" and d["linesearch"] == linesearch
     g = d["gradient"]
-    evals = np.cumsum([e["linesearch_trials"] + 1 + (0 if e["accepted"] else 1 + e["fallback_trials"]) for e in g])
-    assert [e["rollouts"] for e in g] == [int(2 * (1 + n)) for n in evals]  # the first point, trials, restarts
+    if linesearch == "zoom":  # the first point, trials, the new point, restarts
+        evals = 1 + np.cumsum([e["linesearch_trials"] + 1 + (0 if e["accepted"] else 1 + e["fallback_trials"])
+                               for e in g])
+    else:  # the first point's forward; one value and gradient per iteration, its trials, the fallback's
+        evals = 1 + np.cumsum([1 + e["linesearch_trials"] + (0 if e["accepted"] else e["fallback_trials"])
+                               for e in g])
+    assert [e["rollouts"] for e in g] == [int(2 * n) for n in evals]
     losses = [e["loss"] for e in g]
-    # a step without a decrease is rejected: the losses never rise, to the rounding between the loss
-    # compiled alone and inside the value-and-gradient (a restart's), which on a chattering rollout is
-    # up to about 1e-7 relative under the suite's compiler flags
-    assert all(b <= a * (1 + 1e-6) for a, b in zip([d["start_loss"]] + losses, losses))
+    # a step without a decrease is rejected: the losses never rise; zoom's to the rounding between the
+    # loss compiled alone and inside the value-and-gradient (a restart's), which on a chattering
+    # rollout is up to about 1e-7 relative under the suite's compiler flags; backtracking's not at all
+    rtol = 1e-6 if linesearch == "zoom" else 0.0
+    assert all(b <= a * (1 + rtol) for a, b in zip([d["start_loss"]] + losses, losses))
     best = np.minimum.accumulate([e["loss"] for e in g])
     np.testing.assert_array_equal([e["best_loss"] for e in g], best)
     assert g[-1]["best_loss"] <= d["start_loss"]
 
 
-def test_tuning_race_lbfgs_rejects_a_failed_line_search():
+@pytest.mark.parametrize("linesearch", ["zoom", "backtracking"])
+def test_tuning_race_lbfgs_never_steps_over_a_cliff(linesearch):
     # a cliff the minimum sits on: optax's zoom search fails there and takes its last trial, over the
-    # cliff (loss > 1000); the race's safeguard rejects that step for a backtracking steepest descent
+    # cliff (loss > 1000); the race's safeguard rejects that step for a backtracking steepest descent.
+    # The Armijo backtracking search halves its way back inside the ball instead.
     import types
     from experiments.tuning_race import _lbfgs_member
     cliff = lambda x: jnp.where(jnp.sum(x ** 2) < 0.5, jnp.sum((x - 2.0) ** 2), 1e3 + jnp.sum(x ** 2))
-    trace, _ = _lbfgs_member(cliff, jnp.zeros(3, jnp.float64), types.SimpleNamespace(budget=0.3, batch=1))
+    trace, _ = _lbfgs_member(cliff, jnp.zeros(3, jnp.float64),
+                             types.SimpleNamespace(budget=0.3, batch=1, linesearch=linesearch))
     losses = [e["loss"] for e in trace]
-    assert any(not e["accepted"] for e in trace)
-    assert all(b <= a for a, b in zip(losses, losses[1:])) and max(losses) < 9.0
+    if linesearch == "zoom":
+        assert any(not e["accepted"] for e in trace)
+    assert all(b <= a for a, b in zip(losses, losses[1:])) and max(losses) < 12.0  # 12: the start's loss
     assert losses[-1] == pytest.approx(3 * (2 - 0.5 ** 0.5 / 3 ** 0.5) ** 2, rel=1e-3)  # the ball's nearest point
+
+
+def test_tuning_race_lbfgs_backtracking_restarts_on_negative_curvature():
+    # concave along the path (the loss steepens, as towards the stability cliff): the Armijo search
+    # accepts a step whose pair has s . y < 0, which would make the inverse-Hessian estimate
+    # indefinite; the member restarts its memory instead, and still descends
+    import types
+    from experiments.tuning_race import _lbfgs_member
+    concave = lambda x: -jnp.sum(x ** 2) - jnp.sum(x) + 1e-3 * jnp.sum(x ** 4)
+    trace, _ = _lbfgs_member(concave, jnp.zeros(2, jnp.float64),
+                             types.SimpleNamespace(budget=0.2, batch=1, linesearch="backtracking"))
+    assert any(e["curvature_restart"] for e in trace)
+    losses = [e["loss"] for e in trace]
+    assert all(b <= a for a, b in zip(losses, losses[1:])) and losses[-1] < losses[0]
 
 
 def test_tuning_race_refuses_an_lbfgs_population(capsys):
@@ -372,6 +397,9 @@ def test_tuning_race_refuses_an_lbfgs_population(capsys):
     with pytest.raises(SystemExit):
         main(["--optimizer", "lbfgs", "--population", "4"])
     assert "--population: must be 1 with --optimizer lbfgs" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--linesearch", "backtracking"])
+    assert "--linesearch: only with --optimizer lbfgs" in capsys.readouterr().err
 
 
 @pytest.mark.slow  # 35 s; the keep-best test poisons a step with a non-finite gradient too
