@@ -74,8 +74,9 @@ def main(argv=None):
     ap.add_argument("--linesearch", choices=("zoom", "backtracking"), default="zoom",
                     help="with --optimizer lbfgs, its line search: zoom (optax's default, the strong Wolfe "
                          "conditions, at most 20 value-and-gradient trials) or backtracking (the Armijo "
-                         "condition alone, the unit step halved at most 20 times, forward trials; a pair of "
-                         "non-positive curvature restarts the memory) (default zoom)")
+                         "condition alone, the unit step halved at most 20 times, forward trials, and halved on "
+                         "while the loss falls where the memory is empty; a pair of non-positive curvature "
+                         "restarts the memory) (default zoom)")
     args = ap.parse_args(argv)
     if not (math.isfinite(args.budget) and args.budget > 0):
         ap.error("--budget: must be > 0")
@@ -307,7 +308,11 @@ def _lbfgs_member(loss_flat, flat0, args):
       at once. A pair (s, y) of the new iteration with s . y <= 0 (possible without the curvature
       condition) would make the inverse-Hessian estimate indefinite: the curvature memory is
       restarted instead. A search that ends without the Armijo decrease is rejected for the
-      steepest-descent fallback, as with zoom. The search is the race's own, not
+      steepest-descent fallback, as with zoom. With an empty memory (the first iteration, after a
+      restart) the direction is the gradient scaled by its norm alone, and the unit step's length
+      has no curvature behind it: on the paper scenario it passes the Armijo test (1639 -> 402) far
+      beyond the line's minimum, where the rollout is chaotic (gradient norm 6e61) and no later
+      search can descend; there the search keeps halving while the loss still falls. The search is the race's own, not
       ``optax.scale_by_backtracking_linesearch``: optax's searches return the step, and x + t d
       recomputed outside the search rounds to a point whose loss, on this chattering rollout, is up
       to 2e-5 relative from the one the search accepted; ``_backtrack`` returns the point it
@@ -348,7 +353,10 @@ def _lbfgs_member(loss_flat, flat0, args):
         s = pick(curvature_restart, fresh(x, s), s)
         p, s_new = opt.update(g, s, x)
         d = -p  # the L-BFGS direction, a descent direction while every pair in the memory has s . y > 0
-        x_new, v_new, ok, trials = _backtrack(loss_flat, x, v, d, jnp.vdot(g, d), BACKTRACKING_HALVINGS)
+        # an empty memory (the first iteration, a restart) scales d by the gradient alone, so the unit step
+        # has no meaning there: the search keeps halving while the loss falls
+        x_new, v_new, ok, trials = _backtrack(loss_flat, x, v, d, jnp.vdot(g, d), BACKTRACKING_HALVINGS,
+                                              refine=s.count == 0)
 
         def fallback():
             x_f, v_f, _, n = _steepest_descent_exact(loss_flat, x, v, g)
@@ -415,18 +423,21 @@ def _steepest_descent(loss_flat, x, v, g):
 
 
 def _steepest_descent_exact(loss_flat, x, v, g):
-    """The backtracking member's fallback: ``_steepest_descent``'s search by ``_backtrack``."""
+    """The backtracking member's fallback: ``_steepest_descent``'s search by ``_backtrack``, refined
+    (halved on while the loss falls) as every step without curvature behind its length."""
     gnorm = jnp.sqrt(jnp.sum(g * g))
     d = -g / jnp.maximum(gnorm, jnp.finfo(g.dtype).tiny)
-    return _backtrack(loss_flat, x, v, d, -gnorm, FALLBACK_HALVINGS)
+    return _backtrack(loss_flat, x, v, d, -gnorm, FALLBACK_HALVINGS, refine=True)  # a unit step: no curvature
 
 
-def _backtrack(loss_flat, x, v, d, slope, halvings):
+def _backtrack(loss_flat, x, v, d, slope, halvings, refine=False):
     """Armijo backtracking from x (loss v) along d (``slope`` = g . d): the step t = 1, halved until
-    loss(x + t d) <= v + 1e-4 t slope, at most ``halvings`` halvings. The candidate point is carried
-    through the loop and returned as evaluated, never recomputed (see ``_lbfgs_member``). Returns the
-    point (x when no trial passed, or when d is not a descent direction: ``slope`` >= 0), its loss,
-    whether it moved and the number of trials (forward batches)."""
+    loss(x + t d) <= v + 1e-4 t slope, at most ``halvings`` halvings; with ``refine`` (a traced bool)
+    it then keeps halving while the loss still falls (each point passes the Armijo test too, since
+    the test is weaker at a shorter step), within the same ``halvings``. The candidate point is
+    carried through the loops and returned as evaluated, never recomputed (see ``_lbfgs_member``).
+    Returns the point (x when no trial passed, or when d is not a descent direction: ``slope`` >= 0),
+    its loss, whether it moved and the number of trials (forward batches)."""
     def sufficient(t, f):
         return jnp.isfinite(f) & (f <= v + 1e-4 * t * slope) & (slope < 0)
 
@@ -439,6 +450,15 @@ def _backtrack(loss_flat, x, v, d, slope, halvings):
     t, xt, f, n = jax.lax.while_loop(lambda c: ~sufficient(c[0], c[2]) & (c[3] <= halvings), halve,
                                      (jnp.asarray(1.0, x.dtype), x1, loss_flat(x1), jnp.asarray(1)))
     moved = sufficient(t, f)
+
+    def shorter(c):  # one more halving; kept while the loss falls
+        t, xt, f, n, _ = c
+        x2 = x + (t / 2) * d
+        f2 = loss_flat(x2)
+        better = jnp.isfinite(f2) & (f2 < f)
+        return (jnp.where(better, t / 2, t), jnp.where(better, x2, xt), jnp.where(better, f2, f), n + 1, better)
+
+    t, xt, f, n, _ = jax.lax.while_loop(lambda c: c[4] & (c[3] <= halvings), shorter, (t, xt, f, n, moved & refine))
     return jnp.where(moved, xt, x), jnp.where(moved, f, v), moved, n
 
 

@@ -378,6 +378,20 @@ def test_tuning_race_lbfgs_never_steps_over_a_cliff(linesearch):
     assert losses[-1] == pytest.approx(3 * (2 - 0.5 ** 0.5 / 3 ** 0.5) ** 2, rel=1e-3)  # the ball's nearest point
 
 
+def test_tuning_race_lbfgs_backtracking_refines_a_step_without_curvature():
+    # f = x^2 - 1.2 x from 0: the first direction is the unit step, which passes the Armijo test
+    # (f(1) = -0.2) beyond the minimum at 0.6; with an empty memory the search halves on while the loss
+    # falls, to t = 1/2 (f = -0.35), and stops at 1/4 (f = -0.2375, higher)
+    from experiments.tuning_race import _backtrack
+    f = lambda x: jnp.sum(x ** 2 - 1.2 * x)
+    x0, g = jnp.zeros(1, jnp.float64), jnp.asarray([-1.2], jnp.float64)
+    d = -g / jnp.linalg.norm(g)
+    for refine, (x_exp, f_exp, n_exp) in ((False, (1.0, -0.2, 1)), (True, (0.5, -0.35, 3))):
+        x, v, moved, n = _backtrack(f, x0, f(x0), d, jnp.vdot(g, d), 20, refine=jnp.asarray(refine))
+        assert bool(moved) and int(n) == n_exp
+        np.testing.assert_allclose([float(x[0]), float(v)], [x_exp, f_exp], rtol=1e-12)
+
+
 def test_tuning_race_lbfgs_backtracking_restarts_on_negative_curvature():
     # concave along the path (the loss steepens, as towards the stability cliff): the Armijo search
     # accepts a step whose pair has s . y < 0, which would make the inverse-Hessian estimate
