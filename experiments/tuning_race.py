@@ -14,8 +14,9 @@ gains, on one fixed batch of training samples, with the training surrogate law. 
     advanced by one jitted, vmapped step; its trace is the best member's best loss;
   * gradient, ``--optimizer lbfgs``: one member, ``optax.lbfgs`` (memory 10) with the line search
     ``--linesearch``: zoom (optax's default, at most 20 trials, each a value and gradient on the
-    batch) or backtracking (the Armijo condition alone, the unit step halved, each trial one
-    forward batch, one value and gradient per iteration); a step the search ends without a
+    batch) or backtracking (the Armijo condition alone, the unit step halved, and halved on while
+    the loss falls where the curvature memory is empty, each trial one forward batch, one value and
+    gradient per iteration); a step the search ends without a
     decrease on is rejected for a backtracking steepest-descent step and a fresh curvature
     memory; its trace is the loss at each iteration's point, its rollouts count every evaluation;
   * pycma (``tuning.cmaes.run_cmaes``) and evosax (``tuning.cmaes_jax.run_cmaes_jax``): CMA-ES with
