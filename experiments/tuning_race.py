@@ -70,8 +70,8 @@ def main(argv=None):
                     help="std of the members' start offsets in raw space, member 0 unjittered (default 0.1)")
     ap.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam",
                     help="the gradient method: adam (members of --population, step --learning-rate, global-norm "
-                         "clipping at 1) or lbfgs (optax.lbfgs with its defaults and its zoom line search, one "
-                         "member: --population 1; --learning-rate unused) (default adam)")
+                         "clipping at 1) or lbfgs (optax's L-BFGS, memory 10, with the line search --linesearch; "
+                         "one member: --population 1; --learning-rate unused) (default adam)")
     ap.add_argument("--linesearch", choices=("zoom", "backtracking"), default="zoom",
                     help="with --optimizer lbfgs, its line search: zoom (optax's default, the strong Wolfe "
                          "conditions, at most 20 value-and-gradient trials) or backtracking (the Armijo "
@@ -303,25 +303,24 @@ def _lbfgs_member(loss_flat, flat0, args):
       value and gradient per iteration, at its start point, whose loss the test takes from the
       forward of the trial accepted there (the first point's: one forward batch), since the
       value-and-gradient's compiled loss rounds otherwise, on this chattering rollout up to 5e-6
-      relative at horizon 0.1 s. Near the stability cliff the loss
-      steepens towards it, so no point before the cliff meets the strong Wolfe curvature condition
-      and the zoom spends its 20 trials at the cliff's edge; the Armijo condition alone is met there
-      at once. A pair (s, y) of the new iteration with s . y <= 0 (possible without the curvature
+      relative at horizon 0.1 s. Near the stability cliff the loss steepens towards it, so no point
+      before the cliff meets the strong Wolfe curvature condition and the zoom spends its 20 trials
+      at the cliff's edge; the Armijo condition alone is met there at once. A pair (s, y) of the new iteration with s . y <= 0 (possible without the curvature
       condition) would make the inverse-Hessian estimate indefinite: the curvature memory is
       restarted instead. A search that ends without the Armijo decrease is rejected for the
       steepest-descent fallback, as with zoom. With an empty memory (the first iteration, after a
       restart) the direction is the gradient scaled by its norm alone, and the unit step's length
       has no curvature behind it: on the paper scenario it passes the Armijo test (1639 -> 402) far
       beyond the line's minimum, where the rollout is chaotic (gradient norm 6e61) and no later
-      search can descend; there the search keeps halving while the loss still falls. The search is the race's own, not
-      ``optax.scale_by_backtracking_linesearch``: optax's searches return the step, and x + t d
+      search can descend; there the search keeps halving while the loss still falls. The search is
+      the race's own, not ``optax.scale_by_backtracking_linesearch``: optax's searches return the step, and x + t d
       recomputed outside the search rounds to a point whose loss, on this chattering rollout, is up
       to 2e-5 relative from the one the search accepted; ``_backtrack`` returns the point it
       evaluated. Each iteration's trace entry is the loss at the point it ends on, exact, so the
       trace never rises; its rollouts count the first point's forward batch, one value-and-gradient
       per iteration, one forward batch per trial and per fallback trial.
     """
-    backtracking = getattr(args, "linesearch", "zoom") == "backtracking"
+    backtracking = args.linesearch == "backtracking"
     opt = optax.scale_by_lbfgs() if backtracking else optax.lbfgs()
     value_and_grad = optax.value_and_grad_from_state(loss_flat)
 
@@ -401,14 +400,19 @@ def _lbfgs_member(loss_flat, flat0, args):
             return g_trace, grad_compile
 
 
+def _unit_descent(g):
+    """The unit steepest-descent direction -g / |g| in raw space, and |g|."""
+    gnorm = jnp.sqrt(jnp.sum(g * g))
+    return -g / jnp.maximum(gnorm, jnp.finfo(g.dtype).tiny), gnorm
+
+
 def _steepest_descent(loss_flat, x, v, g):
     """The zoom member's fallback: from x (loss v, gradient g) a unit step in raw space along -g,
     halved until the loss falls by 1e-4 of the first-order decrease t |g| (forward rollouts only, at
     most ``FALLBACK_HALVINGS`` halvings). Returns the new point (x when none was found), its loss and
     the number of trials. The point is x + t d recomputed after the search (the committed zoom races
     ran so); the backtracking member's fallback is ``_backtrack``, which returns the point it evaluated."""
-    gnorm = jnp.sqrt(jnp.sum(g * g))
-    d = -g / jnp.maximum(gnorm, jnp.finfo(g.dtype).tiny)
+    d, gnorm = _unit_descent(g)
 
     def sufficient(t, f):  # Armijo: the loss falls by 1e-4 of the first-order decrease t |g|
         return jnp.isfinite(f) & (f <= v - 1e-4 * t * gnorm)
@@ -426,8 +430,7 @@ def _steepest_descent(loss_flat, x, v, g):
 def _steepest_descent_exact(loss_flat, x, v, g):
     """The backtracking member's fallback: ``_steepest_descent``'s search by ``_backtrack``, refined
     (halved on while the loss falls) as every step without curvature behind its length."""
-    gnorm = jnp.sqrt(jnp.sum(g * g))
-    d = -g / jnp.maximum(gnorm, jnp.finfo(g.dtype).tiny)
+    d, gnorm = _unit_descent(g)
     return _backtrack(loss_flat, x, v, d, -gnorm, FALLBACK_HALVINGS, refine=True)  # a unit step: no curvature
 
 
