@@ -92,7 +92,7 @@ def build_config(args, ap):
 
 # members of the default run: one. Over training seeds 0-15 the single-member run converged with no
 # held-out divergence every time (docs/figures/tuning_seeds/default); on this 2-core machine a population
-# of 8 costs 3.7x one member per step (docs/BENCHMARKS.md) for no measured gain in reliability
+# of 8 costs 3.1-3.7x one member per step (docs/BENCHMARKS.md) for no measured gain in reliability
 DEFAULT_POPULATION = 1
 DEFAULT_PATIENCE = 3  # validations (every val_every = 5 steps: 15 steps) without a 0.1 % improvement
 # the budget (--steps) of this command: a guard, the run stops on convergence before it. Measured on
