@@ -177,12 +177,12 @@ def test_pareto_front_converges_each_weighting_on_its_own_and_freezes_it(monkeyp
         servo: object
         diverged: object
 
-    def loss(raw, base, samples, ref, scale, lf, width, lam, **kw):
-        c = (raw["a"] - 1.0) ** 2
-        return c, Terms(tracking=c, effort=0.0 * c, servo=0.0 * c, diverged=jnp.zeros((), bool))
+    def loss(raws, base, samples, ref, scale, lf, width, lam, **kw):  # K members: losses (K,), terms (K B,), B = 1
+        c = (raws["a"] - 1.0) ** 2
+        return c, Terms(tracking=c, effort=0.0 * c, servo=0.0 * c, diverged=jnp.zeros(c.shape, bool))
 
-    def val(raw, base, samples, ref, lam, **kw):
-        return jnp.maximum((raw["a"] - 1.0) ** 2, jnp.where(lam < 1.0, 0.5, 0.0)), jnp.zeros((), int)
+    def val(raws, base, samples, ref, lam, **kw):
+        return jnp.maximum((raws["a"] - 1.0) ** 2, jnp.where(lam < 1.0, 0.5, 0.0)), jnp.zeros(lam.shape, int)
 
     cfg = train.TuneConfig(steps=60, plateau_patience=1, holdout=1)
     prob = types.SimpleNamespace(base=types.SimpleNamespace(params=None, config=None), raw0={"a": jnp.asarray(0.0)},
@@ -190,8 +190,8 @@ def test_pareto_front_converges_each_weighting_on_its_own_and_freezes_it(monkeyp
                                  reference=None, train_config=None, train_sim=None, objective=None, precision=None,
                                  val_samples=None, eval_sim=None)
     monkeypatch.setattr(train, "make_problem", lambda c: prob)
-    monkeypatch.setattr(train, "training_loss", loss)
-    monkeypatch.setattr(train, "validation_cost", val)
+    monkeypatch.setattr(train, "population_training_loss", loss)
+    monkeypatch.setattr(train, "population_validation_cost", val)
     monkeypatch.setattr(pareto, "from_raw", lambda raw, base: raw)
     res = pareto.pareto_front(cfg, [0.5, 2.0])
     assert res.converged == [True, False] and res.converged_step[1] is None and res.steps_used == 60
@@ -203,8 +203,8 @@ def test_pareto_front_converges_each_weighting_on_its_own_and_freezes_it(monkeyp
     assert after[-1]["lr_scale"] == [0.25, 1.0]
     assert float(res.params[1]["a"]) > float(res.params[0]["a"])  # the second went on towards a = 1
     # both converged: the run stops before the guard
-    monkeypatch.setattr(train, "validation_cost", lambda raw, base, s, r, lam, **kw: (
-        jnp.maximum((raw["a"] - 1.0) ** 2, 0.5), jnp.zeros((), int)))
+    monkeypatch.setattr(train, "population_validation_cost", lambda raws, base, s, r, lam, **kw: (
+        jnp.maximum((raws["a"] - 1.0) ** 2, 0.5), jnp.zeros(lam.shape, int)))
     res = pareto.pareto_front(cfg, [0.5, 2.0])
     assert res.converged == [True, True] and res.steps_used == max(res.converged_step) < 60
     # the convergence test off (the equal mode): every weighting runs the whole budget, as before

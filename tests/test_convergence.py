@@ -450,3 +450,37 @@ def test_population_loss_refuses_bad_blocks_before_any_rollout():
         population_loss({}, {"x0": np.zeros((3, 4))}, members=2, **kw)
     with pytest.raises(ValueError, match=r"population_validation_cost: a tuned estimator"):
         population_validation_cost({"estimator": {}}, None, None, None, members=1, **kw)
+
+
+def test_population_loss_with_effort_factors_equals_each_members_own_loss_and_gradient():
+    """tuning.pareto's flat batch: K members with their own effort factors, split over the devices, against
+    K calls of training_loss / validation_cost with that member's factor (value and gradient, 1e-12)."""
+    from tuning import train as tr
+    cfg = TuneConfig(**dict(TINY, data_parallel=False))
+    prob = tr.make_problem(cfg)
+    K, lam = 2, jnp.asarray([0.5, 4.0])
+    raws = [prob.raw0, tr.jittered(prob.raw0, 0.05, 1)]
+    samples = prob.sampler(0)
+    mesh = tr.mesh_dividing(K * cfg.batch)
+    sim = tr.training_sim(cfg, K * cfg.batch // (1 if mesh is None else len(mesh.devices)))
+    statics = dict(config=prob.train_config, obj=prob.objective)
+    args = (prob.base.params, tr.flat_batch([samples] * K, mesh), prob.reference, 1.0, 1.0, 0.01, lam)
+
+    def total(r):
+        losses, terms = tr.population_training_loss(r, *args, members=K, sim=sim, mesh=mesh, **statics)
+        return jnp.sum(losses), losses
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *raws)
+    (_, losses), g = jax.value_and_grad(total, has_aux=True)(stacked)
+    vcost, vdiv = tr.population_validation_cost(stacked, prob.base.params, tr.flat_batch([prob.val_samples] * K),
+                                                prob.reference, lam, members=K, config=prob.base.config,
+                                                sim=prob.eval_sim, obj=prob.objective, mesh=None)
+    for k in range(K):
+        (one, _), gk = jax.value_and_grad(tr.training_loss, has_aux=True)(
+            raws[k], prob.base.params, samples, prob.reference, 1.0, 1.0, 0.01, lam[k], sim=prob.train_sim, **statics)
+        assert float(losses[k]) == pytest.approx(float(one), rel=1e-12)
+        for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(gk)):
+            np.testing.assert_allclose(np.asarray(a)[k], np.asarray(b), rtol=1e-10, atol=1e-14)
+        c, d = tr.validation_cost(raws[k], prob.base.params, prob.val_samples, prob.reference, lam[k],
+                                  config=prob.base.config, sim=prob.eval_sim, obj=prob.objective)
+        assert float(vcost[k]) == pytest.approx(float(c), rel=1e-12) and int(vdiv[k]) == int(d)
+    assert float(losses[0]) != pytest.approx(float(losses[1]), rel=1e-6)  # the factors (and starts) matter

@@ -261,7 +261,7 @@ def robust_loss(params, scenarios: Samples, *, config, sim: closed_loop.SimConfi
 
 
 def population_loss(params, scenarios: Samples, *, members: int, config, sim: closed_loop.SimConfig,
-                    obj: ObjectiveConfig, reference: Reference | None = None, mesh=None):
+                    obj: ObjectiveConfig, reference: Reference | None = None, effort_scales=None, mesh=None):
     """(per-member losses (K,), CostTerms (K B,)) of K members' parameters, member k flown on its own
     block of B samples (samples k B .. (k + 1) B - 1), as one flat batch of K B closed loops.
 
@@ -276,6 +276,8 @@ def population_loss(params, scenarios: Samples, *, members: int, config, sim: cl
       scenarios: ``Samples`` of K B (leaves (K B, ...)), member after member.
       members: K (static).
       config, sim, obj, reference: as ``robust_loss`` (one structure and objective for every member).
+      effort_scales: (K,) factors, member k's on the term ``obj.scaled_term`` names (``robust_loss``'s
+        ``effort_scale`` per member: ``tuning.pareto``'s weightings), or None (1 for every member).
       mesh: a 1-D device mesh to split the K B samples over, or None (one device).
 
     Returns:
@@ -290,14 +292,16 @@ def population_loss(params, scenarios: Samples, *, members: int, config, sim: cl
         raise ValueError(f"population_loss: the {n} samples must be {members} (members) blocks of equal size")
     block = n // members
     per_sample = jax.tree_util.tree_map(lambda a: jnp.repeat(a, block, axis=0), params)
+    scales = None if effort_scales is None else jnp.repeat(jnp.asarray(effort_scales), block, axis=0)
     by_member = jax.vmap(lambda c: aggregate(c, obj))
     return _aggregated(per_sample, scenarios, lambda c: by_member(c.reshape(members, block)), config=config,
-                       sim=sim, obj=obj, reference=reference, effort_scale=None, mesh=mesh, params_per_sample=True)
+                       sim=sim, obj=obj, reference=reference, effort_scale=scales, mesh=mesh, params_per_sample=True)
 
 
 def _aggregated(params, scenarios, agg, *, config, sim, obj, reference, effort_scale, mesh, params_per_sample):
     """(agg(per-sample costs), CostTerms) of one batched rollout; with a mesh the samples (and with
-    ``params_per_sample`` the parameters) are split over its devices and ``agg`` runs on every device."""
+    ``params_per_sample`` the parameters and ``effort_scale``, then one factor per sample) are split over
+    its devices and ``agg`` runs on every device."""
     sim = sim_for(obj, sim)
 
     def local(params, scenarios, reference, effort_scale):
@@ -313,7 +317,8 @@ def _aggregated(params, scenarios, agg, *, config, sim, obj, reference, effort_s
         terms = jax.tree_util.tree_map(lambda a: jax.lax.all_gather(a, sharding.AXIS, tiled=True), terms)
         return agg(terms.cost), terms
 
-    return jax.shard_map(sharded, mesh=mesh, in_specs=(P(sharding.AXIS) if params_per_sample else P(),
-                                                       P(sharding.AXIS), P(), P()),
+    per_sample = P(sharding.AXIS) if params_per_sample else P()
+    return jax.shard_map(sharded, mesh=mesh, in_specs=(per_sample, P(sharding.AXIS), P(),
+                                                       P() if effort_scale is None else per_sample),
                          out_specs=(P(), P()), check_vma=False)(
         params, scenarios, reference, effort_scale)

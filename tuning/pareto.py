@@ -7,9 +7,14 @@ excess_i + servo_i] (+ the divergence penalty and the state barrier, unchanged).
 objective's ``scaled_term = 'servo'`` lambda_k multiplies the servo-activity term instead
 (w_rate int rate^2 dt): a front of tracking against servo activity, the price of sensor noise
 and of servo wear. The K raw parameter
-sets and their optimiser states are stacked along a leading axis and advanced together by
-``jax.vmap`` of (value-and-gradient, optax update) inside one ``jax.jit``: one compilation, one
-dispatch per step, the K x batch rollouts in one batched program. Every weighting sees the
+sets and their optimiser states are stacked along a leading axis and advanced together inside one
+``jax.jit``: one compilation, one dispatch per step. The K x batch closed loops are the population's
+flat batch (``tuning.train.population_training_loss``, as in ``tuning.train.tune_population``:
+per-sample controller parameters and effort factors, the samples split over the host devices); the
+gradient of the sum of the K losses is every weighting's own, and the optax updates are a
+``jax.vmap`` over the weightings; the validation is one flat batch too. (With a tuned estimator,
+whose filter design differs between weightings, the step is a ``jax.vmap`` of value-and-gradient
+and update over the weightings instead.) Every weighting sees the
 same training samples at every step (the ``tuning.train`` sampler), the same surrogate
 annealing and the same limit continuation.
 
@@ -37,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from scvjax.study import sharding
 from tuning import train
 from tuning.parameterization import from_raw
 
@@ -79,26 +85,62 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
     prob = train.make_problem(cfg)
     K = factors.size
     base = prob.base.params
-    statics = dict(config=prob.train_config, sim=prob.train_sim, obj=prob.objective, precision=prob.precision)
     lam = jnp.asarray(factors)
-    raws = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (K,) + jnp.shape(a)), prob.raw0)
-    states = jax.vmap(prob.opt.init)(raws)
+    raws = _host(jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (K,) + jnp.shape(a)), prob.raw0))
+    states = _host(jax.vmap(prob.opt.init)(raws))
 
-    def one(raw, state, samples, scale, lf, width, lam_k, lr_k, active_k):
-        (loss, terms), g = jax.value_and_grad(train.training_loss, has_aux=True)(
-            raw, base, samples, prob.reference, scale, lf, width, lam_k, **statics)
+    def update(g, state, raw, lr_k, active_k):
         upd, new_state = prob.opt.update(g, state, raw)
         upd = jax.tree_util.tree_map(lambda u: u * lr_k, upd)
         new_raw = optax.apply_updates(raw, upd)
         # a converged weighting is frozen: its gains and optimiser state stay as they were
         keep = lambda new, old: jnp.where(active_k, new, old)
-        return (jax.tree_util.tree_map(keep, new_raw, raw), jax.tree_util.tree_map(keep, new_state, state), loss,
-                jnp.mean(terms.tracking), jnp.mean(terms.effort), jnp.mean(terms.servo), jnp.sum(terms.diverged))
+        return jax.tree_util.tree_map(keep, new_raw, raw), jax.tree_util.tree_map(keep, new_state, state)
 
-    step_fn = jax.jit(jax.vmap(one, in_axes=(0, 0, None, None, None, None, 0, 0, 0)))
-    val_fn = jax.jit(jax.vmap(lambda raw, lam_k: train.validation_cost(
-        raw, base, prob.val_samples, prob.reference, lam_k, config=prob.base.config, sim=prob.eval_sim,
-        obj=prob.objective), in_axes=(0, 0)))
+    if train.ESTIMATOR not in prob.raw0:
+        # the K weightings' closed loops as one flat batch (every weighting on the same samples), split over
+        # the devices: tune_population's loss (train.population_training_loss) with one effort factor per member
+        t_mesh, v_mesh = train.mesh_dividing(K * cfg.batch), train.mesh_dividing(K * cfg.val_batch)
+        train_sim = train.training_sim(cfg, K * cfg.batch // (1 if t_mesh is None else sharding.size(t_mesh)))
+        statics = dict(config=prob.train_config, sim=train_sim, obj=prob.objective, precision=prob.precision)
+
+        def step_all(raws, states, samples, scale, lf, width, lam, lr, active):
+            def total(raws):
+                losses, terms = train.population_training_loss(raws, base, samples, prob.reference, scale, lf, width,
+                                                               lam, members=K, mesh=t_mesh, **statics)
+                return jnp.sum(losses), (losses, terms)
+            (_, (losses, terms)), g = jax.value_and_grad(total, has_aux=True)(raws)
+            new_raws, new_states = jax.vmap(update)(g, states, raws, lr, active)
+            per = lambda a: a.reshape(K, -1)
+            return (new_raws, new_states, losses, jnp.mean(per(terms.tracking), 1), jnp.mean(per(terms.effort), 1),
+                    jnp.mean(per(terms.servo), 1), jnp.sum(per(terms.diverged), 1))
+
+        step_fn = jax.jit(step_all)
+        val_samples = train.flat_batch([prob.val_samples] * K, v_mesh)
+        val_all = jax.jit(lambda raws, lam: train.population_validation_cost(
+            raws, base, val_samples, prob.reference, lam, members=K, config=prob.base.config, sim=prob.eval_sim,
+            obj=prob.objective, mesh=v_mesh))
+        drawn = {}
+
+        def batch(step):  # the sampler's batch, tiled for the K weightings (once per resampling block)
+            s = prob.sampler(step)
+            if "of" not in drawn or drawn["of"] is not s:
+                drawn.update(of=s, flat=train.flat_batch([s] * K, t_mesh))
+            return drawn["flat"]
+    else:  # a tuned estimator: one filter design per weighting, so a vmap over the weightings
+        statics = dict(config=prob.train_config, sim=prob.train_sim, obj=prob.objective, precision=prob.precision)
+
+        def one(raw, state, samples, scale, lf, width, lam_k, lr_k, active_k):
+            (loss, terms), g = jax.value_and_grad(train.training_loss, has_aux=True)(
+                raw, base, samples, prob.reference, scale, lf, width, lam_k, **statics)
+            return update(g, state, raw, lr_k, active_k) + (
+                loss, jnp.mean(terms.tracking), jnp.mean(terms.effort), jnp.mean(terms.servo), jnp.sum(terms.diverged))
+
+        step_fn = jax.jit(jax.vmap(one, in_axes=(0, 0, None, None, None, None, 0, 0, 0)))
+        val_all = jax.jit(jax.vmap(lambda raw, lam_k: train.validation_cost(
+            raw, base, prob.val_samples, prob.reference, lam_k, config=prob.base.config, sim=prob.eval_sim,
+            obj=prob.objective), in_axes=(0, 0)))
+        batch = prob.sampler
 
     best = dict(raw=raws, cost=np.full(K, np.inf), step=np.zeros(K, int))
     plateau = train.plateau_of(cfg) if cfg.keep_best else None  # TuneConfig refuses a plateau without keep-best
@@ -109,7 +151,7 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
     def validate(done):
         if not cfg.keep_best:
             return
-        cost, _ = (np.asarray(x) for x in val_fn(raws, lam))
+        cost, _ = (np.asarray(x) for x in val_all(raws, lam))
         cost = np.where(np.isfinite(cost), cost, np.inf)
         if plateau is not None:  # tune's rule per weighting, on its own validation cost
             for k in range(K):
@@ -122,9 +164,8 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
                     conv_step[k] = done
         better = cost < best["cost"]
         if better.any():
-            sel = jnp.asarray(better)
             best["raw"] = jax.tree_util.tree_map(
-                lambda new, old: jnp.where(sel.reshape((K,) + (1,) * (new.ndim - 1)), new, old), raws, best["raw"])
+                lambda new, old: np.where(better.reshape((K,) + (1,) * (np.ndim(new) - 1)), new, old), raws, best["raw"])
             best["cost"] = np.where(better, cost, best["cost"])
             best["step"] = np.where(better, done, best["step"])
 
@@ -134,12 +175,13 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
     for step in range(cfg.steps):
         if all(c is not None for c in conv_step):
             break
-        samples = prob.sampler(step)
         lf, width = train.limit_factor(cfg, step), train.smooth_width(cfg, step)
         active = np.asarray([c is None for c in conv_step])
-        raws, states, loss, track, eff, servo, ndiv = step_fn(raws, states, samples, jnp.asarray(train.anneal_scale(cfg, step)),
-                                                       jnp.asarray(lf), jnp.asarray(width), lam,
-                                                       jnp.asarray(lr_scale), jnp.asarray(active))
+        raws, states, loss, track, eff, servo, ndiv = step_fn(raws, states, batch(step),
+                                                              jnp.asarray(train.anneal_scale(cfg, step)),
+                                                              jnp.asarray(lf), jnp.asarray(width), lam,
+                                                              jnp.asarray(lr_scale), jnp.asarray(active))
+        raws, states = _host(raws), _host(states)
         done = step + 1
         if done % cfg.val_every == 0 or done == cfg.steps:
             validate(done)
@@ -156,6 +198,12 @@ def pareto_front(cfg: train.TuneConfig, factors, *, on_progress: Optional[Callab
     return ParetoResult(factors=factors, params=params, best_step=steps, history=history,
                         config=prob.base.config, wall_s=wall, converged=[c is not None for c in conv_step],
                         converged_step=conv_step, steps_used=len(history))
+
+
+def _host(tree):
+    """``tree`` as host (NumPy) arrays: the step's outputs, committed to the device mesh, would change its
+    input shardings when fed back and compile it a second time (as ``tuning.train.tune_population``)."""
+    return jax.tree_util.tree_map(np.asarray, tree)
 
 
 def dominated(points) -> np.ndarray:

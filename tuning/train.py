@@ -717,8 +717,8 @@ def training_loss(raw, base_params, samples, reference, scale, limit_factor, wid
                        reference=reference, effort_scale=effort_scale, mesh=mesh)
 
 
-def population_training_loss(raws, base_params, samples, reference, scale, limit_factor, width, *, members, config,
-                             sim, obj, mesh=None, precision=None):
+def population_training_loss(raws, base_params, samples, reference, scale, limit_factor, width, effort_scales=None, *,
+                             members, config, sim, obj, mesh=None, precision=None):
     """``training_loss`` of K members at once: (losses (K,), CostTerms (K B,)). ``raws``: the members'
     raw parameters (leaves (K, ...)); ``samples``: their training batches, member after member (K B);
     member k's loss is ``training_loss(raws[k], ..., samples of block k)`` to rounding, and the gradient
@@ -731,6 +731,8 @@ def population_training_loss(raws, base_params, samples, reference, scale, limit
       base_params: the start's parameters (the fields not tuned), shared.
       samples: ``Samples`` of K B, member after member.
       reference, scale, limit_factor, width: as ``training_loss`` (shared by the members).
+      effort_scales: (K,) or None: member k's ``effort_scale`` of ``training_loss`` (``tuning.pareto``'s
+        weightings); None: 1 for every member.
       members: K (static).
       config, sim, obj, mesh, precision: as ``training_loss`` (static); ``mesh`` splits the K B samples.
 
@@ -741,14 +743,15 @@ def population_training_loss(raws, base_params, samples, reference, scale, limit
       ValueError: ``raws`` holds a tuned estimator.
     """
     if precision is not None:
-        (raws, base_params, samples, reference, scale, limit_factor, width) = scvjax.cast_floats(
-            (raws, base_params, samples, reference, scale, limit_factor, width), jnp.dtype(precision))
+        (raws, base_params, samples, reference, scale, limit_factor, width, effort_scales) = scvjax.cast_floats(
+            (raws, base_params, samples, reference, scale, limit_factor, width, effort_scales), jnp.dtype(precision))
     p = _annealed(_members_params(raws, base_params, "population_training_loss"), scale)
     return population_loss(p, _with_limits(samples, limit_factor, width), members=members, config=config, sim=sim,
-                           obj=obj, reference=reference, mesh=mesh)
+                           obj=obj, reference=reference, effort_scales=effort_scales, mesh=mesh)
 
 
-def population_validation_cost(raws, base_params, samples, reference, *, members, config, sim, obj, mesh=None):
+def population_validation_cost(raws, base_params, samples, reference, effort_scales=None, *, members, config, sim, obj,
+                               mesh=None):
     """``validation_cost`` of K members at once, member k on block k of ``samples``: (costs (K,),
     numbers diverged (K,)), under the exact laws, as one flat batch (``population_training_loss``).
 
@@ -757,6 +760,7 @@ def population_validation_cost(raws, base_params, samples, reference, *, members
       base_params: the start's parameters, shared.
       samples: ``Samples`` of K B, member after member.
       reference: the reference, shared.
+      effort_scales: (K,) or None: member k's ``effort_scale`` of ``validation_cost``; None: 1.
       members: K (static).
       config, sim, obj, mesh: as ``validation_cost`` (static).
 
@@ -768,7 +772,7 @@ def population_validation_cost(raws, base_params, samples, reference, *, members
     """
     p = _members_params(raws, base_params, "population_validation_cost")
     costs, terms = population_loss(p, samples, members=members, config=config, sim=sim, obj=obj,
-                                   reference=reference, mesh=mesh)
+                                   reference=reference, effort_scales=effort_scales, mesh=mesh)
     return costs, jnp.sum(terms.diverged.reshape(members, -1), axis=1)
 
 
@@ -1403,14 +1407,22 @@ def member_mesh(population: int):
     Returns:
       a ``jax.sharding.Mesh`` or None.
     """
-    return _mesh_dividing(population)
+    return mesh_dividing(population)
 
 
-def _mesh_dividing(n: int):
-    """A 1-D mesh over the largest number of local devices that divides ``n``; None for one device."""
+def mesh_dividing(n: int):
+    """A 1-D mesh over the largest number of local devices that divides ``n`` (a flat batch of ``n``
+    samples); None for one device."""
     devs = jax.local_devices()
     d = max(d for d in range(1, len(devs) + 1) if n % d == 0)
     return None if d == 1 else sharding.sample_mesh(devs[:d])
+
+
+def flat_batch(trees, mesh=None):
+    """K batches of ``Samples`` (or any pytrees of arrays with a leading batch axis) as one flat batch,
+    member after member (``population_training_loss``), split over ``mesh``'s devices (None: on the host)."""
+    cat = jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *trees)
+    return cat if mesh is None else sharding.shard_batch(cat, mesh)
 
 
 # The members' parameters and optimiser states cross the step as host (NumPy) arrays, stacked and
@@ -1470,14 +1482,10 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
 
     if ESTIMATOR not in p0.raw0:
         # one flat batch of K x batch closed loops, the samples split over the devices (population_training_loss)
-        t_mesh, v_mesh = _mesh_dividing(K * cfg.batch), _mesh_dividing(K * cfg.val_batch)
+        t_mesh, v_mesh = mesh_dividing(K * cfg.batch), mesh_dividing(K * cfg.val_batch)
         # the flat batch's block: K x batch rollouts over t_mesh's devices (block_size)
         train_sim = training_sim(cfgs[0], K * cfg.batch // (1 if t_mesh is None else sharding.size(t_mesh)))
         statics = dict(config=p0.train_config, sim=train_sim, obj=p0.objective, precision=p0.precision)
-
-        def flat(trees, mesh):
-            cat = jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *trees)
-            return cat if mesh is None else sharding.shard_batch(cat, mesh)
 
         def step_fn(raws, samples, opt_states, lr_scales, scale, lf, width):
             def total(raws):
@@ -1493,7 +1501,8 @@ def tune_population(cfg: TuneConfig, population: int, *, start_jitter: float = 0
         val_all = jax.jit(lambda raws, samples: population_validation_cost(
             raws, base.params, samples, p0.reference, members=K, config=base.config, sim=p0.eval_sim,
             obj=p0.objective, mesh=v_mesh))
-        stack_params, stack_batches, stack_val = _stack, (lambda t: flat(t, t_mesh)), (lambda t: flat(t, v_mesh))
+        stack_params, stack_batches, stack_val = (_stack, (lambda t: flat_batch(t, t_mesh)),
+                                                   (lambda t: flat_batch(t, v_mesh)))
     else:  # a tuned estimator: one filter design per member, so a vmap over members (split over the devices)
         mesh = member_mesh(K)
         stack = _stack if mesh is None else (lambda trees: sharding.shard_batch(
