@@ -13,7 +13,10 @@ after the first (which compiles), as each run records it (``step_time_s``: the s
 The runs alternate in one process, so that a change of the machine's load hits all of them.
 Reported per K: the median step time, its ratio to one member's, and the cost per member. With
 ``--batch-reference``, also one member with a batch of K x 16 (its samples share one set of gains):
-the same rollouts as the population without a member axis, what no population can undercut.
+the same rollouts as the population without a member axis, what no population can undercut. With
+``--pareto W [W ...]``, also ``tuning.pareto.pareto_front`` at W effort weightings (factors 0.1 to 100,
+geometric; every weighting on the same 16 samples), its step time measured between its progress
+callbacks, in the same rounds.
 The target: a population of 8 costs <= 3x one member per step.
 """
 from __future__ import annotations
@@ -27,6 +30,7 @@ import argparse  # noqa: E402  (after the device count is fixed, before JAX star
 import dataclasses  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
+import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
@@ -50,6 +54,15 @@ def step_times(cfg, population: int, batch_reference: bool = False) -> list:
     return [h["step_time_s"] for h in pop.members[0].history]
 
 
+def pareto_step_times(cfg, weightings: int) -> list:
+    """The step times (s) of ``tuning.pareto.pareto_front`` at ``weightings`` effort factors (0.1 .. 100):
+    the intervals between its progress callbacks, the first from the call (it compiles)."""
+    from tuning.pareto import geometric_factors, pareto_front
+    marks = [time.perf_counter()]
+    pareto_front(cfg, geometric_factors(0.1, 100.0, weightings), on_progress=lambda e: marks.append(time.perf_counter()))
+    return [b - a for a, b in zip(marks, marks[1:])]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m experiments.benchmarks.benchmark_population",
                                  description=__doc__.split("\n\n")[0],
@@ -62,7 +75,11 @@ def main(argv=None):
     ap.add_argument("--batch-reference", action="store_true",
                     help="also time one member with K x the batch for every K > 1 (the same rollouts with one set "
                          "of gains: the floor of a population's cost on this machine)")
+    ap.add_argument("--pareto", type=int, nargs="+", default=[], metavar="W",
+                    help="also time tuning.pareto.pareto_front at W effort weightings (each >= 1; default: none)")
     args = ap.parse_args(argv)
+    if any(w < 1 for w in args.pareto):
+        ap.error(f"--pareto: weightings >= 1, got {args.pareto}")
     if any(k < 1 for k in args.populations) or 1 not in args.populations:
         ap.error(f"--populations: sizes >= 1, including 1 (the reference), got {args.populations}")
     if args.steps < 3:
@@ -74,6 +91,7 @@ def main(argv=None):
     cfg = dataclasses.replace(TuneConfig(), steps=args.steps, keep_best=False, checkpoint_every=10**6)
     times = {k: [] for k in args.populations}
     refs = {k: [] for k in args.populations if k > 1 and args.batch_reference}
+    fronts = {}
     for r in range(args.rounds):
         for k in args.populations:
             t = step_times(cfg, k)
@@ -85,6 +103,11 @@ def main(argv=None):
                 refs[k] += t[1:]
                 print(f"round {r + 1}: one member, batch {k * cfg.batch}: median step {median(t[1:]):.3f} s",
                       flush=True)
+        for w in args.pareto:
+            t = pareto_step_times(cfg, w)
+            fronts.setdefault(w, []).extend(t[1:])
+            print(f"round {r + 1}: pareto_front, {w} weightings: median step {median(t[1:]):.3f} s "
+                  f"(first, compiling: {t[0]:.1f} s)", flush=True)
     one = median(times[1])
     # the checkpoint block of each run's training scan (tuning.train.block_size of its rollouts per device)
     block = {k: training_sim(cfg, k * cfg.batch // data_devices(cfg, k * cfg.batch)).record_every
@@ -96,8 +119,11 @@ def main(argv=None):
                                                   one_member_same_batch_ratio_to_one=median(refs[k]) / one,
                                                   one_member_same_batch_step_times_s=refs[k])))
             for k in args.populations]
+    pareto = [dict(weightings=w, step_s_median=median(t), ratio_to_one=median(t) / one, step_times_s=t)
+              for w, t in fronts.items()]
     out = dict(command=command_line("experiments.benchmarks.benchmark_population", argv), devices=len(jax.devices()),
                batch_per_member=cfg.batch, steps=args.steps, rounds=args.rounds, rows=rows,
+               **({"pareto": pareto} if pareto else {}),
                target="population of 8 <= 3x one member per step")
     write_json(Path(args.json), out)
     for row in rows:
@@ -106,6 +132,9 @@ def main(argv=None):
                   "" if "one_member_same_batch_s_median" not in row else
                   f"; one member with the same {row['population'] * cfg.batch} rollouts: "
                   f"{row['one_member_same_batch_ratio_to_one']:.2f}x"))
+    for row in pareto:
+        print(f"pareto_front, {row['weightings']} weightings: {row['step_s_median']:.3f} s/step, "
+              f"{row['ratio_to_one']:.2f}x one member")
     print(f"wrote {args.json}")
     return 0
 
