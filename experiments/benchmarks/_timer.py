@@ -7,7 +7,9 @@ untimed ones (the first call compiles).
 * ``median_time(f, *args, repeats, warmup)``: the median of one callable's times;
 * ``median(times)``: the median of a list of times (a child process's, say);
 * ``stopwatch(f, *args, **kw)``: one call, waited for: (its result, its seconds), for what runs once
-  (a compilation, a whole sweep, a subprocess).
+  (a compilation, a whole sweep, a subprocess);
+* ``Laps()``: a lap timer for a run that reports its own steps (a progress callback that waits for
+  each step's result): ``mark()`` at each step, ``intervals()`` the seconds between marks.
 
 It imports nothing of this repository (``benchmark_grad.py``, run from another checkout's path,
 imports it as a sibling file) and JAX only when called.
@@ -17,7 +19,7 @@ from __future__ import annotations
 import statistics
 import time
 
-__all__ = ["time_calls", "median_time", "median", "stopwatch"]
+__all__ = ["time_calls", "median_time", "median", "stopwatch", "Laps"]
 
 
 def _wait(x):
@@ -58,3 +60,20 @@ def median(times) -> float:
 def median_time(f, *args, repeats: int, warmup: int = 1) -> float:
     """The median of ``repeats`` timed calls of ``f(*args)`` after ``warmup`` untimed ones, s."""
     return median(time_calls(f, *args, repeats=repeats, warmup=warmup)["f"])
+
+
+class Laps:
+    """A lap timer: started when made; ``mark()`` records a time (call it where a step is done and
+    waited for, e.g. in a progress callback); ``intervals()`` gives the seconds between consecutive
+    marks, the first from the start."""
+
+    def __init__(self):
+        self._marks = [time.perf_counter()]
+
+    def mark(self, *_):
+        """Record a lap (any arguments, e.g. a callback's, are ignored)."""
+        self._marks.append(time.perf_counter())
+
+    def intervals(self) -> list:
+        """The laps, s: one per ``mark()``."""
+        return [b - a for a, b in zip(self._marks, self._marks[1:])]

@@ -30,13 +30,12 @@ import argparse  # noqa: E402  (after the device count is fixed, before JAX star
 import dataclasses  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
 
 from experiments._cli import command_line, json_flag, setup  # noqa: E402
-from experiments.benchmarks._timer import median  # noqa: E402
+from experiments.benchmarks._timer import Laps, median  # noqa: E402
 from scvjax.outputs import write_json  # noqa: E402
 
 
@@ -58,9 +57,9 @@ def pareto_step_times(cfg, weightings: int) -> list:
     """The step times (s) of ``tuning.pareto.pareto_front`` at ``weightings`` effort factors (0.1 .. 100):
     the intervals between its progress callbacks, the first from the call (it compiles)."""
     from tuning.pareto import geometric_factors, pareto_front
-    marks = [time.perf_counter()]
-    pareto_front(cfg, geometric_factors(0.1, 100.0, weightings), on_progress=lambda e: marks.append(time.perf_counter()))
-    return [b - a for a, b in zip(marks, marks[1:])]
+    laps = Laps()
+    pareto_front(cfg, geometric_factors(0.1, 100.0, weightings), on_progress=laps.mark)
+    return laps.intervals()
 
 
 def main(argv=None):
