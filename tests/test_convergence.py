@@ -448,6 +448,8 @@ def test_population_loss_refuses_bad_blocks_before_any_rollout():
         population_loss({}, {"x0": np.zeros((4, 4))}, members=0, **kw)
     with pytest.raises(ValueError, match=r"the 3 samples must be 2 \(members\) blocks"):
         population_loss({}, {"x0": np.zeros((3, 4))}, members=2, **kw)
+    with pytest.raises(ValueError, match=r"population_loss.effort_scales: one factor per member, shape \(2,\)"):
+        population_loss({}, {"x0": np.zeros((4, 4))}, members=2, effort_scales=np.ones(3), **kw)
     with pytest.raises(ValueError, match=r"population_validation_cost: a tuned estimator"):
         population_validation_cost({"estimator": {}}, None, None, None, members=1, **kw)
 

@@ -284,13 +284,17 @@ def population_loss(params, scenarios: Samples, *, members: int, config, sim: cl
       (losses, ``CostTerms``): the K aggregates (K,) and the per-sample terms (K B,).
 
     Raises:
-      ValueError: ``members`` not an int >= 1, or the samples not ``members`` blocks of equal size.
+      ValueError: ``members`` not an int >= 1, the samples not ``members`` blocks of equal size, or
+        ``effort_scales`` not of shape (members,).
     """
     cc.check_int("population_loss.members", members, 1)
     n = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
     if n % members:
         raise ValueError(f"population_loss: the {n} samples must be {members} (members) blocks of equal size")
     block = n // members
+    if effort_scales is not None and jnp.shape(effort_scales) != (members,):
+        raise ValueError(f"population_loss.effort_scales: one factor per member, shape ({members},), got shape "
+                         f"{jnp.shape(effort_scales)}")
     per_sample = jax.tree_util.tree_map(lambda a: jnp.repeat(a, block, axis=0), params)
     scales = None if effort_scales is None else jnp.repeat(jnp.asarray(effort_scales), block, axis=0)
     by_member = jax.vmap(lambda c: aggregate(c, obj))
