@@ -325,17 +325,21 @@ cfg = TuneConfig(scenario="paper", preset="paper_no_rbf", spec=dict(DEFAULT_TUNE
                  plateau_patience=3, optimizer=dict(learning_rate=0.01, warmup=1))
 pop = tune_population(cfg, 2)
 assert len(jax.devices()) == 2 and len(pop.members[0].history) == 3
-print(compiled.count("Compiling jit(step_fn)"))
+from tuning.pareto import pareto_front
+front = pareto_front(cfg, [0.5, 2.0])
+assert front.steps_used == 3
+print(compiled.count("Compiling jit(step_fn)"), compiled.count("Compiling jit(step_all)"))
 """
 
 
 @pytest.mark.slow  # 15 s (a subprocess with two devices, as every multi-device tuning test here)
 def test_a_population_on_two_devices_compiles_its_step_once():
-    """The members' parameters go back into the step as host arrays: fed back as the step's outputs,
-    committed to the mesh, they changed its input shardings and jit compiled the step a second time at
-    step 2 (about 25 s on the admissible defaults)."""
+    """The members' parameters (and ``tuning.pareto``'s weightings') go back into the step as host arrays:
+    fed back as the step's outputs, committed to the mesh, they changed its input shardings and jit
+    compiled the step a second time at step 2 (about 25 s on the admissible defaults)."""
     r = subprocess.run([sys.executable, "-c", POPULATION_COMPILES], cwd=ROOT, capture_output=True, text=True,
                        timeout=600, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert r.returncode == 0, r.stderr[-3000:]
-    step = int(r.stdout.strip().splitlines()[-1])
+    step, front = (int(n) for n in r.stdout.strip().splitlines()[-1].split())
     assert step == 1, f"the population step compiled {step} times in 3 steps"
+    assert front == 1, f"the Pareto step compiled {front} times in 3 steps"
