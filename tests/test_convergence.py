@@ -456,7 +456,7 @@ def test_population_loss_refuses_bad_blocks_before_any_rollout():
 
 def test_population_loss_with_effort_factors_equals_each_members_own_loss_and_gradient():
     """tuning.pareto's flat batch: K members with their own effort factors, split over the devices, against
-    K calls of training_loss / validation_cost with that member's factor (value and gradient, 1e-12)."""
+    K calls of training_loss / validation_cost with that member's factor (values 1e-12, gradients 1e-10)."""
     from tuning import train as tr
     cfg = TuneConfig(**dict(TINY, data_parallel=False))
     prob = tr.make_problem(cfg)
