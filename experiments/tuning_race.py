@@ -12,7 +12,8 @@ gains, on one fixed batch of training samples, with the training surrogate law. 
   * gradient, ``--optimizer adam`` (the default): a population of ``--population`` adam members
     (member 0 at the start, the others at the start plus N(0, ``--jitter``^2) in raw space)
     advanced by one jitted, vmapped step; its trace is the best member's best loss;
-  * gradient, ``--optimizer lbfgs``: one member, ``optax.lbfgs`` (memory 10) with the line search
+  * gradient, ``--optimizer lbfgs``: one member (with ``--linesearch backtracking``, a population of
+    ``--population`` members, started as adam's, advanced by one jitted, vmapped step), ``optax.lbfgs`` (memory 10) with the line search
     ``--linesearch``: zoom (optax's default, at most 20 trials, each a value and gradient on the
     batch) or backtracking (the Armijo condition alone, the unit step halved, and halved on while
     the loss falls where the curvature memory is empty, each trial one forward batch, one value and
@@ -61,7 +62,8 @@ def main(argv=None):
     ap.add_argument("--preset", default="recommended", help="starting preset (default recommended)")
     ap.add_argument("--learning-rate", type=float, default=0.3, help="adam step size (default 0.3)")
     ap.add_argument("--population", type=int, default=1, metavar="K",
-                    help="adam members advanced as one vmapped step (default 1: the start alone)")
+                    help="gradient members advanced as one vmapped step: adam's, or L-BFGS's with --linesearch "
+                         "backtracking (default 1: the start alone)")
     ap.add_argument("--start", choices=("homotopy", "preset"), default="homotopy",
                     help="where every method starts: homotopy, the tuner's own start (the preset, moved out by the "
                          "fixed_gain_twin homotopy of python -m tuning when it diverges on every sample of the "
@@ -71,7 +73,8 @@ def main(argv=None):
     ap.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam",
                     help="the gradient method: adam (members of --population, step --learning-rate, global-norm "
                          "clipping at 1) or lbfgs (optax's L-BFGS, memory 10, with the line search --linesearch; "
-                         "one member: --population 1; --learning-rate unused) (default adam)")
+                         "one member, or --population members with --linesearch backtracking; --learning-rate "
+                         "unused) (default adam)")
     ap.add_argument("--linesearch", choices=("zoom", "backtracking"), default="zoom",
                     help="with --optimizer lbfgs, its line search: zoom (optax's default, the strong Wolfe "
                          "conditions, at most 20 value-and-gradient trials) or backtracking (the Armijo "
@@ -89,8 +92,9 @@ def main(argv=None):
         ap.error("--jitter: must be >= 0")
     if args.optimizer != "lbfgs" and args.linesearch != "zoom":
         ap.error("--linesearch: only with --optimizer lbfgs (adam takes no line search)")
-    if args.optimizer == "lbfgs" and args.population != 1:
-        ap.error("--population: must be 1 with --optimizer lbfgs (its line search is one member's)")
+    if args.optimizer == "lbfgs" and args.linesearch == "zoom" and args.population != 1:
+        ap.error("--population: must be 1 with --optimizer lbfgs --linesearch zoom (optax's zoom search is one "
+                 "member's; a population takes --linesearch backtracking)")
     check_out_dir(args.out, ap)
     t_command = time.perf_counter()
     try:
@@ -136,8 +140,10 @@ def main(argv=None):
     K = args.population
     if args.optimizer == "adam":
         g_trace, grad_compile = _adam_members(loss_flat, flat0, K, args, cfg.optimizer.clip_norm)
-    else:
+    elif K == 1:
         g_trace, grad_compile = _lbfgs_member(loss_flat, flat0, args)
+    else:
+        g_trace, grad_compile = _lbfgs_population(loss_flat, flat0, K, args)
 
     # --- CMA-ES, pycma and evosax ---
     def prog(name):
@@ -201,7 +207,8 @@ def main(argv=None):
     write_json(args.out / "race.json", summary)
 
     import matplotlib.pyplot as plt
-    labels = {"gradient": f"gradient (adam, population {K})" if args.optimizer == "adam" else f"gradient (L-BFGS, {args.linesearch})", "pycma": "CMA-ES (pycma)", "evosax": "CMA-ES (evosax)"}
+    labels = {"gradient": f"gradient (adam, population {K})" if args.optimizer == "adam" else
+              f"gradient (L-BFGS, {args.linesearch}" + (f", population {K})" if K > 1 else ")"), "pycma": "CMA-ES (pycma)", "evosax": "CMA-ES (evosax)"}
     # The y axis is each method's best loss relative to the lowest loss any method reached, minus 1,
     # floored at a third of the smallest non-zero excess (GAP_FLOOR when there is none) so the winner's
     # last point stays on the log axis: a race decided in the last per cent of the loss (a start near
@@ -242,12 +249,17 @@ def main(argv=None):
     return 0
 
 
-def _adam_members(loss_flat, flat0, K, args, clip_norm):
-    """K adam members (clipped) advanced by one jitted, vmapped step until ``args.budget`` wall seconds."""
+def _member_starts(flat0, K, args):
+    """(K, n) starts: member 0 at ``flat0``, the others at flat0 + N(0, ``args.jitter``^2) drawn from ``args.seed``."""
     rng = np.random.default_rng(args.seed)
     X0 = np.tile(np.asarray(flat0), (K, 1))
     X0[1:] += args.jitter * rng.standard_normal((K - 1, flat0.size))
-    X0 = jnp.asarray(X0, flat0.dtype)
+    return jnp.asarray(X0, flat0.dtype)
+
+
+def _adam_members(loss_flat, flat0, K, args, clip_norm):
+    """K adam members (clipped) advanced by one jitted, vmapped step until ``args.budget`` wall seconds."""
+    X0 = _member_starts(flat0, K, args)
     opt = optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(args.learning_rate))
 
     def member_step(x, s):
@@ -400,6 +412,88 @@ def _lbfgs_member(loss_flat, flat0, args):
             return g_trace, grad_compile
 
 
+def _lbfgs_population(loss_flat, flat0, K, args):
+    """K L-BFGS members with ``_lbfgs_member``'s backtracking search (``args.linesearch`` must be
+    "backtracking"), started by ``_member_starts`` as adam's, advanced by one jitted step: the
+    members' gradients one vmapped batch, their searches one vmapped ``_backtrack`` (its loops run
+    while any member's runs, each trial one forward of every member), the fallback one vmapped
+    search of the members that need it, run only when one does. Each member's iterations are the
+    ones it takes alone (``tests/test_tuning.py`` checks it against ``_lbfgs_member``). Each
+    iteration's trace entry is the best member's loss at the point it ends on, with every member's
+    (``member_losses``, ``linesearch_trials``, ``accepted``, ``fallback_trials``,
+    ``curvature_restart``); its rollouts count what the batched program evaluated: every member's
+    gradient, and every member at each trial while any member searches."""
+    opt = optax.scale_by_lbfgs()
+
+    def fresh(x, like):
+        return optax.tree.cast_like(opt.init(x), like)
+
+    def pick(ok, a, b):
+        return jax.tree.map(lambda u, v: jnp.where(ok, u, v), a, b)
+
+    def search(x, s, v, g):  # one member's iteration of _lbfgs_member's backtracking step, before its fallback
+        curvature_restart = (s.count > 0) & ~(jnp.vdot(x - s.params, g - s.updates) > 0)
+        s = pick(curvature_restart, fresh(x, s), s)
+        p, s_new = opt.update(g, s, x)
+        d = -p
+        x_new, v_new, ok, trials, first = _backtrack(loss_flat, x, v, d, jnp.vdot(g, d), BACKTRACKING_HALVINGS,
+                                                     refine=s.count == 0, first_loop=True)
+        return x_new, v_new, ok, trials, first, s_new, curvature_restart
+
+    @jax.jit
+    def step(X, S, V):
+        G = jax.vmap(jax.grad(loss_flat))(X)
+        Xn, Vn, ok, trials, first, S_new, restart = jax.vmap(search)(X, S, V, G)
+
+        def no_fallback():
+            zero = jnp.zeros_like(trials)
+            return Xn, Vn, zero, zero
+
+        def fallback():
+            Xf, Vf, _, nf, ff = jax.vmap(lambda x, v, g, a: _steepest_descent_exact(
+                loss_flat, x, v, g, active=a, first_loop=True))(X, V, G, ~ok)
+            return (jnp.where(ok[:, None], Xn, Xf), jnp.where(ok, Vn, Vf), jnp.where(ok, 0, nf),
+                    jnp.where(ok, 0, ff))
+        X_out, V_out, n_fb, first_fb = jax.lax.cond(jnp.all(ok), no_fallback, fallback)
+        S_out = jax.vmap(lambda o, sn, xo: pick(o, sn, fresh(xo, sn)))(ok, S_new, X_out)
+        return X_out, S_out, V_out, trials, first, ok, n_fb, first_fb, restart
+
+    forward = jax.jit(jax.vmap(loss_flat))
+    X0 = _member_starts(flat0, K, args)
+    S0 = jax.vmap(opt.init)(X0)
+    t0 = time.perf_counter()
+    V0 = forward(X0)
+    X1, S1, V1, *_ = step(X0, S0, V0)
+    jax.block_until_ready(step(X1, S1, V1))  # the state's second iteration has its own signature: compile it too
+    grad_compile = time.perf_counter() - t0
+    start = time.perf_counter()
+    X, S, V = X0, S0, forward(X0)
+    g_trace, best, evals, it = [], np.inf, K, 0  # evals: forward batches of one member's samples
+    while True:
+        X, S, V, trials, first, ok, n_fb, first_fb, restart = step(X, S, V)
+        vals, trials, first, ok = np.asarray(V, float), np.asarray(trials), np.asarray(first), np.asarray(ok)
+        n_fb, first_fb, restart = np.asarray(n_fb), np.asarray(first_fb), np.asarray(restart)
+        # the gradients, the first trial, the halving loop's and the refining loop's iterations (each as
+        # long as its longest member's), likewise the fallback's where a member needs it: all K each time
+        per_member = 2 + int(np.max(first - 1)) + int(np.max(trials - first))
+        if not ok.all():
+            per_member += 1 + int(np.max((first_fb - 1)[~ok])) + int(np.max((n_fb - first_fb)[~ok]))
+        evals += K * per_member
+        it += 1
+        finite = vals[np.isfinite(vals)]
+        cur = float(finite.min()) if finite.size else float("nan")
+        if finite.size:
+            best = min(best, cur)
+        g_trace.append(dict(step=it, wall_s=time.perf_counter() - start, rollouts=evals * args.batch, loss=cur,
+                            best_loss=best, member_losses=vals.tolist(), linesearch_trials=trials.tolist(),
+                            accepted=ok.tolist(), fallback_trials=n_fb.tolist(), curvature_restart=restart.tolist()))
+        if it % 10 == 0:
+            print(f"  L-BFGS iteration {it}: best member {cur:.6g} ({g_trace[-1]['wall_s']:.0f} s, "
+                  f"{evals} evaluations)", flush=True)
+        if g_trace[-1]["wall_s"] >= args.budget:
+            return g_trace, grad_compile
+
+
 def _unit_descent(g):
     """The unit steepest-descent direction -g / |g| in raw space, and |g|."""
     gnorm = jnp.sqrt(jnp.sum(g * g))
@@ -427,21 +521,28 @@ def _steepest_descent(loss_flat, x, v, g):
     return jnp.where(moved, x + t * d, x), jnp.where(moved, f, v), n
 
 
-def _steepest_descent_exact(loss_flat, x, v, g):
+def _steepest_descent_exact(loss_flat, x, v, g, **kw):
     """The backtracking member's fallback: ``_steepest_descent``'s search by ``_backtrack``, refined
-    (halved on while the loss falls) as every step without curvature behind its length."""
+    (halved on while the loss falls) as every step without curvature behind its length; ``kw``:
+    ``_backtrack``'s ``active`` and ``first_loop``."""
     d, gnorm = _unit_descent(g)
-    return _backtrack(loss_flat, x, v, d, -gnorm, FALLBACK_HALVINGS, refine=True)  # a unit step: no curvature
+    return _backtrack(loss_flat, x, v, d, -gnorm, FALLBACK_HALVINGS, refine=True, **kw)  # a unit step: no curvature
 
 
-def _backtrack(loss_flat, x, v, d, slope, halvings, refine=False):
+def _backtrack(loss_flat, x, v, d, slope, halvings, refine=False, active=True, first_loop=False):
     """Armijo backtracking from x (loss v) along d (``slope`` = g . d): the step t = 1, halved until
     loss(x + t d) <= v + 1e-4 t slope, at most ``halvings`` halvings; with ``refine`` (a traced bool)
     it then keeps halving while the loss still falls (each point passes the Armijo test too, since
     the test is weaker at a shorter step), within the same ``halvings``. The candidate point is
     carried through the loops and returned as evaluated, never recomputed (see ``_lbfgs_member``).
     Returns the point (x when no trial passed, or when d is not a descent direction: ``slope`` >= 0),
-    its loss, whether it moved and the number of trials (forward batches)."""
+    its loss, whether it moved and the number of trials (forward batches); with ``first_loop`` also
+    the number of trials when the halving loop ended (the refining loop ran the rest). ``active``
+    (a traced bool; a population's members under ``jax.vmap``): False runs neither loop and does
+    not move, so that a vmapped search, whose loops run while any member's runs, costs only the
+    trials of the members that search."""
+    live = (lambda b: b) if active is True else (lambda b: active & b)
+
     def sufficient(t, f):
         return jnp.isfinite(f) & (f <= v + 1e-4 * t * slope) & (slope < 0)
 
@@ -451,9 +552,10 @@ def _backtrack(loss_flat, x, v, d, slope, halvings, refine=False):
         return t / 2, xt, loss_flat(xt), n + 1
 
     x1 = x + d
-    t, xt, f, n = jax.lax.while_loop(lambda c: ~sufficient(c[0], c[2]) & (c[3] <= halvings), halve,
+    t, xt, f, n = jax.lax.while_loop(lambda c: live(~sufficient(c[0], c[2]) & (c[3] <= halvings)), halve,
                                      (jnp.asarray(1.0, x.dtype), x1, loss_flat(x1), jnp.asarray(1)))
-    moved = sufficient(t, f)
+    n_first = n
+    moved = live(sufficient(t, f))
 
     def shorter(c):  # one more halving; kept while the loss falls
         t, xt, f, n, _ = c
@@ -463,7 +565,8 @@ def _backtrack(loss_flat, x, v, d, slope, halvings, refine=False):
         return (jnp.where(better, t / 2, t), jnp.where(better, x2, xt), jnp.where(better, f2, f), n + 1, better)
 
     t, xt, f, n, _ = jax.lax.while_loop(lambda c: c[4] & (c[3] <= halvings), shorter, (t, xt, f, n, moved & refine))
-    return jnp.where(moved, xt, x), jnp.where(moved, f, v), moved, n
+    out = jnp.where(moved, xt, x), jnp.where(moved, f, v), moved, n
+    return (*out, n_first) if first_loop else out
 
 
 if __name__ == "__main__":

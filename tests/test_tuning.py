@@ -361,6 +361,23 @@ def test_tuning_race_lbfgs_counts_every_line_search_trial(tmp_path, linesearch):
     assert g[-1]["best_loss"] <= d["start_loss"]
 
 
+@pytest.mark.slow
+def test_tuning_race_lbfgs_population_counts_what_the_batched_program_evaluates(tmp_path):
+    pytest.importorskip("cma")
+    pytest.importorskip("evosax")
+    from experiments.tuning_race import main
+    assert main(["--out", str(tmp_path), "--budget", "2", "--horizon", "0.1", "--batch", "2", "--optimizer", "lbfgs",
+                 "--linesearch", "backtracking", "--population", "2"]) == 0
+    d = json.loads((tmp_path / "race.json").read_text())
+    assert d["population"] == 2 and d["linesearch"] == "backtracking"
+    g = d["gradient"]
+    assert all(len(e["member_losses"]) == 2 and e["loss"] == min(e["member_losses"]) for e in g)
+    # each iteration evaluates both members at least as often as the member that searched longest
+    per_iteration = np.diff([2 * 2] + [e["rollouts"] for e in g]) // (2 * 2)
+    assert all(n >= 1 + max(t) for n, t in zip(per_iteration, [e["linesearch_trials"] for e in g]))
+    assert all(b <= a for a, b in zip([d["start_loss"]] + [e["loss"] for e in g], [e["loss"] for e in g]))
+
+
 @pytest.mark.parametrize("linesearch", ["zoom", "backtracking"])
 def test_tuning_race_lbfgs_never_steps_over_a_cliff(linesearch):
     # a cliff the minimum sits on: optax's zoom search fails there and takes its last trial, over the
@@ -406,11 +423,48 @@ def test_tuning_race_lbfgs_backtracking_restarts_on_negative_curvature():
     assert all(b <= a for a, b in zip(losses, losses[1:])) and losses[-1] < losses[0]
 
 
-def test_tuning_race_refuses_an_lbfgs_population(capsys):
+@pytest.mark.parametrize("name", ["cliff", "concave"])
+def test_tuning_race_lbfgs_population_members_take_their_own_iterations(name):
+    # the vmapped population of backtracking L-BFGS members (one batched gradient, one batched search
+    # whose loops run while any member's runs, the fallback only where a member needs it) against each
+    # member run alone from its start: the same losses, trials, acceptances, fallbacks and restarts
+    import types
+    from experiments.tuning_race import _lbfgs_member, _lbfgs_population, _member_starts
+    fns = {"cliff": lambda x: jnp.where(jnp.sum(x ** 2) < 0.5, jnp.sum((x - 2.0) ** 2), 1e3 + jnp.sum(x ** 2)),
+           "concave": lambda x: -jnp.sum(x ** 2) - jnp.sum(x) + 1e-3 * jnp.sum(x ** 4)}
+    f = fns[name]
+    args = types.SimpleNamespace(budget=0.3, batch=1, linesearch="backtracking", seed=0, jitter=0.3)
+    x0 = jnp.zeros(3, jnp.float64)
+    pop, _ = _lbfgs_population(f, x0, 3, args)
+    starts = _member_starts(x0, 3, args)
+    assert np.asarray(starts[0]).tolist() == [0.0] * 3 and not np.allclose(starts[1], starts[2])
+    n = min(len(pop), 25)
+    for k in range(3):
+        alone, _ = _lbfgs_member(f, starts[k], args)
+        m = min(n, len(alone))
+        assert m >= 5
+        for e_pop, e in zip(pop[:m], alone[:m]):
+            assert e_pop["member_losses"][k] == pytest.approx(e["loss"], rel=1e-12, abs=1e-12)
+            assert e_pop["linesearch_trials"][k] == e["linesearch_trials"]
+            assert e_pop["accepted"][k] == e["accepted"]
+            assert e_pop["curvature_restart"][k] == e["curvature_restart"]
+            assert e_pop["fallback_trials"][k] == (0 if e["accepted"] else e["fallback_trials"])
+    window = pop[:n]
+    if name == "cliff":  # the fallback where some members need it and others not, within the compared window
+        assert any(any(e["accepted"]) and not all(e["accepted"]) for e in window)
+    else:  # the concave path restarts the curvature memory
+        assert any(any(e["curvature_restart"]) for e in window)
+    assert all(e["loss"] == min(e["member_losses"]) for e in pop)
+    np.testing.assert_array_equal([e["best_loss"] for e in pop], np.minimum.accumulate([e["loss"] for e in pop]))
+    # rollouts: every member at every batched evaluation, so at least the members' own counts summed
+    assert all(b["rollouts"] > a["rollouts"] for a, b in zip(pop, pop[1:]))
+
+
+def test_tuning_race_refuses_an_lbfgs_population_with_zoom(capsys):
     from experiments.tuning_race import main
     with pytest.raises(SystemExit):
         main(["--optimizer", "lbfgs", "--population", "4"])
-    assert "--population: must be 1 with --optimizer lbfgs" in capsys.readouterr().err
+    assert "--population: must be 1 with --optimizer lbfgs --linesearch zoom" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--linesearch", "backtracking"])
     assert "--linesearch: only with --optimizer lbfgs" in capsys.readouterr().err
