@@ -34,6 +34,7 @@ the ``bench`` extra (cma, evosax).
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import time
 
@@ -336,11 +337,8 @@ def _lbfgs_member(loss_flat, flat0, args):
     opt = optax.scale_by_lbfgs() if backtracking else optax.lbfgs()
     value_and_grad = optax.value_and_grad_from_state(loss_flat)
 
-    def fresh(x, like):  # a fresh curvature memory at x (zoom's: its value is inf, the next step evaluates x)
-        return optax.tree.cast_like(opt.init(x), like)
-
-    def pick(ok, a, b):
-        return jax.tree.map(lambda u, v: jnp.where(ok, u, v), a, b)
+    fresh = functools.partial(_fresh_memory, opt)
+    pick = _pick
 
     @jax.jit
     def step_zoom(x, s, f):  # f unused: the search starts from the state's value
@@ -360,15 +358,7 @@ def _lbfgs_member(loss_flat, flat0, args):
     @jax.jit
     def step_backtracking(x, s, v):  # v: the loss at x, forward (the value-and-gradient's rounds otherwise)
         g = jax.grad(loss_flat)(x)  # counted as a value-and-gradient: the reverse pass needs the forward
-        # the pair this iteration adds to the memory: restart instead when its curvature is not positive
-        curvature_restart = (s.count > 0) & ~(jnp.vdot(x - s.params, g - s.updates) > 0)
-        s = pick(curvature_restart, fresh(x, s), s)
-        p, s_new = opt.update(g, s, x)
-        d = -p  # the L-BFGS direction, a descent direction while every pair in the memory has s . y > 0
-        # an empty memory (the first iteration, a restart) scales d by the gradient alone, so the unit step
-        # has no meaning there: the search keeps halving while the loss falls
-        x_new, v_new, ok, trials = _backtrack(loss_flat, x, v, d, jnp.vdot(g, d), BACKTRACKING_HALVINGS,
-                                              refine=s.count == 0)
+        x_new, v_new, ok, trials, _, s_new, curvature_restart = _lbfgs_search(loss_flat, opt, x, s, v, g)
 
         def fallback():
             x_f, v_f, _, n = _steepest_descent_exact(loss_flat, x, v, g)
@@ -425,25 +415,10 @@ def _lbfgs_population(loss_flat, flat0, K, args):
     gradient, and every member at each trial while any member searches."""
     opt = optax.scale_by_lbfgs()
 
-    def fresh(x, like):
-        return optax.tree.cast_like(opt.init(x), like)
-
-    def pick(ok, a, b):
-        return jax.tree.map(lambda u, v: jnp.where(ok, u, v), a, b)
-
-    def search(x, s, v, g):  # one member's iteration of _lbfgs_member's backtracking step, before its fallback
-        curvature_restart = (s.count > 0) & ~(jnp.vdot(x - s.params, g - s.updates) > 0)
-        s = pick(curvature_restart, fresh(x, s), s)
-        p, s_new = opt.update(g, s, x)
-        d = -p
-        x_new, v_new, ok, trials, first = _backtrack(loss_flat, x, v, d, jnp.vdot(g, d), BACKTRACKING_HALVINGS,
-                                                     refine=s.count == 0, first_loop=True)
-        return x_new, v_new, ok, trials, first, s_new, curvature_restart
-
     @jax.jit
     def step(X, S, V):
         G = jax.vmap(jax.grad(loss_flat))(X)
-        Xn, Vn, ok, trials, first, S_new, restart = jax.vmap(search)(X, S, V, G)
+        Xn, Vn, ok, trials, first, S_new, restart = jax.vmap(functools.partial(_lbfgs_search, loss_flat, opt))(X, S, V, G)
 
         def no_fallback():
             zero = jnp.zeros_like(trials)
@@ -455,7 +430,7 @@ def _lbfgs_population(loss_flat, flat0, K, args):
             return (jnp.where(ok[:, None], Xn, Xf), jnp.where(ok, Vn, Vf), jnp.where(ok, 0, nf),
                     jnp.where(ok, 0, ff))
         X_out, V_out, n_fb, first_fb = jax.lax.cond(jnp.all(ok), no_fallback, fallback)
-        S_out = jax.vmap(lambda o, sn, xo: pick(o, sn, fresh(xo, sn)))(ok, S_new, X_out)
+        S_out = jax.vmap(lambda o, sn, xo: _pick(o, sn, _fresh_memory(opt, xo, sn)))(ok, S_new, X_out)
         return X_out, S_out, V_out, trials, first, ok, n_fb, first_fb, restart
 
     forward = jax.jit(jax.vmap(loss_flat))
@@ -492,6 +467,35 @@ def _lbfgs_population(loss_flat, flat0, K, args):
                   f"{evals} evaluations)", flush=True)
         if g_trace[-1]["wall_s"] >= args.budget:
             return g_trace, grad_compile
+
+
+def _fresh_memory(opt, x, like):
+    """A fresh curvature memory of ``opt`` at x, cast like ``like`` (zoom's: its value is inf, the next step
+    evaluates x)."""
+    return optax.tree.cast_like(opt.init(x), like)
+
+
+def _pick(ok, a, b):
+    """The pytree a where ``ok``, else b (leaf by leaf)."""
+    return jax.tree.map(lambda u, v: jnp.where(ok, u, v), a, b)
+
+
+def _lbfgs_search(loss_flat, opt, x, s, v, g):
+    """One backtracking L-BFGS iteration of ``opt`` (``optax.scale_by_lbfgs``) from x (loss v, forward;
+    gradient g; memory s), up to its fallback: the memory restarted when the pair this iteration adds
+    has a curvature s . y <= 0, the direction, and ``_backtrack`` along it (refined where the memory is
+    empty). Returns the point, its loss, whether it moved, the trials, the trials of the halving loop,
+    the updated memory and whether the memory was restarted."""
+    # the pair this iteration adds to the memory: restart instead when its curvature is not positive
+    curvature_restart = (s.count > 0) & ~(jnp.vdot(x - s.params, g - s.updates) > 0)
+    s = _pick(curvature_restart, _fresh_memory(opt, x, s), s)
+    p, s_new = opt.update(g, s, x)
+    d = -p  # the L-BFGS direction, a descent direction while every pair in the memory has s . y > 0
+    # an empty memory (the first iteration, a restart) scales d by the gradient alone, so the unit step
+    # has no meaning there: the search keeps halving while the loss falls
+    x_new, v_new, ok, trials, first = _backtrack(loss_flat, x, v, d, jnp.vdot(g, d), BACKTRACKING_HALVINGS,
+                                                 refine=s.count == 0, first_loop=True)
+    return x_new, v_new, ok, trials, first, s_new, curvature_restart
 
 
 def _unit_descent(g):
