@@ -370,11 +370,7 @@ def _lbfgs_member(loss_flat, flat0, args):
     step = step_backtracking if backtracking else step_zoom
     forward = jax.jit(loss_flat)
     s0 = opt.init(flat0)
-    t0 = time.perf_counter()
-    f0 = forward(flat0)
-    x1, s1, f1, *_ = step(flat0, s0, f0)
-    jax.block_until_ready(step(x1, s1, f1))  # the state's second iteration has its own signature: compile it too
-    grad_compile = time.perf_counter() - t0
+    f0, grad_compile = _compile(step, forward, flat0, s0)
     start = time.perf_counter()
     # evals: zoom, its first point's value and gradient; backtracking, the first point's forward loss,
     # the Armijo test's reference (each iteration's accepted trial is the next one's; f0 for zoom: unused)
@@ -436,11 +432,7 @@ def _lbfgs_population(loss_flat, flat0, K, args):
     forward = jax.jit(jax.vmap(loss_flat))
     X0 = _member_starts(flat0, K, args)
     S0 = jax.vmap(opt.init)(X0)
-    t0 = time.perf_counter()
-    V0 = forward(X0)
-    X1, S1, V1, *_ = step(X0, S0, V0)
-    jax.block_until_ready(step(X1, S1, V1))  # the state's second iteration has its own signature: compile it too
-    grad_compile = time.perf_counter() - t0
+    _, grad_compile = _compile(step, forward, X0, S0)
     start = time.perf_counter()
     X, S, V = X0, S0, forward(X0)
     g_trace, best, evals, it = [], np.inf, K, 0  # evals: forward batches of one member's samples
@@ -467,6 +459,17 @@ def _lbfgs_population(loss_flat, flat0, K, args):
                   f"{evals} evaluations)", flush=True)
         if g_trace[-1]["wall_s"] >= args.budget:
             return g_trace, grad_compile
+
+
+def _compile(step, forward, x0, s0):
+    """Compile an L-BFGS ``step`` (x, state, loss) -> (x, state, loss, ...) and ``forward`` from x0 with the
+    fresh state s0: two steps, since the state's second iteration has its own signature. Returns the loss
+    at x0 and the wall seconds it took."""
+    t0 = time.perf_counter()
+    f0 = forward(x0)
+    x1, s1, f1, *_ = step(x0, s0, f0)
+    jax.block_until_ready(step(x1, s1, f1))
+    return f0, time.perf_counter() - t0
 
 
 def _fresh_memory(opt, x, like):
